@@ -1,0 +1,37 @@
+# The two commands of the README: `make run` and `make test`. Both set up .venv when needed
+# (torch 2.13.0 CPU first, so pip never pulls a CUDA build), and skip set-up when nothing changed.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+# glibc's default malloc thresholds page-fault every fresh activation tensor (PLATFORM.md,
+# "The allocator matters"); these keep freed blocks for reuse.
+export MALLOC_MMAP_THRESHOLD_ ?= 33554432
+export MALLOC_TRIM_THRESHOLD_ ?= 4294967296
+export MALLOC_TOP_PAD_ ?= 268435456
+
+.PHONY: setup run test test-slow lint bench clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e '.[dev]'
+	@touch $(STAMP)
+
+run: $(STAMP)
+	$(VENV)/bin/tmcl envs
+
+test: $(STAMP)
+	$(PY) -m pytest
+
+test-slow: $(STAMP)
+	$(PY) -m pytest -m slow
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check platform workers sweeps dashboards tests bench
+
+clean:
+	rm -rf $(VENV) mlflow.db mlruns MUJOCO_LOG.TXT results

@@ -1,0 +1,83 @@
+"""CartPoleSwingUp with randomized cart and pole mass (PAPER.md §2; gym-cartpole-swingup physics)."""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from .base import RandomizedParam
+from .spec import EnvSpec, ModelTransforms
+
+DT, G, FRICTION, POLE_LEN, FORCE_MAG, X_LIMIT = 0.01, 9.82, 0.1, 0.6, 10.0, 2.4
+
+
+def reward(obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
+    """(1 + cos theta') / 2: 1 upright, 0 hanging down."""
+    return (1.0 + next_obs[..., 2]) / 2.0
+
+
+def termination(obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
+    """The cart left the track: |x'| > 2.4."""
+    return next_obs[..., 0].abs() > X_LIMIT
+
+
+SPEC = EnvSpec(
+    slug="cartpole_swingup",
+    gym_id="tmcl/CartPoleSwingUp-v0",
+    title="CartPoleSwingUp",
+    obs_dim=5,
+    act_dim=1,
+    episode_len=500,
+    param_name="cart and pole mass (kg)",
+    train_params=(0.25, 0.5, 1.5, 2.5),
+    test_groups=((0.1, 0.15), (2.75, 3.0)),
+    reward=reward,
+    termination=termination,
+    transforms=ModelTransforms(obs_dim=5),
+)
+
+
+class CartPoleSwingUpEnv(RandomizedParam, gym.Env):
+    """obs = [x, x_dot, cos theta, sin theta, theta_dot] (theta = 0 upright); force = 10 a."""
+
+    metadata = {"render_modes": []}
+    spec_data = SPEC
+
+    def __init__(self, split="train", test_group=None, params=None):
+        self._init_params(split, test_group, params)
+        high = np.full(5, np.inf)
+        self.observation_space = gym.spaces.Box(-high, high, dtype=np.float64)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), dtype=np.float32)
+        self._state = np.zeros(4)
+
+    def _obs(self) -> np.ndarray:
+        x, x_dot, th, th_dot = self._state
+        return np.array([x, x_dot, math.cos(th), math.sin(th), th_dot])
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self._draw_param()
+        self._state = self.np_random.normal(loc=[0.0, 0.0, math.pi, 0.0], scale=0.2)
+        return self._obs(), {"param": self.param}
+
+    def step(self, action):
+        act = np.clip(np.asarray(action, dtype=np.float64).reshape(1), -1.0, 1.0)
+        obs = self._obs()
+        x, x_dot, th, th_dot = self._state
+        m_p = m_c = self.param
+        total, length, force = m_c + m_p, POLE_LEN, FORCE_MAG * act[0]
+        s, c = math.sin(th), math.cos(th)
+        x_acc = (
+            -2 * m_p * length * th_dot**2 * s + 3 * m_p * G * s * c + 4 * force - 4 * FRICTION * x_dot
+        ) / (4 * total - 3 * m_p * c**2)
+        th_acc = (
+            -3 * m_p * length * th_dot**2 * s * c + 6 * total * G * s + 6 * (force - FRICTION * x_dot) * c
+        ) / (4 * length * total - 3 * m_p * length * c**2)
+        # explicit Euler: positions move with the old velocities
+        self._state = np.array([x + DT * x_dot, x_dot + DT * x_acc, th + DT * th_dot, th_dot + DT * th_acc])
+        next_obs = self._obs()
+        terminated = self._terminated(obs, act, next_obs)
+        return next_obs, self._reward(obs, act, next_obs), terminated, False, {"param": self.param}

@@ -1,0 +1,75 @@
+"""Pendulum with a randomized pole length (PAPER.md §2; gym's Pendulum physics, mass 1)."""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from .base import RandomizedParam
+from .spec import EnvSpec, ModelTransforms
+
+DT, G, MASS, MAX_SPEED, MAX_TORQUE = 0.05, 10.0, 1.0, 8.0, 2.0
+
+
+def reward(obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
+    """-(theta^2 + 0.1 theta_dot^2 + 0.001 u^2) on the pre-action observation; theta in (-pi, pi]."""
+    theta = torch.atan2(obs[..., 1], obs[..., 0])
+    u = MAX_TORQUE * act[..., 0].clamp(-1.0, 1.0)
+    return -(theta**2 + 0.1 * obs[..., 2] ** 2 + 0.001 * u**2)
+
+
+SPEC = EnvSpec(
+    slug="pendulum",
+    gym_id="tmcl/Pendulum-v0",
+    title="Pendulum",
+    obs_dim=3,
+    act_dim=1,
+    episode_len=200,
+    param_name="pole length",
+    train_params=(0.5, 0.75, 1.0, 1.25),
+    test_groups=((0.25, 0.375), (1.5, 1.75)),
+    reward=reward,
+    termination=None,
+    transforms=ModelTransforms(obs_dim=3),
+)
+
+
+class PendulumEnv(RandomizedParam, gym.Env):
+    """obs = [cos theta, sin theta, theta_dot] (theta = 0 upright); action in [-1, 1] -> torque 2a."""
+
+    metadata = {"render_modes": []}
+    spec_data = SPEC
+
+    def __init__(self, split="train", test_group=None, params=None):
+        self._init_params(split, test_group, params)
+        high = np.array([1.0, 1.0, MAX_SPEED])
+        self.observation_space = gym.spaces.Box(-high, high, dtype=np.float64)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), dtype=np.float32)
+        self._state = np.zeros(2)
+
+    def _obs(self) -> np.ndarray:
+        th, thdot = self._state
+        return np.array([math.cos(th), math.sin(th), thdot])
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self._draw_param()
+        self._state = np.array(
+            [self.np_random.uniform(7 * math.pi / 8, 9 * math.pi / 8), self.np_random.uniform(-0.2, 0.2)]
+        )
+        return self._obs(), {"param": self.param}
+
+    def step(self, action):
+        act = np.clip(np.asarray(action, dtype=np.float64).reshape(1), -1.0, 1.0)
+        obs = self._obs()
+        th, thdot = self._state
+        length, u = self.param, MAX_TORQUE * act[0]
+        # PAPER.md §2: theta' uses the unclipped theta_dot', which is clipped afterwards
+        thdot_new = thdot + (3 * G / (2 * length) * math.sin(th) + 3.0 / (MASS * length**2) * u) * DT
+        th_new = th + thdot_new * DT
+        self._state = np.array([th_new, np.clip(thdot_new, -MAX_SPEED, MAX_SPEED)])
+        next_obs = self._obs()
+        return next_obs, self._reward(obs, act, next_obs), False, False, {"param": self.param}

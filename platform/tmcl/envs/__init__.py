@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import gymnasium as gym
 
-from . import cartpole_swingup, pendulum
+from . import cartpole_swingup, crippled_ant, halfcheetah, hopper, pendulum, slim_humanoid
 from .base import resolve_params
 from .spec import EnvSpec, ModelTransforms
 
@@ -16,6 +16,10 @@ from .spec import EnvSpec, ModelTransforms
 _ENVS = {
     "cartpole_swingup": (cartpole_swingup, "CartPoleSwingUpEnv"),
     "pendulum": (pendulum, "PendulumEnv"),
+    "hopper": (hopper, "HopperEnv"),
+    "slim_humanoid": (slim_humanoid, "SlimHumanoidEnv"),
+    "halfcheetah": (halfcheetah, "HalfCheetahEnv"),
+    "crippled_ant": (crippled_ant, "CrippledAntEnv"),
 }
 
 SPECS: dict[str, EnvSpec] = {slug: mod.SPEC for slug, (mod, _) in _ENVS.items()}

@@ -1,4 +1,8 @@
-"""What every randomized environment shares: the parameter set it draws from, and the draw at reset."""
+"""What every randomized environment shares: the parameter set it draws from, and the draw at reset.
+
+``RandomizedMujocoEnv`` adds what the four MuJoCo environments share: the action mapping, the mass
+scale, the reset and the step.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +11,8 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
+from gymnasium.envs.mujoco import MujocoEnv
+from gymnasium.spaces import Box
 
 from .spec import EnvSpec
 
@@ -60,3 +66,85 @@ class RandomizedParam:
             return False
         t = [torch.as_tensor(np.asarray(x, dtype=np.float64)) for x in (obs, act, next_obs)]
         return bool(self.spec_data.termination(*t))
+
+
+class RandomizedMujocoEnv(RandomizedParam, MujocoEnv):
+    """A gymnasium MuJoCo env whose parameter is re-drawn and applied at every reset (PAPER.md §2).
+
+    The agent's action in [-1, 1]^nu is clipped and mapped linearly to the actuators' ctrlrange; a step
+    runs ``frame_skip`` simulator steps and its reward is the spec's. The default parameter is a mass
+    scale: ``model.body_mass = original body_mass * param`` (inertia untouched, as in [C]). Subclasses set
+    ``xml_file``, ``frame_skip`` and ``step_dt`` (PAPER.md's dt, checked against the model) and implement
+    ``_obs`` and ``_reset_noise``; they override ``_apply_param`` (and ``_check_params``) for another kind
+    of parameter.
+    """
+
+    metadata = {"render_modes": ["rgb_array"]}
+    xml_file: str
+    frame_skip: int
+    step_dt: float
+    camera_config: dict | None = None
+
+    def __init__(self, split="train", test_group=None, params=None, render_mode=None, width=480, height=480):
+        self._init_params(split, test_group, params)
+        self._check_params()
+        self.metadata = {**type(self).metadata, "render_fps": round(1.0 / self.step_dt)}
+        obs_space = Box(-np.inf, np.inf, (self.spec_data.obs_dim,), dtype=np.float64)
+        MujocoEnv.__init__(
+            self,
+            self.xml_file,
+            self.frame_skip,
+            obs_space,
+            render_mode=render_mode,
+            width=width,
+            height=height,
+            default_camera_config=self.camera_config,
+        )
+        if not math.isclose(self.dt, self.step_dt):
+            raise RuntimeError(
+                f"{self.xml_file} with frame_skip {self.frame_skip} gives dt {self.dt}, not {self.step_dt}"
+            )
+        low, high = self.model.actuator_ctrlrange.T
+        self._ctrl_mid, self._ctrl_half = (high + low) / 2, (high - low) / 2
+        self._body_mass = self.model.body_mass.copy()
+        self._apply_param()
+
+    def _set_action_space(self) -> Box:
+        self.action_space = Box(-1.0, 1.0, (self.model.nu,), dtype=np.float32)
+        return self.action_space
+
+    def _check_params(self) -> None:
+        bad = [p for p in self.params if p <= 0]
+        if bad:
+            raise ValueError(f"params contains {bad}: a {self.spec_data.param_name} must be > 0")
+
+    def _apply_param(self) -> None:
+        self.model.body_mass[:] = self._body_mass * self.param
+
+    def _ctrl(self, act: np.ndarray) -> np.ndarray:
+        """Actuator commands for an action in [-1, 1]^nu."""
+        return self._ctrl_mid + self._ctrl_half * act
+
+    def _obs(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def _reset_noise(self) -> tuple[np.ndarray, np.ndarray]:
+        """(qpos, qvel) to reset to, drawn with ``self.np_random`` around ``init_qpos``, ``init_qvel``."""
+        raise NotImplementedError
+
+    def reset_model(self) -> np.ndarray:
+        self._draw_param()
+        self._apply_param()
+        self.set_state(*self._reset_noise())
+        return self._obs()
+
+    def _get_reset_info(self) -> dict:
+        return {"param": self.param}
+
+    def step(self, action):
+        act = np.clip(np.asarray(action, dtype=np.float64).reshape(self.model.nu), -1.0, 1.0)
+        obs = self._obs()
+        self.do_simulation(self._ctrl(act), self.frame_skip)
+        next_obs = self._obs()
+        terminated = self._terminated(obs, act, next_obs)
+        return next_obs, self._reward(obs, act, next_obs), terminated, False, {"param": self.param}

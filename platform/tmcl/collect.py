@@ -1,0 +1,158 @@
+"""Collecting episodes from a batch of environments, with an MPC agent or uniformly random actions.
+
+Every episode is fully determined by its seed (the env's reset seed, which draws the physical
+parameter and the initial state, and the seed of its random actions), plus the agent's own generator;
+so the same seeds give the same episodes, whichever process collects them.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+
+
+@dataclass
+class Episode:
+    """One episode: obs [T + 1, obs_dim], act [T, act_dim] in [-1, 1], reward [T]."""
+
+    obs: np.ndarray
+    act: np.ndarray
+    reward: np.ndarray
+    param: float
+    seed: int
+    terminated: bool
+
+    @property
+    def length(self) -> int:
+        return len(self.act)
+
+    @property
+    def ret(self) -> float:
+        return float(self.reward.sum())
+
+    def to_dict(self) -> dict:
+        return {
+            "obs": self.obs,
+            "act": self.act,
+            "reward": self.reward,
+            "param": self.param,
+            "seed": self.seed,
+            "terminated": self.terminated,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Episode:
+        return cls(**d)
+
+
+@dataclass
+class CollectStats:
+    steps: int = 0
+    plan_seconds: float = 0.0
+    plan_calls: int = 0
+    planned_actions: int = 0
+
+    @property
+    def ms_per_action(self) -> float:
+        """Planning wall time per environment action (a call plans for all active envs at once)."""
+        return 1000.0 * self.plan_seconds / max(self.planned_actions, 1)
+
+
+class Agent:
+    """What ``collect`` needs of an agent (``tmcl.planning.MPCAgent`` is one)."""
+
+    num_envs: int
+
+    def reset(self, env_ids=None) -> None: ...
+
+    def act(self, obs: np.ndarray) -> np.ndarray: ...
+
+    def observe(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> None: ...
+
+
+def collect(
+    envs: Sequence[gym.Env],
+    seeds: Sequence[int],
+    agent: Agent | None = None,
+    episode_len: int | None = None,
+    on_episode: Callable[[Episode], None] | None = None,
+) -> tuple[list[Episode], CollectStats]:
+    """Run one episode per seed on ``envs`` (B of them, in rounds of B), returning them in seed order.
+
+    ``agent`` None acts uniformly at random in [-1, 1] (iteration 0 of the protocol), from a generator
+    seeded by the episode seed. With an agent, one ``act`` call plans for all B envs; envs whose
+    episode has ended idle (their rows are planned and discarded) until the round ends.
+    ``episode_len`` cuts episodes shorter than the env's own time limit.
+    """
+    if agent is not None and agent.num_envs != len(envs):
+        raise ValueError(f"the agent plans for {agent.num_envs} envs but {len(envs)} were given")
+    episodes: list[Episode] = []
+    stats = CollectStats()
+    b = len(envs)
+    for start in range(0, len(seeds), b):
+        chunk = list(seeds[start : start + b])
+        episodes += _round(envs, chunk, agent, episode_len, stats)
+        if on_episode is not None:
+            for ep in episodes[-len(chunk) :]:
+                on_episode(ep)
+    return episodes, stats
+
+
+def _round(envs, seeds, agent, episode_len, stats: CollectStats) -> list[Episode]:
+    n = len(seeds)
+    first = [envs[i].reset(seed=int(seeds[i])) for i in range(n)]
+    obs = np.stack([o for o, _ in first]).astype(np.float32)
+    params = [float(info["param"]) for _, info in first]
+    act_dim = envs[0].action_space.shape[0]
+    rngs = [np.random.default_rng(int(s)) for s in seeds]
+    traj_obs, traj_act, traj_rew = [[o] for o in obs], [[] for _ in range(n)], [[] for _ in range(n)]
+    active = np.ones(n, dtype=bool)
+    terminated = np.zeros(n, dtype=bool)
+    if agent is not None:
+        agent.reset()
+        padded = np.zeros((agent.num_envs, obs.shape[1]), dtype=np.float32)
+    t = 0
+    while active.any() and (episode_len is None or t < episode_len):
+        if agent is None:
+            actions = np.stack([r.uniform(-1.0, 1.0, act_dim) for r in rngs]).astype(np.float32)
+        else:
+            padded[:n] = obs
+            tic = time.perf_counter()
+            actions = np.asarray(agent.act(padded), dtype=np.float32)[:n]
+            stats.plan_seconds += time.perf_counter() - tic
+            stats.plan_calls += 1
+            stats.planned_actions += int(active.sum())
+        next_obs = obs.copy()
+        for i in np.flatnonzero(active):
+            o, r, term, trunc, _ = envs[i].step(actions[i])
+            next_obs[i] = o
+            traj_obs[i].append(o.astype(np.float32))
+            traj_act[i].append(actions[i])
+            traj_rew[i].append(r)
+            stats.steps += 1
+            if term or trunc:
+                active[i] = False
+                terminated[i] = term
+        if agent is not None:
+            padded_next = padded.copy()
+            padded_next[:n] = next_obs
+            act_full = np.zeros((agent.num_envs, act_dim), dtype=np.float32)
+            act_full[:n] = actions
+            agent.observe(padded, act_full, padded_next)
+        obs = next_obs
+        t += 1
+    return [
+        Episode(
+            obs=np.asarray(traj_obs[i], dtype=np.float32),
+            act=np.asarray(traj_act[i], dtype=np.float32).reshape(-1, act_dim),
+            reward=np.asarray(traj_rew[i], dtype=np.float32),
+            param=params[i],
+            seed=int(seeds[i]),
+            terminated=bool(terminated[i]),
+        )
+        for i in range(n)
+    ]

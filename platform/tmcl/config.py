@@ -1,0 +1,184 @@
+"""One experiment's configuration: typed, validated in one place, resolved from registered data.
+
+A configuration is resolved in layers, each a mapping of dotted keys (``model.num_heads``) to values:
+the defaults (the paper's), then the preset's common and per-env entries, then the method's, then the
+user's ``--set key=value``. Every key and value is checked before anything starts; a bad one raises
+:class:`ConfigError` naming the key and what is allowed.
+"""
+
+from __future__ import annotations
+
+import difflib
+from collections.abc import Iterable, Mapping
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from tmcl.models.config import ModelConfig
+from tmcl.planning.config import PlanConfig
+from tmcl.training.config import TrainConfig
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot run; the message names the key and the allowed values."""
+
+
+class RunConfig(BaseModel):
+    """The experiment protocol (PAPER.md §1) and where it runs."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    iterations: int = Field(10, ge=1, description="collect, fit, evaluate; repeated")
+    train_episodes: int = Field(10, ge=1, description="training-env episodes collected per iteration")
+    random_iterations: int = Field(1, ge=0, description="first iterations acting uniformly at random [C]")
+    eval_episodes: int = Field(10, ge=0, description="episodes per test group after every iteration")
+    eval_train_episodes: int = Field(0, ge=0, description="episodes on training envs after every iteration")
+    episode_len: int | None = Field(None, ge=1, description="cut episodes to this length; None = the env's")
+    num_workers: int = Field(1, ge=1, description="rollout worker actors")
+    envs_per_worker: int = Field(10, ge=1, description="environments a worker plans for in one call")
+    device: Literal["cpu", "cuda"] = "cpu"
+    torch_threads: int = Field(0, ge=0, description="torch threads per process; 0 = torch's default")
+    checkpoint_every: int = Field(1, ge=1, description="iterations between checkpoints")
+
+
+class ExperimentConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    env: str
+    method: str
+    preset: str
+    seed: int = Field(0, ge=0)
+    model: ModelConfig = ModelConfig()
+    train: TrainConfig = TrainConfig()
+    plan: PlanConfig = PlanConfig()
+    run: RunConfig = RunConfig()
+
+    @property
+    def run_name(self) -> str:
+        return f"{self.method}-{self.env}-s{self.seed}"
+
+    def flat(self) -> dict[str, Any]:
+        """Every leaf as ``section.key -> value`` (the MLflow params)."""
+        return dict(_flatten(self.model_dump(mode="json")))
+
+    def to_yaml(self) -> str:
+        return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
+
+
+SECTIONS: dict[str, type[BaseModel]] = {
+    "model": ModelConfig,
+    "train": TrainConfig,
+    "plan": PlanConfig,
+    "run": RunConfig,
+}
+TOP_KEYS = ("env", "method", "preset", "seed")
+
+
+def _flatten(d: Mapping[str, Any], prefix: str = "") -> Iterable[tuple[str, Any]]:
+    for k, v in d.items():
+        if isinstance(v, Mapping):
+            yield from _flatten(v, f"{prefix}{k}.")
+        else:
+            yield f"{prefix}{k}", v
+
+
+def allowed_keys() -> list[str]:
+    keys = list(TOP_KEYS)
+    for name, cls in SECTIONS.items():
+        keys += [f"{name}.{f}" for f in cls.model_fields]
+    return keys
+
+
+def check_key(key: str) -> None:
+    """Refuse a dotted key that names no configuration field, suggesting the closest ones."""
+    allowed = allowed_keys()
+    if key in allowed:
+        return
+    near = difflib.get_close_matches(key, allowed, n=3, cutoff=0.6)
+    hint = f" Did you mean {', '.join(near)}?" if near else ""
+    section = key.split(".", 1)[0]
+    if section in SECTIONS:
+        listing = ", ".join(k for k in allowed if k.startswith(section + "."))
+    else:
+        listing = f"a key of one of the sections {', '.join(SECTIONS)} (see `tmcl presets`)"
+    raise ConfigError(f"unknown config key {key!r}.{hint} Allowed: {listing}")
+
+
+def parse_overrides(items: Iterable[str]) -> dict[str, Any]:
+    """``["model.num_heads=5", ...]`` -> ``{"model.num_heads": 5}``; values are YAML scalars/lists."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ConfigError(f"--set {item!r} is not of the form key=value (e.g. model.num_heads=5)")
+        check_key(key)
+        try:
+            out[key] = yaml.safe_load(raw) if raw.strip() else raw
+        except yaml.YAMLError as e:
+            raise ConfigError(f"--set {key}: cannot parse the value {raw!r}: {e}") from None
+    return out
+
+
+def _nest(flat: Mapping[str, Any]) -> dict[str, Any]:
+    nested: dict[str, Any] = {}
+    for key, value in flat.items():
+        check_key(key)
+        head, _, tail = key.partition(".")
+        if tail:
+            nested.setdefault(head, {})[tail] = value
+        else:
+            nested[head] = value
+    return nested
+
+
+def _explain(err: ValidationError) -> str:
+    lines = []
+    for e in err.errors():
+        key = ".".join(str(p) for p in e["loc"]) or "config"
+        got = f" (got {e['input']!r})" if "input" in e and not isinstance(e["input"], dict) else ""
+        lines.append(f"{key}: {e['msg']}{got}")
+    return "invalid configuration:\n  " + "\n  ".join(lines)
+
+
+def build(layers: Iterable[Mapping[str, Any]]) -> ExperimentConfig:
+    """Merge dotted-key layers (later wins) and validate them into an :class:`ExperimentConfig`."""
+    merged: dict[str, Any] = {}
+    for layer in layers:
+        merged.update(layer)
+    try:
+        return ExperimentConfig(**_nest(merged))
+    except ValidationError as e:
+        raise ConfigError(_explain(e)) from None
+
+
+def resolve(
+    env: str,
+    method: str,
+    preset: str,
+    seed: int = 0,
+    overrides: Mapping[str, Any] | Iterable[str] = (),
+) -> ExperimentConfig:
+    """The configuration of one experiment: defaults < preset < method < overrides."""
+    from tmcl import envs, methods, presets
+
+    try:
+        envs.spec(env)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    m = methods.get(method)
+    p = presets.get(preset)
+    user = dict(overrides) if isinstance(overrides, Mapping) else parse_overrides(overrides)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ConfigError(f"seed={seed!r} must be an integer >= 0")
+    cfg = build(
+        [
+            {"env": env, "method": method, "preset": preset, "seed": seed},
+            p.layer(env),
+            dict(m.overrides),
+            user,
+        ]
+    )
+    m.check(cfg)
+    return cfg

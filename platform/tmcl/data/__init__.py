@@ -1,0 +1,5 @@
+"""Experience: the cumulative store of whole episodes the model is fit on (PAPER.md §1, §4)."""
+
+from .store import TrajectoryStore
+
+__all__ = ["TrajectoryStore"]

@@ -1,0 +1,240 @@
+"""The trajectory store: whole episodes, cumulative across iterations (PAPER.md §1, §4).
+
+Episodes are kept whole because the oracle loss (paper eq. 2) and the context encoder need to know
+which transitions are consecutive. Internally everything is flat: transition j of the store is step
+``step[j]`` of episode ``episode[j]``; ``obs[j]``, ``act[j]``, ``next_obs[j]`` are its s_t, a_t,
+s_{t+1}. Sampling, histories and futures are index arithmetic on these arrays, never a Python loop per
+sample. The true physical parameter of each episode is kept for assignment tables only; the algorithm
+never reads it.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+STATE_FORMAT = "tmcl.data.TrajectoryStore/1"
+
+
+def _as_tensor(x: Any, name: str) -> torch.Tensor:
+    t = torch.as_tensor(np.asarray(x) if not isinstance(x, torch.Tensor) else x).to(torch.float32)
+    if not torch.isfinite(t).all():
+        raise ValueError(f"episode {name} contains non-finite values")
+    return t
+
+
+class TrajectoryStore:
+    """Episodes ``(obs [T+1, obs_dim], act [T, act_dim], reward [T], param)`` in one flat layout."""
+
+    def __init__(self, obs_dim: int, act_dim: int):
+        if obs_dim < 1 or act_dim < 1:
+            raise ValueError(f"obs_dim={obs_dim} and act_dim={act_dim} must be >= 1")
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        self._episodes: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
+        self._params: list[float] = []
+        self._flat: dict[str, torch.Tensor] | None = None
+
+    # ----- adding ------------------------------------------------------------------------------------
+    def add(self, obs: Any, act: Any, reward: Any, param: float) -> None:
+        """Append one episode: obs [T+1, obs_dim], act [T, act_dim], reward [T], its true parameter."""
+        obs, act, reward = _as_tensor(obs, "obs"), _as_tensor(act, "act"), _as_tensor(reward, "reward")
+        T = act.shape[0] if act.ndim == 2 else -1
+        if T < 1 or act.shape != (T, self.act_dim):
+            raise ValueError(f"act must be [T >= 1, {self.act_dim}], got {list(act.shape)}")
+        if obs.shape != (T + 1, self.obs_dim):
+            raise ValueError(f"obs must be [T + 1 = {T + 1}, {self.obs_dim}], got {list(obs.shape)}")
+        if reward.shape != (T,):
+            raise ValueError(f"reward must be [T = {T}], got {list(reward.shape)}")
+        self._episodes.append((obs, act, reward))
+        self._params.append(float(param))
+        self._flat = None
+
+    def __len__(self) -> int:
+        """Number of transitions."""
+        return int(self.flat["episode"].shape[0]) if self._episodes else 0
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self._episodes)
+
+    # ----- the flat layout ---------------------------------------------------------------------------
+    @property
+    def flat(self) -> dict[str, torch.Tensor]:
+        """obs, act, next_obs, delta (= next_obs - obs), reward, episode, step, param per transition
+        [N, ...]; ep_start, ep_len, ep_param per episode [num_episodes]."""
+        if self._flat is None:
+            if not self._episodes:
+                raise ValueError("the trajectory store is empty")
+            lengths = torch.tensor([a.shape[0] for _, a, _ in self._episodes])
+            episode = torch.repeat_interleave(torch.arange(len(lengths)), lengths)
+            ep_start = torch.cumsum(lengths, 0) - lengths
+            step = torch.arange(int(lengths.sum())) - ep_start[episode]
+            all_obs = torch.cat([o for o, _, _ in self._episodes])  # [N + num_episodes, obs_dim]
+            j = torch.arange(len(episode)) + episode  # row of s_t in all_obs: one extra row per episode
+            obs, next_obs = all_obs[j], all_obs[j + 1]
+            ep_param = torch.tensor(self._params, dtype=torch.float64)
+            self._flat = {
+                "obs": obs,
+                "act": torch.cat([a for _, a, _ in self._episodes]),
+                "next_obs": next_obs,
+                "delta": next_obs - obs,
+                "reward": torch.cat([r for _, _, r in self._episodes]),
+                "episode": episode,
+                "step": step,
+                "param": ep_param[episode],
+                "ep_start": ep_start,
+                "ep_len": lengths,
+                "ep_param": ep_param,
+            }
+        return self._flat
+
+    def episode(self, e: int) -> dict[str, Any]:
+        """Episode ``e`` as it was added."""
+        obs, act, reward = self._episodes[e]
+        return {"obs": obs, "act": act, "reward": reward, "param": self._params[e]}
+
+    # ----- sampling ----------------------------------------------------------------------------------
+    def sample_transitions(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """[n] transition indices, uniform with replacement."""
+        return torch.randint(len(self), (n,), generator=generator)
+
+    def sample_episodes(
+        self,
+        n: int,
+        generator: torch.Generator | None = None,
+        min_len: int = 1,
+        weights: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Episode indices, each drawn with probability proportional to its length (so every
+        transition is equally likely to be covered) times ``weights``; episodes shorter than
+        ``min_len`` are never drawn. weights None -> [n]; weights [G, num_episodes] -> [G, n]."""
+        f = self.flat
+        p = (f["ep_len"] * (f["ep_len"] >= min_len)).to(torch.float32)
+        if weights is not None:
+            p = weights.to(torch.float32) * p
+        if not (p.sum(-1) > 0).all():
+            raise ValueError(f"no episode of at least {min_len} steps to sample from")
+        return torch.multinomial(p, n, replacement=True, generator=generator)
+
+    def windows(self, episodes: torch.Tensor, M: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """A random window of M consecutive transitions inside each episode: [...] -> [..., M] indices.
+        The episodes must have at least M steps (draw them with ``sample_episodes(min_len=M)``)."""
+        f = self.flat
+        length = f["ep_len"][episodes]
+        if (length < M).any():
+            raise ValueError(f"windows of M={M} need episodes of at least {M} steps")
+        start = (torch.rand(episodes.shape, generator=generator) * (length - M + 1)).long()
+        return (f["ep_start"][episodes] + start).unsqueeze(-1) + torch.arange(M)
+
+    def subsets(self, episodes: torch.Tensor, M: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """M distinct transitions drawn at random from each episode ([P]'s segments): [...] -> [..., M]
+        indices, in time order. The episodes must have at least M steps."""
+        f = self.flat
+        length = f["ep_len"][episodes]
+        if (length < M).any():
+            raise ValueError(f"segments of M={M} need episodes of at least {M} steps")
+        t_max = int(length.max())
+        keys = torch.rand((*episodes.shape, t_max), generator=generator)
+        keys = keys.masked_fill(torch.arange(t_max) >= length.unsqueeze(-1), 2.0)  # never among the M smallest
+        steps = keys.topk(M, dim=-1, largest=False).indices.sort(dim=-1).values
+        return f["ep_start"][episodes].unsqueeze(-1) + steps
+
+    def window_ids(self, M: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The fixed tiling of every episode into consecutive windows of M steps ([C]; the last window of
+        an episode may be shorter). Returns (window id of each transition [N], episode of each window
+        [W]); windows never cross an episode boundary."""
+        if M < 1:
+            raise ValueError(f"M={M} must be >= 1")
+        f = self.flat
+        per_episode = (f["ep_len"] + M - 1) // M
+        first = torch.cumsum(per_episode, 0) - per_episode
+        ids = first[f["episode"]] + f["step"] // M
+        return ids, torch.repeat_interleave(torch.arange(len(per_episode)), per_episode)
+
+    # ----- history and future ------------------------------------------------------------------------
+    def history_index(self, idx: torch.Tensor, K: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The K transitions before each one: [...] -> (indices [..., K], mask [..., K] float).
+        Position K - 1 is the newest (t - 1), position 0 the oldest (t - K); masked where t - k < 0
+        (before the episode start). Masked indices point at the transition itself."""
+        k = torch.arange(K, 0, -1)  # K, ..., 1
+        valid = self.flat["step"][idx].unsqueeze(-1) >= k
+        hist = torch.where(valid, idx.unsqueeze(-1) - k, idx.unsqueeze(-1))
+        return hist, valid.to(torch.float32)
+
+    def history(self, idx: torch.Tensor, K: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(delta [..., K, obs_dim] raw s_{i+1} - s_i, act [..., K, act_dim], mask [..., K]), zero where
+        masked; the layout ``DynamicsModel.encode_context`` reads."""
+        hist, mask = self.history_index(idx, K)
+        m = mask.unsqueeze(-1)
+        return self.flat["delta"][hist] * m, self.flat["act"][hist] * m, mask
+
+    def future_index(self, idx: torch.Tensor, F: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The F transitions from each one on (itself first): [...] -> (indices [..., F], mask [..., F]
+        float), masked past the end of the episode. Masked indices point at the transition itself."""
+        f = self.flat
+        k = torch.arange(F)
+        remaining = (f["ep_len"][f["episode"][idx]] - f["step"][idx]).unsqueeze(-1)  # steps t..T-1
+        valid = k < remaining
+        fut = torch.where(valid, idx.unsqueeze(-1) + k, idx.unsqueeze(-1))
+        return fut, valid.to(torch.float32)
+
+    def future(self, idx: torch.Tensor, F: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(obs [..., F, obs_dim], act [..., F, act_dim], next_obs [..., F, obs_dim], mask [..., F])."""
+        fut, mask = self.future_index(idx, F)
+        f = self.flat
+        return f["obs"][fut], f["act"][fut], f["next_obs"][fut], mask
+
+    # ----- serialization -----------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        """Tensors and plain data only (loadable with ``torch.load(weights_only=True)``)."""
+        if not self._episodes:
+            empty = torch.zeros(0)
+            obs, act, reward, length = empty.view(0, self.obs_dim), empty.view(0, self.act_dim), empty, empty.long()
+        else:
+            obs = torch.cat([o for o, _, _ in self._episodes])
+            act = torch.cat([a for _, a, _ in self._episodes])
+            reward = torch.cat([r for _, _, r in self._episodes])
+            length = torch.tensor([a.shape[0] for _, a, _ in self._episodes])
+        return {
+            "format": STATE_FORMAT,
+            "obs_dim": self.obs_dim,
+            "act_dim": self.act_dim,
+            "obs": obs,
+            "act": act,
+            "reward": reward,
+            "length": length,
+            "param": torch.tensor(self._params, dtype=torch.float64),
+        }
+
+    @classmethod
+    def from_state_dict(cls, state: dict[str, Any]) -> TrajectoryStore:
+        if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
+            raise ValueError(f"not a TrajectoryStore state (expected format {STATE_FORMAT!r})")
+        store = cls(int(state["obs_dim"]), int(state["act_dim"]))
+        lengths = state["length"].tolist()
+        obs = torch.split(state["obs"], [T + 1 for T in lengths])
+        act = torch.split(state["act"], lengths)
+        reward = torch.split(state["reward"], lengths)
+        for o, a, r, p in zip(obs, act, reward, state["param"].tolist(), strict=True):
+            store.add(o, a, r, p)
+        return store
+
+    def save(self, path: str | os.PathLike) -> None:
+        path = Path(path)
+        tmp = path.with_name(path.name + ".tmp")
+        torch.save(self.state_dict(), tmp)
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> TrajectoryStore:
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"no trajectory store file at {path}")
+        try:
+            return cls.from_state_dict(torch.load(path, map_location="cpu", weights_only=True))
+        except Exception as e:
+            raise ValueError(f"cannot load a TrajectoryStore from {path}: {e}") from e

@@ -1,0 +1,83 @@
+"""CrippledAnt: which of the four legs is crippled (PAPER.md §2; gymnasium's ant.xml, frame_skip 5).
+
+gymnasium's ant.xml is the rllab-style ant of [C]: RK4, timestep 0.01, gear 150, ctrl ±1, actuators
+[hip_4, ankle_4, hip_1, ankle_1, hip_2, ankle_2, hip_3, ankle_3].
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import torch
+
+from .base import RandomizedMujocoEnv
+from .spec import EnvSpec, ModelTransforms
+
+DT, SURVIVE_BONUS, RESET_QPOS_NOISE, RESET_QVEL_STD = 0.05, 0.05, 0.1, 0.1
+# crippled leg -> its two actuators, whose commands are multiplied by 0 ([C]: no geometry change)
+LEG_ACTUATORS = {0: (2, 3), 1: (4, 5), 2: (6, 7), 3: (0, 1)}
+TORSO_X = 38  # obs index of the torso's x position
+
+
+def reward(obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
+    """Torso x velocity over the step + 0.05; no control cost ([C], although [P] mentions one)."""
+    return (next_obs[..., TORSO_X] - obs[..., TORSO_X]) / DT + SURVIVE_BONUS
+
+
+SPEC = EnvSpec(
+    slug="crippled_ant",
+    gym_id="tmcl/CrippledAnt-v0",
+    title="CrippledAnt",
+    obs_dim=41,
+    act_dim=8,
+    episode_len=1000,
+    param_name="crippled leg",
+    train_params=(0.0, 1.0, 2.0),
+    test_groups=((3.0,),),
+    reward=reward,
+    termination=None,
+    transforms=ModelTransforms(obs_dim=41),
+)
+
+
+class CrippledAntEnv(RandomizedMujocoEnv):
+    """obs = [qpos (15), qvel (14), torso rotation matrix (9), torso position (3)]."""
+
+    spec_data = SPEC
+    xml_file = "ant.xml"
+    frame_skip = 5
+    step_dt = DT
+    camera_config = {"distance": 4.0}
+
+    def __init__(self, split="train", test_group=None, params=None, render_mode=None, width=480, height=480):
+        super().__init__(split, test_group, params, render_mode, width, height)
+        self._torso = self.data.body("torso")
+
+    def _check_params(self) -> None:
+        bad = [p for p in self.params if p not in LEG_ACTUATORS]
+        if bad:
+            raise ValueError(f"params contains {bad}: a crippled leg is one of {sorted(LEG_ACTUATORS)}")
+
+    def _apply_param(self) -> None:
+        self._crippled = list(LEG_ACTUATORS[int(self.param)])
+
+    def _ctrl(self, act: np.ndarray) -> np.ndarray:
+        ctrl = super()._ctrl(act)
+        ctrl[self._crippled] = 0.0
+        return ctrl
+
+    def _step_mujoco_simulation(self, ctrl, n_frames):
+        super()._step_mujoco_simulation(ctrl, n_frames)
+        # mj_step leaves xpos and xmat at the start of its last substep: bring them to the new qpos
+        mujoco.mj_kinematics(self.model, self.data)
+
+    def _obs(self) -> np.ndarray:
+        torso = self._torso
+        return np.concatenate([self.data.qpos, self.data.qvel, torso.xmat, torso.xpos])
+
+    def _reset_noise(self):
+        rng = self.np_random
+        return (
+            self.init_qpos + rng.uniform(-RESET_QPOS_NOISE, RESET_QPOS_NOISE, self.model.nq),
+            self.init_qvel + RESET_QVEL_STD * rng.standard_normal(self.model.nv),
+        )

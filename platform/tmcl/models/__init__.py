@@ -1,0 +1,18 @@
+"""Dynamics models (PAPER.md §3): the batched multi-headed ensemble, its context encoder, its config."""
+
+from .config import ModelConfig
+from .dynamics import ContextEncoder, DynamicsEnsemble, MultiHeadedEnsemble
+from .ensemble import EnsembleLinear, EnsembleMLP
+from .interface import DynamicsModel
+from .normalizer import Normalizer
+
+__all__ = [
+    "ContextEncoder",
+    "DynamicsEnsemble",
+    "DynamicsModel",
+    "EnsembleLinear",
+    "EnsembleMLP",
+    "ModelConfig",
+    "MultiHeadedEnsemble",
+    "Normalizer",
+]

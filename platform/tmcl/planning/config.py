@@ -1,0 +1,38 @@
+"""The planner's configuration (PAPER.md §5): one typed, validated place for every planning knob."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class PlanConfig(BaseModel):
+    """CEM over action sequences with TS-inf particles and adaptive head selection.
+
+    Defaults are the paper's (PAPER.md §5). ``selection_len`` is N: head selection scores the N - 1
+    transitions among the last N real observations, the newest transition excluded (eq. 3).
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    candidates: int = Field(200, ge=2, description="action sequences sampled per CEM iteration")
+    elites: int = Field(50, ge=1, description="best candidates whose statistics update the sampler")
+    iterations: int = Field(5, ge=1, description="CEM iterations per planned action")
+    alpha: float = Field(0.1, ge=0.0, lt=1.0, description="smoothing: new = alpha old + (1 - alpha) elite")
+    horizon: int = Field(30, ge=1, description="planned steps")
+    particles_per_member: int = Field(4, ge=1, description="TS-inf particles per ensemble member")
+    init_var: float = Field(0.25, gt=0.0, description="sampler variance at the start of every plan")
+    selection_len: int = Field(10, ge=1, description="N: real observations head selection looks back on")
+    head_selection: Literal["adaptive", "average"] = "adaptive"
+    selection_context: Literal["current", "per_step"] = Field(
+        "current", description="[C] current context for every history step, or [P] each step's own"
+    )
+    dtype: Literal["float32", "bfloat16"] = "float32"
+    compile: bool = Field(False, description="torch.compile the rollout step")
+
+    @model_validator(mode="after")
+    def _elites_fit(self) -> PlanConfig:
+        if self.elites > self.candidates:
+            raise ValueError(f"elites={self.elites} must be <= candidates={self.candidates}")
+        return self

@@ -1,0 +1,181 @@
+"""TS-inf rollouts of candidate action sequences and the planner that optimizes them (PAPER.md §5).
+
+Row layout of one rollout: every member sees N = B * M * Q rows ordered (environment, candidate,
+particle), Q = particles_per_member, so the P = E * Q particles of a candidate are the rows of that
+candidate in each member, tied to their member for the whole horizon (TS-inf). Tensors are [E, N, ...]
+and view as [E, B, M, Q, ...].
+"""
+
+from __future__ import annotations
+
+import contextlib
+from typing import Protocol
+
+import torch
+
+from ..envs.spec import EnvSpec
+from ..models.interface import DynamicsModel
+from .cem import cem
+from .config import PlanConfig
+from .noise import Noise
+
+
+class StepModel(Protocol):
+    """One batched model step with the plan's context and heads bound in advance."""
+
+    def bind(self, context: torch.Tensor | None, heads: torch.Tensor | None, rows_per_env: int) -> None:
+        """Fix the context [E, B, C] and heads [E, B] (None: all heads averaged) for the next rollouts."""
+        ...
+
+    def __call__(self, obs: torch.Tensor, act: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """obs [E, N, obs_dim], act [E, N, act_dim] -> (mean, var) [E, N, obs_dim], raw units."""
+        ...
+
+
+class ProtocolStep:
+    """Any :class:`DynamicsModel` through its ``predict``; ``heads=None`` averages the heads' means and
+    variances (the non-adaptive ablation)."""
+
+    def __init__(self, model: DynamicsModel, dtype: torch.dtype = torch.float32):
+        self.model = model
+        self.dtype = dtype
+        self.context: torch.Tensor | None = None
+        self.heads: torch.Tensor | None = None
+
+    def bind(self, context, heads, rows_per_env):
+        e = self.model.ensemble_size
+        if context is not None:
+            c = context.shape[-1]
+            b = context.shape[1]
+            self.context = context[:, :, None, :].expand(e, b, rows_per_env, c).reshape(e, -1, c)
+        else:
+            self.context = None
+        if heads is not None:
+            b = heads.shape[1]
+            self.heads = heads[:, :, None].expand(e, b, rows_per_env).reshape(e, -1)
+        else:
+            self.heads = None
+
+    def __call__(self, obs, act):
+        device_type = obs.device.type
+        autocast = (
+            torch.autocast(device_type, dtype=self.dtype)
+            if self.dtype != torch.float32
+            else contextlib.nullcontext()
+        )
+        with autocast:
+            mean, var = self.model.predict(obs, act, self.context, self.heads)
+        if self.heads is None:
+            mean, var = mean.mean(1), var.mean(1)  # [E, H, N, d] -> [E, N, d]
+        return mean.float(), var.float()
+
+
+class Rollout:
+    """Returns of candidate action sequences for B environments: [B, M, T, A] -> [B, M].
+
+    Undiscounted sums of the spec's reward over the horizon, averaged over the particles; a particle's
+    rewards after its termination are zero. Every step samples the next observation from the predicted
+    Gaussian. The workspace is allocated once, so the rollout makes few fresh allocations.
+    """
+
+    def __init__(
+        self,
+        step: StepModel,
+        spec: EnvSpec,
+        cfg: PlanConfig,
+        num_envs: int,
+        ensemble_size: int,
+        noise: Noise,
+        device: torch.device | str = "cpu",
+    ):
+        self.step, self.spec, self.cfg, self.noise = step, spec, cfg, noise
+        e, b, m, q = ensemble_size, num_envs, cfg.candidates, cfg.particles_per_member
+        self.shape = (e, b, m, q)
+        n = b * m * q
+        kw = dict(dtype=torch.float32, device=device)
+        self.obs = torch.empty(2, e, n, spec.obs_dim, **kw)  # ping-pong: current and next observation
+        self.act = torch.empty(e, n, spec.act_dim, **kw)
+        self.eps = torch.empty(e, n, spec.obs_dim, **kw)
+        self.std = torch.empty(e, n, spec.obs_dim, **kw)
+        self.ret = torch.empty(e, n, **kw)
+        self.alive = torch.empty(e, n, dtype=torch.bool, device=device)
+        self.start = torch.empty(b, spec.obs_dim, **kw)
+        self._step_fn = torch.compile(self._transition, dynamic=False) if cfg.compile else self._transition
+
+    def prepare(self, obs: torch.Tensor, context: torch.Tensor | None, heads: torch.Tensor | None) -> None:
+        """Bind the plan's start observations [B, obs_dim], context [E, B, C] and heads [E, B]."""
+        self.start.copy_(obs)
+        e, b, m, q = self.shape
+        self.step.bind(context, heads, m * q)
+
+    def _transition(self, obs, act, eps, nxt, std, ret, alive):
+        """One step for every row: sample next obs into ``nxt``, add rewards of live rows to ``ret``."""
+        mean, var = self.step(obs, act)
+        torch.sqrt(var, out=std)
+        torch.addcmul(mean, std, eps, out=nxt)
+        r = self.spec.reward(obs, act, nxt)
+        ret.add_(torch.where(alive, r, 0.0))
+        if self.spec.termination is not None:
+            alive.logical_and_(~self.spec.termination(obs, act, nxt).to(torch.bool))
+
+    def returns(self, cand: torch.Tensor) -> torch.Tensor:
+        """cand [B, M, T, A] -> mean return over particles [B, M]."""
+        e, b, m, q = self.shape
+        d, a = self.spec.obs_dim, self.spec.act_dim
+        obs = self.obs[0]
+        obs.view(e, b, m * q, d).copy_(self.start[None, :, None, :].expand(e, b, m * q, d))
+        self.ret.zero_()
+        self.alive.fill_(True)
+        act5 = self.act.view(e, b, m, q, a)
+        for t in range(cand.shape[2]):
+            act5.copy_(cand[None, :, :, None, t, :].expand(e, b, m, q, a))
+            self.noise.normal_(self.eps.view(e, b, m, q, d), env_dim=1)
+            nxt = self.obs[(t + 1) % 2]
+            self._step_fn(obs, self.act, self.eps, nxt, self.std, self.ret, self.alive)
+            obs = nxt
+        return self.ret.view(e, b, m, q).mean((0, 3))
+
+
+class Planner:
+    """CEM over action sequences for B environments in one call, on any :class:`DynamicsModel`.
+
+    ``plan(obs [B, obs_dim], init_mean [B, T, A], context [E, B, C] | None, heads [E, B] | None)`` returns
+    the final CEM mean [B, T, A]; execute its first step. ``heads=None`` averages the heads.
+    """
+
+    def __init__(
+        self,
+        model: DynamicsModel,
+        spec: EnvSpec,
+        cfg: PlanConfig,
+        num_envs: int = 1,
+        noise: Noise | None = None,
+        device: torch.device | str = "cpu",
+    ):
+        from .fused import fused_step  # the fast path for the project's ensemble, when it applies
+
+        self.model, self.spec, self.cfg = model, spec, cfg
+        self.num_envs = num_envs
+        self.noise = noise if noise is not None else Noise()
+        dtype = torch.bfloat16 if cfg.dtype == "bfloat16" else torch.float32
+        step = fused_step(model, spec, dtype, device)
+        self.fused = step is not None
+        self.rollout = Rollout(
+            step if step is not None else ProtocolStep(model, dtype),
+            spec,
+            cfg,
+            num_envs,
+            model.ensemble_size,
+            self.noise,
+            device,
+        )
+
+    def plan(
+        self,
+        obs: torch.Tensor,
+        init_mean: torch.Tensor,
+        context: torch.Tensor | None = None,
+        heads: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        self.rollout.prepare(obs, context, heads)
+        return cem(self.rollout.returns, init_mean, self.cfg, self.noise)

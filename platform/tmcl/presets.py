@@ -1,0 +1,108 @@
+"""Presets: registered data that scale an experiment to the hardware at hand.
+
+- ``paper``: the exact configuration of the paper (PAPER.md), for GPU clusters.
+- ``cpu``: reduced so that one Pendulum or CartPoleSwingUp run fits in about an hour on 2 cores.
+- ``quick``: the main job (``make run``), minutes on 2 cores, and still learns.
+- ``smoke``: seconds, for tests.
+
+A preset changes sizes and budgets, never what a method is; methods are applied after presets.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any
+
+
+@dataclass(frozen=True)
+class Preset:
+    name: str
+    summary: str
+    common: Mapping[str, Any] = field(default_factory=dict)
+    per_env: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+
+    def layer(self, env: str) -> dict[str, Any]:
+        """The dotted-key overrides of this preset for one env."""
+        return {"preset": self.name, **self.common, **self.per_env.get(env, {})}
+
+
+def _preset(name, summary, common, per_env=None) -> Preset:
+    per_env = {k: MappingProxyType(dict(v)) for k, v in (per_env or {}).items()}
+    return Preset(name, summary, MappingProxyType(dict(common)), MappingProxyType(per_env))
+
+
+# Pendulum's episodes are short: the paper fits 5 epochs per iteration there instead of 50.
+_PENDULUM_EPOCHS = {"pendulum": {"train.epochs": 5}}
+
+PRESETS: dict[str, Preset] = {
+    p.name: p
+    for p in [
+        _preset("paper", "the paper's exact configuration (GPU clusters)", {}, _PENDULUM_EPOCHS),
+        _preset(
+            "cpu",
+            "reduced planner and budgets: a Pendulum/CartPoleSwingUp run in about an hour on 2 cores",
+            {
+                "plan.candidates": 100,
+                "plan.elites": 20,
+                "plan.iterations": 3,
+                "plan.horizon": 15,
+                "plan.particles_per_member": 1,
+                "train.epochs": 20,
+                "run.eval_episodes": 5,
+                "run.envs_per_worker": 10,
+            },
+            _PENDULUM_EPOCHS,
+        ),
+        _preset(
+            "quick",
+            "the main job: a few minutes on 2 cores, still learns Pendulum",
+            {
+                "plan.candidates": 100,
+                "plan.elites": 20,
+                "plan.iterations": 3,
+                "plan.horizon": 15,
+                "plan.particles_per_member": 1,
+                "train.epochs": 5,
+                "train.warmup_iterations": 1,
+                "run.iterations": 4,
+                "run.train_episodes": 4,
+                "run.eval_episodes": 2,
+                "run.envs_per_worker": 4,
+            },
+        ),
+        _preset(
+            "smoke",
+            "tiny models and budgets: seconds, for tests",
+            {
+                "model.ensemble_size": 2,
+                "model.hidden_sizes": [32, 32],
+                "model.hidden_decays": [2.5e-5, 5e-5],
+                "model.context_hidden_sizes": [32, 16],
+                "model.context_decays": [2.5e-5, 5e-5, 7.5e-5],
+                "plan.candidates": 16,
+                "plan.elites": 4,
+                "plan.iterations": 2,
+                "plan.horizon": 5,
+                "plan.particles_per_member": 1,
+                "train.epochs": 1,
+                "train.warmup_iterations": 1,
+                "run.iterations": 2,
+                "run.train_episodes": 2,
+                "run.eval_episodes": 1,
+                "run.episode_len": 20,
+                "run.envs_per_worker": 2,
+            },
+        ),
+    ]
+}
+
+
+def get(name: str) -> Preset:
+    from tmcl.config import ConfigError
+
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ConfigError(f"unknown preset {name!r}: use one of {', '.join(PRESETS)}") from None

@@ -1,0 +1,333 @@
+"""The six environments of PAPER.md §2: their specs, physics, parameters and rewards, on the real simulators."""
+
+from __future__ import annotations
+
+import os
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+import pytest
+import torch
+from gymnasium.utils.env_checker import check_env
+
+from tmcl.envs import SPECS, crippled_ant, make, spec
+from tmcl.envs.base import RandomizedMujocoEnv
+
+SLUGS = list(SPECS)
+MUJOCO = ["hopper", "slim_humanoid", "halfcheetah", "crippled_ant"]
+SPLITS = [("train", None), ("test", None), ("test", 0), ("test", 1)]
+
+# PAPER.md §2: train set, test groups, episode length; MuJoCo dt
+PAPER = {
+    "cartpole_swingup": ((0.25, 0.5, 1.5, 2.5), ((0.1, 0.15), (2.75, 3.0)), 500, None),
+    "pendulum": ((0.5, 0.75, 1.0, 1.25), ((0.25, 0.375), (1.5, 1.75)), 200, None),
+    "hopper": ((0.5, 0.75, 1.0, 1.25, 1.5), ((0.25, 0.375), (1.75, 2.0)), 500, 0.008),
+    "slim_humanoid": ((0.8, 0.9, 1.0, 1.15, 1.25), ((0.6, 0.7), (1.5, 1.6)), 1000, 0.015),
+    "halfcheetah": ((0.25, 0.5, 1.5, 2.5), ((0.1, 0.15), (2.75, 3.0)), 1000, 0.05),
+    "crippled_ant": ((0.0, 1.0, 2.0), ((3.0,),), 1000, 0.05),
+}
+
+
+def new(slug: str, **kwargs) -> gym.Env:
+    return make(slug, **kwargs).unwrapped
+
+
+def get_state(env) -> tuple[np.ndarray, ...]:
+    if isinstance(env, RandomizedMujocoEnv):
+        # the constraint solver's warm start is simulator state too: without it, results differ at 1e-16
+        return env.data.qpos.copy(), env.data.qvel.copy(), env.data.qacc_warmstart.copy()
+    return (env._state.copy(),)
+
+
+def set_state(env, state: tuple[np.ndarray, ...]) -> None:
+    if isinstance(env, RandomizedMujocoEnv):
+        qpos, qvel, warmstart = state
+        env.data.qacc_warmstart[:] = warmstart
+        env.set_state(qpos, qvel)
+    else:
+        env._state = state[0].copy()
+
+
+def step_from(env, state, action) -> np.ndarray:
+    set_state(env, state)
+    return env.step(np.asarray(action, dtype=np.float32))[0]
+
+
+@pytest.mark.filterwarnings("ignore:.*Box observation space (maximum|minimum) value is")
+@pytest.mark.parametrize("split", ["train", "test"])
+@pytest.mark.parametrize("slug", SLUGS)
+def test_gymnasium_check_env(slug, split):
+    check_env(new(slug, split=split), skip_render_check=True)  # rendering: test_render_rgb_array
+
+
+@pytest.mark.parametrize("slug", SLUGS)
+def test_spec_matches_paper_and_env(slug):
+    s, (train, groups, episode_len, dt) = spec(slug), PAPER[slug]
+    assert (s.slug, s.train_params, s.test_groups, s.episode_len) == (slug, train, groups, episode_len)
+    env = make(slug)
+    assert env.spec.id == s.gym_id and env.spec.max_episode_steps == s.episode_len
+    assert env.observation_space.shape == (s.obs_dim,) and env.observation_space.dtype == np.float64
+    assert env.action_space == gym.spaces.Box(-1.0, 1.0, (s.act_dim,), np.float32)
+    assert s.transforms.obs_dim == s.obs_dim
+    if dt is not None:
+        assert env.unwrapped.dt == pytest.approx(dt)
+
+
+@pytest.mark.parametrize("slug", SLUGS)
+def test_test_groups_are_disjoint_from_the_training_set(slug):
+    s = spec(slug)
+    assert s.test_groups and all(s.test_groups)
+    assert not set(s.train_params) & set(s.test_params)
+    assert len(set(s.test_params)) == len(s.test_params)  # groups disjoint from each other too
+
+
+@pytest.mark.parametrize("slug", ["pendulum", "hopper"])
+def test_episode_is_truncated_at_exactly_episode_len(slug):
+    env, s = make(slug), spec(slug)
+    env.reset(seed=0)
+    for t in range(1, s.episode_len + 1):
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        assert not terminated
+        assert truncated == (t == s.episode_len)
+
+
+@pytest.mark.parametrize("split", ["train", "test"])
+@pytest.mark.parametrize("slug", SLUGS)
+def test_env_reward_and_termination_are_the_specs(slug, split):
+    """The env's own reward equals spec.reward on the same transition in float32 (what the planner uses)."""
+    s, env = spec(slug), new(slug, split=split)
+    rng = np.random.default_rng(0)
+    rows, obs = [], env.reset(seed=1)[0]
+
+    def push():  # a per-episode push, so that the cart-pole leaves its track sometimes
+        return rng.choice([-1.0, 1.0]) * rng.uniform(0.5, 1.0, s.act_dim)
+
+    bias = push()
+    for t in range(300):
+        action = (bias + rng.normal(0, 0.6, s.act_dim)).astype(np.float32)  # some outside [-1, 1]
+        next_obs, r, terminated, truncated, _ = env.step(action)
+        rows.append((obs, np.clip(action, -1.0, 1.0), next_obs, r, terminated))
+        obs = next_obs
+        if terminated or t % 150 == 149:
+            obs, bias = env.reset()[0], push()
+    obs, act, next_obs, r, terminated = (np.array(c) for c in zip(*rows, strict=True))
+    f32 = [torch.as_tensor(x, dtype=torch.float32) for x in (obs, act, next_obs)]
+    np.testing.assert_allclose(s.reward(*f32).numpy(), r, rtol=1e-4, atol=1e-3)
+    if s.termination is None:
+        assert not terminated.any()
+    else:
+        assert np.array_equal(s.termination(*f32).numpy(), terminated) and terminated.any()
+
+
+@pytest.mark.parametrize("slug", SLUGS)
+def test_different_parameters_give_different_next_states(slug):
+    s = spec(slug)
+    envs = [new(slug, params=[p]) for p in (s.train_params[0], s.train_params[-1], s.train_params[0])]
+    envs[0].reset(seed=0)
+    state, action, nexts = get_state(envs[0]), np.full(s.act_dim, 0.7), []
+    for i, env in enumerate(envs):
+        env.reset(seed=10 + i)  # applies the env's parameter; the state is then set to the common one
+        nexts.append(step_from(env, state, action))
+    assert not np.allclose(nexts[0], nexts[1])
+    np.testing.assert_array_equal(nexts[0], nexts[2])  # same parameter, same state: same next state
+
+
+@pytest.mark.parametrize("slug", SLUGS)
+def test_seed_reproduces_trajectory(slug):
+    s = spec(slug)
+    actions = np.random.default_rng(0).uniform(-1, 1, (50, s.act_dim)).astype(np.float32)
+
+    def rollout(seed):
+        env = new(slug)
+        obs, info = env.reset(seed=seed)
+        steps = [env.step(a)[:2] for a in actions]
+        return obs, info["param"], np.array([o for o, _ in steps]), np.array([r for _, r in steps])
+
+    a, b, c = rollout(3), rollout(3), rollout(4)
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert not np.array_equal(a[0], c[0])
+
+
+@pytest.mark.parametrize("slug", SLUGS)
+def test_parameter_is_redrawn_at_each_reset_from_the_split(slug):
+    s = spec(slug)
+    for split, group in SPLITS[: 2 + len(s.test_groups)]:
+        allowed, seen = s.params_for(split, group), set()
+        env = new(slug, split=split, test_group=group)
+        for i in range(40):
+            _, info = env.reset(seed=0 if i == 0 else None)
+            assert info["param"] in allowed and info["param"] == env.param
+            seen.add(info["param"])
+            if isinstance(env, RandomizedMujocoEnv) and slug != "crippled_ant":  # applied: masses scaled
+                np.testing.assert_allclose(env.model.body_mass, env._body_mass * info["param"])
+            if i < 3:
+                for _ in range(5):
+                    assert env.step(env.action_space.sample())[4]["param"] == info["param"]
+        assert seen == set(allowed)
+
+
+@pytest.mark.parametrize("slug", SLUGS)
+def test_bad_arguments_name_the_argument_and_the_allowed_values(slug):
+    n = len(spec(slug).test_groups)
+    with pytest.raises(ValueError, match=r"split='val'.*'train' or 'test'"):
+        make(slug, split="val")
+    with pytest.raises(ValueError, match=rf"test_group={n}.*\[0, {n - 1}\]"):
+        make(slug, split="test", test_group=n)
+    with pytest.raises(ValueError, match=r"test_group=0 is only allowed with split='test'"):
+        make(slug, split="train", test_group=0)
+    with pytest.raises(ValueError, match=r"params=\(\) is empty"):
+        make(slug, params=[])
+    bad = 7.0 if slug == "crippled_ant" else -1.0
+    if slug in MUJOCO:
+        with pytest.raises(ValueError, match=rf"params contains \[{bad}\]: a {spec(slug).param_name}"):
+            make(slug, params=[bad])
+
+
+def test_unknown_slug_lists_the_known_ones():
+    with pytest.raises(ValueError, match="unknown env 'walker'.*" + ", ".join(SLUGS)):
+        spec("walker")
+
+
+@pytest.mark.parametrize("slug", SLUGS)
+def test_model_transforms_round_trip(slug):
+    tf = spec(slug).transforms
+    obs, nxt = torch.randn(2, 7, tf.obs_dim, dtype=torch.float64)
+    torch.testing.assert_close(tf.next_obs(obs, tf.target(obs, nxt)), nxt)
+    assert tf.obs_to_input(obs).shape == (7, tf.input_dim)
+
+
+def test_halfcheetah_model_input_drops_the_step_velocity_and_encodes_rooty():
+    tf = spec("halfcheetah").transforms
+    assert tf.input_dim == 18 - 1 - 1 + 2
+    obs = torch.randn(4, 18)
+    inp = tf.obs_to_input(obs)
+    torch.testing.assert_close(inp[:, :16], obs[:, [1] + list(range(3, 18))])
+    torch.testing.assert_close(inp[:, 16:], torch.stack([obs[:, 2].sin(), obs[:, 2].cos()], -1))
+    nxt = torch.randn(4, 18)
+    tgt = tf.target(obs, nxt)
+    assert torch.equal(tgt[:, 0], nxt[:, 0]) and torch.equal(tgt[:, 1:], nxt[:, 1:] - obs[:, 1:])
+
+
+def expected_obs(slug, env, x_before):
+    """The observation layout of PAPER.md §2, written out from the simulator state."""
+    qpos, qvel = env.data.qpos, env.data.qvel
+    if slug == "halfcheetah":
+        return np.concatenate([[(qpos[0] - x_before) / env.dt], qpos[1:], qvel])
+    if slug == "hopper":
+        return np.concatenate([qpos[1:], np.clip(qvel, -10, 10)])
+    if slug == "slim_humanoid":
+        return np.concatenate([qpos[2:], qvel])
+    # the torso is the free-jointed root: its pose is qpos[:7] (a quaternion that the reset noise de-normalizes)
+    rot = np.zeros(9)
+    mujoco.mju_quat2Mat(rot, qpos[3:7] / np.linalg.norm(qpos[3:7]))
+    return np.concatenate([qpos, qvel, rot, qpos[:3]])
+
+
+@pytest.mark.parametrize("slug", MUJOCO)
+def test_mujoco_observation_layout(slug):
+    env = new(slug)
+    obs, _ = env.reset(seed=0)
+    np.testing.assert_allclose(obs, expected_obs(slug, env, env.data.qpos[0]), atol=1e-12)
+    for _ in range(20):
+        x_before = env.data.qpos[0]
+        obs = env.step(env.action_space.sample())[0]
+        np.testing.assert_allclose(obs, expected_obs(slug, env, x_before), atol=1e-12)
+
+
+# PAPER.md §2 reset noise on (qpos, qvel): ("uniform", half-width) or ("normal", std)
+RESET_NOISE = {
+    "hopper": (("uniform", 0.005), ("uniform", 0.005)),
+    "slim_humanoid": (("uniform", 0.01), ("uniform", 0.01)),
+    "halfcheetah": (("normal", 0.001), ("normal", 0.001)),
+    "crippled_ant": (("uniform", 0.1), ("normal", 0.1)),
+}
+
+
+@pytest.mark.parametrize("slug", MUJOCO)
+def test_mujoco_reset_noise(slug):
+    env = new(slug)
+    draws = []
+    for i in range(200):
+        env.reset(seed=0 if i == 0 else None)
+        draws.append((env.data.qpos - env.init_qpos, env.data.qvel - env.init_qvel))
+    for k, (kind, scale) in enumerate(RESET_NOISE[slug]):
+        d = np.array([x[k] for x in draws])
+        if kind == "uniform":
+            assert np.abs(d).max() <= scale and np.abs(d).max() > 0.95 * scale
+            assert d.std() == pytest.approx(scale / np.sqrt(3), rel=0.1)
+        else:
+            assert d.std() == pytest.approx(scale, rel=0.1) and np.abs(d).max() > 2 * scale
+
+
+def test_slim_humanoid_actuators_range_is_the_rewards_ctrl_range():
+    from tmcl.envs.slim_humanoid import CTRL_RANGE
+
+    np.testing.assert_array_equal(
+        new("slim_humanoid").model.actuator_ctrlrange, [[-CTRL_RANGE, CTRL_RANGE]] * 17
+    )
+
+
+@pytest.mark.parametrize("leg", sorted(crippled_ant.LEG_ACTUATORS))
+def test_crippled_ant_leg_has_no_effect(leg):
+    env = new("crippled_ant", params=[leg])
+    env.reset(seed=leg)
+    state = get_state(env)
+    action = np.random.default_rng(leg).uniform(-1, 1, 8)
+    crippled = list(crippled_ant.LEG_ACTUATORS[leg])
+    other = list(crippled_ant.LEG_ACTUATORS[(leg + 1) % 4])
+    on_crippled, on_other = action.copy(), action.copy()
+    on_crippled[crippled] = -action[crippled]
+    on_other[other] = -action[other]
+    base = step_from(env, state, action)
+    np.testing.assert_array_equal(step_from(env, state, on_crippled), base)
+    assert not np.allclose(step_from(env, state, on_other), base)
+
+
+def test_halfcheetah_loads_the_model_its_xml_compiles_to(tmp_path, monkeypatch):
+    """Loading without the deprecated settotalmass attribute gives the model that the XML compiles to."""
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes its warning to MUJOCO_LOG.TXT in the working directory
+    env = new("halfcheetah")
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+    ref = mujoco.MjModel.from_xml_path(env.fullpath)  # this one warns
+    for name in ("body_mass", "body_inertia", "body_subtreemass", "dof_invweight0", "body_invweight0"):
+        np.testing.assert_array_equal(
+            env._body_mass if name == "body_mass" else getattr(env.model, name),
+            getattr(ref, name),
+            err_msg=name,
+        )
+
+
+def test_mujoco_envs_write_no_warning_log(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    for slug in MUJOCO:
+        env = new(slug)
+        env.reset(seed=0)
+        for _ in range(10):
+            env.step(env.action_space.sample())
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+
+
+@pytest.mark.parametrize("slug", MUJOCO)
+def test_render_rgb_array(slug, monkeypatch):
+    monkeypatch.setenv("MUJOCO_GL", os.environ.get("MUJOCO_GL", "egl"))  # headless
+    env = make(slug, render_mode="rgb_array", width=64, height=48)
+    env.reset(seed=0)
+    frame = env.render()
+    env.close()
+    assert frame.shape == (48, 64, 3) and frame.dtype == np.uint8 and frame.std() > 1
+
+
+@pytest.mark.parametrize("slug", SLUGS)
+def test_actions_outside_the_box_act_as_clipped(slug):
+    s, env = spec(slug), new(slug)
+    env.reset(seed=0)
+    state, action = get_state(env), np.random.default_rng(0).uniform(-1, 1, s.act_dim)
+    action[0] = 1.0
+    results = []
+    for a in (action, np.where(np.arange(s.act_dim) == 0, 3.0, action)):
+        set_state(env, state)
+        results.append(env.step(a.astype(np.float32))[:2])
+    np.testing.assert_array_equal(results[0][0], results[1][0])
+    assert results[0][1] == results[1][1]

@@ -17,14 +17,18 @@ from ..envs.spec import EnvSpec
 from ..models.interface import DynamicsModel
 from .cem import cem
 from .config import PlanConfig
+from .fused import fused_step
 from .noise import Noise
 
 
 class StepModel(Protocol):
     """One batched model step with the plan's context and heads bound in advance."""
 
-    def bind(self, context: torch.Tensor | None, heads: torch.Tensor | None, rows_per_env: int) -> None:
-        """Fix the context [E, B, C] and heads [E, B] (None: all heads averaged) for the next rollouts."""
+    def bind(
+        self, context: torch.Tensor | None, heads: torch.Tensor | None, num_envs: int, rows_per_env: int
+    ) -> None:
+        """Fix the context [E, B, C] and heads [E, B] (None: all heads averaged) for the next rollouts
+        of B = num_envs environments with rows_per_env rows each."""
         ...
 
     def __call__(self, obs: torch.Tensor, act: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -42,16 +46,14 @@ class ProtocolStep:
         self.context: torch.Tensor | None = None
         self.heads: torch.Tensor | None = None
 
-    def bind(self, context, heads, rows_per_env):
-        e = self.model.ensemble_size
+    def bind(self, context, heads, num_envs, rows_per_env):
+        e, b = self.model.ensemble_size, num_envs
         if context is not None:
             c = context.shape[-1]
-            b = context.shape[1]
             self.context = context[:, :, None, :].expand(e, b, rows_per_env, c).reshape(e, -1, c)
         else:
             self.context = None
         if heads is not None:
-            b = heads.shape[1]
             self.heads = heads[:, :, None].expand(e, b, rows_per_env).reshape(e, -1)
         else:
             self.heads = None
@@ -106,7 +108,7 @@ class Rollout:
         """Bind the plan's start observations [B, obs_dim], context [E, B, C] and heads [E, B]."""
         self.start.copy_(obs)
         e, b, m, q = self.shape
-        self.step.bind(context, heads, m * q)
+        self.step.bind(context, heads, b, m * q)
 
     def _transition(self, obs, act, eps, nxt, std, ret, alive):
         """One step for every row: sample next obs into ``nxt``, add rewards of live rows to ``ret``."""
@@ -152,13 +154,11 @@ class Planner:
         noise: Noise | None = None,
         device: torch.device | str = "cpu",
     ):
-        from .fused import fused_step  # the fast path for the project's ensemble, when it applies
-
         self.model, self.spec, self.cfg = model, spec, cfg
         self.num_envs = num_envs
         self.noise = noise if noise is not None else Noise()
         dtype = torch.bfloat16 if cfg.dtype == "bfloat16" else torch.float32
-        step = fused_step(model, spec, dtype, device)
+        step = fused_step(model, spec, dtype)  # the fast path for the project's ensemble, if it applies
         self.fused = step is not None
         self.rollout = Rollout(
             step if step is not None else ProtocolStep(model, dtype),
@@ -170,6 +170,7 @@ class Planner:
             device,
         )
 
+    @torch.no_grad()
     def plan(
         self,
         obs: torch.Tensor,

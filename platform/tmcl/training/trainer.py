@@ -1,0 +1,317 @@
+"""Fitting the dynamics model with the trajectory-wise oracle loss (PAPER.md §1, §3, §4; Algorithm 1).
+
+One ``fit(store, iteration)`` per iteration of the protocol:
+
+1. refit the normalizers on all the data collected so far;
+2. for each epoch:
+   - ``segments="window"`` ([C]): for each member, cut every trajectory into fixed windows of M steps,
+     score every head on every window (each transition with its own context), stamp the argmin head on
+     the window's transitions; then train on shuffled minibatches of single samples, each with its
+     stamped head;
+   - ``segments="random"`` ([P]): each minibatch is segments of M transitions drawn at random from one
+     trajectory; the oracle picks each segment's head inside the minibatch;
+   in warm-up iterations (and always with ``oracle=False``) every head learns from every sample;
+3. record the assignment table of the final model and its clustering scores.
+
+A *sample* is a pair (anchor transition t, target transition t + k), k < F: the target transition is
+predicted with the anchor's context and the anchor's head (CaDM's multi-step loss; F = 1 without it).
+The backward model predicts s_{t+k} from (s_{t+k+1}, a_{t+k}) with the same context and its own head.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from ..data.store import TrajectoryStore
+from ..models.dynamics import DynamicsEnsemble, MultiHeadedEnsemble
+from .config import TrainConfig
+from .metrics import assignment_counts, normalized_mutual_info, purity
+from .oracle import all_heads_loss, gaussian_nll, head_usage, oracle_loss, segment_heads
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """What one fit reports. Shapes: E members, P distinct true parameters, H heads."""
+
+    iteration: int
+    oracle: bool  # whether the oracle min was used (False in warm-up and with train.oracle off)
+    losses: dict[str, float]  # means over the last epoch: loss, forward, backward, regularizer
+    epoch_losses: tuple[float, ...]  # total loss per epoch
+    params: tuple[float, ...]  # the true parameters, the rows of the tables
+    counts: torch.Tensor  # [E, P, H] windows of each parameter assigned to each head
+    assignment: torch.Tensor  # [E, P, H] the same as fractions of each parameter's windows
+    nmi_per_member: tuple[float, ...]
+    purity_per_member: tuple[float, ...]
+
+    @property
+    def nmi(self) -> float:
+        """Normalized mutual information between parameter and head, mean over members."""
+        return sum(self.nmi_per_member) / len(self.nmi_per_member)
+
+    @property
+    def purity(self) -> float:
+        """Purity of the assignment table, mean over members."""
+        return sum(self.purity_per_member) / len(self.purity_per_member)
+
+
+class Trainer:
+    """Fits a :class:`DynamicsEnsemble` (and, with CaDM's losses, its backward model) on a store.
+
+    The optimizer (Adam) and the backward model persist across fits; ``state_dict`` /
+    ``load_state_dict`` carry them (and the sampling generator) for checkpoints.
+    """
+
+    def __init__(self, model: DynamicsEnsemble, config: TrainConfig | None = None, seed: int = 0):
+        config = config or TrainConfig()
+        if config.cadm_losses and not model.config.uses_context:
+            raise ValueError(
+                "train.cadm_losses=True needs a model with a context (model.context_len > 0 and "
+                "model.context_at != 'none'); set train.cadm_losses=False for a model without one"
+            )
+        self.model, self.config = model, config
+        self.generator = torch.Generator().manual_seed(seed)
+        self.future_len = config.cadm_future_len if config.cadm_losses else 1
+        self.backward: MultiHeadedEnsemble | None = None
+        if config.cadm_losses and config.backward_weight > 0:
+            t = model.transforms
+            self.backward = MultiHeadedEnsemble(
+                model.config, t.input_dim, model.act_dim, model.obs_dim, model.context_dim, self.generator
+            )
+        params = list(model.parameters()) + (list(self.backward.parameters()) if self.backward else [])
+        self.optimizer = torch.optim.Adam(params, lr=config.lr)
+
+    # ----- one fit -----------------------------------------------------------------------------------
+    def fit(self, store: TrajectoryStore, iteration: int) -> FitResult:
+        """Fit on everything in ``store`` at protocol iteration ``iteration`` (warm-up below
+        ``train.warmup_iterations``)."""
+        cfg = self.config
+        use_oracle = cfg.oracle and iteration >= cfg.warmup_iterations and self.model.num_heads > 1
+        data = self._prepare(store)
+        run_epoch = self._window_epoch if cfg.segments == "window" else self._random_epoch
+        epoch_losses, last = [], {}
+        for _ in range(cfg.epochs):
+            last = run_epoch(store, data, use_oracle)
+            epoch_losses.append(last["loss"])
+        counts, params = self.assignment(store, data=data)
+        nmi = tuple(normalized_mutual_info(c) for c in counts)
+        pur = tuple(purity(c) for c in counts)
+        return FitResult(
+            iteration=iteration,
+            oracle=use_oracle,
+            losses=last,
+            epoch_losses=tuple(epoch_losses),
+            params=params,
+            counts=counts,
+            assignment=counts / counts.sum(-1, keepdim=True).clamp_min(1.0),
+            nmi_per_member=nmi,
+            purity_per_member=pur,
+        )
+
+    @torch.no_grad()
+    def assignment(
+        self, store: TrajectoryStore, segment_len: int | None = None, data: dict[str, Any] | None = None
+    ) -> tuple[torch.Tensor, tuple[float, ...]]:
+        """The assignment table of the current model: each member's argmin head on every fixed window
+        of ``segment_len`` (default M) steps, counted per true parameter -> (counts [E, P, H], params).
+        Uses the normalizer statistics of the last fit."""
+        if data is None:
+            data = self._prepare(store, refit=False)
+        ids, window_episode = store.window_ids(segment_len or self.config.segment_len)
+        heads, _ = self._score_windows(store, data, ids, len(window_episode))
+        return assignment_counts(store.flat["ep_param"][window_episode], heads, self.model.num_heads)
+
+    # ----- data --------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def _prepare(self, store: TrajectoryStore, refit: bool = True) -> dict[str, Any]:
+        """Flat model inputs and normalized targets of every transition; refits the normalizers."""
+        if len(store) == 0:
+            raise ValueError("cannot fit on an empty trajectory store")
+        if (store.obs_dim, store.act_dim) != (self.model.obs_dim, self.model.act_dim):
+            raise ValueError(
+                f"store has obs_dim={store.obs_dim}, act_dim={store.act_dim}; the model has "
+                f"obs_dim={self.model.obs_dim}, act_dim={self.model.act_dim}"
+            )
+        f, t = store.flat, self.model.transforms
+        obs, act, next_obs = f["obs"], f["act"], f["next_obs"]
+        if refit:
+            self.model.fit_normalizer(obs, act, next_obs)
+        data = {
+            "inputs": t.obs_to_input(obs),
+            "act": act,
+            "target": self.model.net.norm_target(t.target(obs, next_obs)),
+        }
+        if self.backward is not None:
+            back_inputs, back_target = t.obs_to_input(next_obs), t.target(next_obs, obs)
+            if refit:
+                self.backward.norm_input.fit(back_inputs)
+                self.backward.norm_act.fit(act)
+                self.backward.norm_target.fit(back_target)
+            data["back_inputs"] = back_inputs
+            data["back_target"] = self.backward.norm_target(back_target)
+        return data
+
+    def _nll(
+        self, store: TrajectoryStore, data: dict[str, Any], anchor: torch.Tensor, target: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Per-head loss of each sample: anchor, target [E, P] transition indices -> [E, P, H] for the
+        forward model and the backward model (None without one)."""
+        context = None
+        if self.model.encoder is not None:
+            context = self.model.context(*store.history(anchor, self.model.context_len))
+        act = data["act"][target]
+        mean, logvar = self.model.net(data["inputs"][target], act, context)
+        nll = gaussian_nll(mean, logvar, data["target"][target])
+        back = None
+        if self.backward is not None:
+            mean, logvar = self.backward(data["back_inputs"][target], act, context)
+            back = gaussian_nll(mean, logvar, data["back_target"][target])
+        return nll, back
+
+    @torch.no_grad()
+    def _score_windows(
+        self, store: TrajectoryStore, data: dict[str, Any], ids: torch.Tensor, num_windows: int
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Each member's argmin head on each window (forward, backward): [E, W] each."""
+        E, H, N = self.model.ensemble_size, self.model.num_heads, len(store)
+        nll = torch.empty(E, N, H)
+        back = torch.empty(E, N, H) if self.backward is not None else None
+        for start in range(0, N, self.config.score_chunk):
+            idx = torch.arange(start, min(N, start + self.config.score_chunk)).expand(E, -1)
+            f, b = self._nll(store, data, idx, idx)
+            nll[:, start : start + idx.shape[1]] = f
+            if back is not None:
+                back[:, start : start + idx.shape[1]] = b
+        heads = segment_heads(nll, ids, num_windows)
+        return heads, (segment_heads(back, ids, num_windows) if back is not None else None)
+
+    # ----- epochs ------------------------------------------------------------------------------------
+    def _window_epoch(self, store: TrajectoryStore, data: dict[str, Any], use_oracle: bool) -> dict[str, float]:
+        """[C]: stamp heads on fixed windows, then minibatches of single samples."""
+        E, B = self.model.ensemble_size, self.config.batch_size
+        if "pairs" not in data:  # every (anchor, target) sample, and each member's (bootstrap) share
+            target, mask = store.future_index(torch.arange(len(store)), self.future_len)  # [N, F]
+            keep = mask.bool()
+            data["pairs"] = (torch.arange(len(store)).unsqueeze(-1).expand_as(target)[keep], target[keep])
+            P = len(data["pairs"][0])
+            if self.config.bootstrap and E > 1:
+                data["pool"] = torch.randint(P, (E, P), generator=self.generator)
+            else:
+                data["pool"] = torch.arange(P).expand(E, -1)
+        pair_anchor, pair_target = data["pairs"]
+        heads = back_heads = None
+        if use_oracle:
+            ids, window_episode = store.window_ids(self.config.segment_len)
+            win, back_win = self._score_windows(store, data, ids, len(window_episode))
+            heads = win[:, ids]  # [E, N], the window's head stamped on each of its transitions
+            back_heads = back_win[:, ids] if back_win is not None else None
+        pool = data["pool"]
+        order = pool.gather(1, torch.rand(pool.shape, generator=self.generator).argsort(1))
+        sums: dict[str, torch.Tensor] = {}
+        for s in range(0, order.shape[1], B):
+            pid = order[:, s : s + B]
+            anchor, target = pair_anchor[pid], pair_target[pid]
+            nll, back = self._nll(store, data, anchor, target)
+            hf = heads.gather(1, anchor) if heads is not None else None
+            hb = back_heads.gather(1, anchor) if back_heads is not None else None
+            self._step(self._loss(nll, back, hf, hb, None), sums)
+        return {k: float(v) / math.ceil(order.shape[1] / B) for k, v in sums.items()}
+
+    def _random_epoch(self, store: TrajectoryStore, data: dict[str, Any], use_oracle: bool) -> dict[str, float]:
+        """[P]: each minibatch is S segments of M transitions drawn at random from one trajectory."""
+        cfg, E, F = self.config, self.model.ensemble_size, self.future_len
+        M = cfg.segment_len
+        S = max(1, cfg.batch_size // M)
+        if "episode_weights" not in data:  # bootstrap: resample whole trajectories per member
+            n = store.num_episodes
+            if cfg.bootstrap and E > 1:
+                draws = torch.randint(n, (E, n), generator=self.generator)
+                data["episode_weights"] = torch.zeros(E, n).scatter_add_(1, draws, torch.ones(E, n))
+            else:
+                data["episode_weights"] = torch.ones(E, n)
+        steps = math.ceil(len(store) / (S * M))
+        sums: dict[str, torch.Tensor] = {}
+        for _ in range(steps):
+            episodes = store.sample_episodes(S, self.generator, min_len=M, weights=data["episode_weights"])
+            segment = store.subsets(episodes, M, self.generator)  # [E, S, M]
+            target, mask = store.future_index(segment, F)  # [E, S, M, F]
+            anchor = segment.unsqueeze(-1).expand_as(target)
+            nll, back = self._nll(store, data, anchor.reshape(E, -1), target.reshape(E, -1))
+            weight = mask.reshape(E, -1)
+            hf = hb = None
+            if use_oracle:
+                hf = self._segment_min(nll, S, M, F)
+                hb = self._segment_min(back, S, M, F) if back is not None else None
+            self._step(self._loss(nll, back, hf, hb, weight), sums)
+        return {k: float(v) / steps for k, v in sums.items()}
+
+    @staticmethod
+    def _segment_min(nll: torch.Tensor, S: int, M: int, F: int) -> torch.Tensor:
+        """The argmin head of each segment by its own transitions (k = 0), for all its samples."""
+        E, _, H = nll.shape
+        score = nll.detach().view(E, S, M, F, H)[:, :, :, 0].mean(2)  # [E, S, H]
+        return score.argmin(-1).view(E, S, 1, 1).expand(E, S, M, F).reshape(E, -1)
+
+    # ----- loss and step -----------------------------------------------------------------------------
+    def _loss(
+        self,
+        nll: torch.Tensor,
+        back: torch.Tensor | None,
+        heads: torch.Tensor | None,
+        back_heads: torch.Tensor | None,
+        weight: torch.Tensor | None,
+    ) -> dict[str, torch.Tensor]:
+        """Total loss of a minibatch: oracle (or all-heads) loss of the forward and backward models and
+        the regularizers. heads None = every head learns from every sample."""
+        cfg, H = self.config, self.model.num_heads
+
+        def model_loss(nll: torch.Tensor, heads: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor | None]:
+            if heads is None:
+                return all_heads_loss(nll, weight), None
+            usage = None if cfg.decay_idle_heads else head_usage(heads, H, weight)
+            return oracle_loss(nll, heads, weight, cfg.per_head_mean), usage
+
+        forward, usage = model_loss(nll, heads)
+        regularizer = self.model.regularizer(usage)
+        total = forward + regularizer
+        out = {"forward": forward.detach(), "backward": torch.zeros(())}
+        if self.backward is not None:
+            backward, back_usage = model_loss(back, back_heads)
+            bound = self.backward.logvar_bound_penalty(None if back_usage is None else back_usage.amax(0))
+            decay = self.backward.decay(back_usage)
+            # as [C]: the backward weight scales its likelihood and bound terms, not its decay
+            total = total + cfg.backward_weight * (backward + bound) + decay
+            regularizer = regularizer + cfg.backward_weight * bound + decay
+            out["backward"] = backward.detach()
+        out["regularizer"] = regularizer.detach()
+        out["loss"] = total
+        return out
+
+    def _step(self, losses: dict[str, torch.Tensor], sums: dict[str, torch.Tensor]) -> None:
+        self.optimizer.zero_grad(set_to_none=True)
+        losses["loss"].backward()
+        self.optimizer.step()
+        for k, v in losses.items():
+            sums[k] = sums.get(k, 0.0) + v.detach()
+
+    # ----- checkpoints -------------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        """Model, backward model, optimizer and generator state: tensors and plain data only."""
+        return {
+            "model": self.model.get_state(),
+            "backward": self.backward.state_dict() if self.backward is not None else None,
+            "optimizer": self.optimizer.state_dict(),
+            "generator": self.generator.get_state(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.model.load_state_dict(state["model"]["state_dict"])
+        if (state["backward"] is None) != (self.backward is None):
+            raise ValueError("checkpoint and trainer disagree on whether there is a backward model")
+        if self.backward is not None:
+            self.backward.load_state_dict(state["backward"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.generator.set_state(state["generator"])

@@ -40,17 +40,123 @@ def cmd_envs(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_methods(args: argparse.Namespace) -> int:
+    from tmcl.methods import METHODS
+
+    rows = [
+        (m.name, m.title, ", ".join(f"{k}={v}" for k, v in m.overrides.items()) or "(defaults)", m.summary)
+        for m in METHODS.values()
+    ]
+    print(format_table(("method", "title", "config", "what"), rows))
+    return 0
+
+
+def cmd_presets(args: argparse.Namespace) -> int:
+    from tmcl.presets import PRESETS
+
+    rows = []
+    for p in PRESETS.values():
+        rows.append((p.name, "(all envs)", ", ".join(f"{k}={v}" for k, v in p.common.items()) or "(defaults)", p.summary))
+        for env, layer in p.per_env.items():
+            rows.append(("", env, ", ".join(f"{k}={v}" for k, v in layer.items()), ""))
+    print(format_table(("preset", "env", "config", "what"), rows))
+    return 0
+
+
+def _summary(summary) -> None:
+    """The table at the end of a run, the random-action floor, and where to browse the run."""
+    keys = ["iteration", "env_steps", "train/return", "test/return", "model/assignment_nmi", "plan/ms_per_action"]
+    rows = [[_fmt(r.get(k)) for k in keys] for r in summary.history]
+    print()
+    print(format_table(keys, rows))
+    final = summary.final.get("test/return", float("nan"))
+    print(f"\nunseen-env return: {final:.1f} (final iteration)   random actions: {summary.random_return:.1f}")
+    print(f"run dir: {summary.run_dir}   MLflow run: {summary.run_id}")
+    print(f"browse it:  mlflow ui --backend-store-uri {summary.tracking_uri}")
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.3f}" if abs(v) < 10 else f"{v:.1f}"
+    return str(v)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from tmcl import config
+
+    overrides = list(args.set or [])
+    if args.num_workers is not None:
+        overrides.append(f"run.num_workers={args.num_workers}")
+    cfg = config.resolve(args.env, args.method, args.preset, args.seed, overrides)
+    from workers import driver  # Ray and MLflow are imported only once the config is valid
+
+    summary = driver.train(cfg, args.run_dir, args.tracking_uri, args.experiment, progress=not args.no_progress)
+    _summary(summary)
+    return 0
+
+
+def cmd_resume(args: argparse.Namespace) -> int:
+    from workers import driver
+
+    summary = driver.resume(args.run_dir, progress=not args.no_progress)
+    _summary(summary)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="tmcl", description="T-MCL: dynamics generalization experiments.")
     sub = p.add_subparsers(dest="command", required=True)
-    e = sub.add_parser("envs", help="list the randomized environments")
-    e.set_defaults(func=cmd_envs)
+    sub.add_parser("envs", help="list the randomized environments").set_defaults(func=cmd_envs)
+    sub.add_parser("methods", help="list the methods").set_defaults(func=cmd_methods)
+    sub.add_parser("presets", help="list the presets").set_defaults(func=cmd_presets)
+
+    t = sub.add_parser("train", help="run one experiment on Ray, tracked in MLflow")
+    t.add_argument("--env", required=True, help="env slug (see `tmcl envs`)")
+    t.add_argument("--method", default="tmcl", help="method (see `tmcl methods`; default tmcl)")
+    t.add_argument("--preset", default="quick", help="preset (see `tmcl presets`; default quick)")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key, e.g. model.num_heads=5")
+    t.add_argument("--tracking-uri", default=None, help="MLflow URI (default $MLFLOW_TRACKING_URI or sqlite:///mlflow.db)")
+    t.add_argument("--experiment", default="tmcl", help="MLflow experiment name (default tmcl)")
+    t.add_argument("--run-dir", default=None, help="where checkpoints go (default runs/<method>-<env>-s<seed>-<time>)")
+    t.add_argument("--num-workers", type=int, default=None, help="rollout worker actors (run.num_workers)")
+    t.add_argument("--no-progress", action="store_true", help="no progress bars")
+    t.set_defaults(func=cmd_train)
+
+    r = sub.add_parser("resume", help="continue an interrupted run from its last completed iteration")
+    r.add_argument("run_dir")
+    r.add_argument("--no-progress", action="store_true")
+    r.set_defaults(func=cmd_resume)
     return p
+
+
+# errors that are the user's to fix: a clear message and exit code 2, no traceback
+USER_ERRORS = ("ConfigError", "TrackingError", "RunDirError", "CheckpointError")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    return args.func(args)
+    try:
+        return args.func(args)
+    except Exception as e:
+        names = {c.__name__ for c in type(e).__mro__}
+        if names & set(USER_ERRORS):
+            print(f"tmcl {args.command}: error: {e}", file=sys.stderr)
+            return 2
+        if "DivergedError" in names or _diverged(e):
+            print(f"tmcl {args.command}: the run failed: {_diverged(e) or e}", file=sys.stderr)
+            return 1
+        raise
+
+
+def _diverged(e: BaseException) -> str | None:
+    """A learner's DivergedError arrives wrapped in Ray's task error; find its message."""
+    cause = getattr(e, "cause", None) or e.__cause__
+    if cause is not None and type(cause).__name__ == "DivergedError":
+        return str(cause)
+    return None
 
 
 if __name__ == "__main__":

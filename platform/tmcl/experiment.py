@@ -1,0 +1,62 @@
+"""Building the parts of one experiment from its configuration, and the protocol's seeding.
+
+Everything random in a run is derived from ``(seed, iteration, phase, group, index)`` through
+``numpy.random.SeedSequence``, so an iteration collected again (after a worker died or the driver was
+restarted) gets the same seeds, whichever worker runs it.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from tmcl import envs as tenvs
+from tmcl.config import ExperimentConfig
+from tmcl.models import DynamicsEnsemble
+from tmcl.planning import MPCAgent
+from tmcl.training.trainer import Trainer
+
+PHASES = {"train": 0, "test": 1, "eval_train": 2, "random": 3}
+
+
+def derive_seed(*keys: int) -> int:
+    """A 31-bit seed from integer keys (stable across processes and platforms)."""
+    return int(np.random.SeedSequence([int(k) for k in keys]).generate_state(1)[0] & 0x7FFFFFFF)
+
+
+def episode_seeds(seed: int, iteration: int, phase: str, group: int, n: int) -> list[int]:
+    """Distinct reset seeds of the ``n`` episodes of one phase of one iteration."""
+    return [derive_seed(seed, iteration, PHASES[phase], group, i) for i in range(n)]
+
+
+def chunk_seed(seed: int, iteration: int, phase: str, group: int, chunk: int) -> int:
+    """The planner's noise seed for one chunk of episodes planned together."""
+    return derive_seed(seed, iteration, PHASES[phase], group, 1_000_000 + chunk)
+
+
+def make_model(cfg: ExperimentConfig) -> DynamicsEnsemble:
+    spec = tenvs.spec(cfg.env)
+    return DynamicsEnsemble(spec.transforms, spec.act_dim, cfg.model, seed=derive_seed(cfg.seed, 7))
+
+
+def make_trainer(cfg: ExperimentConfig, model: DynamicsEnsemble) -> Trainer:
+    return Trainer(model, cfg.train, seed=derive_seed(cfg.seed, 11))
+
+
+def make_envs(cfg: ExperimentConfig, split: str, test_group: int | None, n: int) -> list[gym.Env]:
+    return [tenvs.make(cfg.env, split=split, test_group=test_group) for _ in range(n)]
+
+
+def make_agent(cfg: ExperimentConfig, model: DynamicsEnsemble, num_envs: int) -> MPCAgent:
+    return MPCAgent(model, tenvs.spec(cfg.env), cfg.plan, num_envs=num_envs, device=cfg.run.device, seed=0)
+
+
+def set_threads(cfg: ExperimentConfig, sharers: int = 1) -> int:
+    """Torch threads of a process: ``run.torch_threads``, else this machine's cores split between the
+    ``sharers`` processes that compute at the same time (collection and fitting never overlap)."""
+    import os
+
+    n = cfg.run.torch_threads or max(1, (os.cpu_count() or 1) // max(sharers, 1))
+    torch.set_num_threads(n)
+    return n

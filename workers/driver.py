@@ -1,0 +1,377 @@
+"""The driver of one experiment (PAPER.md §1): per iteration, collect, fit, evaluate, log, checkpoint.
+
+Rollout workers and the learner are Ray actors; the driver alone talks to MLflow and writes the run
+directory. Episodes are dealt to workers in chunks of ``run.envs_per_worker`` (planned together in one
+batched call); every chunk's seeds are derived from the run's seed, so a chunk whose worker died is
+collected again, identically, on the restarted worker, and the run ends with exactly the planned
+transitions.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from tmcl import envs as tenvs
+from tmcl.config import ExperimentConfig
+from tmcl.experiment import chunk_seed, episode_seeds
+
+from . import checkpoint as ckpt
+from . import figures
+from .tracking import Tracker
+
+MAX_WORKER_RESTARTS = 5
+
+
+class RunDirError(RuntimeError):
+    """The run directory cannot be used for this command."""
+
+
+@dataclass
+class Summary:
+    run_id: str
+    run_dir: Path
+    tracking_uri: str
+    history: list[dict[str, Any]] = field(default_factory=list)
+    random_return: float = float("nan")
+    worker_restarts: int = 0
+
+    @property
+    def final(self) -> dict[str, Any]:
+        return self.history[-1] if self.history else {}
+
+
+def init_ray(num_cpus: int | None = None) -> None:
+    """Join ``RAY_ADDRESS`` if set, else start a local cluster (``ray.init()``)."""
+    import ray
+
+    if ray.is_initialized():
+        return
+    if os.environ.get("RAY_ADDRESS"):
+        ray.init(log_to_driver=True)
+    else:
+        ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=True)
+
+
+class Experiment:
+    def __init__(
+        self,
+        cfg: ExperimentConfig,
+        run_dir: Path,
+        tracker: Tracker,
+        progress: bool = True,
+        worker_cpus: float = 1.0,
+        learner_cpus: float = 1.0,
+        placement_group=None,
+    ):
+        import ray
+
+        self.ray = ray
+        self.cfg, self.run_dir, self.tracker = cfg, Path(run_dir), tracker
+        self.progress = progress
+        self.spec = tenvs.spec(cfg.env)
+        self.restarts = 0
+        cfg_dict = cfg.model_dump(mode="json")
+        opts: dict[str, Any] = {}
+        if placement_group is not None:
+            from ray.util.scheduling_strategies import PlacementGroupSchedulingStrategy
+
+            opts["scheduling_strategy"] = PlacementGroupSchedulingStrategy(placement_group)
+        gpu = 1 if cfg.run.device == "cuda" else 0
+        from .learner import Learner
+        from .rollout import RolloutWorker
+
+        self.learner = (
+            ray.remote(Learner)
+            .options(num_cpus=learner_cpus, num_gpus=gpu, max_restarts=0, **opts)
+            .remote(cfg_dict)
+        )
+        worker_cls = ray.remote(RolloutWorker).options(
+            num_cpus=worker_cpus, num_gpus=gpu / max(cfg.run.num_workers, 1) if gpu else 0,
+            max_restarts=MAX_WORKER_RESTARTS, **opts,
+        )
+        self.workers = [worker_cls.remote(cfg_dict, i) for i in range(cfg.run.num_workers)]
+        ray.get([w.ping.remote() for w in self.workers] + [self.learner.num_transitions.remote()])
+
+    # ----- collection ------------------------------------------------------------------------------
+    def collect(
+        self, phase: str, split: str, group: int | None, n: int, iteration: int, random_actions: bool,
+        weights_version: int, weights_ref,
+    ) -> tuple[list[dict], dict[str, float]]:
+        """``n`` episodes of one phase, dealt to the workers in chunks; a dead worker's chunk is redone."""
+        from ray.exceptions import ActorUnavailableError, RayActorError
+
+        ray, b = self.ray, self.cfg.run.envs_per_worker
+        seeds = episode_seeds(self.cfg.seed, iteration, phase, group or 0, n)
+        chunks = [seeds[i : i + b] for i in range(0, n, b)]
+        results: list[dict | None] = [None] * len(chunks)
+        queue, free = list(range(len(chunks))), list(range(len(self.workers)))
+        pending: dict[Any, tuple[int, int]] = {}
+        while queue or pending:
+            while queue and free:
+                c, w = queue.pop(0), free.pop(0)
+                ref = self.workers[w].sample.remote(
+                    split, group, chunks[c], chunk_seed(self.cfg.seed, iteration, phase, group or 0, c),
+                    random_actions, weights_version, None if random_actions else weights_ref,
+                )
+                pending[ref] = (c, w)
+            [done], _ = ray.wait(list(pending), num_returns=1)
+            c, w = pending.pop(done)
+            try:
+                results[c] = ray.get(done)
+            except (RayActorError, ActorUnavailableError) as e:
+                self.restarts += 1
+                if self.restarts > MAX_WORKER_RESTARTS * len(self.workers):
+                    raise RuntimeError(f"rollout workers died {self.restarts} times; giving up: {e}") from e
+                print(f"[tmcl] rollout worker {w} died ({type(e).__name__}); collecting its chunk again")
+                queue.insert(0, c)
+            free.append(w)
+        episodes = [ep for r in results for ep in r["episodes"]]
+        stats = {
+            "steps": sum(r["steps"] for r in results),
+            "plan_seconds": sum(r["plan_seconds"] for r in results),
+            "planned_actions": sum(r["planned_actions"] for r in results),
+        }
+        return episodes, stats
+
+    # ----- the protocol ----------------------------------------------------------------------------
+    def random_baseline(self) -> float:
+        """Mean return of uniformly random actions on the test groups (the floor the summary shows)."""
+        n = max(self.cfg.run.eval_episodes, 1)
+        rets = []
+        for g in range(len(self.spec.test_groups)):
+            eps, _ = self.collect("random", "test", g, n, 0, True, -1, None)
+            rets.append(np.mean([float(np.sum(e["reward"])) for e in eps]))
+        return float(np.mean(rets))
+
+    def run(self, start: dict[str, Any] | None) -> Summary:
+        ray, cfg, tracker = self.ray, self.cfg, self.tracker
+        history: list[dict[str, Any]] = list(start["history"]) if start else []
+        first = start["iteration"] + 1 if start else 0
+        total_steps = start["total_steps"] if start else 0
+        random_return = start["random_return"] if start else self.random_baseline()
+        if not start:
+            tracker.metrics({"test/random_return": random_return}, step=0)
+        if start:
+            ray.get(self.learner.set_state.remote(start["learner"]))
+            self._reconcile(start)
+        weights_ref = self.learner.get_weights.remote()
+        bar = _progress(cfg.run.iterations, first, self.progress)
+        for it in range(first, cfg.run.iterations):
+            tic = time.perf_counter()
+            random_actions = it < cfg.run.random_iterations
+            bar.set_description(f"iter {it}: collect")
+            eps, st = self.collect("train", "train", None, cfg.run.train_episodes, it, random_actions, it, weights_ref)
+            n_total = ray.get(self.learner.add.remote(eps))
+            total_steps += st["steps"]
+            bar.set_description(f"iter {it}: fit")
+            fit = ray.get(self.learner.fit.remote(it))
+            weights_ref = self.learner.get_weights.remote()
+            bar.set_description(f"iter {it}: evaluate")
+            row: dict[str, Any] = {
+                "iteration": it,
+                "env_steps": total_steps,
+                "transitions": n_total,
+                "train/return": float(np.mean([np.sum(e["reward"]) for e in eps])),
+            }
+            plan_s, planned = st["plan_seconds"], st["planned_actions"]
+            group_returns = []
+            for g in range(len(self.spec.test_groups)):
+                if cfg.run.eval_episodes == 0:
+                    break
+                teps, tst = self.collect("test", "test", g, cfg.run.eval_episodes, it, False, it + 1, weights_ref)
+                plan_s, planned = plan_s + tst["plan_seconds"], planned + tst["planned_actions"]
+                group_returns.append(float(np.mean([np.sum(e["reward"]) for e in teps])))
+                row[f"test/group{g}/return"] = group_returns[-1]
+            if group_returns:
+                row["test/return"] = float(np.mean(group_returns))
+            if cfg.run.eval_train_episodes:
+                eteps, _ = self.collect("eval_train", "train", None, cfg.run.eval_train_episodes, it, False,
+                                        it + 1, weights_ref)
+                row["eval_train/return"] = float(np.mean([np.sum(e["reward"]) for e in eteps]))
+            row.update({f"model/{k}": v for k, v in fit["losses"].items()})
+            row["model/assignment_nmi"] = fit["nmi"]
+            row["model/assignment_purity"] = fit["purity"]
+            if planned:
+                row["plan/ms_per_action"] = 1000.0 * plan_s / planned
+            row["worker/restarts"] = self.restarts
+            row["time/iteration_s"] = time.perf_counter() - tic
+            row["_assignment"] = {"params": fit["params"], "table": fit["assignment"], "counts": fit["counts"]}
+            history.append(row)
+            # checkpoint first, then log: a driver killed in between is reconciled on resume
+            state = {
+                "iteration": it,
+                "total_steps": total_steps,
+                "history": history,
+                "random_return": random_return,
+                "mlflow_run_id": tracker.run_id,
+                "config": cfg.model_dump(mode="json"),
+                "learner": ray.get(self.learner.get_state.remote()),
+            }
+            if (it + 1) % cfg.run.checkpoint_every == 0 or it == cfg.run.iterations - 1:
+                ckpt.save(ckpt.checkpoint_dir(self.run_dir) / ckpt.LATEST, state)
+            self._log_iteration(row, history)
+            bar.set_postfix_str(_postfix(row))
+            bar.update(1)
+        bar.close()
+        self._finish(history)
+        return Summary(tracker.run_id, self.run_dir, tracker.uri, history, random_return, self.restarts)
+
+    # ----- logging ---------------------------------------------------------------------------------
+    def _log_iteration(self, row: dict[str, Any], history: list[dict[str, Any]]) -> None:
+        tr, it = self.tracker, row["iteration"]
+        metrics = {k: v for k, v in row.items() if "/" in k and isinstance(v, int | float) and math.isfinite(v)}
+        metrics["iteration"] = it
+        tr.metrics(metrics, step=row["env_steps"])
+        a = row["_assignment"]
+        table = figures.assignment_frame(a["params"], a["table"], self.spec.param_name)
+        tr.csv(table, f"assignment/iter_{it:03d}.csv")
+        fig = figures.assignment_heatmap(table, f"{self.cfg.run_name}: iteration {it}", self.spec.param_name)
+        tr.figure(fig, f"assignment/iter_{it:03d}.png")
+        figures.close(fig)
+        tr.csv(returns_frame(history), "returns.csv")
+        latest = ckpt.checkpoint_dir(self.run_dir) / ckpt.LATEST
+        if latest.is_file():
+            tr.artifact(latest, "checkpoints")
+
+    def _reconcile(self, start: dict[str, Any]) -> None:
+        """Log the checkpointed iteration if the driver died after the checkpoint, before the log."""
+        row = start["history"][-1]
+        if row["env_steps"] not in self.tracker.logged_steps("time/iteration_s"):
+            self._log_iteration(row, start["history"])
+
+    def _finish(self, history: list[dict[str, Any]]) -> None:
+        import shutil
+
+        d = ckpt.checkpoint_dir(self.run_dir)
+        shutil.copyfile(d / ckpt.LATEST, d / ckpt.FINAL)
+        self.tracker.artifact(d / ckpt.FINAL, "checkpoints")
+        model_path = self.run_dir / "model.pt"
+        from tmcl.models import DynamicsEnsemble
+
+        DynamicsEnsemble.from_state(self.ray.get(self.learner.model_state.remote())).save(model_path)
+        self.tracker.artifact(model_path, "model")
+        frame = returns_frame(history)
+        frame.to_csv(self.run_dir / "returns.csv", index=False)
+        self.tracker.tag("video", "skipped: episode videos are not implemented yet")
+
+    def shutdown(self) -> None:
+        for a in [*self.workers, self.learner]:
+            self.ray.kill(a, no_restart=True)
+
+
+def returns_frame(history: list[dict[str, Any]]) -> pd.DataFrame:
+    keep = [
+        {k: v for k, v in row.items() if not k.startswith("_") and (k.endswith("return") or "/" not in k)}
+        for row in history
+    ]
+    return pd.DataFrame(keep)
+
+
+def _postfix(row: dict[str, Any]) -> str:
+    parts = [f"train {row['train/return']:.1f}"]
+    if "test/return" in row:
+        parts.append(f"test {row['test/return']:.1f}")
+    parts.append(f"nmi {row['model/assignment_nmi']:.2f}")
+    return ", ".join(parts)
+
+
+def _progress(total: int, initial: int, enabled: bool):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, initial=initial, disable=not enabled, unit="iter", dynamic_ncols=True)
+
+
+# ----- entry points -------------------------------------------------------------------------------
+def _resources(num_workers: int) -> tuple[float, float]:
+    """CPUs reserved per worker and for the learner: one each when the cluster has them, else an equal
+    share (collection and fitting never run at the same time, so sharing costs nothing)."""
+    import ray
+
+    total = float(ray.cluster_resources().get("CPU", 1.0))
+    share = min(1.0, total / (num_workers + 1))
+    return share, share
+
+
+def default_run_dir(cfg: ExperimentConfig) -> Path:
+    return Path("runs") / f"{cfg.run_name}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def train(
+    cfg: ExperimentConfig,
+    run_dir: str | os.PathLike | None = None,
+    tracking_uri: str | None = None,
+    experiment: str = "tmcl",
+    progress: bool = True,
+    parent_run_id: str | None = None,
+    extra_tags: dict[str, str] | None = None,
+) -> Summary:
+    """Run one experiment from scratch in a new run directory, tracked in a new MLflow run."""
+    import json
+
+    from .tracking import check_reachable, resolve_uri
+
+    uri = resolve_uri(tracking_uri)
+    check_reachable(uri)
+    run_dir = Path(run_dir) if run_dir else default_run_dir(cfg)
+    if (ckpt.checkpoint_dir(run_dir) / ckpt.LATEST).exists() or (run_dir / "run.json").exists():
+        raise RunDirError(f"{run_dir} already holds a run: continue it with `tmcl resume {run_dir}` or pick another --run-dir")
+    init_ray()
+    tracker = Tracker(uri, experiment)
+    tags = {"env": cfg.env, "method": cfg.method, "seed": str(cfg.seed), "preset": cfg.preset, **(extra_tags or {})}
+    run_dir.mkdir(parents=True, exist_ok=True)
+    ckpt.atomic_write_text(run_dir / "config.yaml", cfg.to_yaml())
+    tracker.start(cfg.run_name, tags, cfg.flat(), cfg.to_yaml(), parent_run_id=parent_run_id)
+    meta = {"tracking_uri": uri, "experiment": experiment, "run_id": tracker.run_id}
+    ckpt.atomic_write_text(run_dir / "run.json", json.dumps(meta, indent=2))
+    return _drive(cfg, run_dir, tracker, None, progress)
+
+
+def resume(run_dir: str | os.PathLike, progress: bool = True) -> Summary:
+    """Continue an interrupted run from its last completed iteration, in the same MLflow run."""
+    import json
+
+    import yaml
+
+    from .tracking import check_reachable
+
+    run_dir = Path(run_dir)
+    meta_path, cfg_path = run_dir / "run.json", run_dir / "config.yaml"
+    if not meta_path.is_file() or not cfg_path.is_file():
+        raise RunDirError(f"{run_dir} is not a run directory (no run.json / config.yaml): start a run with `tmcl train`")
+    meta = json.loads(meta_path.read_text())
+    cfg = ExperimentConfig.model_validate(yaml.safe_load(cfg_path.read_text()))
+    state = ckpt.load(ckpt.checkpoint_dir(run_dir) / ckpt.LATEST)
+    if state["mlflow_run_id"] != meta["run_id"]:
+        raise ckpt.CheckpointError(f"checkpoint of run {state['mlflow_run_id']} in {run_dir}, which belongs to run {meta['run_id']}")
+    check_reachable(meta["tracking_uri"])
+    init_ray()
+    tracker = Tracker(meta["tracking_uri"], meta["experiment"])
+    tracker.start(cfg.run_name, {}, {}, "", run_id=meta["run_id"])
+    return _drive(cfg, run_dir, tracker, state, progress)
+
+
+def _drive(cfg, run_dir, tracker, state, progress) -> Summary:
+    exp = None
+    try:
+        worker_cpus, learner_cpus = _resources(cfg.run.num_workers)
+        exp = Experiment(cfg, run_dir, tracker, progress, worker_cpus, learner_cpus)
+        summary = exp.run(state)
+    except KeyboardInterrupt:
+        tracker.end("KILLED")
+        raise
+    except BaseException:
+        tracker.end("FAILED")
+        raise
+    finally:
+        if exp is not None:
+            exp.shutdown()
+    tracker.end("FINISHED")
+    return summary

@@ -1,0 +1,73 @@
+"""The learner: the trajectory store, the model and its trainer in one Ray actor."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from tmcl.config import ExperimentConfig
+from tmcl.data import TrajectoryStore
+from tmcl.envs import spec as env_spec
+from tmcl.experiment import make_model, make_trainer, set_threads
+
+
+class DivergedError(FloatingPointError):
+    """The model's loss became NaN or infinite, or exploded."""
+
+
+class Learner:
+    def __init__(self, config: dict):
+        self.cfg = ExperimentConfig.model_validate(config)
+        set_threads(self.cfg)
+        spec = env_spec(self.cfg.env)
+        self.model = make_model(self.cfg)
+        self.trainer = make_trainer(self.cfg, self.model)
+        self.store = TrajectoryStore(spec.obs_dim, spec.act_dim)
+
+    def add(self, episodes: list[dict]) -> int:
+        """Append episodes (dicts of ``tmcl.collect.Episode``); returns the store's transition count."""
+        for ep in episodes:
+            self.store.add(np.array(ep["obs"]), np.array(ep["act"]), np.array(ep["reward"]), ep["param"])
+        return len(self.store)
+
+    def num_transitions(self) -> int:
+        return len(self.store)
+
+    def fit(self, iteration: int) -> dict:
+        """One fit on everything collected so far; losses, assignment table and clustering scores."""
+        result = self.trainer.fit(self.store, iteration)
+        bad = {k: v for k, v in result.losses.items() if not math.isfinite(v) or abs(v) > 1e12}
+        if bad or not all(math.isfinite(v) for v in result.epoch_losses):
+            raise DivergedError(
+                f"model loss diverged at iteration {iteration}: {bad or result.epoch_losses}; "
+                "lower train.lr or check the data (nothing was checkpointed for this iteration)"
+            )
+        return {
+            "iteration": iteration,
+            "oracle": result.oracle,
+            "losses": dict(result.losses),
+            "params": list(result.params),
+            # mean over members of each member's table: [P, H] fractions
+            "assignment": result.assignment.mean(0).tolist(),
+            "counts": result.counts.sum(0).tolist(),
+            "nmi": result.nmi,
+            "purity": result.purity,
+        }
+
+    def get_weights(self) -> dict:
+        return {k: v.detach().cpu().clone() for k, v in self.model.state_dict().items()}
+
+    def get_state(self) -> dict:
+        """Everything a checkpoint needs: the trainer's state (model with normalizer, optimizer,
+        generator, backward model) and the trajectory store. Tensors and plain data only."""
+        return {"trainer": self.trainer.state_dict(), "store": self.store.state_dict()}
+
+    def model_state(self) -> dict:
+        """The model alone, as ``DynamicsEnsemble.load`` reads it."""
+        return self.model.get_state()
+
+    def set_state(self, state: dict) -> int:
+        self.trainer.load_state_dict(state["trainer"])
+        self.store = TrajectoryStore.from_state_dict(state["store"])
+        return len(self.store)

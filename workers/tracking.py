@@ -1,0 +1,130 @@
+"""MLflow, in one thin place: the tracking URI, the reachability check, one run per experiment.
+
+Only the driver writes to MLflow (many processes writing one SQLite file is fragile); workers and the
+learner return plain data.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import urllib.error
+import urllib.request
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+DEFAULT_URI = "sqlite:///mlflow.db"
+
+
+class TrackingError(RuntimeError):
+    """The tracking store cannot be used; the message says what to do."""
+
+
+def resolve_uri(uri: str | None) -> str:
+    """``--tracking-uri``, else ``MLFLOW_TRACKING_URI``, else ``sqlite:///mlflow.db`` in the working
+    directory (made absolute so that a later ``tmcl resume`` from elsewhere writes the same store)."""
+    uri = uri or os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_URI
+    if uri.startswith("sqlite:///") and not uri.startswith("sqlite:////"):
+        uri = "sqlite:///" + str(Path(uri[len("sqlite:///") :]).resolve())
+    return uri
+
+
+def check_reachable(uri: str, timeout: float = 5.0) -> None:
+    """Fail fast, before any compute, when the store cannot be reached or written."""
+    if uri.startswith(("http://", "https://")):
+        url = uri.rstrip("/") + "/health"
+        try:
+            with urllib.request.urlopen(url, timeout=timeout) as resp:
+                if resp.status != 200:
+                    raise TrackingError(f"MLflow server at {uri} answered {resp.status} on /health")
+        except (urllib.error.URLError, OSError, ValueError) as e:
+            reason = getattr(e, "reason", e)
+            raise TrackingError(
+                f"cannot reach the MLflow tracking server at {uri} ({reason}). Start it (e.g. "
+                f"`mlflow server --host 127.0.0.1 --port 5000`), or pass another --tracking-uri "
+                f"(e.g. {DEFAULT_URI} for a local store)"
+            ) from None
+    elif uri.startswith("sqlite:///"):
+        parent = Path(uri[len("sqlite:///") :]).parent
+        if not parent.is_dir() or not os.access(parent, os.W_OK):
+            raise TrackingError(f"cannot write the MLflow store {uri}: {parent} is not a writable directory")
+    elif uri.startswith("file:") or "://" not in uri:
+        if os.environ.get("MLFLOW_ALLOW_FILE_STORE", "").lower() != "true":
+            raise TrackingError(
+                f"{uri} is a file store, which MLflow 3 refuses by default: use {DEFAULT_URI} or an "
+                "http:// server, or set MLFLOW_ALLOW_FILE_STORE=true"
+            )
+
+
+class Tracker:
+    """One MLflow run: params, tags, metrics, artifacts, status."""
+
+    def __init__(self, uri: str, experiment: str):
+        import mlflow
+
+        self.mlflow = mlflow
+        self.uri, self.experiment = uri, experiment
+        mlflow.set_tracking_uri(uri)
+        self.client = mlflow.MlflowClient(uri)
+        self.run_id: str | None = None
+
+    def start(
+        self,
+        run_name: str,
+        tags: Mapping[str, str],
+        params: Mapping[str, Any],
+        config_yaml: str,
+        run_id: str | None = None,
+        parent_run_id: str | None = None,
+    ) -> str:
+        """Create the run (or reopen ``run_id``), with params, tags and ``config.yaml`` on creation."""
+        mlflow = self.mlflow
+        if run_id is not None:
+            run = mlflow.start_run(run_id=run_id, log_system_metrics=True)
+            self.run_id = run.info.run_id
+            return self.run_id
+        exp = mlflow.set_experiment(self.experiment)
+        all_tags = dict(tags)
+        if parent_run_id:
+            all_tags["mlflow.parentRunId"] = parent_run_id
+        run = mlflow.start_run(
+            experiment_id=exp.experiment_id, run_name=run_name, tags=all_tags, log_system_metrics=True
+        )
+        self.run_id = run.info.run_id
+        mlflow.log_params({k: _param(v) for k, v in params.items()})
+        mlflow.log_text(config_yaml, "config.yaml")
+        return self.run_id
+
+    def metrics(self, values: Mapping[str, float], step: int) -> None:
+        self.mlflow.log_metrics({k: float(v) for k, v in values.items()}, step=step)
+
+    def logged_steps(self, key: str) -> set[int]:
+        return {m.step for m in self.client.get_metric_history(self.run_id, key)}
+
+    def tag(self, key: str, value: str) -> None:
+        self.mlflow.set_tag(key, value)
+
+    def text(self, text: str, path: str) -> None:
+        self.mlflow.log_text(text, path)
+
+    def figure(self, fig, path: str) -> None:
+        self.mlflow.log_figure(fig, path)
+
+    def artifact(self, local: str | os.PathLike, folder: str | None = None) -> None:
+        self.mlflow.log_artifact(str(local), folder)
+
+    def csv(self, frame, path: str) -> None:
+        buf = io.StringIO()
+        frame.to_csv(buf, index=False)
+        self.mlflow.log_text(buf.getvalue(), path)
+
+    def end(self, status: str = "FINISHED") -> None:
+        if self.mlflow.active_run() is not None:
+            self.mlflow.end_run(status=status)
+
+
+def _param(v: Any) -> str:
+    s = str(v)
+    return s if len(s) <= 6000 else s[:5997] + "..."
+

@@ -131,6 +131,7 @@ class Experiment:
                 if self.restarts > MAX_WORKER_RESTARTS * len(self.workers):
                     raise RuntimeError(f"rollout workers died {self.restarts} times; giving up: {e}") from e
                 print(f"[tmcl] rollout worker {w} died ({type(e).__name__}); collecting its chunk again")
+                self._wait_restarted(w)
                 queue.insert(0, c)
             free.append(w)
         episodes = [ep for r in results for ep in r["episodes"]]
@@ -140,6 +141,20 @@ class Experiment:
             "planned_actions": sum(r["planned_actions"] for r in results),
         }
         return episodes, stats
+
+    def _wait_restarted(self, w: int, timeout: float = 120.0) -> None:
+        """Block until Ray has restarted worker ``w`` (its constructor has run again)."""
+        from ray.exceptions import ActorUnavailableError, GetTimeoutError
+
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                self.ray.get(self.workers[w].ping.remote(), timeout=max(1.0, deadline - time.monotonic()))
+                return
+            except (ActorUnavailableError, GetTimeoutError):
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"rollout worker {w} did not come back within {timeout:.0f} s") from None
+                time.sleep(0.5)
 
     # ----- the protocol ----------------------------------------------------------------------------
     def random_baseline(self) -> float:

@@ -41,7 +41,9 @@ class PendulumDynamics:
         thdot = obs[..., 2][:, None]
         u = pendulum.MAX_TORQUE * act[..., 0].clamp(-1.0, 1.0)[:, None]
         g, dt = pendulum.G, pendulum.DT
-        thdot_new = thdot + (3 * g / (2 * lengths) * torch.sin(th) + 3.0 / (pendulum.MASS * lengths**2) * u) * dt
+        thdot_new = (
+            thdot + (3 * g / (2 * lengths) * torch.sin(th) + 3.0 / (pendulum.MASS * lengths**2) * u) * dt
+        )
         th_new = th + thdot_new * dt
         thdot_new = thdot_new.clamp(-pendulum.MAX_SPEED, pendulum.MAX_SPEED)
         mean = torch.stack([torch.cos(th_new), torch.sin(th_new), thdot_new], -1)  # [E, H, N, 3]
@@ -133,8 +135,12 @@ def test_cem_samples_stay_within_the_bounds():
         seen.append(cand.clone())
         return cand[..., 0].sum(-1)  # pushes the mean to the upper bound
 
-    cem(score, torch.full((2, 5, 3), 0.9), PlanConfig(candidates=64, elites=8, iterations=4, horizon=5),
-        Noise(g))
+    cem(
+        score,
+        torch.full((2, 5, 3), 0.9),
+        PlanConfig(candidates=64, elites=8, iterations=4, horizon=5),
+        Noise(g),
+    )
     allc = torch.stack(seen)
     assert allc.min() >= -1.0 and allc.max() <= 1.0
     assert allc[..., 0].max() > 0.99  # it does go to the bound
@@ -178,8 +184,15 @@ class Integrator:
 
 def test_rewards_after_termination_are_zero():
     spec = EnvSpec(
-        slug="line", gym_id="none", title="line", obs_dim=1, act_dim=1, episode_len=10, param_name="-",
-        train_params=(1.0,), test_groups=((1.0,),),
+        slug="line",
+        gym_id="none",
+        title="line",
+        obs_dim=1,
+        act_dim=1,
+        episode_len=10,
+        param_name="-",
+        train_params=(1.0,),
+        test_groups=((1.0,),),
         reward=lambda o, a, n: 1.0 + 0.0 * n[..., 0],  # 1 per step, NaN on a NaN prediction
         termination=lambda o, a, n: n[..., 0] > 2.5,
         transforms=ModelTransforms(obs_dim=1),
@@ -299,7 +312,9 @@ def test_planning_b_envs_in_one_call_equals_b_single_env_calls():
     # random numbers from its own stream, the batched agent must reproduce every single-env agent exactly
     lengths = (0.6, 1.0, 1.5)
     model = PendulumDynamics([[0.6, 1.0, 1.5], [1.5, 0.6, 1.0]], var=1e-3)
-    cfg = PlanConfig(candidates=30, elites=5, iterations=2, horizon=6, particles_per_member=2, selection_len=4)
+    cfg = PlanConfig(
+        candidates=30, elites=5, iterations=2, horizon=6, particles_per_member=2, selection_len=4
+    )
 
     def gens():
         return [torch.Generator().manual_seed(100 + b) for b in range(len(lengths))]
@@ -345,8 +360,9 @@ def test_agent_io_and_per_env_reset():
 # ----- the learned ensemble and its fast path ------------------------------------------------------
 def _ensemble(context_at="heads", seed=0, heads=3):
     cheetah = env_spec("halfcheetah")
-    cfg = ModelConfig(context_at=context_at, num_heads=heads, hidden_sizes=(32, 32, 32),
-                      hidden_decays=(0.0, 0.0, 0.0))
+    cfg = ModelConfig(
+        context_at=context_at, num_heads=heads, hidden_sizes=(32, 32, 32), hidden_decays=(0.0, 0.0, 0.0)
+    )
     model = DynamicsEnsemble(cheetah.transforms, cheetah.act_dim, cfg, seed=seed)
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():  # non-trivial weights and normalizer statistics
@@ -399,8 +415,15 @@ def test_planner_uses_the_fast_path_for_the_ensemble_and_agrees_with_the_generic
 @pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
 def test_agent_runs_with_the_learned_ensemble(selection_context, dtype):
     cheetah, model = _ensemble()
-    cfg = PlanConfig(candidates=16, elites=4, iterations=2, horizon=4, particles_per_member=1,
-                     selection_context=selection_context, dtype=dtype)
+    cfg = PlanConfig(
+        candidates=16,
+        elites=4,
+        iterations=2,
+        horizon=4,
+        particles_per_member=1,
+        selection_context=selection_context,
+        dtype=dtype,
+    )
     agent = MPCAgent(model, cheetah, cfg, num_envs=2, seed=0)
     g = torch.Generator().manual_seed(2)
     obs = torch.randn(2, 18, generator=g)
@@ -425,8 +448,11 @@ def test_select_heads_with_the_learned_ensemble_prefers_the_head_that_generated_
     act = torch.rand(b, s, 6, generator=g) * 2 - 1
     true_heads = torch.tensor([2, 0])  # env 0's data comes from head 2 of member 0, env 1's from head 0
     with torch.no_grad():
-        mean, _ = model.predict(obs.reshape(1, -1, 18).expand(5, -1, -1).contiguous(),
-                                act.reshape(1, -1, 6).expand(5, -1, -1).contiguous(), None)
+        mean, _ = model.predict(
+            obs.reshape(1, -1, 18).expand(5, -1, -1).contiguous(),
+            act.reshape(1, -1, 6).expand(5, -1, -1).contiguous(),
+            None,
+        )
     nxt = torch.stack([mean[0, true_heads[i], i * s : (i + 1) * s] for i in range(b)])
     with torch.no_grad():
         heads = select_heads(model, obs, act, nxt, torch.ones(b, s, dtype=torch.bool), None, Noise(g))

@@ -71,6 +71,8 @@ class Experiment:
         learner_cpus: float = 1.0,
         placement_group=None,
     ):
+        """``placement_group``: a Tune trial's group, laid out as ``trial_bundles`` makes it (bundle 1
+        the learner, bundles 2.. the rollout workers); None schedules the actors anywhere."""
         import ray
 
         self.ray = ray
@@ -79,25 +81,29 @@ class Experiment:
         self.spec = tenvs.spec(cfg.env)
         self.restarts = 0
         cfg_dict = cfg.model_dump(mode="json")
-        opts: dict[str, Any] = {}
-        if placement_group is not None:
+        def place(bundle: int) -> dict[str, Any]:
+            if placement_group is None:
+                return {}
             from ray.util.scheduling_strategies import PlacementGroupSchedulingStrategy
 
-            opts["scheduling_strategy"] = PlacementGroupSchedulingStrategy(placement_group)
+            return {"scheduling_strategy": PlacementGroupSchedulingStrategy(placement_group, bundle)}
+
         gpu = 1 if cfg.run.device == "cuda" else 0
+        worker_gpu = gpu / (cfg.run.num_workers + 1)
         from .learner import Learner
         from .rollout import RolloutWorker
 
         self.learner = (
             ray.remote(Learner)
-            .options(num_cpus=learner_cpus, num_gpus=gpu, max_restarts=0, **opts)
+            .options(num_cpus=learner_cpus, num_gpus=worker_gpu, max_restarts=0, **place(1))
             .remote(cfg_dict)
         )
-        worker_cls = ray.remote(RolloutWorker).options(
-            num_cpus=worker_cpus, num_gpus=gpu / max(cfg.run.num_workers, 1) if gpu else 0,
-            max_restarts=MAX_WORKER_RESTARTS, **opts,
-        )
-        self.workers = [worker_cls.remote(cfg_dict, i) for i in range(cfg.run.num_workers)]
+        self.workers = [
+            ray.remote(RolloutWorker)
+            .options(num_cpus=worker_cpus, num_gpus=worker_gpu, max_restarts=MAX_WORKER_RESTARTS, **place(2 + i))
+            .remote(cfg_dict, i)
+            for i in range(cfg.run.num_workers)
+        ]
         ray.get([w.ping.remote() for w in self.workers] + [self.learner.num_transitions.remote()])
 
     # ----- collection ------------------------------------------------------------------------------
@@ -166,7 +172,9 @@ class Experiment:
             rets.append(np.mean([float(np.sum(e["reward"])) for e in eps]))
         return float(np.mean(rets))
 
-    def run(self, start: dict[str, Any] | None) -> Summary:
+    def run(self, start: dict[str, Any] | None, on_iteration=None) -> Summary:
+        """Iterations from ``start`` (a checkpoint's state; None: from scratch) to the end.
+        ``on_iteration(row, checkpoint_dir)`` is called after each iteration is checkpointed and logged."""
         ray, cfg, tracker = self.ray, self.cfg, self.tracker
         history: list[dict[str, Any]] = list(start["history"]) if start else []
         first = start["iteration"] + 1 if start else 0
@@ -233,6 +241,8 @@ class Experiment:
             if (it + 1) % cfg.run.checkpoint_every == 0 or it == cfg.run.iterations - 1:
                 ckpt.save(ckpt.checkpoint_dir(self.run_dir) / ckpt.LATEST, state)
             self._log_iteration(row, history)
+            if on_iteration is not None:
+                on_iteration(row, ckpt.checkpoint_dir(self.run_dir))
             bar.set_postfix_str(_postfix(row))
             bar.update(1)
         bar.close()
@@ -305,6 +315,12 @@ def _progress(total: int, initial: int, enabled: bool):
 
 
 # ----- entry points -------------------------------------------------------------------------------
+def trial_bundles(cfg: ExperimentConfig) -> list[dict[str, float]]:
+    """A Tune trial's placement group: the trial itself, its learner, its rollout workers."""
+    gpu = {"GPU": 1.0 / (cfg.run.num_workers + 1)} if cfg.run.device == "cuda" else {}
+    return [{"CPU": 0.1}, {"CPU": 0.9, **gpu}] + [{"CPU": 1.0, **gpu} for _ in range(cfg.run.num_workers)]
+
+
 def _resources(num_workers: int) -> tuple[float, float]:
     """CPUs reserved per worker and for the learner: one each when the cluster has them, else an equal
     share (collection and fitting never run at the same time, so sharing costs nothing)."""

@@ -96,6 +96,23 @@ class Tracker:
         mlflow.log_text(config_yaml, "config.yaml")
         return self.run_id
 
+    def create_parent(self, name: str, tags: Mapping[str, str], params: Mapping[str, Any]) -> str:
+        """A sweep's parent run, through the client (no active run in this process, so nothing leaks
+        into the trials' processes); children name it in ``mlflow.parentRunId``."""
+        exp = self.mlflow.set_experiment(self.experiment)
+        run = self.client.create_run(exp.experiment_id, run_name=name, tags=dict(tags))
+        for k, v in params.items():
+            self.client.log_param(run.info.run_id, k, _param(v))
+        return run.info.run_id
+
+    def log_to(self, run_id: str, tables: Mapping[str, Any], status: str) -> None:
+        """Tables (pandas) as CSV artifacts of another run, then end it with ``status``."""
+        for path, frame in tables.items():
+            buf = io.StringIO()
+            frame.to_csv(buf, index=False)
+            self.client.log_text(run_id, buf.getvalue(), path)
+        self.client.set_terminated(run_id, status)
+
     def metrics(self, values: Mapping[str, float], step: int) -> None:
         self.mlflow.log_metrics({k: float(v) for k, v in values.items()}, step=step)
 

@@ -105,6 +105,37 @@ def cmd_resume(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from tmcl.config import ConfigError
+
+    if args.list:
+        from sweeps.registry import SWEEPS
+
+        rows = [(s.name, len(s.variants), ", ".join(v.label for v in s.variants), s.summary) for s in SWEEPS.values()]
+        print(format_table(("sweep", "variants", "runs (x envs x seeds)", "what"), rows))
+        return 0
+    from sweeps import runner
+
+    if args.resume:
+        result = runner.resume_sweep(args.resume)
+    else:
+        if not args.name or not args.env:
+            raise ConfigError("give a sweep name and --env (e.g. `tmcl sweep ablate-heads --env pendulum`), "
+                              "or --list, or --resume PATH")
+        envs = [e.strip() for e in args.env.split(",") if e.strip()]
+        result = runner.run_sweep(args.name, envs, args.preset, args.seeds, args.set or [], args.tracking_uri,
+                                  args.experiment, args.max_concurrent, args.storage_path)
+    print()
+    print(format_table(list(result.table.columns), result.table.itertuples(index=False)))
+    failed = result.trials[result.trials["error"] != ""]
+    if len(failed):
+        print(f"\n{len(failed)} trial(s) failed: {', '.join(failed['variant'])}")
+    print(f"\nsweep dir: {result.path}   MLflow parent run: {result.parent_run_id}")
+    print(f"resume it: tmcl sweep --resume {result.path}")
+    print(f"browse it: mlflow ui --backend-store-uri {result.tracking_uri}")
+    return 1 if len(failed) else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="tmcl", description="T-MCL: dynamics generalization experiments.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -124,6 +155,20 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--num-workers", type=int, default=None, help="rollout worker actors (run.num_workers)")
     t.add_argument("--no-progress", action="store_true", help="no progress bars")
     t.set_defaults(func=cmd_train)
+
+    w = sub.add_parser("sweep", help="run a registered sweep on Ray Tune (see --list)")
+    w.add_argument("name", nargs="?", help="sweep name (see `tmcl sweep --list`)")
+    w.add_argument("--list", action="store_true", help="list the sweeps")
+    w.add_argument("--resume", metavar="PATH", help="continue an interrupted sweep from its directory")
+    w.add_argument("--env", help="env slug(s), comma separated")
+    w.add_argument("--preset", default="quick")
+    w.add_argument("--seeds", type=int, default=3, help="seeds per configuration (default 3)")
+    w.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key in every trial")
+    w.add_argument("--tracking-uri", default=None)
+    w.add_argument("--experiment", default=None, help="MLflow experiment (default sweep-<name>)")
+    w.add_argument("--max-concurrent", type=int, default=0, help="trials at once (default: as resources allow)")
+    w.add_argument("--storage-path", default=None, help="Tune storage (default results/sweeps; shared on clusters)")
+    w.set_defaults(func=cmd_sweep)
 
     r = sub.add_parser("resume", help="continue an interrupted run from its last completed iteration")
     r.add_argument("run_dir")

@@ -70,7 +70,9 @@ class MPCAgent:
 
     def reset(self, env_ids: Sequence[int] | np.ndarray | torch.Tensor | None = None) -> None:
         """Start a new episode in the given envs (all when None): empty history, plan from zero."""
-        idx = slice(None) if env_ids is None else torch.as_tensor(env_ids, dtype=torch.long, device=self.device)
+        idx = (
+            slice(None) if env_ids is None else torch.as_tensor(env_ids, dtype=torch.long, device=self.device)
+        )
         for buf in (self.hist_obs, self.hist_act, self.hist_next, self.hist_mask, self.prev_plan):
             buf[idx] = 0
 
@@ -91,8 +93,9 @@ class MPCAgent:
         k = self.model.context_len
         if k == 0:
             return None
-        return self._encode(self.hist_obs[:, -k:], self.hist_act[:, -k:], self.hist_next[:, -k:],
-                            self.hist_mask[:, -k:])
+        return self._encode(
+            self.hist_obs[:, -k:], self.hist_act[:, -k:], self.hist_next[:, -k:], self.hist_mask[:, -k:]
+        )
 
     def _encode(self, obs, act, next_obs, mask):
         m = mask.to(torch.float32)
@@ -102,24 +105,34 @@ class MPCAgent:
         """The head of every (member, env) [E, B] (eq. 3); None for the averaged ablation."""
         if not self.adaptive:
             if self.model.num_heads == 1:
-                return torch.zeros(self.model.ensemble_size, self.num_envs, dtype=torch.long,
-                                   device=self.device)
+                return torch.zeros(
+                    self.model.ensemble_size, self.num_envs, dtype=torch.long, device=self.device
+                )
             return None
         h, n, k = self.history_len, self.cfg.selection_len, self.model.context_len
         sel = slice(h - n, h - 1)  # the N - 1 transitions before the newest
         if self.per_step:
             s = n - 1
             # the window of transition j is [j - K, j): windows starting at 0 .. N - 2
-            win = [x.unfold(1, k, 1)[:, :s].movedim(-1, 2).reshape(self.num_envs * s, k, -1)
-                   for x in (self.hist_obs, self.hist_act, self.hist_next)]
+            win = [
+                x.unfold(1, k, 1)[:, :s].movedim(-1, 2).reshape(self.num_envs * s, k, -1)
+                for x in (self.hist_obs, self.hist_act, self.hist_next)
+            ]
             m = self.hist_mask.unfold(1, k, 1)[:, :s].reshape(self.num_envs * s, k)
             ctx = self._encode(*win, m)
             if ctx is not None:
                 ctx = ctx.view(ctx.shape[0], self.num_envs, s, ctx.shape[-1])
         else:
             ctx = context
-        return select_heads(self.model, self.hist_obs[:, sel], self.hist_act[:, sel],
-                            self.hist_next[:, sel], self.hist_mask[:, sel], ctx, self.noise)
+        return select_heads(
+            self.model,
+            self.hist_obs[:, sel],
+            self.hist_act[:, sel],
+            self.hist_next[:, sel],
+            self.hist_mask[:, sel],
+            ctx,
+            self.noise,
+        )
 
     @torch.no_grad()
     def act(self, obs):

@@ -37,14 +37,13 @@ def cem(
     var = torch.full_like(mean, cfg.init_var)
     z = torch.empty(b, cfg.candidates, t, a, dtype=mean.dtype, device=mean.device)
     elite_idx = torch.empty(b, cfg.elites, t, a, dtype=torch.long, device=mean.device)
-    neg_inf = torch.tensor(float("-inf"), dtype=mean.dtype, device=mean.device)
     for _ in range(cfg.iterations):
         cap = torch.minimum(mean - lower, upper - mean).mul_(0.5).square_()
         std = torch.minimum(var, cap).sqrt_()
         truncated_normal_(z, noise, env_dim=0)
         cand = torch.addcmul(mean.unsqueeze(1), std.unsqueeze(1), z)  # [B, M, T, A]
         returns = score(cand)
-        returns = torch.where(torch.isfinite(returns), returns, neg_inf)
+        returns = torch.where(torch.isfinite(returns), returns, float("-inf"))
         top, idx = torch.topk(returns, cfg.elites, dim=1)  # [B, K]
         elite = torch.gather(cand, 1, elite_idx.copy_(idx[:, :, None, None].expand_as(elite_idx)))
         w = torch.isfinite(top).to(mean.dtype)[:, :, None, None]  # -inf among the top k: not an elite

@@ -57,9 +57,11 @@ class FusedStep:
         self.col_ctx = self.col_act + self.A
         self.x_cols = self.col_ctx + self.c_in + 1
         # where each model input lands in X (plain entries, then sin, then cos: obs_to_input's order)
-        self.input_cols = list(t.plain_inputs) + [self.col_sin + i for i in range(na)] + [
-            self.col_cos + i for i in range(na)
-        ]
+        self.input_cols = (
+            list(t.plain_inputs)
+            + [self.col_sin + i for i in range(na)]
+            + [self.col_cos + i for i in range(na)]
+        )
         self.rows = None  # (num_envs, rows_per_env) of the allocated buffers
 
     # ----- per plan ----------------------------------------------------------------------------------
@@ -85,7 +87,7 @@ class FusedStep:
     def bind(self, context, heads, num_envs, rows_per_env):
         net = self.model.net
         device = net.head_weight.device
-        E, H, D, A, w = self.E, self.H, self.D, self.A, self.width
+        E, D, A, w = self.E, self.D, self.A, self.width
         self.adaptive = heads is not None
         self.num_envs, self.rows_per_env = num_envs, rows_per_env
         if self.rows != (num_envs, rows_per_env, self.adaptive):

@@ -1,0 +1,338 @@
+"""Planner speed at the paper's configuration against this machine's matmul ceiling (PLATFORM.md, Compute).
+
+    python -m bench.planner [--preset paper] [--envs B] [--dtype float32|bfloat16] [--json PATH]
+
+Times ``MPCAgent.act`` (context, head selection and CEM for B environments in one call) with the
+project's DynamicsEnsemble (random weights, HalfCheetah dimensions) and, in the same process, the same
+configuration through a plain reference rollout written as common PETS code is (a per-step Python loop
+that shuffles rows between members, a separate bias add, float64 input normalization, every head
+computed). Reports seconds per action, the matmul FLOPs per action counted from the configuration, the
+achieved GFLOP/s, the matmul ceiling measured here, and their ratio; appends a dated entry to
+bench/RESULTS.md.
+
+glibc's malloc thresholds change these numbers (~1.4x, PLATFORM.md "The allocator matters"), and must be
+set before the process starts: ``--malloc tuned`` (the default, the Makefile's values) re-executes this
+script with them when they are missing, ``--malloc default`` with them removed, ``--malloc inherit``
+runs under whatever the environment has. The setting is reported.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import shlex
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+TUNED_MALLOC = {
+    "MALLOC_MMAP_THRESHOLD_": "33554432",
+    "MALLOC_TRIM_THRESHOLD_": "4294967296",
+    "MALLOC_TOP_PAD_": "268435456",
+}
+RESULTS = Path(__file__).with_name("RESULTS.md")
+# (warm-up calls, timed calls) per B: a paper-config call is ~1 s per environment on 2 cores
+CALLS = {1: (2, 5)}
+CALLS_MANY = (1, 3)
+
+PRESETS = {
+    # PAPER.md §3 and §5 on HalfCheetah: E = 5, H = 3, K = 10, 4 x 200 backbone
+    "paper": dict(env="halfcheetah", plan={}, model={}),
+    # a quick look (seconds), not a reference number
+    "small": dict(
+        env="halfcheetah",
+        plan=dict(candidates=100, elites=20, iterations=3, horizon=15, particles_per_member=1),
+        model={},
+    ),
+}
+
+
+# ----- process set-up ------------------------------------------------------------------------------
+def malloc_setting() -> str:
+    vals = {k: os.environ.get(k) for k in TUNED_MALLOC}
+    if all(v is None for v in vals.values()):
+        return "glibc default"
+    return " ".join(f"{k}={v}" for k, v in vals.items() if v is not None)
+
+
+def ensure_malloc(mode: str) -> None:
+    """Re-execute with the requested malloc environment (it must be set before the process starts)."""
+    if mode == "inherit" or os.environ.get("TMCL_BENCH_REEXEC"):
+        return
+    env = dict(os.environ, TMCL_BENCH_REEXEC="1")
+    if mode == "tuned":
+        if all(os.environ.get(k) == v for k, v in TUNED_MALLOC.items()):
+            return
+        env.update(TUNED_MALLOC)
+    else:
+        if not any(k in os.environ for k in TUNED_MALLOC):
+            return
+        for k in TUNED_MALLOC:
+            env.pop(k, None)
+    os.execve(sys.executable, [sys.executable, "-m", "bench.planner", *sys.argv[1:]], env)
+
+
+# ----- FLOPs ---------------------------------------------------------------------------------------
+def flop_count(model, cfg, num_envs: int) -> dict[str, float]:
+    """Matmul FLOPs (2 per multiply-add) of one planning call for B envs, from the configuration."""
+    net, mc = model.net, model.config
+    e, h = model.ensemble_size, model.num_heads
+    c_in = net.context_dim if net.context_at == "input" else 0
+    c_head = net.context_dim if net.context_at == "heads" else 0
+    sizes = (model.transforms.input_dim + model.act_dim + c_in, *mc.hidden_sizes)
+    backbone = sum(2 * a * b for a, b in zip(sizes[:-1], sizes[1:], strict=True))
+    one_head = 2 * (mc.hidden_sizes[-1] + c_head) * 2 * model.obs_dim
+    adaptive = h > 1 and cfg.head_selection == "adaptive"
+    per_row = backbone + one_head * (1 if adaptive or h == 1 else h)
+    rows = cfg.iterations * cfg.horizon * e * num_envs * cfg.candidates * cfg.particles_per_member
+    rollout = rows * per_row
+    selection = (e * num_envs * (cfg.selection_len - 1) * (backbone + h * one_head)) if adaptive else 0
+    enc = 0
+    if model.encoder is not None:
+        es = (mc.context_len * (model.obs_dim + model.act_dim), *mc.context_hidden_sizes, mc.context_dim)
+        per = sum(2 * a * b for a, b in zip(es[:-1], es[1:], strict=True))
+        calls = 1 + (cfg.selection_len - 1 if adaptive and cfg.selection_context == "per_step" else 0)
+        enc = e * num_envs * calls * per
+    return {"rollout": rollout, "selection": selection, "context": enc, "total": rollout + selection + enc}
+
+
+# ----- the matmul ceiling --------------------------------------------------------------------------
+def _best_time(fn, reps: int) -> float:
+    fn()
+    fn()
+    best = float("inf")
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def matmul_ceiling(e: int, rows: int, width: int, dtype: torch.dtype) -> dict[str, float]:
+    """GFLOP/s of (a) a 2048^2 square matmul, (b) a bmm of the dominant layer's shape [E, rows, w] x
+    [E, w, w] into a contiguous output, (c) the same into a strided output [E, rows, w + 1][..., :w], as
+    the planner runs it. The ceiling is the best of the three."""
+    out = {}
+    a, b = torch.randn(2048, 2048, dtype=dtype), torch.randn(2048, 2048, dtype=dtype)
+    c = torch.empty(2048, 2048, dtype=dtype)
+    out["square_2048"] = 2 * 2048**3 / _best_time(lambda: torch.mm(a, b, out=c), 10) / 1e9
+    x, w = torch.randn(e, rows, width, dtype=dtype), torch.randn(e, width, width, dtype=dtype)
+    y = torch.empty(e, rows, width, dtype=dtype)
+    ys = torch.empty(e, rows, width + 1, dtype=dtype)[..., :width]
+    flop = 2 * e * rows * width * width
+    reps = max(3, int(2e10 // flop))
+    out["bmm_layer"] = flop / _best_time(lambda: torch.bmm(x, w, out=y), reps) / 1e9
+    out["bmm_layer_strided_out"] = flop / _best_time(lambda: torch.bmm(x, w, out=ys), reps) / 1e9
+    out["ceiling"] = max(out.values())
+    return out
+
+
+# ----- the plain reference -------------------------------------------------------------------------
+class ReferenceRollout:
+    """Common PETS code's rollout, on the same model weights: per horizon step, shuffle the rows
+    between members (TS1-style), normalize inputs in float64, run each layer as bmm + a separate bias
+    add, evaluate every head and gather the chosen one, and un-shuffle. Drop-in for ``Rollout.returns``.
+    """
+
+    def __init__(self, model, spec, cfg, num_envs: int, generator: torch.Generator):
+        self.model, self.spec, self.cfg, self.gen = model, spec, cfg, generator
+        self.b = num_envs
+        self.p = model.ensemble_size * cfg.particles_per_member
+
+    def prepare(self, obs, context, heads):
+        self.start, self.context, self.heads = obs, context, heads
+
+    def returns(self, cand: torch.Tensor) -> torch.Tensor:
+        model, net = self.model, self.model.net
+        e, h, d = model.ensemble_size, model.num_heads, model.obs_dim
+        b, m, t, a = cand.shape
+        n = b * m * self.p
+        env_of_row = torch.arange(b).repeat_interleave(m * self.p)
+        obs = self.start[env_of_row]
+        ret = torch.zeros(n)
+        for step in range(t):
+            act = cand[:, :, None, step].expand(b, m, self.p, a).reshape(n, a)
+            perm = torch.randperm(n, generator=self.gen)
+            o, ac, env = obs[perm].view(e, n // e, d), act[perm].view(e, n // e, a), env_of_row[perm]
+            member = torch.arange(e)[:, None].expand(e, n // e)
+            x = model.transforms.obs_to_input(o).double()
+            x = ((x - net.norm_input.mean.double()) / net.norm_input.std.double()).float()
+            an = ((ac.double() - net.norm_act.mean.double()) / net.norm_act.std.double()).float()
+            z = torch.cat([x, an], -1)
+            for layer in net.backbone.layers:
+                z = torch.nn.functional.silu(torch.bmm(z, layer.weight) + layer.bias)
+            if self.context is not None:
+                z = torch.cat([z, self.context[member, env.view(e, -1)]], -1)
+            out = torch.bmm(z, net.head_weight.view(e, z.shape[-1], -1)) + net.head_bias.view(e, 1, -1)
+            out = out.view(e, n // e, h, 2 * d)
+            if self.heads is not None:
+                hd = self.heads[member, env.view(e, -1)]
+                out = out.gather(2, hd[..., None, None].expand(e, n // e, 1, 2 * d)).squeeze(2)
+                max_lv, min_lv = net.max_logvar[hd], net.min_logvar[hd]
+            else:
+                max_lv, min_lv = net.max_logvar, net.min_logvar
+            mu, lv = out[..., :d], out[..., d:]
+            lv = max_lv - torch.nn.functional.softplus(max_lv - lv)
+            lv = min_lv + torch.nn.functional.softplus(lv - min_lv)
+            mean = o * (1 - model.absolute_mask) + mu * net.norm_target.std + net.norm_target.mean
+            var = lv.exp() * net.norm_target.std.square()
+            if self.heads is None:
+                mean, var = mean.mean(2), var.mean(2)
+            sample = mean + var.sqrt() * torch.randn(mean.shape, generator=self.gen)
+            nxt = torch.empty_like(obs)
+            nxt[perm] = sample.view(n, d)
+            ret += self.spec.reward(obs, act, nxt)
+            obs = nxt
+        return ret.view(b, m, self.p).mean(-1)
+
+
+# ----- timing --------------------------------------------------------------------------------------
+def make_agent(args, model=None):
+    import tmcl.envs
+    from tmcl.models import DynamicsEnsemble, ModelConfig
+    from tmcl.planning import MPCAgent, PlanConfig
+
+    preset = PRESETS[args.preset]
+    spec = tmcl.envs.spec(preset["env"])
+    if model is None:
+        model = DynamicsEnsemble(spec.transforms, spec.act_dim, ModelConfig(**preset["model"]), seed=0)
+        model.requires_grad_(False)
+    cfg = PlanConfig(**{**preset["plan"], "dtype": args.dtype, "compile": args.compile})
+    agent = MPCAgent(model, spec, cfg, num_envs=args.envs, seed=0)
+    # a real history: selection scores N - 1 transitions, the context reads K
+    g = torch.Generator().manual_seed(0)
+    obs = torch.randn(args.envs, spec.obs_dim, generator=g)
+    agent.reset()
+    for _ in range(agent.history_len):
+        act = torch.rand(args.envs, spec.act_dim, generator=g) * 2 - 1
+        nxt = obs + 0.1 * torch.randn(args.envs, spec.obs_dim, generator=g)
+        agent.observe(obs, act, nxt)
+        obs = nxt
+    return spec, model, cfg, agent, obs
+
+
+def time_calls(fn, warmup: int, timed: int) -> list[float]:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(timed):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return times
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m bench.planner", description=__doc__.split("\n\n")[0])
+    p.add_argument("--preset", choices=sorted(PRESETS), default="paper")
+    p.add_argument("--envs", type=int, default=1, help="B, environments planned in one call")
+    p.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32")
+    p.add_argument("--compile", action="store_true", help="torch.compile the rollout step")
+    p.add_argument("--malloc", choices=("tuned", "default", "inherit"), default="tuned")
+    p.add_argument("--no-reference", action="store_true", help="skip the plain reference")
+    p.add_argument("--calls", type=int, nargs=2, metavar=("WARMUP", "TIMED"), help="override the call counts")
+    p.add_argument("--json", type=Path, help="also write the results here")
+    p.add_argument("--no-results", action="store_true", help="do not append to bench/RESULTS.md")
+    args = p.parse_args(argv)
+    ensure_malloc(args.malloc)
+
+    torch.manual_seed(0)
+    spec, model, cfg, agent, obs = make_agent(args)
+    warmup, timed = args.calls or CALLS.get(args.envs, CALLS_MANY)
+    flops = flop_count(model, cfg, args.envs)
+    dtype = torch.bfloat16 if args.dtype == "bfloat16" else torch.float32
+    rows = args.envs * cfg.candidates * cfg.particles_per_member
+    ceiling = matmul_ceiling(model.ensemble_size, rows, model.config.hidden_sizes[0], dtype)
+    load_before = os.getloadavg()[0]
+
+    with torch.no_grad():
+        times = time_calls(lambda: agent.act(obs), warmup, timed)
+        ref_times = None
+        if not args.no_reference:
+            # the same agent (context, selection, CEM), its rollout replaced by the reference's
+            _, _, _, agent_ref, _ = make_agent(args, model)
+            agent_ref.planner.rollout = ReferenceRollout(
+                model, spec, cfg, args.envs, torch.Generator().manual_seed(1)
+            )
+            ref_times = time_calls(lambda: agent_ref.act(obs), warmup, timed)
+
+    def summary(ts):
+        call = statistics.median(ts)
+        gflops = flops["total"] / call / 1e9
+        return {
+            "seconds_per_call": call,
+            "seconds_per_action": call / args.envs,
+            "gflops": gflops,
+            "ratio": gflops / ceiling["ceiling"],
+            "call_times": ts,
+        }
+
+    mine = summary(times)
+    result = {
+        "date": datetime.datetime.now().isoformat(timespec="seconds"),
+        "command": "python -m bench.planner " + shlex.join(sys.argv[1:]),
+        "preset": args.preset,
+        "envs": args.envs,
+        "dtype": args.dtype,
+        "compile": args.compile,
+        "fused": agent.planner.fused,
+        "malloc": malloc_setting(),
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "cpu": platform.processor() or platform.machine(),
+        "load_avg_1min_before": load_before,
+        "load_avg_1min_after": os.getloadavg()[0],
+        "gflop_per_action": flops["total"] / args.envs / 1e9,
+        "gflop_per_call": {k: v / 1e9 for k, v in flops.items()},
+        **{k: mine[k] for k in ("seconds_per_action", "seconds_per_call", "gflops", "ratio")},
+        "call_times": mine["call_times"],
+        "ceiling_gflops": ceiling["ceiling"],
+        "ceiling_detail": ceiling,
+        "reference": summary(ref_times) if ref_times else None,
+    }
+    if ref_times:
+        result["speedup_vs_reference"] = result["reference"]["seconds_per_call"] / mine["seconds_per_call"]
+    text = json.dumps(result, indent=2)
+    print(text)
+    if args.json:
+        args.json.write_text(text + "\n")
+    if not args.no_results:
+        append_results(result)
+    return 0
+
+
+def append_results(r: dict) -> None:
+    ref = r["reference"]
+    lines = [
+        f"\n## planner, {r['date']}: preset {r['preset']}, B = {r['envs']}, {r['dtype']}"
+        + (", compiled" if r["compile"] else ""),
+        "",
+        f"- command: `{r['command']}`",
+        f"- malloc: {r['malloc']}; torch {r['torch']}, {r['threads']} threads; "
+        f"load average before/after {r['load_avg_1min_before']:.2f}/{r['load_avg_1min_after']:.2f}",
+        f"- ceiling {r['ceiling_gflops']:.1f} GFLOP/s (best of: "
+        + ", ".join(f"{k} {v:.1f}" for k, v in r["ceiling_detail"].items() if k != "ceiling")
+        + ")",
+        f"- planner ({'fused' if r['fused'] else 'protocol'} path): {r['seconds_per_action']:.3f} s/action "
+        f"({r['seconds_per_call']:.3f} s/call), {r['gflop_per_action']:.1f} GFLOP/action, "
+        f"{r['gflops']:.1f} GFLOP/s, ratio {r['ratio']:.2f}",
+    ]
+    if ref:
+        lines.append(
+            f"- plain reference: {ref['seconds_per_action']:.3f} s/action, {ref['gflops']:.1f} GFLOP/s, "
+            f"ratio {ref['ratio']:.2f}; planner speed-up {r['speedup_vs_reference']:.2f}x"
+        )
+    with RESULTS.open("a") as f:
+        if f.tell() == 0:
+            f.write("# Benchmark results\n\nAppend-only; newest last.\n")
+        f.write("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,277 @@
+"""Model-fitting speed at the paper's model size: gradient steps per second, batched vs a per-member loop.
+
+    python -m bench.train_step [--blocks 5] [--steps 20] [--malloc tuned|default|inherit] [--no-results]
+
+One gradient step = context encoder, backbone, all heads, oracle loss (eq. 2) with per-head means,
+weight decay and log-variance bounds, backward pass, Adam step, for E = 5 members, H = 3 heads, K = 10,
+a 4 x 200 backbone, minibatch 256, HalfCheetah's dimensions. Timed in the same process:
+
+- batched: the project's ``DynamicsEnsemble`` (stacked [E, in, out] weights, one bmm per layer);
+- loop: the same model as E separate ``nn.Module`` members (``nn.Linear`` layers, one per head) run
+  in a Python loop, the way per-member code is commonly written; initialized from the batched model's
+  weights, and checked to compute the same loss;
+- trainer: ``Trainer.fit`` on a synthetic store, everything included (CaDM's F = 5 samples per
+  anchor and the backward model, the per-epoch window scoring pass, data gathering).
+
+Blocks of steps alternate between the variants, so a busy neighbour slows both alike; the median block
+is reported. glibc's malloc thresholds change the numbers (PLATFORM.md "The allocator matters");
+``--malloc tuned`` (default) re-executes with the Makefile's values. Appends a dated entry to
+bench/RESULTS.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import math
+import os
+import shlex
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from tmcl.data import TrajectoryStore
+from tmcl.envs import spec as env_spec
+from tmcl.models import DynamicsEnsemble, ModelConfig
+from tmcl.training import TrainConfig, Trainer, gaussian_nll, head_usage, oracle_loss
+
+TUNED_MALLOC = {
+    "MALLOC_MMAP_THRESHOLD_": "33554432",
+    "MALLOC_TRIM_THRESHOLD_": "4294967296",
+    "MALLOC_TOP_PAD_": "268435456",
+}
+RESULTS = Path(__file__).with_name("RESULTS.md")
+BATCH = 256
+
+
+def malloc_setting() -> str:
+    vals = {k: os.environ.get(k) for k in TUNED_MALLOC}
+    if all(v is None for v in vals.values()):
+        return "glibc default"
+    return " ".join(f"{k}={v}" for k, v in vals.items() if v is not None)
+
+
+def ensure_malloc(mode: str) -> None:
+    """Re-execute with the requested malloc environment (glibc reads it at process start)."""
+    if mode == "inherit" or os.environ.get("TMCL_BENCH_REEXEC"):
+        return
+    env = dict(os.environ, TMCL_BENCH_REEXEC="1")
+    if mode == "tuned":
+        if all(os.environ.get(k) == v for k, v in TUNED_MALLOC.items()):
+            return
+        env.update(TUNED_MALLOC)
+    else:
+        if not any(k in os.environ for k in TUNED_MALLOC):
+            return
+        for k in TUNED_MALLOC:
+            env.pop(k, None)
+    os.execve(sys.executable, [sys.executable, "-m", "bench.train_step", *sys.argv[1:]], env)
+
+
+# ----- the batch -------------------------------------------------------------------------------------
+def make_batch(model: DynamicsEnsemble, g: torch.Generator) -> dict[str, torch.Tensor]:
+    """Random data shaped as one training minibatch: [E, B, ...] rows, [E, B, K, ...] histories."""
+    E, K, D, A, H = model.ensemble_size, model.context_len, model.obs_dim, model.act_dim, model.num_heads
+    obs = torch.randn(E, BATCH, D, generator=g)
+    return {
+        "inputs": model.transforms.obs_to_input(obs),
+        "act": torch.rand(E, BATCH, A, generator=g) * 2 - 1,
+        "target": torch.randn(E, BATCH, D, generator=g),
+        "hist_delta": 0.1 * torch.randn(E, BATCH, K, D, generator=g),
+        "hist_act": torch.rand(E, BATCH, K, A, generator=g) * 2 - 1,
+        "hist_mask": (torch.rand(E, BATCH, K, generator=g) > 0.05).float(),
+        "heads": torch.randint(H, (E, BATCH), generator=g),
+    }
+
+
+def batched_loss(model: DynamicsEnsemble, b: dict[str, torch.Tensor]) -> torch.Tensor:
+    ctx = model.context(b["hist_delta"], b["hist_act"], b["hist_mask"])
+    mean, logvar = model.net(b["inputs"], b["act"], ctx)
+    nll = gaussian_nll(mean, logvar, b["target"])
+    return oracle_loss(nll, b["heads"]) + model.regularizer(head_usage(b["heads"], model.num_heads))
+
+
+# ----- the per-member loop -------------------------------------------------------------------------
+class LoopMember(nn.Module):
+    """One member as plain modules: encoder and backbone as nn.Sequential, one nn.Linear per head."""
+
+    def __init__(self, model: DynamicsEnsemble, e: int):
+        super().__init__()
+
+        def linear(w, b):
+            layer = nn.Linear(w.shape[0], w.shape[1])
+            layer.weight.data.copy_(w.T)
+            layer.bias.data.copy_(b.reshape(-1))
+            return layer
+
+        enc, net = model.encoder.mlp.layers, model.net
+        parts = []
+        for i, layer in enumerate(enc):
+            parts += [linear(layer.weight[e], layer.bias[e])] + ([nn.ReLU()] if i < len(enc) - 1 else [])
+        self.encoder = nn.Sequential(*parts)
+        self.backbone = nn.Sequential(
+            *[m for layer in net.backbone.layers for m in (linear(layer.weight[e], layer.bias[e]), nn.SiLU())]
+        )
+        self.heads = nn.ModuleList(linear(net.head_weight[e, :, h], net.head_bias[e, :, h]) for h in range(net.num_heads))
+
+
+class LoopEnsemble(nn.Module):
+    def __init__(self, model: DynamicsEnsemble):
+        super().__init__()
+        self.model = model  # for the normalizers and the config only
+        self.members = nn.ModuleList(LoopMember(model, e) for e in range(model.ensemble_size))
+        self.max_logvar = nn.Parameter(model.net.max_logvar.detach().clone())
+        self.min_logvar = nn.Parameter(model.net.min_logvar.detach().clone())
+
+    def loss(self, b: dict[str, torch.Tensor]) -> torch.Tensor:
+        net, cfg, D = self.model.net, self.model.config, self.model.obs_dim
+        total = torch.zeros(())
+        used = torch.zeros(len(self.max_logvar))
+        for e, member in enumerate(self.members):
+            m = b["hist_mask"][e].unsqueeze(-1)
+            feats = torch.cat([(b["hist_delta"][e] * m).flatten(-2), (net.norm_act(b["hist_act"][e]) * m).flatten(-2)], -1)
+            ctx = member.encoder(feats)
+            x = member.backbone(torch.cat([net.norm_input(b["inputs"][e]), net.norm_act(b["act"][e])], -1))
+            x = torch.cat([x, ctx], -1)
+            for h, head in enumerate(member.heads):
+                sel = b["heads"][e] == h
+                out = head(x)
+                mu, lv = out[:, :D], out[:, D:]
+                lv = self.max_logvar[h] - F.softplus(self.max_logvar[h] - lv)
+                lv = self.min_logvar[h] + F.softplus(lv - self.min_logvar[h])
+                nll = ((mu - b["target"][e]).square() * torch.exp(-lv) + lv).mean(-1)
+                count = sel.sum()
+                total = total + (nll * sel).sum() / count.clamp_min(1)
+                if count > 0:
+                    used[h] = 1.0
+                    total = total + 0.5 * cfg.head_decay * head.weight.square().sum()
+            for c, layer in zip(cfg.hidden_decays, member.backbone[::2], strict=True):
+                total = total + 0.5 * c * layer.weight.square().sum()
+        return total + cfg.logvar_bound_coef * ((self.max_logvar - self.min_logvar).sum(-1) * used).sum()
+
+
+# ----- timing --------------------------------------------------------------------------------------
+def make_step(params, loss_fn):
+    opt = torch.optim.Adam(params, lr=1e-3)
+
+    def step():
+        opt.zero_grad(set_to_none=True)
+        loss = loss_fn()
+        loss.backward()
+        opt.step()
+        return loss
+
+    return step
+
+
+def synthetic_store(spec, episodes: int, steps: int, g: torch.Generator) -> TrajectoryStore:
+    store = TrajectoryStore(spec.obs_dim, spec.act_dim)
+    for e in range(episodes):
+        obs = torch.cumsum(0.05 * torch.randn(steps + 1, spec.obs_dim, generator=g), 0)
+        act = torch.rand(steps, spec.act_dim, generator=g) * 2 - 1
+        store.add(obs, act, torch.zeros(steps), param=float(e % 4))
+    return store
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m bench.train_step", description=__doc__.split("\n\n")[0])
+    p.add_argument("--blocks", type=int, default=5, help="timed blocks per variant (median reported)")
+    p.add_argument("--steps", type=int, default=20, help="gradient steps per block")
+    p.add_argument("--malloc", choices=("tuned", "default", "inherit"), default="tuned")
+    p.add_argument("--no-trainer", action="store_true", help="skip the full Trainer.fit measurement")
+    p.add_argument("--no-results", action="store_true", help="do not append to bench/RESULTS.md")
+    args = p.parse_args(argv)
+    ensure_malloc(args.malloc)
+
+    torch.manual_seed(0)
+    g = torch.Generator().manual_seed(0)
+    spec = env_spec("halfcheetah")
+    transforms, act_dim = spec.transforms, spec.act_dim
+    cfg = ModelConfig()  # the paper's: E 5, H 3, K 10, 4 x 200
+    model = DynamicsEnsemble(transforms, act_dim, cfg, seed=0)
+    batch = make_batch(model, g)
+    loop = LoopEnsemble(model)
+    with torch.no_grad():
+        a, b = batched_loss(model, batch), loop.loss(batch)
+    if not math.isclose(a.item(), b.item(), rel_tol=1e-4):
+        raise AssertionError(f"the two implementations disagree: {a.item()} vs {b.item()}")
+    variants = {
+        "batched": make_step(list(model.parameters()), lambda: batched_loss(model, batch)),
+        "loop": make_step(list(loop.parameters()), lambda: loop.loss(batch)),
+    }
+    load_before = os.getloadavg()[0]
+    for step in variants.values():  # warm-up
+        for _ in range(3):
+            step()
+    rates: dict[str, list[float]] = {k: [] for k in variants}
+    for _ in range(args.blocks):
+        for name, step in variants.items():
+            t = time.perf_counter()
+            for _ in range(args.steps):
+                step()
+            rates[name].append(args.steps / (time.perf_counter() - t))
+
+    trainer_rate = None
+    if not args.no_trainer:
+        store = synthetic_store(spec, 10, 200, g)
+        tc = TrainConfig(epochs=2, warmup_iterations=0)
+        trainer = Trainer(DynamicsEnsemble(transforms, act_dim, cfg, seed=1), tc, seed=0)
+        pairs = int(store.future_index(torch.arange(len(store)), tc.cadm_future_len)[1].sum())
+        steps = tc.epochs * math.ceil(pairs / tc.batch_size)
+        trainer.fit(store, 0)  # warm-up
+        t = time.perf_counter()
+        trainer.fit(store, 0)
+        trainer_rate = steps / (time.perf_counter() - t)
+
+    med = {k: statistics.median(v) for k, v in rates.items()}
+    result = {
+        "date": datetime.datetime.now().isoformat(timespec="seconds"),
+        "command": "python -m bench.train_step " + shlex.join(sys.argv[1:]),
+        "env": spec.slug,
+        "model": f"E={cfg.ensemble_size} H={cfg.num_heads} K={cfg.context_len} hidden={list(cfg.hidden_sizes)} batch={BATCH}",
+        "malloc": malloc_setting(),
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "load_avg_1min_before": load_before,
+        "load_avg_1min_after": os.getloadavg()[0],
+        "steps_per_s": med,
+        "blocks": rates,
+        "speedup_batched_vs_loop": med["batched"] / med["loop"],
+        "trainer_fit_steps_per_s": trainer_rate,
+    }
+    print(json.dumps(result, indent=2))
+    if not args.no_results:
+        append_results(result)
+    return 0
+
+
+def append_results(r: dict) -> None:
+    s = r["steps_per_s"]
+    lines = [
+        f"\n## train_step, {r['date']}: {r['env']}, {r['model']}",
+        "",
+        f"- command: `{r['command']}`",
+        f"- malloc: {r['malloc']}; torch {r['torch']}, {r['threads']} threads; "
+        f"load average before/after {r['load_avg_1min_before']:.2f}/{r['load_avg_1min_after']:.2f}",
+        f"- batched ensemble: {s['batched']:.1f} steps/s; per-member loop: {s['loop']:.1f} steps/s; "
+        f"batched is {r['speedup_batched_vs_loop']:.2f}x faster",
+    ]
+    if r["trainer_fit_steps_per_s"] is not None:
+        lines.append(
+            f"- Trainer.fit end to end (F = 5 samples per anchor, backward model, window scoring): "
+            f"{r['trainer_fit_steps_per_s']:.1f} steps/s"
+        )
+    with RESULTS.open("a") as f:
+        if f.tell() == 0:
+            f.write("# Benchmark results\n\nAppend-only; newest last.\n")
+        f.write("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,75 @@
+"""The paper's experiments as registered sweeps: each is a list of variants (a method and the keys it
+sets), run for every env and seed asked for."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+COMPARE_METHODS = ("tmcl", "pets", "mh_pets", "mcl", "cadm", "tmcl_no_context", "tmcl_non_adaptive")
+ABLATION_VALUES = {
+    "model.num_heads": (2, 3, 4, 5, 8),  # paper Fig. 7a
+    "train.segment_len": (1, 5, 10, 20, 30),  # Fig. 7b
+    "plan.selection_len": (1, 5, 10, 20, 30),  # Fig. 7c
+}
+
+
+@dataclass(frozen=True)
+class Variant:
+    method: str
+    overrides: tuple[tuple[str, Any], ...] = ()
+
+    @property
+    def label(self) -> str:
+        return self.method + "".join(f" {k}={v}" for k, v in self.overrides)
+
+
+@dataclass(frozen=True)
+class Sweep:
+    name: str
+    summary: str
+    variants: tuple[Variant, ...]
+
+    @property
+    def swept_keys(self) -> tuple[str, ...]:
+        keys: list[str] = []
+        for v in self.variants:
+            keys += [k for k, _ in v.overrides if k not in keys]
+        return tuple(keys)
+
+
+def _ablation(key: str) -> tuple[Variant, ...]:
+    return tuple(Variant("tmcl", ((key, v),)) for v in ABLATION_VALUES[key])
+
+
+_compare = tuple(Variant(m) for m in COMPARE_METHODS)
+# every figure's runs: Fig. 3 and 6 (the methods), 4-5 (assignment tables of T-MCL and MCL, in those
+# runs), 7 (the three ablations); the T-MCL default (H=3, M=10, N=10) is run once, not four times
+_paper = _compare + tuple(
+    v
+    for key in ABLATION_VALUES
+    for v in _ablation(key)
+    if dict(v.overrides)[key] != {"model.num_heads": 3, "train.segment_len": 10, "plan.selection_len": 10}[key]
+)
+
+SWEEPS: dict[str, Sweep] = {
+    s.name: s
+    for s in [
+        Sweep("ablate-heads", "T-MCL with H in {2, 3, 4, 5, 8} heads (paper Fig. 7a)", _ablation("model.num_heads")),
+        Sweep("ablate-segment", "T-MCL with segment length M in {1, 5, 10, 20, 30} (Fig. 7b)",
+              _ablation("train.segment_len")),
+        Sweep("ablate-selection", "T-MCL with selection length N in {1, 5, 10, 20, 30} (Fig. 7c)",
+              _ablation("plan.selection_len")),
+        Sweep("compare", "the methods under one protocol (Figs. 3, 6)", _compare),
+        Sweep("paper", "every figure's runs: the methods and the three ablations", _paper),
+    ]
+}
+
+
+def get(name: str) -> Sweep:
+    from tmcl.config import ConfigError
+
+    try:
+        return SWEEPS[name]
+    except KeyError:
+        raise ConfigError(f"unknown sweep {name!r}: use one of {', '.join(SWEEPS)} (see `tmcl sweep --list`)") from None

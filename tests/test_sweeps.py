@@ -1,0 +1,185 @@
+"""Sweeps on real Ray Tune with a real MLflow store: nesting, retries from checkpoints, resume."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import mlflow
+import psutil
+import pytest
+
+from sweeps.registry import SWEEPS
+from sweeps.runner import plan_trials
+from tmcl.config import ConfigError
+
+SMOKE = ["--env", "pendulum", "--preset", "smoke", "--seeds", "1"]
+
+
+def tmcl(*args: str, cwd: Path, timeout: float = 600) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    env.pop("MLFLOW_TRACKING_URI", None)
+    return subprocess.run([sys.executable, "-m", "tmcl.cli", *args], cwd=cwd, capture_output=True, text=True,
+                          timeout=timeout, env=env)
+
+
+def runs_of(cwd: Path, experiment: str):
+    c = mlflow.MlflowClient(f"sqlite:///{cwd / 'mlflow.db'}")
+    exp = c.get_experiment_by_name(experiment)
+    return c, c.search_runs([exp.experiment_id], max_results=1000)
+
+
+def test_registered_sweeps_are_the_papers():
+    assert [v.overrides[0][1] for v in SWEEPS["ablate-heads"].variants] == [2, 3, 4, 5, 8]
+    assert [v.overrides[0][1] for v in SWEEPS["ablate-segment"].variants] == [1, 5, 10, 20, 30]
+    assert [v.overrides[0][1] for v in SWEEPS["ablate-selection"].variants] == [1, 5, 10, 20, 30]
+    assert {v.method for v in SWEEPS["compare"].variants} == {
+        "tmcl", "pets", "mh_pets", "mcl", "cadm", "tmcl_no_context", "tmcl_non_adaptive"}
+    labels = [v.label for v in SWEEPS["paper"].variants]
+    assert len(labels) == len(set(labels)) == 7 + 3 * 4
+    trials = plan_trials(SWEEPS["ablate-heads"], ["pendulum", "cartpole_swingup"], "smoke", 3, [])
+    assert len(trials) == 2 * 5 * 3
+    assert sorted({t["cfg"]["model"]["num_heads"] for t in trials}) == [2, 3, 4, 5, 8]
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["nope", "--env", "pendulum"], "unknown sweep 'nope'"),
+        (["ablate-heads", "--env", "pendulum", "--set", "model.num_head=2"], "unknown config key 'model.num_head'"),
+        (["ablate-heads", "--env", "pendulum", "--set", "model.num_heads=2"], "sweeps that key itself"),
+        (["ablate-heads", "--env", "pendulum,moon"], "unknown env 'moon'"),
+        (["compare", "--env", "pendulum", "--seeds", "0"], "--seeds=0 must be >= 1"),
+        (["ablate-heads"], "give a sweep name and --env"),
+    ],
+)
+def test_bad_sweeps_fail_before_ray_starts(tmp_path, args, message):
+    out = tmcl("sweep", *args, cwd=tmp_path, timeout=60)
+    assert out.returncode == 2, out.stderr
+    assert message in out.stderr
+    assert "Ray" not in out.stdout + out.stderr and not (tmp_path / "mlflow.db").exists()
+
+
+def test_plan_refuses_bad_values():
+    with pytest.raises(ConfigError, match="plan.horizon"):
+        plan_trials(SWEEPS["compare"], ["pendulum"], "smoke", 1, ["plan.horizon=0"])
+
+
+def test_smoke_ablate_heads_sweep_nests_five_children(tmp_path):
+    out = tmcl("sweep", "ablate-heads", *SMOKE, "--storage-path", "results", cwd=tmp_path)
+    assert out.returncode == 0, (out.stdout + out.stderr)[-4000:]
+    c, runs = runs_of(tmp_path, "sweep-ablate-heads")
+    parents = [r for r in runs if "mlflow.parentRunId" not in r.data.tags]
+    children = [r for r in runs if "mlflow.parentRunId" in r.data.tags]
+    assert len(parents) == 1 and len(children) == 5
+    parent = parents[0]
+    assert parent.data.tags["sweep"] == "ablate-heads" and parent.data.tags["env"] == "pendulum"
+    assert {r.data.tags["mlflow.parentRunId"] for r in children} == {parent.info.run_id}
+    assert sorted(int(r.data.params["swept.model.num_heads"]) for r in children) == [2, 3, 4, 5, 8]
+    for r in children:
+        assert r.info.status == "FINISHED"
+        assert sorted(m.step for m in c.get_metric_history(r.info.run_id, "test/return")) == [40, 80]
+        assert {"config.yaml", "returns.csv", "assignment"} <= {a.path for a in c.list_artifacts(r.info.run_id)}
+    summary = Path(c.download_artifacts(parent.info.run_id, "summary.csv", str(tmp_path)))
+    import pandas as pd
+
+    table = pd.read_csv(summary)
+    assert len(table) == 5 and set(table["seeds"]) == {1}
+    finals = {r.data.tags["variant"]: r.data.metrics["test/return"] for r in children}
+    for _, row in table.iterrows():
+        assert row["mean"] == pytest.approx(finals[row["variant"]])
+    assert "mean" in out.stdout and "resume it: tmcl sweep --resume" in out.stdout
+
+
+def _descendants(pid: int, title: str) -> list[psutil.Process]:
+    found = []
+    for p in psutil.Process(pid).children(recursive=True):
+        try:
+            if any(title in part for part in p.cmdline()):
+                found.append(p)
+        except psutil.Error:
+            pass
+    return found
+
+
+LONG = ["--env", "pendulum", "--preset", "smoke", "--seeds", "1", "--set", "run.iterations=4",
+        "--set", "run.episode_len=60", "--set", "plan.candidates=32"]
+
+
+def test_killed_trial_is_retried_from_its_checkpoint(tmp_path):
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tmcl.cli", "sweep", "ablate-heads", *LONG, "--storage-path", "results"],
+        cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+    killed = False
+    deadline = time.time() + 300
+    try:
+        while not killed and time.time() < deadline and proc.poll() is None:
+            # a trial that has reported a checkpoint: kill its process (Tune's trainable actor)
+            ckpts = list((tmp_path / "results").glob("*/*/checkpoint_*"))
+            if ckpts:
+                for p in _descendants(proc.pid, "ImplicitFunc"):
+                    p.kill()
+                    killed = True
+                    break
+            time.sleep(0.1)
+        out, _ = proc.communicate(timeout=600)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert killed, "never caught a trial with a checkpoint"
+    assert proc.returncode == 0, out[-4000:]
+    c, runs = runs_of(tmp_path, "sweep-ablate-heads")
+    children = [r for r in runs if "mlflow.parentRunId" in r.data.tags]
+    assert len(children) == 5  # the retried trial continued its own MLflow run
+    for r in children:
+        assert r.info.status == "FINISHED"
+        steps = sorted(m.step for m in c.get_metric_history(r.info.run_id, "test/return"))
+        assert steps == [60, 120, 180, 240], steps  # retried from the checkpoint: no iteration twice
+
+
+def test_interrupted_sweep_resumes_without_rerunning_finished_trials(tmp_path):
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tmcl.cli", "sweep", "ablate-heads", *LONG, "--storage-path", "results",
+         "--max-concurrent", "1"],
+        cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+    )
+    deadline = time.time() + 400
+    c = None
+    finished_before: set[str] = set()
+    while time.time() < deadline:
+        time.sleep(1.0)
+        if not (tmp_path / "mlflow.db").exists():
+            continue
+        try:
+            c, runs = runs_of(tmp_path, "sweep-ablate-heads")
+        except Exception:
+            continue
+        finished_before = {r.info.run_id for r in runs
+                           if "mlflow.parentRunId" in r.data.tags and r.info.status == "FINISHED"}
+        if len(finished_before) >= 2:
+            break
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert 2 <= len(finished_before) < 5, "the sweep finished before it could be interrupted"
+    path = next((tmp_path / "results").glob("ablate-heads-*"))
+    out = tmcl("sweep", "--resume", str(path), cwd=tmp_path)
+    assert out.returncode == 0, (out.stdout + out.stderr)[-4000:]
+    c, runs = runs_of(tmp_path, "sweep-ablate-heads")
+    children = [r for r in runs if "mlflow.parentRunId" in r.data.tags]
+    by_heads: dict[str, list] = {}
+    for r in children:
+        by_heads.setdefault(r.data.params["swept.model.num_heads"], []).append(r)
+    assert sorted(by_heads, key=int) == ["2", "3", "4", "5", "8"]
+    for rs in by_heads.values():
+        done = [r for r in rs if r.info.status == "FINISHED"]
+        assert len(done) == 1  # each configuration finished exactly once
+    for rid in finished_before:  # finished trials were not rerun: their runs are untouched and unique
+        assert c.get_run(rid).info.status == "FINISHED"
+        steps = [m.step for m in c.get_metric_history(rid, "test/return")]
+        assert sorted(steps) == [60, 120, 180, 240]

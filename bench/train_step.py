@@ -1,6 +1,7 @@
 """Model-fitting speed at the paper's model size: gradient steps per second, batched vs a per-member loop.
 
-    python -m bench.train_step [--blocks 5] [--steps 20] [--malloc tuned|default|inherit] [--no-results]
+    python -m bench.train_step [--blocks 5] [--steps 20] [--threads N] [--malloc tuned|default|inherit]
+                               [--no-trainer] [--no-results]
 
 One gradient step = context encoder, backbone, all heads, oracle loss (eq. 2) with per-head means,
 weight decay and log-variance bounds, backward pass, Adam step, for E = 5 members, H = 3 heads, K = 10,
@@ -10,8 +11,9 @@ a 4 x 200 backbone, minibatch 256, HalfCheetah's dimensions. Timed in the same p
 - loop: the same model as E separate ``nn.Module`` members (``nn.Linear`` layers, one per head) run
   in a Python loop, the way per-member code is commonly written; initialized from the batched model's
   weights, and checked to compute the same loss;
-- trainer: ``Trainer.fit`` on a synthetic store, everything included (CaDM's F = 5 samples per
-  anchor and the backward model, the per-epoch window scoring pass, data gathering).
+- trainer: one epoch of ``Trainer.fit`` on a synthetic store of about ``--steps`` minibatches,
+  everything included (CaDM's F = 5 samples per anchor and the backward model, the window scoring
+  pass, the normalizer refit, data gathering), counted in its gradient steps.
 
 Blocks of steps alternate between the variants, so a busy neighbour slows both alike; the median block
 is reported. glibc's malloc thresholds change the numbers (PLATFORM.md "The allocator matters");
@@ -158,7 +160,7 @@ class LoopEnsemble(nn.Module):
 
 # ----- timing --------------------------------------------------------------------------------------
 def make_step(params, loss_fn):
-    opt = torch.optim.Adam(params, lr=1e-3)
+    opt = torch.optim.Adam(params, lr=1e-3, fused=True)  # as the Trainer
 
     def step():
         opt.zero_grad(set_to_none=True)
@@ -184,10 +186,13 @@ def main(argv=None) -> int:
     p.add_argument("--blocks", type=int, default=5, help="timed blocks per variant (median reported)")
     p.add_argument("--steps", type=int, default=20, help="gradient steps per block")
     p.add_argument("--malloc", choices=("tuned", "default", "inherit"), default="tuned")
+    p.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's choice)")
     p.add_argument("--no-trainer", action="store_true", help="skip the full Trainer.fit measurement")
     p.add_argument("--no-results", action="store_true", help="do not append to bench/RESULTS.md")
     args = p.parse_args(argv)
     ensure_malloc(args.malloc)
+    if args.threads:
+        torch.set_num_threads(args.threads)
 
     torch.manual_seed(0)
     g = torch.Generator().manual_seed(0)
@@ -205,29 +210,27 @@ def main(argv=None) -> int:
         "batched": make_step(list(model.parameters()), lambda: batched_loss(model, batch)),
         "loop": make_step(list(loop.parameters()), lambda: loop.loss(batch)),
     }
-    load_before = os.getloadavg()[0]
-    for step in variants.values():  # warm-up
-        for _ in range(3):
-            step()
-    rates: dict[str, list[float]] = {k: [] for k in variants}
-    for _ in range(args.blocks):
-        for name, step in variants.items():
-            t = time.perf_counter()
-            for _ in range(args.steps):
-                step()
-            rates[name].append(args.steps / (time.perf_counter() - t))
-
-    trainer_rate = None
+    steps = {k: args.steps for k in variants}
     if not args.no_trainer:
-        store = synthetic_store(spec, 10, 200, g)
-        tc = TrainConfig(epochs=2, warmup_iterations=0)
+        # one epoch of Trainer.fit per block on a store sized to about --steps minibatches
+        tc = TrainConfig(epochs=1, warmup_iterations=0)
+        episodes = max(1, round(args.steps * BATCH / (tc.cadm_future_len * 200)))
+        store = synthetic_store(spec, episodes, 200, g)
         trainer = Trainer(DynamicsEnsemble(transforms, act_dim, cfg, seed=1), tc, seed=0)
         pairs = int(store.future_index(torch.arange(len(store)), tc.cadm_future_len)[1].sum())
-        steps = tc.epochs * math.ceil(pairs / tc.batch_size)
-        trainer.fit(store, 0)  # warm-up
-        t = time.perf_counter()
-        trainer.fit(store, 0)
-        trainer_rate = steps / (time.perf_counter() - t)
+        variants["trainer"] = lambda: trainer.fit(store, 1)
+        steps["trainer"] = math.ceil(pairs / tc.batch_size)
+    load_before = os.getloadavg()[0]
+    for name, step in variants.items():  # warm-up
+        for _ in range(3 if name != "trainer" else 1):
+            step()
+    rates: dict[str, list[float]] = {k: [] for k in variants}
+    for _ in range(args.blocks):  # blocks alternate between the variants
+        for name, step in variants.items():
+            t = time.perf_counter()
+            for _ in range(steps[name] if name != "trainer" else 1):
+                step()
+            rates[name].append(steps[name] / (time.perf_counter() - t))
 
     med = {k: statistics.median(v) for k, v in rates.items()}
     result = {
@@ -243,7 +246,7 @@ def main(argv=None) -> int:
         "steps_per_s": med,
         "blocks": rates,
         "speedup_batched_vs_loop": med["batched"] / med["loop"],
-        "trainer_fit_steps_per_s": trainer_rate,
+        "trainer_fit_steps_per_s": med.get("trainer"),
     }
     print(json.dumps(result, indent=2))
     if not args.no_results:

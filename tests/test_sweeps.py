@@ -140,7 +140,7 @@ def test_killed_trial_is_retried_from_its_checkpoint(tmp_path):
     for r in children:
         assert r.info.status == "FINISHED"
         steps = sorted(m.step for m in c.get_metric_history(r.info.run_id, "test/return"))
-        assert steps == [60, 120, 180, 240], steps  # retried from the checkpoint: no iteration twice
+        assert steps == [120, 240, 360, 480], steps  # 2 episodes x 60 steps per iteration; retried from the checkpoint: no iteration twice
 
 
 def test_interrupted_sweep_resumes_without_rerunning_finished_trials(tmp_path):
@@ -182,4 +182,4 @@ def test_interrupted_sweep_resumes_without_rerunning_finished_trials(tmp_path):
     for rid in finished_before:  # finished trials were not rerun: their runs are untouched and unique
         assert c.get_run(rid).info.status == "FINISHED"
         steps = [m.step for m in c.get_metric_history(rid, "test/return")]
-        assert sorted(steps) == [60, 120, 180, 240]
+        assert sorted(steps) == [120, 240, 360, 480]

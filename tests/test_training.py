@@ -9,6 +9,7 @@ import torch
 
 from tmcl.data import TrajectoryStore
 from tmcl.envs.spec import ModelTransforms
+from tmcl.methods import METHODS
 from tmcl.models import DynamicsEnsemble, ModelConfig
 from tmcl.training import (
     TrainConfig,
@@ -269,21 +270,16 @@ def test_context_predicts_unseen_parameters_better():
 
 
 # ----- the methods, checkpoints, errors ----------------------------------------------------------------------------
-METHODS = {
-    "tmcl": ({}, {"cadm_losses": True}),
-    "pets": ({"num_heads": 1, "context_at": "none"}, {"oracle": False}),
-    "mh_pets": ({"num_heads": 3, "context_at": "none"}, {"oracle": False}),
-    "mcl": ({}, {"segment_len": 1, "cadm_losses": True}),
-    "tmcl_no_context": ({"context_at": "none"}, {}),
-    "cadm": ({"num_heads": 1, "context_at": "input"}, {"cadm_losses": True}),
-}
-
-
 @pytest.mark.parametrize("method", list(METHODS))
 def test_every_method_is_expressible(method):
-    model_fields, train_fields = METHODS[method]
-    mc = ModelConfig(**{"ensemble_size": 2, "context_len": 3, **SMALL_NET, **model_fields})
-    tc = TrainConfig(**{"epochs": 1, "warmup_iterations": 0, "cadm_losses": False, **train_fields})
+    """Each registered method of PAPER.md §6 is a set of model/train overrides these configs accept."""
+    overrides = METHODS[method].overrides
+
+    def pick(section: str) -> dict:
+        return {k.split(".", 1)[1]: v for k, v in overrides.items() if k.startswith(section + ".")}
+
+    mc = ModelConfig(**{"ensemble_size": 2, "context_len": 3, **SMALL_NET, **pick("model")})
+    tc = TrainConfig(**{"epochs": 1, "warmup_iterations": 0, "cadm_future_len": 2, **pick("train")})
     trainer = Trainer(DynamicsEnsemble(ModelTransforms(obs_dim=2), 1, mc), tc)
     store = linear_systems(noise=0.1, episodes_per_system=2, T=15)
     result = trainer.fit(store, iteration=0)

@@ -23,7 +23,8 @@ class DynamicsModel(Protocol):
 
         hist_delta [B, K, obs_dim] raw s_{t+1} - s_t, hist_act [B, K, act_dim], hist_mask [B, K] (1 where a
         transition exists; the model zero-fills the rest after normalizing) -> [E, B, C], or None when the
-        model has no context.
+        model has no context. Oldest first: index K - 1 is the newest transition (t - 1), as
+        ``TrajectoryStore.history`` lays it out for training.
         """
         ...
 

@@ -82,7 +82,8 @@ class Trainer:
                 model.config, t.input_dim, model.act_dim, model.obs_dim, model.context_dim, self.generator
             )
         params = list(model.parameters()) + (list(self.backward.parameters()) if self.backward else [])
-        self.optimizer = torch.optim.Adam(params, lr=config.lr)
+        # fused: one kernel for all parameters (~8 % of a CPU step at the paper's size); same arithmetic
+        self.optimizer = torch.optim.Adam(params, lr=config.lr, fused=True)
 
     # ----- one fit -----------------------------------------------------------------------------------
     def fit(self, store: TrajectoryStore, iteration: int) -> FitResult:

@@ -120,7 +120,9 @@ class LoopMember(nn.Module):
         self.backbone = nn.Sequential(
             *[m for layer in net.backbone.layers for m in (linear(layer.weight[e], layer.bias[e]), nn.SiLU())]
         )
-        self.heads = nn.ModuleList(linear(net.head_weight[e, :, h], net.head_bias[e, :, h]) for h in range(net.num_heads))
+        self.heads = nn.ModuleList(
+            linear(net.head_weight[e, :, h], net.head_bias[e, :, h]) for h in range(net.num_heads)
+        )
 
 
 class LoopEnsemble(nn.Module):
@@ -137,7 +139,9 @@ class LoopEnsemble(nn.Module):
         used = torch.zeros(len(self.max_logvar))
         for e, member in enumerate(self.members):
             m = b["hist_mask"][e].unsqueeze(-1)
-            feats = torch.cat([(b["hist_delta"][e] * m).flatten(-2), (net.norm_act(b["hist_act"][e]) * m).flatten(-2)], -1)
+            feats = torch.cat(
+                [(b["hist_delta"][e] * m).flatten(-2), (net.norm_act(b["hist_act"][e]) * m).flatten(-2)], -1
+            )
             ctx = member.encoder(feats)
             x = member.backbone(torch.cat([net.norm_input(b["inputs"][e]), net.norm_act(b["act"][e])], -1))
             x = torch.cat([x, ctx], -1)

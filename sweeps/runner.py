@@ -185,6 +185,9 @@ def resume_sweep(path: str | os.PathLike, max_failures: int = 2) -> SweepResult:
 
 
 def _finish(tuner, path: Path, meta: dict[str, Any], tracker: Tracker) -> SweepResult:
+    # Under `ray job submit` the working directory is Ray's unpacked copy of the upload, which Ray may
+    # delete once the trials' actors end; Tune then fails on os.getcwd(). Every path here is absolute.
+    os.chdir(path)
     results = tuner.fit()
     rows = []
     for r in results:

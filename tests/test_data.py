@@ -59,6 +59,8 @@ def test_random_windows_and_subsets_stay_inside_one_episode():
     f = store.flat
     g = torch.Generator().manual_seed(0)
     M = 4
+    single = store.sample_transitions(1000, g)
+    assert single.min() >= 0 and single.max() < len(store) and single.unique().numel() > len(store) // 2
     episodes = store.sample_episodes(500, g, min_len=M)
     assert set(episodes.unique().tolist()) <= {e for e, T in enumerate(LENGTHS) if T >= M}
     win = store.windows(episodes, M, g)
@@ -94,7 +96,11 @@ def test_history_masks_at_episode_start():
     K = 4
     idx = torch.arange(len(store))
     delta, act, mask = store.history(idx, K)
-    assert delta.shape == (len(store), K, 3) and act.shape == (len(store), K, 2) and mask.shape == (len(store), K)
+    assert (
+        delta.shape == (len(store), K, 3)
+        and act.shape == (len(store), K, 2)
+        and mask.shape == (len(store), K)
+    )
     step = f["step"]
     # position K - 1 is t - 1, position 0 is t - K; a position exists iff t - k >= 0
     for pos in range(K):

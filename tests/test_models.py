@@ -205,7 +205,9 @@ def test_weight_decay_is_per_layer_and_skips_biases():
             p.fill_(0.5)
     cfg = model.config
     layers = model.net.backbone.layers
-    expected = sum(0.5 * c * 0.25 * layer.weight.numel() for c, layer in zip(cfg.hidden_decays, layers, strict=True))
+    expected = sum(
+        0.5 * c * 0.25 * layer.weight.numel() for c, layer in zip(cfg.hidden_decays, layers, strict=True)
+    )
     expected += 0.5 * cfg.head_decay * 0.25 * model.net.head_weight.numel()
     expected += sum(
         0.5 * c * 0.25 * layer.weight.numel()
@@ -303,4 +305,5 @@ def test_config_is_frozen_strict_and_consistent():
     assert (paper.ensemble_size, paper.num_heads, paper.context_len, paper.context_dim) == (5, 3, 10, 10)
     assert paper.hidden_sizes == (200,) * 4 and paper.context_hidden_sizes == (256, 128, 64)
     train = TrainConfig()
-    assert (train.segment_len, train.epochs, train.batch_size, train.lr, train.warmup_iterations) == (10, 50, 256, 1e-3, 3)
+    assert (train.segment_len, train.epochs, train.batch_size, train.lr) == (10, 50, 256, 1e-3)
+    assert train.warmup_iterations == 3

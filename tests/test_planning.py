@@ -457,3 +457,43 @@ def test_select_heads_with_the_learned_ensemble_prefers_the_head_that_generated_
     with torch.no_grad():
         heads = select_heads(model, obs, act, nxt, torch.ones(b, s, dtype=torch.bool), None, Noise(g))
     assert heads[0].tolist() == true_heads.tolist()
+
+
+@pytest.mark.slow
+def test_compiled_rollout_matches_eager():
+    cheetah, model = _ensemble()
+    g = torch.Generator().manual_seed(1)
+    obs, ctx = torch.randn(2, 18, generator=g), torch.randn(5, 2, 10, generator=g)
+    heads = torch.randint(0, 3, (5, 2), generator=g)
+    cand = torch.rand(2, 16, 4, 6, generator=g) * 2 - 1
+    out = []
+    for compile in (False, True):
+        cfg = PlanConfig(
+            candidates=16, elites=4, iterations=2, horizon=4, particles_per_member=2, compile=compile
+        )
+        planner = Planner(model, cheetah, cfg, num_envs=2, noise=Noise(torch.Generator().manual_seed(0)))
+        planner.rollout.prepare(obs, ctx, heads)
+        with torch.no_grad():
+            out.append(planner.rollout.returns(cand))
+    assert torch.allclose(out[0], out[1], atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_planner_on_cuda_matches_cpu():
+    cheetah, model = _ensemble()
+    g = torch.Generator().manual_seed(1)
+    obs, ctx = torch.randn(2, 18, generator=g), torch.randn(5, 2, 10, generator=g)
+    heads = torch.randint(0, 3, (5, 2), generator=g)
+    cand = torch.rand(2, 16, 4, 6, generator=g) * 2 - 1
+    cfg = PlanConfig(candidates=16, elites=4, iterations=2, horizon=4, particles_per_member=2)
+    out = []
+    for device in ("cpu", "cuda"):
+        # zero-variance sampling (eps = 0) so both devices roll out the same means
+        noise = Noise()
+        noise.normal_ = lambda t, env_dim: t.zero_()
+        planner = Planner(model.to(device), cheetah, cfg, num_envs=2, noise=noise, device=device)
+        planner.rollout.prepare(obs.to(device), ctx.to(device), heads.to(device))
+        with torch.no_grad():
+            out.append(planner.rollout.returns(cand.to(device)).cpu())
+    model.to("cpu")
+    assert torch.allclose(out[0], out[1], atol=1e-3, rtol=1e-3)

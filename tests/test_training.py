@@ -85,7 +85,9 @@ def make(num_heads=3, context=False, train=None, ensemble_size=2, seed=0, **mode
         context_decays=(0.0, 0.0, 0.0),
         **{**SMALL_NET, **model},
     )
-    tc = TrainConfig(**{"warmup_iterations": 2, "epochs": 20, "bootstrap": False, "cadm_losses": False, **(train or {})})
+    tc = TrainConfig(
+        **{"warmup_iterations": 2, "epochs": 20, "bootstrap": False, "cadm_losses": False, **(train or {})}
+    )
     return Trainer(DynamicsEnsemble(ModelTransforms(obs_dim=2), 1, mc, seed=seed), tc, seed=seed)
 
 
@@ -98,7 +100,11 @@ def mean_error(model: DynamicsEnsemble, store: TrajectoryStore, head: torch.Tens
     """Squared error of each member's mean prediction with the given head (int, or [E] per member) on
     every transition of ``store`` -> [E, N]. Uses each transition's real history as context."""
     f, E, N = store.flat, model.ensemble_size, len(store)
-    ctx = model.encode_context(*store.history(torch.arange(N), model.context_len)) if model.context_len else None
+    ctx = (
+        model.encode_context(*store.history(torch.arange(N), model.context_len))
+        if model.context_len
+        else None
+    )
     heads = torch.as_tensor(head).view(-1, 1).expand(E, N)
     mean, _ = model.predict(f["obs"].expand(E, -1, -1), f["act"].expand(E, -1, -1), ctx, heads)
     return (mean - f["next_obs"]).square().mean(-1)
@@ -106,7 +112,9 @@ def mean_error(model: DynamicsEnsemble, store: TrajectoryStore, head: torch.Tens
 
 # ----- the loss functions ---------------------------------------------------------------------------------
 def test_oracle_loss_averages_per_head_and_ignores_losers():
-    nll = torch.tensor([[[1.0, 5.0, 9.0], [2.0, 6.0, 9.0], [3.0, 0.5, 9.0], [4.0, 7.0, 9.0]]], requires_grad=True)
+    nll = torch.tensor(
+        [[[1.0, 5.0, 9.0], [2.0, 6.0, 9.0], [3.0, 0.5, 9.0], [4.0, 7.0, 9.0]]], requires_grad=True
+    )
     heads = torch.tensor([[0, 0, 1, 0]])  # head 2 won nothing
     loss = oracle_loss(nll, heads)
     # head 0: mean(1, 2, 4); head 1: 0.5; head 2: no samples, divided by max(0, 1)
@@ -174,7 +182,8 @@ def test_outside_warmup_only_the_winning_head_learns():
     before = snapshot(trainer)
     result = trainer.fit(store, iteration=2)  # warm-up is iterations 0 and 1
     assert result.oracle
-    assert (result.counts[:, :, 0] > 0).all() and (result.counts[:, :, 1:] == 0).all()  # head 0 won everything
+    # head 0 won everything
+    assert (result.counts[:, :, 0] > 0).all() and (result.counts[:, :, 1:] == 0).all()
     after = snapshot(trainer)
     for key in before:
         moved = not torch.equal(before[key], after[key])
@@ -234,7 +243,8 @@ def test_tmcl_separates_unlabeled_systems():
 
 def test_random_segments_separate_systems_too():
     store = linear_systems(noise=0.3)
-    result = fit_iterations(make(train=dict(segment_len=10, segments="random"), ensemble_size=3), store, 4)[-1]
+    trainer = make(train=dict(segment_len=10, segments="random"), ensemble_size=3)
+    result = fit_iterations(trainer, store, 4)[-1]
     # (T-)MCL can settle in a local optimum where two systems share a head; over seeds about one
     # member in twenty does so here, so ask it of all members but one
     assert sorted(result.nmi_per_member)[1] >= 0.9, result.nmi_per_member
@@ -259,7 +269,9 @@ def test_context_predicts_unseen_parameters_better():
     train = spring_family((0.5, 1.5, 2.5, 3.5, 4.5))
     held_out = spring_family((1.0, 3.0, 4.0), episodes_per_param=6, seed=1)
     # CaDM's losses on: F = 3 future steps and the backward model
-    with_context = make(num_heads=1, context=True, ensemble_size=1, train=dict(epochs=30, cadm_losses=True, cadm_future_len=3))
+    with_context = make(
+        num_heads=1, context=True, ensemble_size=1, train=dict(epochs=30, cadm_losses=True, cadm_future_len=3)
+    )
     without = make(num_heads=1, ensemble_size=1, train=dict(epochs=30))
     with_context.fit(train, 0)
     without.fit(train, 0)
@@ -296,7 +308,9 @@ def test_cadm_losses_need_a_context():
 
 def test_checkpoint_resumes_exactly(tmp_path):
     store = linear_systems(noise=0.2, episodes_per_system=4, T=20)
-    cfg = dict(epochs=2, cadm_losses=True, cadm_future_len=2, bootstrap=True, segments="random", segment_len=5)
+    cfg = dict(
+        epochs=2, cadm_losses=True, cadm_future_len=2, bootstrap=True, segments="random", segment_len=5
+    )
     trainer = make(context=True, train=cfg)
     trainer.fit(store, 0)
     path = tmp_path / "trainer.pt"

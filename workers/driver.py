@@ -49,7 +49,10 @@ class Summary:
 
 
 def init_ray(num_cpus: int | None = None) -> None:
-    """Join ``RAY_ADDRESS`` if set, else start a local cluster (``ray.init()``)."""
+    """Join ``RAY_ADDRESS`` if set, else start a local cluster (``ray.init()``). A SIGTERM then ends
+    the driver like Ctrl-C does, so its MLflow run is marked KILLED rather than left RUNNING."""
+    import signal
+
     import ray
 
     if ray.is_initialized():
@@ -58,6 +61,18 @@ def init_ray(num_cpus: int | None = None) -> None:
         ray.init(log_to_driver=True)
     else:
         ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=True)
+    if threading_is_main():
+        signal.signal(signal.SIGTERM, _terminate)
+
+
+def threading_is_main() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
+
+
+def _terminate(signum, frame) -> None:
+    raise SystemExit(128 + signum)
 
 
 class Experiment:
@@ -258,7 +273,8 @@ class Experiment:
         a = row["_assignment"]
         table = figures.assignment_frame(a["params"], a["table"], self.spec.param_name)
         tr.csv(table, f"assignment/iter_{it:03d}.csv")
-        fig = figures.assignment_heatmap(table, f"{self.cfg.run_name}: iteration {it}", self.spec.param_name)
+        fig = figures.assignment_heatmap(table, f"{self.cfg.run_name}: iteration {it}, member 0",
+                                         self.spec.param_name)
         tr.figure(fig, f"assignment/iter_{it:03d}.png")
         figures.close(fig)
         tr.csv(returns_frame(history), "returns.csv")
@@ -395,7 +411,7 @@ def _drive(cfg, run_dir, tracker, state, progress) -> Summary:
         worker_cpus, learner_cpus = _resources(cfg.run.num_workers)
         exp = Experiment(cfg, run_dir, tracker, progress, worker_cpus, learner_cpus)
         summary = exp.run(state)
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, SystemExit):
         tracker.end("KILLED")
         raise
     except BaseException:

@@ -48,9 +48,9 @@ class Learner:
             "oracle": result.oracle,
             "losses": dict(result.losses),
             "params": list(result.params),
-            # mean over members of each member's table: [P, H] fractions
-            "assignment": result.assignment.mean(0).tolist(),
-            "counts": result.counts.sum(0).tolist(),
+            # per member [E, P, H]: head numbers mean different things in different members
+            "assignment": result.assignment.tolist(),
+            "counts": result.counts.tolist(),
             "nmi": result.nmi,
             "purity": result.purity,
         }

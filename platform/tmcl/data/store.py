@@ -120,7 +120,9 @@ class TrajectoryStore:
             raise ValueError(f"no episode of at least {min_len} steps to sample from")
         return torch.multinomial(p, n, replacement=True, generator=generator)
 
-    def windows(self, episodes: torch.Tensor, M: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    def windows(
+        self, episodes: torch.Tensor, M: int, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
         """A random window of M consecutive transitions inside each episode: [...] -> [..., M] indices.
         The episodes must have at least M steps (draw them with ``sample_episodes(min_len=M)``)."""
         f = self.flat
@@ -130,7 +132,9 @@ class TrajectoryStore:
         start = (torch.rand(episodes.shape, generator=generator) * (length - M + 1)).long()
         return (f["ep_start"][episodes] + start).unsqueeze(-1) + torch.arange(M)
 
-    def subsets(self, episodes: torch.Tensor, M: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    def subsets(
+        self, episodes: torch.Tensor, M: int, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
         """M distinct transitions drawn at random from each episode ([P]'s segments): [...] -> [..., M]
         indices, in time order. The episodes must have at least M steps."""
         f = self.flat
@@ -139,7 +143,8 @@ class TrajectoryStore:
             raise ValueError(f"segments of M={M} need episodes of at least {M} steps")
         t_max = int(length.max())
         keys = torch.rand((*episodes.shape, t_max), generator=generator)
-        keys = keys.masked_fill(torch.arange(t_max) >= length.unsqueeze(-1), 2.0)  # never among the M smallest
+        # steps past the episode's end get key 2: never among the M smallest
+        keys = keys.masked_fill(torch.arange(t_max) >= length.unsqueeze(-1), 2.0)
         steps = keys.topk(M, dim=-1, largest=False).indices.sort(dim=-1).values
         return f["ep_start"][episodes].unsqueeze(-1) + steps
 
@@ -182,7 +187,9 @@ class TrajectoryStore:
         fut = torch.where(valid, idx.unsqueeze(-1) + k, idx.unsqueeze(-1))
         return fut, valid.to(torch.float32)
 
-    def future(self, idx: torch.Tensor, F: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    def future(
+        self, idx: torch.Tensor, F: int
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """(obs [..., F, obs_dim], act [..., F, act_dim], next_obs [..., F, obs_dim], mask [..., F])."""
         fut, mask = self.future_index(idx, F)
         f = self.flat
@@ -192,8 +199,8 @@ class TrajectoryStore:
     def state_dict(self) -> dict[str, Any]:
         """Tensors and plain data only (loadable with ``torch.load(weights_only=True)``)."""
         if not self._episodes:
-            empty = torch.zeros(0)
-            obs, act, reward, length = empty.view(0, self.obs_dim), empty.view(0, self.act_dim), empty, empty.long()
+            obs, act = torch.zeros(0, self.obs_dim), torch.zeros(0, self.act_dim)
+            reward, length = torch.zeros(0), torch.zeros(0, dtype=torch.long)
         else:
             obs = torch.cat([o for o, _, _ in self._episodes])
             act = torch.cat([a for _, a, _ in self._episodes])

@@ -59,7 +59,9 @@ class MultiHeadedEnsemble(nn.Module):
         self.norm_target = Normalizer(target_dim, config.norm_eps)
         at_input = self.context_dim if self.context_at == "input" else 0
         at_heads = self.context_dim if self.context_at == "heads" else 0
-        self.backbone = EnsembleMLP(E, (input_dim + act_dim + at_input, *config.hidden_sizes), F.silu, generator=generator)
+        self.backbone = EnsembleMLP(
+            E, (input_dim + act_dim + at_input, *config.hidden_sizes), F.silu, generator=generator
+        )
         head_in = config.hidden_sizes[-1] + at_heads
         # all heads' mean and log-variance layers in one tensor, so one bmm evaluates every head:
         # [..., :D] is the mean layer, [..., D:] the log-variance layer
@@ -130,12 +132,16 @@ class ContextEncoder(nn.Module):
     Hidden layers ``context_hidden_sizes`` with ReLU, then a linear layer to C (PAPER.md §3).
     """
 
-    def __init__(self, config: ModelConfig, obs_dim: int, act_dim: int, generator: torch.Generator | None = None):
+    def __init__(
+        self, config: ModelConfig, obs_dim: int, act_dim: int, generator: torch.Generator | None = None
+    ):
         super().__init__()
         in_dim = config.context_len * (obs_dim + act_dim)
         sizes = (in_dim, *config.context_hidden_sizes, config.context_dim)
         self.config = config
-        self.mlp = EnsembleMLP(config.ensemble_size, sizes, torch.relu, linear_output=True, generator=generator)
+        self.mlp = EnsembleMLP(
+            config.ensemble_size, sizes, torch.relu, linear_output=True, generator=generator
+        )
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         return self.mlp(features)
@@ -171,12 +177,18 @@ class DynamicsEnsemble(nn.Module):
         self.num_heads = config.num_heads
         self.context_len = config.context_len if config.uses_context else 0
         self.context_dim = config.context_dim if config.uses_context else 0
-        self.encoder = ContextEncoder(config, self.obs_dim, act_dim, generator) if config.uses_context else None
-        self.net = MultiHeadedEnsemble(config, transforms.input_dim, act_dim, self.obs_dim, self.context_dim, generator)
+        self.encoder = (
+            ContextEncoder(config, self.obs_dim, act_dim, generator) if config.uses_context else None
+        )
+        self.net = MultiHeadedEnsemble(
+            config, transforms.input_dim, act_dim, self.obs_dim, self.context_dim, generator
+        )
         self.register_buffer("absolute_mask", transforms.absolute_mask())
 
     # ----- context -----------------------------------------------------------------------------------
-    def context(self, hist_delta: torch.Tensor, hist_act: torch.Tensor, hist_mask: torch.Tensor) -> torch.Tensor:
+    def context(
+        self, hist_delta: torch.Tensor, hist_act: torch.Tensor, hist_mask: torch.Tensor
+    ) -> torch.Tensor:
         """g of each member from histories with or without a member dimension.
 
         hist_delta [(E,) N, K, obs_dim] raw s_{i+1} - s_i, hist_act [(E,) N, K, act_dim] raw actions,
@@ -184,7 +196,9 @@ class DynamicsEnsemble(nn.Module):
         transition. Actions are normalized, then every missing step is zero-filled.
         """
         if self.encoder is None:
-            raise ValueError("this model takes no context (model.context_len = 0 or model.context_at = 'none')")
+            raise ValueError(
+                "this model takes no context (model.context_len = 0 or model.context_at = 'none')"
+            )
         K = self.context_len
         if hist_delta.shape[-2] != K or hist_act.shape[-2] != K or hist_mask.shape[-1] != K:
             raise ValueError(

@@ -22,7 +22,9 @@ def init_weight_(weight: torch.Tensor, fan_in: int, generator: torch.Generator |
 class EnsembleLinear(nn.Module):
     """E independent linear layers: x [E, N, in] -> [E, N, out]; weight [E, in, out], bias [E, 1, out]."""
 
-    def __init__(self, ensemble_size: int, in_dim: int, out_dim: int, generator: torch.Generator | None = None):
+    def __init__(
+        self, ensemble_size: int, in_dim: int, out_dim: int, generator: torch.Generator | None = None
+    ):
         super().__init__()
         self.weight = nn.Parameter(torch.empty(ensemble_size, in_dim, out_dim))
         self.bias = nn.Parameter(torch.zeros(ensemble_size, 1, out_dim))

@@ -5,7 +5,9 @@ from __future__ import annotations
 import torch
 
 
-def assignment_counts(param: torch.Tensor, heads: torch.Tensor, num_heads: int) -> tuple[torch.Tensor, tuple[float, ...]]:
+def assignment_counts(
+    param: torch.Tensor, heads: torch.Tensor, num_heads: int
+) -> tuple[torch.Tensor, tuple[float, ...]]:
     """Count windows per (true parameter, head) for every member.
 
     param [W] (the true parameter of each window's episode), heads [E, W] long ->

@@ -122,7 +122,7 @@ class Trainer:
         if data is None:
             data = self._prepare(store, refit=False)
         ids, window_episode = store.window_ids(segment_len or self.config.segment_len)
-        heads, _ = self._score_windows(store, data, ids, len(window_episode))
+        heads, _ = self._score_windows(store, data, ids, len(window_episode), backward=False)
         return assignment_counts(store.flat["ep_param"][window_episode], heads, self.model.num_heads)
 
     # ----- data --------------------------------------------------------------------------------------
@@ -156,10 +156,15 @@ class Trainer:
         return data
 
     def _nll(
-        self, store: TrajectoryStore, data: dict[str, Any], anchor: torch.Tensor, target: torch.Tensor
+        self,
+        store: TrajectoryStore,
+        data: dict[str, Any],
+        anchor: torch.Tensor,
+        target: torch.Tensor,
+        backward: bool = True,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Per-head loss of each sample: anchor, target [E, P] transition indices -> [E, P, H] for the
-        forward model and the backward model (None without one)."""
+        forward model and the backward model (None without one, or when not asked)."""
         context = None
         if self.model.encoder is not None:
             context = self.model.context(*store.history(anchor, self.model.context_len))
@@ -167,22 +172,27 @@ class Trainer:
         mean, logvar = self.model.net(data["inputs"][target], act, context)
         nll = gaussian_nll(mean, logvar, data["target"][target])
         back = None
-        if self.backward is not None:
+        if backward and self.backward is not None:
             mean, logvar = self.backward(data["back_inputs"][target], act, context)
             back = gaussian_nll(mean, logvar, data["back_target"][target])
         return nll, back
 
     @torch.no_grad()
     def _score_windows(
-        self, store: TrajectoryStore, data: dict[str, Any], ids: torch.Tensor, num_windows: int
+        self,
+        store: TrajectoryStore,
+        data: dict[str, Any],
+        ids: torch.Tensor,
+        num_windows: int,
+        backward: bool = True,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Each member's argmin head on each window (forward, backward): [E, W] each."""
+        """Each member's argmin head on each window (forward, backward if asked and present): [E, W]."""
         E, H, N = self.model.ensemble_size, self.model.num_heads, len(store)
         nll = torch.empty(E, N, H)
-        back = torch.empty(E, N, H) if self.backward is not None else None
+        back = torch.empty(E, N, H) if backward and self.backward is not None else None
         for start in range(0, N, self.config.score_chunk):
             idx = torch.arange(start, min(N, start + self.config.score_chunk)).expand(E, -1)
-            f, b = self._nll(store, data, idx, idx)
+            f, b = self._nll(store, data, idx, idx, backward=back is not None)
             nll[:, start : start + idx.shape[1]] = f
             if back is not None:
                 back[:, start : start + idx.shape[1]] = b
@@ -190,7 +200,9 @@ class Trainer:
         return heads, (segment_heads(back, ids, num_windows) if back is not None else None)
 
     # ----- epochs ------------------------------------------------------------------------------------
-    def _window_epoch(self, store: TrajectoryStore, data: dict[str, Any], use_oracle: bool) -> dict[str, float]:
+    def _window_epoch(
+        self, store: TrajectoryStore, data: dict[str, Any], use_oracle: bool
+    ) -> dict[str, float]:
         """[C]: stamp heads on fixed windows, then minibatches of single samples."""
         E, B = self.model.ensemble_size, self.config.batch_size
         if "pairs" not in data:  # every (anchor, target) sample, and each member's (bootstrap) share
@@ -221,7 +233,9 @@ class Trainer:
             self._step(self._loss(nll, back, hf, hb, None), sums)
         return {k: float(v) / math.ceil(order.shape[1] / B) for k, v in sums.items()}
 
-    def _random_epoch(self, store: TrajectoryStore, data: dict[str, Any], use_oracle: bool) -> dict[str, float]:
+    def _random_epoch(
+        self, store: TrajectoryStore, data: dict[str, Any], use_oracle: bool
+    ) -> dict[str, float]:
         """[P]: each minibatch is S segments of M transitions drawn at random from one trajectory."""
         cfg, E, F = self.config, self.model.ensemble_size, self.future_len
         M = cfg.segment_len
@@ -269,7 +283,9 @@ class Trainer:
         the regularizers. heads None = every head learns from every sample."""
         cfg, H = self.config, self.model.num_heads
 
-        def model_loss(nll: torch.Tensor, heads: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        def model_loss(
+            nll: torch.Tensor, heads: torch.Tensor | None
+        ) -> tuple[torch.Tensor, torch.Tensor | None]:
             if heads is None:
                 return all_heads_loss(nll, weight), None
             usage = None if cfg.decay_idle_heads else head_usage(heads, H, weight)

@@ -1,0 +1,126 @@
+"""`ray job submit` for real: a Ray head on 127.0.0.1 and a second node joining it, an `mlflow server`,
+a smoke sweep submitted as a job with the cluster's token; everything started is stopped by PID."""
+
+from __future__ import annotations
+
+import os
+import secrets
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import mlflow
+import psutil
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_http(url: str, timeout: float) -> None:
+    import urllib.error
+    import urllib.request
+
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        try:
+            with urllib.request.urlopen(url, timeout=2):
+                return
+        except urllib.error.HTTPError:
+            return  # it answers (the Ray dashboard says 401 without the token)
+        except OSError:
+            time.sleep(0.5)
+    raise TimeoutError(f"{url} did not answer within {timeout} s")
+
+
+def processes_with(marker: str) -> list[psutil.Process]:
+    found = []
+    for p in psutil.process_iter(["cmdline"]):
+        try:
+            if any(marker in part for part in p.info["cmdline"] or []):
+                found.append(p)
+        except psutil.Error:
+            pass
+    return found
+
+
+@pytest.fixture
+def cluster():
+    """A two-node Ray cluster and an MLflow server, all on 127.0.0.1; torn down by PID."""
+    tmp = Path(tempfile.mkdtemp(prefix="tmclj-", dir="/tmp"))  # short: Ray's socket paths have a limit
+    ray_tmp = tmp / "ray"
+    token = secrets.token_hex(32)
+    env = {**os.environ, "RAY_AUTH_TOKEN": token, "PATH": f"{BIN}:{os.environ['PATH']}",
+           "RAY_USAGE_STATS_ENABLED": "0"}
+    env.pop("RAY_ADDRESS", None)
+    env.pop("MLFLOW_TRACKING_URI", None)
+    gcs, dash, mlf = free_port(), free_port(), free_port()
+    mlflow_proc = None
+    try:
+        subprocess.run([str(BIN / "ray"), "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(gcs),
+                        "--dashboard-host", "127.0.0.1", "--dashboard-port", str(dash), "--num-cpus", "1",
+                        f"--temp-dir={ray_tmp}", "--disable-usage-stats"], env=env, check=True, capture_output=True,
+                       timeout=120)
+        subprocess.run([str(BIN / "ray"), "start", "--address", f"127.0.0.1:{gcs}", "--node-ip-address", "127.0.0.1",
+                        "--num-cpus", "2"], env=env, check=True, capture_output=True, timeout=120)
+        mlflow_proc = subprocess.Popen(
+            [str(BIN / "mlflow"), "server", "--host", "127.0.0.1", "--port", str(mlf), "--workers", "1",
+             "--backend-store-uri", f"sqlite:///{tmp / 'mlflow.db'}", "--artifacts-destination", str(tmp / "art")],
+            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+        )
+        wait_http(f"http://127.0.0.1:{mlf}/health", 60)
+        wait_http(f"http://127.0.0.1:{dash}/api/version", 60)
+        yield {"tmp": tmp, "env": env, "dashboard": f"http://127.0.0.1:{dash}", "mlflow": f"http://127.0.0.1:{mlf}"}
+    finally:
+        started = processes_with(str(ray_tmp))  # every process of this cluster names its temp dir
+        if mlflow_proc is not None and mlflow_proc.poll() is None:
+            server = psutil.Process(mlflow_proc.pid)
+            started += [server, *server.children(recursive=True)]
+        for p in started:
+            try:
+                p.kill()
+            except psutil.Error:
+                pass
+        psutil.wait_procs(started, timeout=30)
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def test_smoke_sweep_submitted_as_a_job(cluster):
+    excludes = '{"excludes": [".venv", "mlflow.db", "mlruns", "runs", "results", ".git", "*.egg-info"]}'
+    cmd = [str(BIN / "ray"), "job", "submit", "--address", cluster["dashboard"], "--working-dir", str(ROOT),
+           "--runtime-env-json", excludes, "--",
+           "tmcl", "sweep", "ablate-heads", "--env", "pendulum", "--preset", "smoke", "--seeds", "1",
+           "--tracking-uri", cluster["mlflow"], "--storage-path", str(cluster["tmp"] / "results")]
+    for _ in range(30):  # the job agent of a fresh head takes a few seconds to register
+        out = subprocess.run(cmd, env=cluster["env"], capture_output=True, text=True, timeout=900)
+        if "No available agent to submit job" not in out.stdout + out.stderr:
+            break
+        time.sleep(2)
+    text = out.stdout + out.stderr
+    assert out.returncode == 0, "\n".join(line for line in text.splitlines() if "packaging.py" not in line)[-6000:]
+    assert "succeeded" in text.lower()
+    c = mlflow.MlflowClient(cluster["mlflow"])
+    exp = c.get_experiment_by_name("sweep-ablate-heads")
+    runs = c.search_runs([exp.experiment_id])
+    children = [r for r in runs if "mlflow.parentRunId" in r.data.tags]
+    assert len(runs) == 6 and len(children) == 5
+    assert all(r.info.status == "FINISHED" for r in runs)
+    assert all(len(c.get_metric_history(r.info.run_id, "test/return")) == 2 for r in children)
+
+
+def test_submit_without_the_token_is_refused(cluster):
+    env = {k: v for k, v in cluster["env"].items() if not k.startswith("RAY_AUTH")}
+    env["HOME"] = str(cluster["tmp"])  # no ~/.ray/auth_token to fall back on
+    out = subprocess.run([str(BIN / "ray"), "job", "submit", "--address", cluster["dashboard"], "--", "true"],
+                         env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode != 0

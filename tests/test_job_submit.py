@@ -27,6 +27,12 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def node_ports() -> list[str]:
+    return [arg for flag in ("--dashboard-agent-listen-port", "--dashboard-agent-grpc-port", "--metrics-export-port",
+                             "--runtime-env-agent-port", "--node-manager-port", "--object-manager-port")
+            for arg in (flag, str(free_port()))]
+
+
 def wait_http(url: str, timeout: float) -> None:
     import urllib.error
     import urllib.request
@@ -67,12 +73,13 @@ def cluster():
     gcs, dash, mlf = free_port(), free_port(), free_port()
     mlflow_proc = None
     try:
-        subprocess.run([str(BIN / "ray"), "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(gcs),
-                        "--dashboard-host", "127.0.0.1", "--dashboard-port", str(dash), "--num-cpus", "1",
-                        f"--temp-dir={ray_tmp}", "--disable-usage-stats"], env=env, check=True, capture_output=True,
-                       timeout=120)
-        subprocess.run([str(BIN / "ray"), "start", "--address", f"127.0.0.1:{gcs}", "--node-ip-address", "127.0.0.1",
-                        "--num-cpus", "2"], env=env, check=True, capture_output=True, timeout=120)
+        ray = [str(BIN / "ray"), "start", "--node-ip-address", "127.0.0.1", "--disable-usage-stats"]
+        # two nodes on one host: each node's agents need ports of their own
+        subprocess.run([*ray, *node_ports(), "--head", "--port", str(gcs), "--dashboard-host", "127.0.0.1",
+                        "--dashboard-port", str(dash), "--num-cpus", "1", f"--temp-dir={ray_tmp}"],
+                       env=env, check=True, capture_output=True, timeout=120)
+        subprocess.run([*ray, *node_ports(), "--address", f"127.0.0.1:{gcs}", "--num-cpus", "2"],
+                       env=env, check=True, capture_output=True, timeout=120)
         mlflow_proc = subprocess.Popen(
             [str(BIN / "mlflow"), "server", "--host", "127.0.0.1", "--port", str(mlf), "--workers", "1",
              "--backend-store-uri", f"sqlite:///{tmp / 'mlflow.db'}", "--artifacts-destination", str(tmp / "art")],

@@ -216,7 +216,7 @@ def test_average_head_selection_averages_means_and_variances():
     step.bind(None, None, 1, 4)
     obs = torch.tensor([[[math.cos(2.0), math.sin(2.0), 0.5]]]).expand(1, 4, 3)
     act = torch.full((1, 4, 1), 0.3)
-    mean, _ = step(obs, act)
+    mean, _ = step.mean_std(obs, act)
     all_mean, _ = model.predict(obs, act, None)
     assert torch.allclose(mean, all_mean.mean(1))
     assert not torch.allclose(mean, all_mean[:, 1])
@@ -388,9 +388,9 @@ def test_fused_step_matches_the_models_predict(context_at, adaptive):
     fused.bind(ctx, heads, b, r)
     ref.bind(ctx, heads, b, r)
     with torch.no_grad():
-        (m1, v1), (m2, v2) = fused(obs, act), ref(obs, act)
+        (m1, s1), (m2, s2) = fused.mean_std(obs, act), ref.mean_std(obs, act)
     assert torch.allclose(m1, m2, atol=1e-4, rtol=1e-4)
-    assert torch.allclose(v1, v2, rtol=1e-4)
+    assert torch.allclose(s1, s2, rtol=1e-4)
 
 
 def test_planner_uses_the_fast_path_for_the_ensemble_and_agrees_with_the_generic_one():

@@ -27,6 +27,11 @@ from ..envs.spec import EnvSpec
 from ..models.dynamics import DynamicsEnsemble
 
 
+def _padded(cols: int) -> int:
+    """cols rounded up to a multiple of 16 (64 bytes of float32)."""
+    return -(-cols // 16) * 16
+
+
 def fused_step(model, spec: EnvSpec, dtype: torch.dtype) -> FusedStep | None:
     """A :class:`FusedStep` when ``model`` is a DynamicsEnsemble this path handles, else None."""
     if not isinstance(model, DynamicsEnsemble):
@@ -66,22 +71,42 @@ class FusedStep:
 
     # ----- per plan ----------------------------------------------------------------------------------
     def _alloc(self, num_envs: int, rows_per_env: int, device) -> None:
-        E, w = self.E, self.width
-        n = num_envs * rows_per_env
+        E, D, w = self.E, self.D, self.width
+        b, r = num_envs, rows_per_env
+        n = b * r
         kw = dict(dtype=self.dtype, device=device)
-        self.x = torch.zeros(E, n, self.x_cols, **kw)
+        # rows padded to a multiple of 64 bytes: aligned rows make the bmm a few percent faster
+        x = torch.zeros(E, n, _padded(self.x_cols), **kw)
+        self.x = x[..., : self.x_cols]
         self.x[..., -1] = 1
         # hidden ping-pong buffers: a = [h | 1], b = [h | 1 | head context]; the last hidden layer writes
         # b, and a layer reading b uses its first w + 1 columns
-        self.buf_a = torch.zeros(E, n, w + 1, **kw)
-        self.buf_b = torch.zeros(E, n, w + 1 + self.c_head, **kw)
-        self.buf_a[..., w] = 1
+        buf_a = torch.zeros(E, n, _padded(w + 1), **kw)
+        self.buf_b = torch.zeros(E, n, _padded(w + 1 + self.c_head), **kw)
+        buf_a[..., w] = 1
         self.buf_b[..., w] = 1
-        out_cols = 2 * self.D if self.adaptive else self.D * (1 + self.H)
+        out_cols = 2 * D if self.adaptive else D * (1 + self.H)
         self.out = torch.empty(E, n, out_cols, **kw)
-        self.mean = torch.empty(E, n, self.D, dtype=torch.float32, device=device)
-        self.var = torch.empty(E, n, self.D, dtype=torch.float32, device=device)
+        self.mean = torch.empty(E, n, D, dtype=torch.float32, device=device)
         self.rows = (num_envs, rows_per_env, self.adaptive)
+        # the views the step uses, made once
+        self.x_obs = self.x[..., :D]
+        self.x_act = self.x[..., self.col_act : self.col_ctx]
+        self.x_sin = self.x[..., self.col_sin : self.col_cos]
+        self.x_cos = self.x[..., self.col_cos : self.col_act]
+        n_layers = len(self.model.config.hidden_sizes)
+        dst = [self.buf_b if (n_layers - 1 - i) % 2 == 0 else buf_a for i in range(n_layers)]
+        self.layer_io = [
+            (self.x if i == 0 else dst[i - 1][..., : w + 1], dst[i][..., :w]) for i in range(n_layers)
+        ]
+        head_in = w + 1 + self.c_head
+        if self.adaptive:  # heads per (member, env): groups of r rows
+            self.head_io = (self.buf_b.view(E * b, r, -1)[..., :head_in], self.out.view(E * b, r, -1))
+            self.out_lv = self.out[..., D:].view(E, b, r, D)
+        else:
+            self.head_io = (self.buf_b[..., :head_in], self.out)
+            self.out_lv = self.out[..., D:].view(E, n, self.H, D)
+        self.out_mu = self.out[..., :D]
 
     @torch.no_grad()
     def bind(self, context, heads, num_envs, rows_per_env):
@@ -89,7 +114,6 @@ class FusedStep:
         device = net.head_weight.device
         E, D, A, w = self.E, self.D, self.A, self.width
         self.adaptive = heads is not None
-        self.num_envs, self.rows_per_env = num_envs, rows_per_env
         if self.rows != (num_envs, rows_per_env, self.adaptive):
             self._alloc(num_envs, rows_per_env, device)
         layers = net.backbone.layers
@@ -117,60 +141,61 @@ class FusedStep:
         mu = head[..., :D] * s_t
         mu[:, w] += m_t  # the bias row
         lv = head[..., D:]
-        std2 = s_t.square()
+        # raw std = s_t exp(lv / 2): 2 log s_t joins the lower bound's offset, which is added last
+        log_s2 = 2.0 * s_t.log()
+        # the soft log-variance bounds and the absolute mask are expanded to the rows once, so that every
+        # op of the step's tail runs over contiguous, same-shaped tensors (a broadcast [.., 1, D] operand
+        # would cut the tail's loops to D elements)
+        r = rows_per_env
         if self.adaptive:
             idx = torch.arange(E, device=device)[:, None]
             both = torch.cat([mu, lv], -1).permute(0, 2, 1, 3)[idx, heads]  # [E, B, rows, 2D]
             self.head = both.reshape(E * num_envs, -1, 2 * D).to(dt)
-            # soft log-variance bounds of the chosen head, per (member, env): [E, B, 1, D]
-            self.max_lv = net.max_logvar[heads][:, :, None]
-            self.min_lv = net.min_logvar[heads][:, :, None]
+            # the bounds of the chosen head, per (member, env): [E, B, r, D]
+            bounds = [net.max_logvar[heads][:, :, None], net.min_logvar[heads][:, :, None]]
+            shape = (E, num_envs, r, D)
         else:
             # mean of the heads' means is linear: average the mean columns; keep every log-variance
             self.head = torch.cat([mu.mean(2), lv.flatten(2)], -1).to(dt)  # [E, rows, D + H D]
-            self.max_lv, self.min_lv = net.max_logvar, net.min_logvar  # [H, D]
-        self.std2 = std2
-        self.keep = 1.0 - self.model.absolute_mask  # next = obs * keep + target
+            bounds = [net.max_logvar, net.min_logvar]  # [H, D]
+            shape = (E, num_envs * r, self.H, D)
+        max_lv, min_lv = bounds
+        self.max_lv = max_lv.expand(shape).contiguous()
+        self.min_lv = min_lv.expand(shape).contiguous()
+        self.min_lv_s2 = (min_lv + log_s2).expand(shape).contiguous()
+        keep = 1.0 - self.model.absolute_mask  # next = obs * keep + target
+        self.keep = keep.expand(E, num_envs * r, D).contiguous()
 
         if context is not None:
             ctx = context[:, :, None, :].expand(E, num_envs, rows_per_env, context.shape[-1]).to(dt)
             if self.c_in:
                 self.x.view(E, num_envs, rows_per_env, -1)[..., self.col_ctx : self.col_ctx + self.c_in] = ctx
             if self.c_head:
-                self.buf_b.view(E, num_envs, rows_per_env, -1)[..., w + 1 :] = ctx
+                self.buf_b.view(E, num_envs, rows_per_env, -1)[..., w + 1 : w + 1 + self.c_head] = ctx
 
     # ----- per step ----------------------------------------------------------------------------------
-    def __call__(self, obs: torch.Tensor, act: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        E, D, w = self.E, self.D, self.width
-        x = self.x
-        x[..., :D] = obs
+    def mean_std(self, obs: torch.Tensor, act: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """obs [E, N, D], act [E, N, A] -> (mean, std) [E, N, D] (mean in the step's own buffer)."""
+        self.x_obs.copy_(obs)
         if self.angles:
             ang = obs[..., self.angles]
-            x[..., self.col_sin : self.col_cos] = torch.sin(ang)
-            x[..., self.col_cos : self.col_act] = torch.cos(ang)
-        x[..., self.col_act : self.col_ctx] = act
-        n_layers = len(self.weights)
-        src = x
-        for i, weight in enumerate(self.weights):
-            dst = self.buf_b if (n_layers - 1 - i) % 2 == 0 else self.buf_a
-            h = dst[..., :w]
-            torch.bmm(src, weight, out=h)
-            F.silu(h, inplace=True)
-            src = dst[..., : w + 1]
-        b, r = self.num_envs, self.rows_per_env
+            torch.sin(ang, out=self.x_sin)
+            torch.cos(ang, out=self.x_cos)
+        self.x_act.copy_(act)
+        for (src, dst), weight in zip(self.layer_io, self.weights, strict=True):
+            torch.bmm(src, weight, out=dst)
+            F.silu(dst, inplace=True)
+        head_in, head_out = self.head_io
+        torch.bmm(head_in, self.head, out=head_out)
+        out_lv = self.out_lv.float() if self.dtype != torch.float32 else self.out_lv
+        out_mu = self.out_mu.float() if self.dtype != torch.float32 else self.out_mu
+        # soft bounds (PAPER.md §3): lv <- max - softplus(max - lv); lv <- min + softplus(lv - min)
+        lv = F.softplus(self.max_lv - out_lv)
+        torch.sub(self.max_lv, lv, out=lv)
+        lv = F.softplus(lv.sub_(self.min_lv)).add_(self.min_lv_s2)  # + 2 log s_t: raw log-variance
         if self.adaptive:
-            torch.bmm(self.buf_b.view(E * b, r, -1), self.head, out=self.out.view(E * b, r, -1))
-            out = self.out.float() if self.dtype != torch.float32 else self.out
-            lv = out[..., D:].view(E, b, r, D)
-            lv = self.max_lv - F.softplus(self.max_lv - lv)
-            lv = self.min_lv + F.softplus(lv - self.min_lv)
-            torch.mul(lv.exp_().view(E, b * r, D), self.std2, out=self.var)
-        else:
-            torch.bmm(self.buf_b, self.head, out=self.out)
-            out = self.out.float() if self.dtype != torch.float32 else self.out
-            lv = out[..., D:].view(E, b * r, self.H, D)
-            lv = self.max_lv - F.softplus(self.max_lv - lv)
-            lv = self.min_lv + F.softplus(lv - self.min_lv)
-            torch.mul(lv.exp_().mean(2), self.std2, out=self.var)
-        torch.addcmul(out[..., :D], obs, self.keep, out=self.mean)
-        return self.mean, self.var
+            std = lv.mul_(0.5).exp_().view_as(obs)
+        else:  # the heads' average variance
+            std = lv.exp_().mean(2).sqrt_()
+        torch.addcmul(out_mu, obs, self.keep, out=self.mean)
+        return self.mean, std

@@ -31,8 +31,9 @@ class StepModel(Protocol):
         of B = num_envs environments with rows_per_env rows each."""
         ...
 
-    def __call__(self, obs: torch.Tensor, act: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """obs [E, N, obs_dim], act [E, N, act_dim] -> (mean, var) [E, N, obs_dim], raw units."""
+    def mean_std(self, obs: torch.Tensor, act: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """obs [E, N, obs_dim], act [E, N, act_dim] -> (mean, std) [E, N, obs_dim] of the next
+        observation's Gaussian, raw units (the tensors may be the step's own buffers)."""
         ...
 
 
@@ -58,7 +59,7 @@ class ProtocolStep:
         else:
             self.heads = None
 
-    def __call__(self, obs, act):
+    def mean_std(self, obs, act):
         device_type = obs.device.type
         autocast = (
             torch.autocast(device_type, dtype=self.dtype)
@@ -69,7 +70,7 @@ class ProtocolStep:
             mean, var = self.model.predict(obs, act, self.context, self.heads)
         if self.heads is None:
             mean, var = mean.mean(1), var.mean(1)  # [E, H, N, d] -> [E, N, d]
-        return mean.float(), var.float()
+        return mean.float(), var.float().sqrt()
 
 
 class Rollout:
@@ -95,13 +96,17 @@ class Rollout:
         self.shape = (e, b, m, q)
         n = b * m * q
         kw = dict(dtype=torch.float32, device=device)
-        self.obs = torch.empty(2, e, n, spec.obs_dim, **kw)  # ping-pong: current and next observation
-        self.act = torch.empty(e, n, spec.act_dim, **kw)
-        self.eps = torch.empty(e, n, spec.obs_dim, **kw)
-        self.std = torch.empty(e, n, spec.obs_dim, **kw)
+        d, a = spec.obs_dim, spec.act_dim
+        self.obs = torch.empty(2, e, n, d, **kw)  # ping-pong: current and next observation
+        self.act = torch.empty(e, n, a, **kw)
+        self.eps = torch.empty(e, n, d, **kw)
         self.ret = torch.empty(e, n, **kw)
         self.alive = torch.empty(e, n, dtype=torch.bool, device=device)
-        self.start = torch.empty(b, spec.obs_dim, **kw)
+        self.start = torch.empty(b, d, **kw)
+        # views made once: the loop body is the arithmetic only
+        self._act6 = self.act.view(e, b, m, q, a)
+        self._eps5 = self.eps.view(e, b, m, q, d)
+        self._obs_pairs = [(self.obs[t % 2], self.obs[(t + 1) % 2]) for t in range(2)]
         self._step_fn = torch.compile(self._transition, dynamic=False) if cfg.compile else self._transition
 
     def prepare(self, obs: torch.Tensor, context: torch.Tensor | None, heads: torch.Tensor | None) -> None:
@@ -110,31 +115,30 @@ class Rollout:
         e, b, m, q = self.shape
         self.step.bind(context, heads, b, m * q)
 
-    def _transition(self, obs, act, eps, nxt, std, ret, alive):
+    def _transition(self, obs, act, eps, nxt, ret, alive):
         """One step for every row: sample next obs into ``nxt``, add rewards of live rows to ``ret``."""
-        mean, var = self.step(obs, act)
-        torch.sqrt(var, out=std)
+        mean, std = self.step.mean_std(obs, act)
         torch.addcmul(mean, std, eps, out=nxt)
         r = self.spec.reward(obs, act, nxt)
-        ret.add_(torch.where(alive, r, 0.0))
-        if self.spec.termination is not None:
+        if self.spec.termination is None:
+            ret.add_(r)  # every particle lives the whole horizon
+        else:
+            ret.add_(torch.where(alive, r, 0.0))
             alive.logical_and_(~self.spec.termination(obs, act, nxt).to(torch.bool))
 
     def returns(self, cand: torch.Tensor) -> torch.Tensor:
         """cand [B, M, T, A] -> mean return over particles [B, M]."""
         e, b, m, q = self.shape
-        d, a = self.spec.obs_dim, self.spec.act_dim
-        obs = self.obs[0]
-        obs.view(e, b, m * q, d).copy_(self.start[None, :, None, :].expand(e, b, m * q, d))
+        self.obs[0].view(e, b, m * q, -1).copy_(self.start[None, :, None, :].expand(e, b, m * q, -1))
         self.ret.zero_()
         self.alive.fill_(True)
-        act5 = self.act.view(e, b, m, q, a)
+        # [T, E, B, M, Q, A] broadcast view of the candidates' actions
+        per_step = cand.permute(2, 0, 1, 3)[:, None, :, :, None, :].expand(-1, e, b, m, q, -1)
         for t in range(cand.shape[2]):
-            act5.copy_(cand[None, :, :, None, t, :].expand(e, b, m, q, a))
-            self.noise.normal_(self.eps.view(e, b, m, q, d), env_dim=1)
-            nxt = self.obs[(t + 1) % 2]
-            self._step_fn(obs, self.act, self.eps, nxt, self.std, self.ret, self.alive)
-            obs = nxt
+            obs, nxt = self._obs_pairs[t % 2]
+            self._act6.copy_(per_step[t])
+            self.noise.normal_(self._eps5, env_dim=1)
+            self._step_fn(obs, self.act, self.eps, nxt, self.ret, self.alive)
         return self.ret.view(e, b, m, q).mean((0, 3))
 
 

@@ -85,9 +85,12 @@ class FusedStep:
         self.buf_b = torch.zeros(E, n, _padded(w + 1 + self.c_head), **kw)
         buf_a[..., w] = 1
         self.buf_b[..., w] = 1
+        # the heads' output, transposed ([groups, out, rows]: a wide, fast matmul, and the tail's loops
+        # run along rows); groups are (member, env) pairs with their own head, or members (averaged)
+        groups, rows = (E * b, r) if self.adaptive else (E, n)
         out_cols = 2 * D if self.adaptive else D * (1 + self.H)
-        self.out = torch.empty(E, n, out_cols, **kw)
-        self.mean = torch.empty(E, n, D, dtype=torch.float32, device=device)
+        self.out_t = torch.empty(groups, out_cols, rows, **kw)
+        self.mean = torch.empty(E, b, r, D, dtype=torch.float32, device=device)
         self.rows = (num_envs, rows_per_env, self.adaptive)
         # the views the step uses, made once
         self.x_obs = self.x[..., :D]
@@ -100,13 +103,14 @@ class FusedStep:
             (self.x if i == 0 else dst[i - 1][..., : w + 1], dst[i][..., :w]) for i in range(n_layers)
         ]
         head_in = w + 1 + self.c_head
-        if self.adaptive:  # heads per (member, env): groups of r rows
-            self.head_io = (self.buf_b.view(E * b, r, -1)[..., :head_in], self.out.view(E * b, r, -1))
-            self.out_lv = self.out[..., D:].view(E, b, r, D)
-        else:
-            self.head_io = (self.buf_b[..., :head_in], self.out)
-            self.out_lv = self.out[..., D:].view(E, n, self.H, D)
-        self.out_mu = self.out[..., :D]
+        self.head_in = self.buf_b[..., :head_in].reshape(groups, rows, head_in)  # a view
+        # [E, B, D, r] (adaptive) or [E, H, D, N] (averaged) views of the transposed output
+        self.out_mu = (
+            self.out_t[:, :D].view(E, b, D, r) if self.adaptive else self.out_t[:, :D].view(E, 1, D, n)
+        )
+        self.out_lv = (
+            self.out_t[:, D:].view(E, b, D, r) if self.adaptive else self.out_t[:, D:].view(E, self.H, D, n)
+        )
 
     @torch.no_grad()
     def bind(self, context, heads, num_envs, rows_per_env):
@@ -149,22 +153,23 @@ class FusedStep:
         r = rows_per_env
         if self.adaptive:
             idx = torch.arange(E, device=device)[:, None]
-            both = torch.cat([mu, lv], -1).permute(0, 2, 1, 3)[idx, heads]  # [E, B, rows, 2D]
-            self.head = both.reshape(E * num_envs, -1, 2 * D).to(dt)
-            # the bounds of the chosen head, per (member, env): [E, B, r, D]
-            bounds = [net.max_logvar[heads][:, :, None], net.min_logvar[heads][:, :, None]]
-            shape = (E, num_envs, r, D)
+            both = torch.cat([mu, lv], -1).permute(0, 2, 3, 1)[idx, heads]  # [E, B, 2D, rows]
+            self.head_t = both.reshape(E * num_envs, 2 * D, -1).to(dt)
+            # the bounds of the chosen head, per (member, env), along the rows: [E, B, D, r]
+            bounds = [net.max_logvar[heads][..., None], net.min_logvar[heads][..., None]]
+            shape = (E, num_envs, D, r)
         else:
             # mean of the heads' means is linear: average the mean columns; keep every log-variance
-            self.head = torch.cat([mu.mean(2), lv.flatten(2)], -1).to(dt)  # [E, rows, D + H D]
-            bounds = [net.max_logvar, net.min_logvar]  # [H, D]
-            shape = (E, num_envs * r, self.H, D)
+            head_t = torch.cat([mu.mean(2), lv.flatten(2)], -1).transpose(1, 2)  # [E, D + H D, rows]
+            self.head_t = head_t.contiguous().to(dt)
+            bounds = [net.max_logvar[..., None], net.min_logvar[..., None]]  # [H, D, 1]
+            shape = (E, self.H, D, num_envs * r)
         max_lv, min_lv = bounds
         self.max_lv = max_lv.expand(shape).contiguous()
         self.min_lv = min_lv.expand(shape).contiguous()
-        self.min_lv_s2 = (min_lv + log_s2).expand(shape).contiguous()
+        self.min_lv_s2 = (min_lv + log_s2[:, None]).expand(shape).contiguous()
         keep = 1.0 - self.model.absolute_mask  # next = obs * keep + target
-        self.keep = keep.expand(E, num_envs * r, D).contiguous()
+        self.keep = keep.expand(E, num_envs, r, D).contiguous()
 
         if context is not None:
             ctx = context[:, :, None, :].expand(E, num_envs, rows_per_env, context.shape[-1]).to(dt)
@@ -175,7 +180,7 @@ class FusedStep:
 
     # ----- per step ----------------------------------------------------------------------------------
     def mean_std(self, obs: torch.Tensor, act: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """obs [E, N, D], act [E, N, A] -> (mean, std) [E, N, D] (mean in the step's own buffer)."""
+        """obs [E, N, D], act [E, N, A] -> (mean, std) [E, B, r, D] views (the step's own buffers)."""
         self.x_obs.copy_(obs)
         if self.angles:
             ang = obs[..., self.angles]
@@ -185,8 +190,7 @@ class FusedStep:
         for (src, dst), weight in zip(self.layer_io, self.weights, strict=True):
             torch.bmm(src, weight, out=dst)
             F.silu(dst, inplace=True)
-        head_in, head_out = self.head_io
-        torch.bmm(head_in, self.head, out=head_out)
+        torch.bmm(self.head_t, self.head_in.transpose(1, 2), out=self.out_t)
         out_lv = self.out_lv.float() if self.dtype != torch.float32 else self.out_lv
         out_mu = self.out_mu.float() if self.dtype != torch.float32 else self.out_mu
         # soft bounds (PAPER.md §3): lv <- max - softplus(max - lv); lv <- min + softplus(lv - min)
@@ -194,8 +198,9 @@ class FusedStep:
         torch.sub(self.max_lv, lv, out=lv)
         lv = F.softplus(lv.sub_(self.min_lv)).add_(self.min_lv_s2)  # + 2 log s_t: raw log-variance
         if self.adaptive:
-            std = lv.mul_(0.5).exp_().view_as(obs)
+            std = lv.mul_(0.5).exp_()
         else:  # the heads' average variance
-            std = lv.exp_().mean(2).sqrt_()
-        torch.addcmul(out_mu, obs, self.keep, out=self.mean)
-        return self.mean, std
+            std = lv.exp_().mean(1, keepdim=True).sqrt_()
+        obs4 = obs.view(self.mean.shape)
+        torch.addcmul(out_mu.transpose(2, 3), obs4, self.keep, out=self.mean)
+        return self.mean, std.transpose(2, 3)

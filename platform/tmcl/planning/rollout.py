@@ -32,8 +32,8 @@ class StepModel(Protocol):
         ...
 
     def mean_std(self, obs: torch.Tensor, act: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """obs [E, N, obs_dim], act [E, N, act_dim] -> (mean, std) [E, N, obs_dim] of the next
-        observation's Gaussian, raw units (the tensors may be the step's own buffers)."""
+        """obs [E, N, obs_dim], act [E, N, act_dim] -> (mean, std) of the next observation's Gaussian,
+        raw units, each viewable as [E, B, rows_per_env, obs_dim] (they may be the step's own buffers)."""
         ...
 
 
@@ -118,7 +118,7 @@ class Rollout:
     def _transition(self, obs, act, eps, nxt, ret, alive):
         """One step for every row: sample next obs into ``nxt``, add rewards of live rows to ``ret``."""
         mean, std = self.step.mean_std(obs, act)
-        torch.addcmul(mean, std, eps, out=nxt)
+        torch.addcmul(mean, std, eps.view(mean.shape), out=nxt.view(mean.shape))
         r = self.spec.reward(obs, act, nxt)
         if self.spec.termination is None:
             ret.add_(r)  # every particle lives the whole horizon

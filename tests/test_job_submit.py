@@ -16,6 +16,7 @@ from pathlib import Path
 import mlflow
 import psutil
 import pytest
+from procs import with_marker
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -49,17 +50,6 @@ def wait_http(url: str, timeout: float) -> None:
     raise TimeoutError(f"{url} did not answer within {timeout} s")
 
 
-def processes_with(marker: str) -> list[psutil.Process]:
-    found = []
-    for p in psutil.process_iter(["cmdline"]):
-        try:
-            if any(marker in part for part in p.info["cmdline"] or []):
-                found.append(p)
-        except psutil.Error:
-            pass
-    return found
-
-
 @pytest.fixture
 def cluster():
     """A two-node Ray cluster and an MLflow server, all on 127.0.0.1; torn down by PID."""
@@ -89,7 +79,7 @@ def cluster():
         wait_http(f"http://127.0.0.1:{dash}/api/version", 60)
         yield {"tmp": tmp, "env": env, "dashboard": f"http://127.0.0.1:{dash}", "mlflow": f"http://127.0.0.1:{mlf}"}
     finally:
-        started = processes_with(str(ray_tmp))  # every process of this cluster names its temp dir
+        started = with_marker(str(ray_tmp))  # every process of this cluster names its temp dir
         if mlflow_proc is not None and mlflow_proc.poll() is None:
             server = psutil.Process(mlflow_proc.pid)
             started += [server, *server.children(recursive=True)]

@@ -389,8 +389,8 @@ def test_fused_step_matches_the_models_predict(context_at, adaptive):
     ref.bind(ctx, heads, b, r)
     with torch.no_grad():
         (m1, s1), (m2, s2) = fused.mean_std(obs, act), ref.mean_std(obs, act)
-    assert torch.allclose(m1, m2, atol=1e-4, rtol=1e-4)
-    assert torch.allclose(s1, s2, rtol=1e-4)
+    assert torch.allclose(m1.reshape(m2.shape), m2, atol=1e-4, rtol=1e-4)
+    assert torch.allclose(s1.reshape(s2.shape), s2, rtol=1e-4)
 
 
 def test_planner_uses_the_fast_path_for_the_ensemble_and_agrees_with_the_generic_one():

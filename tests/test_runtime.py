@@ -15,6 +15,7 @@ import mlflow
 import psutil
 import pytest
 import torch
+from procs import descendants
 
 from tmcl.config import ExperimentConfig
 from tmcl.models import DynamicsEnsemble
@@ -80,22 +81,6 @@ def test_smoke_run_end_to_end(tmp_path):
     ExperimentConfig.model_validate(state["config"])
 
 
-def _ray_workers(driver_pid: int, name: str) -> list[psutil.Process]:
-    """The processes titled ``name`` among the driver's descendants (its local Ray cluster's actors)."""
-    found = []
-    try:
-        children = psutil.Process(driver_pid).children(recursive=True)
-    except psutil.Error:
-        return found
-    for p in children:
-        try:
-            if any(name in part for part in p.cmdline()):
-                found.append(p)
-        except psutil.Error:
-            pass
-    return found
-
-
 LONGER = [*SMOKE, "--set", "run.episode_len=100", "--set", "run.iterations=3", "--set", "run.train_episodes=4",
           "--set", "run.random_iterations=1", "--set", "run.eval_episodes=1", "--set", "plan.candidates=64",
           "--set", "plan.horizon=10"]
@@ -114,7 +99,7 @@ def test_killed_rollout_worker_is_survived_with_exact_transitions(tmp_path):
             # Ray titles an actor's process by the method it is running: kill one mid-sample (planning)
             # (Ray may keep that title after the call returns: also require that it is computing)
             ckpt = tmp_path / "run" / "checkpoints" / "latest.pt"
-            for p in _ray_workers(proc.pid, "RolloutWorker.sample") if ckpt.exists() else []:
+            for p in descendants(proc.pid, "RolloutWorker.sample") if ckpt.exists() else []:
                 try:
                     if p.cpu_percent(interval=0.3) > 30:  # past the random iteration: planning
                         p.kill()

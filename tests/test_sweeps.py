@@ -10,8 +10,8 @@ import time
 from pathlib import Path
 
 import mlflow
-import psutil
 import pytest
+from procs import descendants
 
 from sweeps.registry import SWEEPS
 from sweeps.runner import plan_trials
@@ -95,17 +95,6 @@ def test_smoke_ablate_heads_sweep_nests_five_children(tmp_path):
     assert "mean" in out.stdout and "resume it: tmcl sweep --resume" in out.stdout
 
 
-def _descendants(pid: int, title: str) -> list[psutil.Process]:
-    found = []
-    for p in psutil.Process(pid).children(recursive=True):
-        try:
-            if any(title in part for part in p.cmdline()):
-                found.append(p)
-        except psutil.Error:
-            pass
-    return found
-
-
 LONG = ["--env", "pendulum", "--preset", "smoke", "--seeds", "1", "--set", "run.iterations=4",
         "--set", "run.episode_len=60", "--set", "plan.candidates=32"]
 
@@ -123,7 +112,7 @@ def test_killed_trial_is_retried_from_its_checkpoint(tmp_path):
             # a trial that has reported a checkpoint: kill its process (Tune's trainable actor)
             ckpts = list((tmp_path / "results").glob("*/*/checkpoint_*"))
             if ckpts:
-                for p in _descendants(proc.pid, "ImplicitFunc"):
+                for p in descendants(proc.pid, "ImplicitFunc"):
                     p.kill()
                     killed = True
                     break

@@ -90,7 +90,8 @@ class FusedStep:
         groups, rows = (E * b, r) if self.adaptive else (E, n)
         out_cols = 2 * D if self.adaptive else D * (1 + self.H)
         self.out_t = torch.empty(groups, out_cols, rows, **kw)
-        self.mean = torch.empty(E, b, r, D, dtype=torch.float32, device=device)
+        shape4 = (E, b, r, D) if self.adaptive else (E, 1, n, D)  # how mean and std view the rows
+        self.mean = torch.empty(shape4, dtype=torch.float32, device=device)
         self.rows = (num_envs, rows_per_env, self.adaptive)
         # the views the step uses, made once
         self.x_obs = self.x[..., :D]
@@ -103,7 +104,7 @@ class FusedStep:
             (self.x if i == 0 else dst[i - 1][..., : w + 1], dst[i][..., :w]) for i in range(n_layers)
         ]
         head_in = w + 1 + self.c_head
-        self.head_in = self.buf_b[..., :head_in].reshape(groups, rows, head_in)  # a view
+        self.head_in = self.buf_b[..., :head_in].view(groups, rows, head_in)
         # [E, B, D, r] (adaptive) or [E, H, D, N] (averaged) views of the transposed output
         self.out_mu = (
             self.out_t[:, :D].view(E, b, D, r) if self.adaptive else self.out_t[:, :D].view(E, 1, D, n)
@@ -169,7 +170,7 @@ class FusedStep:
         self.min_lv = min_lv.expand(shape).contiguous()
         self.min_lv_s2 = (min_lv + log_s2[:, None]).expand(shape).contiguous()
         keep = 1.0 - self.model.absolute_mask  # next = obs * keep + target
-        self.keep = keep.expand(E, num_envs, r, D).contiguous()
+        self.keep = keep.expand(self.mean.shape).contiguous()
 
         if context is not None:
             ctx = context[:, :, None, :].expand(E, num_envs, rows_per_env, context.shape[-1]).to(dt)

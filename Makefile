@@ -10,7 +10,7 @@ export MALLOC_MMAP_THRESHOLD_ ?= 33554432
 export MALLOC_TRIM_THRESHOLD_ ?= 4294967296
 export MALLOC_TOP_PAD_ ?= 268435456
 
-.PHONY: setup run test test-slow lint bench clean
+.PHONY: setup run test test-slow test-browser lint bench clean
 
 setup: $(STAMP)
 
@@ -21,14 +21,20 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[dev]'
 	@touch $(STAMP)
 
+# the main job: T-MCL on Pendulum, quick preset (minutes on 2 cores), tracked in ./mlflow.db
 run: $(STAMP)
-	$(VENV)/bin/tmcl envs
+	$(VENV)/bin/tmcl train --env pendulum --method tmcl --preset quick
 
 test: $(STAMP)
 	$(PY) -m pytest
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -m slow
+
+# the HTML report in real headless Chromium (Debian's package, installed when missing)
+test-browser: $(STAMP)
+	command -v chromium || (apt-get update && apt-get install -y chromium)
+	$(PY) -m pytest -m browser
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check platform workers sweeps dashboards tests bench

@@ -63,7 +63,8 @@ def test_smoke_run_end_to_end(tmp_path):
                 "model/assignment_nmi", "model/assignment_purity", "plan/ms_per_action", "time/iteration_s"]:
         assert steps(c, run.info.run_id, key) == expected, key
     arts = {a.path for a in c.list_artifacts(run.info.run_id)}
-    assert {"config.yaml", "returns.csv", "assignment", "checkpoints", "model"} <= arts
+    assert {"config.yaml", "returns.csv", "assignment", "checkpoints", "model", "video"} <= arts
+    assert run.data.tags["video"].startswith("video/test_episode.gif")
     assign = {a.path for a in c.list_artifacts(run.info.run_id, "assignment")}
     assert {"assignment/iter_000.csv", "assignment/iter_000.png", "assignment/iter_001.png"} <= assign
     # the checkpoint restores: config, model and store

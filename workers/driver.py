@@ -301,7 +301,22 @@ class Experiment:
         self.tracker.artifact(model_path, "model")
         frame = returns_frame(history)
         frame.to_csv(self.run_dir / "returns.csv", index=False)
-        self.tracker.tag("video", "skipped: episode videos are not implemented yet")
+        self._video()
+
+    def _video(self) -> None:
+        """A GIF of one test episode with the final model, or the reason there is none (tag ``video``)."""
+        import imageio.v2 as imageio
+
+        seed = episode_seeds(self.cfg.seed, self.cfg.run.iterations, "test", 0, 1)[0]
+        out = self.ray.get(self.workers[0].record.remote(0, seed, seed, -2, self.learner.get_weights.remote()))
+        if "error" in out:
+            print(f"[tmcl] no episode video: {out['error']}")
+            self.tracker.tag("video", f"skipped: {out['error']}"[:5000])
+            return
+        path = self.run_dir / "test_episode.gif"
+        imageio.mimsave(path, list(out["frames"]), duration=1000.0 / out["fps"], loop=0)
+        self.tracker.artifact(path, "video")
+        self.tracker.tag("video", f"video/test_episode.gif: test group 0, return {out['return']:.1f}")
 
     def shutdown(self) -> None:
         for a in [*self.workers, self.learner]:

@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import os
 
+import numpy as np
 import torch
 
+from tmcl import envs as tenvs
 from tmcl.collect import collect
 from tmcl.config import ExperimentConfig
 from tmcl.experiment import make_agent, make_envs, make_model, set_threads
@@ -18,6 +20,7 @@ from tmcl.experiment import make_agent, make_envs, make_model, set_threads
 
 class RolloutWorker:
     def __init__(self, config: dict, worker_index: int):
+        os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering for the episode video
         self.cfg = ExperimentConfig.model_validate(config)
         self.worker_index = worker_index
         self.threads = set_threads(self.cfg, self.cfg.run.num_workers)
@@ -70,3 +73,33 @@ class RolloutWorker:
             "planned_actions": stats.planned_actions,
             "worker_index": self.worker_index,
         }
+
+    def record(
+        self, test_group: int, seed: int, noise_seed: int, weights_version: int, weights: dict, every: int = 2,
+        size: int = 160,
+    ) -> dict:
+        """One test episode planned alone (B = 1), rendered every ``every`` steps as ``size`` x ``size`` RGB
+        frames; ``{"frames": uint8 [T, size, size, 3], "return": float}``, or ``{"error": why}`` where
+        rendering does not work (MuJoCo needs ``MUJOCO_GL=egl`` and an EGL library)."""
+        self._set_weights(weights_version, weights)
+        try:
+            kw = {"size": size} if self.cfg.env in ("pendulum", "cartpole_swingup") else {"width": size, "height": size}
+            env = tenvs.make(self.cfg.env, split="test", test_group=test_group, render_mode="rgb_array", **kw)
+            obs, _ = env.reset(seed=seed)
+            frames = [env.render()]
+        except Exception as e:  # no GL context, no EGL: a reason, not a failed run
+            return {"error": f"{type(e).__name__}: {e}"}
+        agent = make_agent(self.cfg, self.model, 1)
+        agent.noise.generator.manual_seed(noise_seed)
+        agent.reset()
+        total, t, done = 0.0, 0, False
+        limit = self.cfg.run.episode_len or np.inf
+        while not done and t < limit:
+            action = agent.act(obs[None].astype(np.float32))[0]
+            next_obs, reward, term, trunc, _ = env.step(action)
+            agent.observe(obs[None], action[None], next_obs[None])
+            obs, total, t, done = next_obs, total + reward, t + 1, term or trunc
+            if t % every == 0:
+                frames.append(env.render())
+        env.close()
+        return {"frames": np.stack(frames), "return": total, "fps": env.metadata.get("render_fps", 30) / every}

@@ -73,6 +73,7 @@ def _summary(summary) -> None:
     print(f"\nunseen-env return: {final:.1f} (final iteration)   random actions: {summary.random_return:.1f}")
     print(f"run dir: {summary.run_dir}   MLflow run: {summary.run_id}")
     print(f"browse it:  mlflow ui --backend-store-uri {summary.tracking_uri}")
+    print(f"report: tmcl report --runs {summary.run_id} --tracking-uri {summary.tracking_uri} --out reports/{summary.run_id}")
 
 
 def _fmt(v) -> str:
@@ -133,7 +134,24 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     print(f"\nsweep dir: {result.path}   MLflow parent run: {result.parent_run_id}")
     print(f"resume it: tmcl sweep --resume {result.path}")
     print(f"browse it: mlflow ui --backend-store-uri {result.tracking_uri}")
+    print(f"report: tmcl report --sweep {result.parent_run_id} --tracking-uri {result.tracking_uri} "
+          f"--out reports/{result.path.name}")
     return 1 if len(failed) else 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from dashboards import report  # MLflow, pandas and matplotlib only for this command
+
+    run_ids = args.runs.split(",") if args.runs is not None else None
+    rep = report.report(args.out, args.tracking_uri, args.experiment, args.sweep, run_ids)
+    print()
+    print(rep.results_markdown)
+    for note in rep.notes:
+        print(f"left out: {note}")
+    print(f"report: {rep.html}   figures and tables beside it in {rep.out_dir}")
+    if rep.logged_to:
+        print(f"logged to the sweep's parent run {rep.logged_to} (artifacts report/)")
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -170,6 +188,15 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--storage-path", default=None, help="Tune storage (default results/sweeps; shared on clusters)")
     w.set_defaults(func=cmd_sweep)
 
+    rp = sub.add_parser("report", help="figures, tables and an HTML report of tracked runs")
+    which = rp.add_mutually_exclusive_group(required=True)
+    which.add_argument("--experiment", help="every finished run of this MLflow experiment")
+    which.add_argument("--sweep", metavar="RUN_ID", help="the runs of a sweep, by its parent run id")
+    which.add_argument("--runs", metavar="ID,...", help="these run ids, comma separated")
+    rp.add_argument("--tracking-uri", default=None, help="MLflow URI (default $MLFLOW_TRACKING_URI or sqlite:///mlflow.db)")
+    rp.add_argument("--out", required=True, metavar="DIR", help="where report.html and its figures and tables go")
+    rp.set_defaults(func=cmd_report)
+
     r = sub.add_parser("resume", help="continue an interrupted run from its last completed iteration")
     r.add_argument("run_dir")
     r.add_argument("--no-progress", action="store_true")
@@ -178,7 +205,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # errors that are the user's to fix: a clear message and exit code 2, no traceback
-USER_ERRORS = ("ConfigError", "TrackingError", "RunDirError", "CheckpointError")
+USER_ERRORS = ("ConfigError", "TrackingError", "RunDirError", "CheckpointError", "SelectionError")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

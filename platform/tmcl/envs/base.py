@@ -36,6 +36,14 @@ def resolve_params(
     return values
 
 
+def canvas(size: int):
+    """A white square image and its drawing context, for the classic envs' ``rgb_array`` frames."""
+    from PIL import Image, ImageDraw
+
+    img = Image.new("RGB", (size, size), (255, 255, 255))
+    return img, ImageDraw.Draw(img)
+
+
 class RandomizedParam:
     """Mixin for a gymnasium env whose physical parameter is re-drawn at every reset.
 

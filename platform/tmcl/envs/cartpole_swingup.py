@@ -8,7 +8,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from .base import RandomizedParam
+from .base import RandomizedParam, canvas
 from .spec import EnvSpec, ModelTransforms
 
 DT, G, FRICTION, POLE_LEN, FORCE_MAG, X_LIMIT = 0.01, 9.82, 0.1, 0.6, 10.0, 2.4
@@ -43,11 +43,12 @@ SPEC = EnvSpec(
 class CartPoleSwingUpEnv(RandomizedParam, gym.Env):
     """obs = [x, x_dot, cos theta, sin theta, theta_dot] (theta = 0 upright); force = 10 a."""
 
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": round(1 / DT)}
     spec_data = SPEC
 
-    def __init__(self, split="train", test_group=None, params=None):
+    def __init__(self, split="train", test_group=None, params=None, render_mode=None, size=200):
         self._init_params(split, test_group, params)
+        self.render_mode, self.size = render_mode, size
         high = np.full(5, np.inf)
         self.observation_space = gym.spaces.Box(-high, high, dtype=np.float64)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), dtype=np.float32)
@@ -81,3 +82,18 @@ class CartPoleSwingUpEnv(RandomizedParam, gym.Env):
         next_obs = self._obs()
         terminated = self._terminated(obs, act, next_obs)
         return next_obs, self._reward(obs, act, next_obs), terminated, False, {"param": self.param}
+
+    def render(self):
+        """An ``rgb_array`` frame: the track (|x| <= 2.4), the cart and the pole."""
+        if self.render_mode != "rgb_array":
+            return None
+        img, draw = canvas(self.size)
+        scale = self.size / (2 * X_LIMIT + 2 * POLE_LEN)
+        x0, y0 = self.size / 2 + scale * self._state[0], self.size * 0.6
+        draw.line([(self.size / 2 - scale * X_LIMIT, y0), (self.size / 2 + scale * X_LIMIT, y0)], fill=(0, 0, 0))
+        w, h = scale * 0.4, scale * 0.2
+        draw.rectangle([x0 - w / 2, y0 - h / 2, x0 + w / 2, y0 + h / 2], fill=(77, 77, 204))
+        th = self._state[2]
+        tip = (x0 + scale * POLE_LEN * math.sin(th), y0 - scale * POLE_LEN * math.cos(th))
+        draw.line([(x0, y0), tip], fill=(204, 77, 77), width=max(2, self.size // 40))
+        return np.asarray(img)

@@ -8,7 +8,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from .base import RandomizedParam
+from .base import RandomizedParam, canvas
 from .spec import EnvSpec, ModelTransforms
 
 DT, G, MASS, MAX_SPEED, MAX_TORQUE = 0.05, 10.0, 1.0, 8.0, 2.0
@@ -40,11 +40,12 @@ SPEC = EnvSpec(
 class PendulumEnv(RandomizedParam, gym.Env):
     """obs = [cos theta, sin theta, theta_dot] (theta = 0 upright); action in [-1, 1] -> torque 2a."""
 
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": round(1 / DT)}
     spec_data = SPEC
 
-    def __init__(self, split="train", test_group=None, params=None):
+    def __init__(self, split="train", test_group=None, params=None, render_mode=None, size=200):
         self._init_params(split, test_group, params)
+        self.render_mode, self.size = render_mode, size
         high = np.array([1.0, 1.0, MAX_SPEED])
         self.observation_space = gym.spaces.Box(-high, high, dtype=np.float64)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), dtype=np.float32)
@@ -73,3 +74,16 @@ class PendulumEnv(RandomizedParam, gym.Env):
         self._state = np.array([th_new, np.clip(thdot_new, -MAX_SPEED, MAX_SPEED)])
         next_obs = self._obs()
         return next_obs, self._reward(obs, act, next_obs), False, False, {"param": self.param}
+
+    def render(self):
+        """An ``rgb_array`` frame: the pole (its drawn length proportional to the real one) and the torque."""
+        if self.render_mode != "rgb_array":
+            return None
+        img, draw = canvas(self.size)
+        c, scale = self.size / 2, self.size / 2 / 2.0  # the longest test pole (1.75) fits
+        th = self._state[0]
+        tip = (c + scale * self.param * math.sin(th), c - scale * self.param * math.cos(th))
+        draw.line([(c, c), tip], fill=(204, 77, 77), width=max(2, self.size // 25))
+        r = self.size // 40 + 1
+        draw.ellipse([c - r, c - r, c + r, c + r], fill=(0, 0, 0))
+        return np.asarray(img)

@@ -99,6 +99,7 @@ LONG = ["--env", "pendulum", "--preset", "smoke", "--seeds", "1", "--set", "run.
         "--set", "run.episode_len=60", "--set", "plan.candidates=32"]
 
 
+@pytest.mark.slow
 def test_killed_trial_is_retried_from_its_checkpoint(tmp_path):
     proc = subprocess.Popen(
         [sys.executable, "-m", "tmcl.cli", "sweep", "ablate-heads", *LONG, "--storage-path", "results"],
@@ -132,6 +133,7 @@ def test_killed_trial_is_retried_from_its_checkpoint(tmp_path):
         assert steps == [120, 240, 360, 480], steps  # 2 episodes x 60 steps per iteration; retried from the checkpoint: no iteration twice
 
 
+@pytest.mark.slow
 def test_interrupted_sweep_resumes_without_rerunning_finished_trials(tmp_path):
     proc = subprocess.Popen(
         [sys.executable, "-m", "tmcl.cli", "sweep", "ablate-heads", *LONG, "--storage-path", "results",

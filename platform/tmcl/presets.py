@@ -50,7 +50,6 @@ PRESETS: dict[str, Preset] = {
                 "plan.horizon": 15,
                 "plan.particles_per_member": 1,
                 "train.epochs": 20,
-                "run.eval_episodes": 5,
                 "run.envs_per_worker": 10,
             },
             _PENDULUM_EPOCHS,

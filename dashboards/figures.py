@@ -1,0 +1,220 @@
+"""The report's figures (matplotlib, headless), one look for all: each function takes frames from
+:mod:`dashboards.load` / :mod:`dashboards.tables` and returns a Figure. Nothing here reads MLflow."""
+
+from __future__ import annotations
+
+import functools
+import textwrap
+from collections.abc import Mapping, Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+
+from sweeps.registry import COMPARE_METHODS  # noqa: E402
+
+from . import tables  # noqa: E402
+
+STYLE = {
+    "figure.dpi": 110,
+    "savefig.dpi": 110,
+    "font.size": 9,
+    "axes.titlesize": 10,
+    "axes.labelsize": 9,
+    "axes.spines.top": False,
+    "axes.spines.right": False,
+    "axes.grid": True,
+    "grid.alpha": 0.3,
+    "legend.fontsize": 8,
+    "legend.frameon": False,
+}
+# one colour per method everywhere (tab10), the variants of a method in a second palette
+METHOD_COLORS = dict(zip(COMPARE_METHODS, plt.get_cmap("tab10").colors, strict=False))
+HEATMAP = "Blues"
+PANEL = (3.6, 2.8)  # inches per panel
+ASSIGNMENT_COLUMNS = 3
+
+
+def colors(labels: Sequence[str]) -> dict[str, tuple]:
+    """A fixed colour per method; labels that are not a method (ablation variants) take Dark2 in order."""
+    extra = iter(plt.get_cmap("Dark2").colors * 4)
+    return {lab: METHOD_COLORS[lab] if lab in METHOD_COLORS else next(extra) for lab in labels}
+
+
+def styled(fn):
+    """Run a figure function under STYLE (rcParams apply to what is drawn while they are set)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with plt.rc_context(STYLE):
+            return fn(*args, **kwargs)
+
+    return wrapper
+
+
+def _panels(n_rows: int, n_cols: int, scale: tuple[float, float] = PANEL):
+    fig, axes = plt.subplots(n_rows, n_cols, figsize=(scale[0] * n_cols, scale[1] * n_rows), squeeze=False,
+                             layout="constrained")
+    return fig, axes
+
+
+def _titles(runs_or_history: pd.DataFrame) -> dict[str, str]:
+    first = runs_or_history.drop_duplicates("variant").set_index("variant")["method"]
+    return {v: tables.variant_title(v, m) for v, m in first.items()}
+
+
+@styled
+def learning_curves(history: pd.DataFrame, metric: str, ylabel: str, title: str) -> Figure:
+    """``metric`` vs training env steps, mean and std over seeds per method (variant), one panel per env;
+    the final mean is marked and drawn dotted across the panel (paper Fig. 3: "performance at
+    convergence"). Seeds are aligned by iteration (episodes that terminate early give seeds different
+    env-step counts; the x position is their mean)."""
+    envs = tables.env_order(history["env"].unique())
+    labels = tables.label_order(history.drop_duplicates("run_id"))
+    col, names = colors(labels), _titles(history)
+    fig, axes = _panels(1, len(envs))
+    for ax, env in zip(axes[0], envs, strict=True):
+        for lab in labels:
+            h = history[(history["env"] == env) & (history["variant"] == lab)].dropna(subset=[metric])
+            if h.empty:
+                continue
+            g = h.groupby("iteration")
+            x, m, s, n = g["env_steps"].mean(), g[metric].mean(), g[metric].std(ddof=0), h["run_id"].nunique()
+            ax.plot(x, m, color=col[lab], lw=1.6, label=f"{names[lab]} (n={n})")
+            ax.fill_between(x, m - s, m + s, color=col[lab], alpha=0.18, lw=0)
+            ax.axhline(m.iloc[-1], color=col[lab], ls=":", lw=1.0)
+            ax.plot(x.iloc[-1], m.iloc[-1], "o", color=col[lab], ms=4)
+        ax.set_title(env)
+        ax.set_xlabel("training env steps")
+        ax.set_ylabel(ylabel)
+    axes[0, -1].legend(loc="center left", bbox_to_anchor=(1.02, 0.5))
+    fig.suptitle(title)
+    return fig
+
+
+def _heatmap(ax, mean: pd.DataFrame, std: pd.DataFrame | None, title: str) -> None:
+    values = mean.to_numpy()
+    ax.imshow(values, vmin=0.0, vmax=1.0, cmap=HEATMAP, aspect="auto")
+    ax.set_xticks(range(values.shape[1]), [c.replace("head", "") for c in mean.columns])
+    ax.set_yticks(range(values.shape[0]), [f"{p:g}" for p in mean.index])
+    ax.set_xlabel("head")
+    ax.set_ylabel(mean.index.name)
+    ax.grid(False)
+    for i, j in np.ndindex(values.shape):
+        v = values[i, j]
+        if np.isnan(v):
+            ax.text(j, i, "–", ha="center", va="center", fontsize=8)
+            continue
+        text = f"{v:.2f}" if std is None else f"{v:.2f}\n±{std.iat[i, j]:.2f}"
+        ax.text(j, i, text, ha="center", va="center", fontsize=7 if std is not None else 8,
+                color="white" if v > 0.6 else "black")
+    ax.set_title(title)
+
+
+@styled
+def assignment_tables(panels: Sequence[tuple[str, pd.DataFrame, pd.DataFrame | None]], title: str) -> Figure:
+    """Annotated heatmaps side by side (MCL next to T-MCL, paper Figs. 4-5), at most
+    ASSIGNMENT_COLUMNS a row: (panel title, mean table [param x head], std over seeds or None).
+    Cell (i, j): fraction of parameter i's training windows assigned to head j."""
+    params = max(len(m) for _, m, _ in panels)
+    heads = max(m.shape[1] for _, m, _ in panels)
+    cols = min(len(panels), ASSIGNMENT_COLUMNS)
+    fig, axes = _panels(-(-len(panels) // cols), cols, (1.4 + 0.6 * heads, 1.3 + 0.45 * params))
+    for ax in axes.ravel()[len(panels):]:
+        ax.set_axis_off()
+    for ax, (name, mean, std) in zip(axes.ravel(), panels, strict=False):
+        _heatmap(ax, mean, std, name)
+    fig.colorbar(axes[0, 0].images[0], ax=axes.ravel().tolist(), fraction=0.04, label="fraction")
+    fig.suptitle(title)
+    return fig
+
+
+def _means(ax, finals: pd.DataFrame, labels: Sequence[str], names: Mapping[str, str], metric: str) -> None:
+    """Mean and std over seeds of each label's final ``metric`` (a marker with error bars, the seeds as
+    dots beside it): returns are negative in some envs, where bars from zero would hide the differences."""
+    col = colors(labels)
+    for i, lab in enumerate(labels):
+        v = finals.loc[finals["variant"] == lab, metric].to_numpy()
+        ax.errorbar(i, v.mean(), yerr=v.std(), fmt="s", ms=7, color=col[lab], capsize=4, lw=1.5)
+        ax.plot(np.full(len(v), i + 0.15), v, ".", color="0.3", ms=4)
+    ax.set_xticks(range(len(labels)), [textwrap.fill(names[lab], 12) + f"\n(n={(finals['variant'] == lab).sum()})"
+                                       for lab in labels], fontsize=7)
+    ax.set_xlim(-0.5, len(labels) - 0.5)
+
+
+@styled
+def method_ablations(runs: pd.DataFrame, metric: str = tables.METRIC) -> Figure | None:
+    """Final unseen return of the methods each of paper Fig. 6 a-c compares (mean and std over seeds,
+    dots: seeds), one row per env; None when no panel has two of its methods."""
+    envs = tables.env_order(runs["env"].unique())
+    present = {p: [m for m in ms if m in set(runs["variant"])] for p, ms in tables.METHOD_ABLATIONS.items()}
+    present = {p: ms for p, ms in present.items() if len(ms) >= 2}
+    if not present:
+        return None
+    names = _titles(runs)
+    fig, axes = _panels(len(envs), len(present), (3.0, 2.6))
+    for r, env in enumerate(envs):
+        for c, (panel, ms) in enumerate(present.items()):
+            _means(axes[r, c], runs[runs["env"] == env], ms, names, metric)
+            axes[r, c].set_title(f"{panel}: {env}")
+            axes[r, c].set_ylabel("final unseen-env return")
+    fig.suptitle("Method ablations (paper Fig. 6 a-c)")
+    return fig
+
+
+@styled
+def hyperparameter_ablations(ablations: Mapping[str, pd.DataFrame], metric: str = tables.METRIC) -> Figure | None:
+    """Final unseen return vs the ablated key (paper Fig. 7: H, M, N), mean and std over seeds; one column
+    per key, one row per env. ``ablations``: key -> the runs of that ablation (``tables.ablation_runs``)."""
+    ablations = {k: a for k, a in ablations.items() if len(a)}
+    if not ablations:
+        return None
+    envs = tables.env_order(pd.concat(ablations.values())["env"].unique())
+    names = {"model.num_heads": "prediction heads H", "train.segment_len": "T-MCL horizon M",
+             "plan.selection_len": "adaptive planning horizon N"}
+    fig, axes = _panels(len(envs), len(ablations))
+    for c, (key, runs) in enumerate(ablations.items()):
+        for r, env in enumerate(envs):
+            ax, e = axes[r, c], runs[runs["env"] == env]
+            if e.empty:
+                ax.set_axis_off()
+                continue
+            g = e.groupby(key)[metric]
+            x = g.mean().index.to_numpy(dtype=float)
+            ax.errorbar(x, g.mean(), yerr=g.std(ddof=0), fmt="o-", color=METHOD_COLORS["tmcl"], capsize=3)
+            for xv, n in zip(x, g.count(), strict=True):
+                ax.annotate(f"n={n}", (xv, g.mean().loc[xv]), textcoords="offset points", xytext=(3, 4),
+                            fontsize=7)
+            ax.set_xticks(x, [f"{v:g}" for v in x])
+            ax.set_xlabel(f"{names.get(key, key)} ({key})")
+            ax.set_ylabel("final unseen-env return")
+            ax.set_title(env)
+    fig.suptitle("Hyperparameter ablations (paper Fig. 7)")
+    return fig
+
+
+@styled
+def context_embedding(points: pd.DataFrame, param_name: str, title: str, explained: Sequence[float]) -> Figure:
+    """Context vectors of test-env steps in 2-D (columns pc1, pc2, param), coloured by the true
+    parameter (paper Fig. 6d, with PCA in place of t-SNE)."""
+    params = sorted(points["param"].unique())
+    cmap = plt.get_cmap("viridis")
+    fig, axes = _panels(1, 1, (4.6, 3.6))
+    ax = axes[0, 0]
+    for i, p in enumerate(params):
+        q = points[points["param"] == p]
+        ax.scatter(q["pc1"], q["pc2"], s=6, alpha=0.6, color=cmap(i / max(len(params) - 1, 1)), label=f"{p:g}")
+    ax.set_xlabel(f"PC 1 ({100 * explained[0]:.0f}% of variance)")
+    ax.set_ylabel(f"PC 2 ({100 * explained[1]:.0f}% of variance)")
+    ax.legend(title=param_name, loc="center left", bbox_to_anchor=(1.02, 0.5), markerscale=2)
+    ax.set_title(title)
+    return fig
+
+
+def save(fig: Figure, path) -> None:
+    fig.savefig(path, format="png")
+    plt.close(fig)

@@ -1,0 +1,307 @@
+"""MLflow runs -> tidy pandas frames: the one place that knows how runs are laid out.
+
+A run (``workers/driver.py``, ``sweeps/runner.py``) is named ``<method>-<env>-s<seed>``; its tags are
+``env``, ``method``, ``seed``, ``preset`` (in sweeps also ``sweep``, ``variant`` and
+``mlflow.parentRunId``); its params are the flat config (``model.num_heads`` ...), plus ``swept.<key>``
+in sweeps. Every iteration logs its metrics at step = training env steps so far, ``test/random_return``
+is logged once at step 0, and MLflow's system metrics (``system/*``) have steps of their own. Artifacts:
+``assignment/iter_XXX.csv`` (member, <param name>, head0..), ``model/model.pt``, ``config.yaml``.
+A sweep's parent run has the tags ``sweep``, ``env``, ``preset``, ``seeds`` and no ``method``.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+# the config keys the figures and tables group or compare by
+PARAMS_OF_INTEREST = (
+    "model.num_heads",
+    "train.segment_len",
+    "plan.selection_len",
+    "plan.head_selection",
+    "model.context_at",
+    "train.oracle",
+)
+# identify a run, not the experiment it runs: left out when configs are compared
+RUN_KEYS = ("env", "method", "seed")
+SWEPT_PREFIX = "swept."
+# logged once, not per iteration
+ONCE = {"test/random_return": "random_return"}
+_ASSIGNMENT = re.compile(r"^assignment/iter_(\d+)\.csv$")
+
+
+class SelectionError(LookupError):
+    """The runs asked for do not exist or there are none; the message says what is there."""
+
+
+@dataclass
+class RunSet:
+    """The selected runs of one tracking store, and their frames.
+
+    ``history``: one row per run and iteration: run_id, run_name, env, method, seed, variant, the swept
+    keys (as columns, named by their config key), env_steps (the MLflow step), iteration and every
+    per-iteration metric under its MLflow name (``test/return``, ``model/loss`` ...).
+    ``runs``: one row per run: identity, status, the params of interest and the swept keys, the number
+    of iterations, the final (last iteration's) value of every metric and ``random_return``.
+    """
+
+    tracking_uri: str
+    label: str  # experiment name, sweep name, or "runs"
+    source: str  # "experiment" | "sweep" | "runs"
+    mlflow_runs: list[Any]
+    parent: Any | None = None
+    skipped: list[str] = field(default_factory=list)  # unfinished runs left out, as "name (STATUS)"
+
+    @cached_property
+    def client(self):
+        import mlflow
+
+        return mlflow.MlflowClient(self.tracking_uri)
+
+    @property
+    def run_ids(self) -> list[str]:
+        return [r.info.run_id for r in self.mlflow_runs]
+
+    def run(self, run_id: str):
+        return next(r for r in self.mlflow_runs if r.info.run_id == run_id)
+
+    def params(self, run_id: str) -> dict[str, str]:
+        """The flat config as logged (strings), without the ``swept.*`` copies."""
+        return {k: v for k, v in self.run(run_id).data.params.items() if not k.startswith(SWEPT_PREFIX)}
+
+    @cached_property
+    def swept_keys(self) -> list[str]:
+        keys: list[str] = []
+        for r in self.mlflow_runs:
+            for k in sorted(r.data.params):
+                if k.startswith(SWEPT_PREFIX) and k[len(SWEPT_PREFIX):] not in keys:
+                    keys.append(k[len(SWEPT_PREFIX):])
+        return keys
+
+    # ----- frames ------------------------------------------------------------------------------------
+    @cached_property
+    def history(self) -> pd.DataFrame:
+        frames = [self._run_history(r) for r in self.mlflow_runs]
+        frame = pd.concat(frames, ignore_index=True)
+        ident = ["run_id", "run_name", "env", "method", "seed", "variant", *self.swept_keys, "env_steps",
+                 "iteration"]
+        metrics = sorted(c for c in frame.columns if c not in ident)
+        return frame[ident + metrics]
+
+    def _run_history(self, r) -> pd.DataFrame:
+        info, tags = r.info, r.data.tags
+        keys = sorted(k for k in r.data.metrics if not k.startswith("system/") and k not in ONCE)
+        series = {}
+        for key in keys:
+            by_step: dict[int, tuple[int, float]] = {}
+            for m in self.client.get_metric_history(info.run_id, key):
+                # a resumed run may log an iteration twice: the later value wins
+                if m.step not in by_step or m.timestamp >= by_step[m.step][0]:
+                    by_step[m.step] = (m.timestamp, m.value)
+            series[key] = pd.Series({s: v for s, (_, v) in by_step.items()}, dtype=float)
+        frame = pd.DataFrame(series).sort_index()
+        frame = frame[frame["iteration"].notna()] if "iteration" in frame else frame.iloc[0:0]
+        frame.index.name = "env_steps"
+        frame = frame.reset_index()
+        frame["iteration"] = frame["iteration"].astype(int)
+        frame["env_steps"] = frame["env_steps"].astype(int)
+        ident = {"run_id": info.run_id, "run_name": info.run_name, "env": tags.get("env"),
+                 "method": tags.get("method"), "seed": int(tags.get("seed", -1)),
+                 "variant": tags.get("variant") or tags.get("method")}
+        ident.update({k: parse_value(r.data.params.get(SWEPT_PREFIX + k)) for k in self.swept_keys})
+        return frame.assign(**ident)
+
+    @cached_property
+    def runs(self) -> pd.DataFrame:
+        hist = self.history
+        last = hist.sort_values(["run_id", "iteration"]).groupby("run_id", sort=False).tail(1).set_index("run_id")
+        metrics = [c for c in hist.columns if "/" in c]
+        rows = []
+        for r in self.mlflow_runs:
+            info, tags, params = r.info, r.data.tags, r.data.params
+            row: dict[str, Any] = {
+                "run_id": info.run_id, "run_name": info.run_name, "experiment_id": info.experiment_id,
+                "status": info.status, "env": tags.get("env"), "method": tags.get("method"),
+                "seed": int(tags.get("seed", -1)), "variant": tags.get("variant") or tags.get("method"),
+                "preset": tags.get("preset"), "sweep": tags.get("sweep"),
+                "parent_run_id": tags.get("mlflow.parentRunId"),
+                "swept": ",".join(k[len(SWEPT_PREFIX):] for k in sorted(params) if k.startswith(SWEPT_PREFIX)),
+            }
+            row.update({k: parse_value(params.get(k)) for k in PARAMS_OF_INTEREST})
+            row.update({k: parse_value(params.get(SWEPT_PREFIX + k)) for k in self.swept_keys
+                        if k not in PARAMS_OF_INTEREST})
+            n = int((hist["run_id"] == info.run_id).sum())
+            row["iterations"] = n
+            row["env_steps"] = int(last.at[info.run_id, "env_steps"]) if n else 0
+            row.update({m: (last.at[info.run_id, m] if n else float("nan")) for m in metrics})
+            row.update({name: r.data.metrics.get(key, float("nan")) for key, name in ONCE.items()})
+            rows.append(row)
+        return pd.DataFrame(rows)
+
+    # ----- artifacts ---------------------------------------------------------------------------------
+    def assignment(self, run_id: str) -> pd.DataFrame | None:
+        """The run's last assignment table (member, <param name>, head0..), or None if it logged none."""
+        found = [(int(m.group(1)), a.path) for a in self.client.list_artifacts(run_id, "assignment")
+                 if (m := _ASSIGNMENT.match(a.path))]
+        if not found:
+            return None
+        with tempfile.TemporaryDirectory() as d:
+            return pd.read_csv(self._download(run_id, max(found)[1], d))
+
+    def model(self, run_id: str):
+        """The run's final dynamics model (``model/model.pt``), or None if it has none."""
+        from tmcl.models import DynamicsEnsemble
+
+        if not any(a.path == "model/model.pt" for a in self.client.list_artifacts(run_id, "model")):
+            return None
+        with tempfile.TemporaryDirectory() as d:
+            return DynamicsEnsemble.load(self._download(run_id, "model/model.pt", d))
+
+    def _download(self, run_id: str, path: str, dst: str) -> str:
+        # MLflow draws a progress bar per file on stderr; the report prints its own steps
+        old = os.environ.get("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR")
+        os.environ["MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR"] = "false"
+        try:
+            return self.client.download_artifacts(run_id, path, dst)
+        finally:
+            if old is None:
+                del os.environ["MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR"]
+            else:
+                os.environ["MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR"] = old
+
+    # ----- where to browse them ----------------------------------------------------------------------
+    def run_url(self, run_id: str) -> str | None:
+        """The MLflow UI page of a run on an http(s) server; None for a local store."""
+        if not self.tracking_uri.startswith(("http://", "https://")):
+            return None
+        r = self.run(run_id)
+        return f"{self.tracking_uri.rstrip('/')}/#/experiments/{r.info.experiment_id}/runs/{run_id}"
+
+    @property
+    def ui_command(self) -> str | None:
+        """How to browse a local store; None for a server (its pages are linked instead)."""
+        if self.tracking_uri.startswith(("http://", "https://")):
+            return None
+        return f"mlflow ui --backend-store-uri {self.tracking_uri}"
+
+    def log_to_parent(self, folder: str | Path, artifact_path: str = "report") -> None:
+        """Every file in ``folder`` as artifacts of the sweep's parent run (through the client: there is
+        no active run in this process)."""
+        if self.parent is None:
+            raise SelectionError("only a sweep's runs have a parent run to log to")
+        self.client.log_artifacts(self.parent.info.run_id, str(folder), artifact_path)
+
+
+def parse_value(s: str | None) -> Any:
+    """A logged param back to a number, bool or None where it was one (params are strings)."""
+    if s is None:
+        return None
+    for cast in (int, float):
+        try:
+            return cast(s)
+        except ValueError:
+            pass
+    return {"True": True, "False": False, "None": None}.get(s, s)
+
+
+# ----- selecting runs -----------------------------------------------------------------------------
+def select(
+    tracking_uri: str | None = None,
+    experiment: str | None = None,
+    sweep: str | None = None,
+    run_ids: Sequence[str] | None = None,
+) -> RunSet:
+    """The runs of an experiment (by name), of a sweep (its parent run id), or a list of run ids.
+
+    An experiment or a sweep gives its finished experiment runs (a sweep's parent run is not one; runs
+    still going or failed are listed in ``skipped``); run ids give exactly those runs. Raises
+    :class:`SelectionError` for an unknown experiment or run id and for an empty selection."""
+    import mlflow
+    from mlflow.exceptions import MlflowException
+
+    from workers.tracking import resolve_uri
+
+    if sum(x is not None for x in (experiment, sweep, run_ids)) != 1:
+        raise SelectionError("select the runs one way: an experiment name, a sweep's parent run id, or run ids")
+    uri = resolve_uri(tracking_uri)
+    _check_store(uri)
+    client = mlflow.MlflowClient(uri)
+
+    def get_run(run_id: str):
+        try:
+            run = client.get_run(run_id)
+        except MlflowException:
+            run = None
+        if run is None or run.info.lifecycle_stage != "active":
+            raise SelectionError(f"no run with id {run_id!r} in {uri}") from None
+        return run
+
+    parent = None
+    if experiment is not None:
+        exp = client.get_experiment_by_name(experiment)
+        if exp is None:
+            names = ", ".join(e.name for e in client.search_experiments()) or "none"
+            raise SelectionError(f"no MLflow experiment named {experiment!r} in {uri} (experiments there: {names})")
+        found, label = _search(client, [exp.experiment_id]), experiment
+        where = f"experiment {experiment!r}"
+    elif sweep is not None:
+        parent = get_run(sweep)
+        if "method" in parent.data.tags or "sweep" not in parent.data.tags:
+            raise SelectionError(f"run {sweep} is not a sweep's parent run: select it with --runs {sweep}")
+        found = _search(client, [parent.info.experiment_id], f"tags.`mlflow.parentRunId` = '{sweep}'")
+        label, where = parent.data.tags["sweep"], f"sweep {parent.data.tags['sweep']!r} (parent run {sweep})"
+    else:
+        ids = [i.strip() for i in run_ids if i.strip()]
+        if not ids:
+            raise SelectionError("no run ids given: pass --runs ID[,ID...]")
+        found, label, where = [get_run(i) for i in dict.fromkeys(ids)], "runs", "the run ids given"
+        for r in found:
+            if "method" not in r.data.tags:
+                hint = f": it is a sweep's parent run, select it with --sweep {r.info.run_id}" if "sweep" in r.data.tags else ""
+                raise SelectionError(f"run {r.info.run_id} is not a tmcl experiment run (no 'method' tag){hint}")
+    runs = [r for r in found if "method" in r.data.tags]
+    skipped = []
+    if run_ids is None:
+        skipped = [f"{r.info.run_name} ({r.info.status})" for r in runs if r.info.status != "FINISHED"]
+        runs = [r for r in runs if r.info.status == "FINISHED"]
+    runs.sort(key=lambda r: (r.data.tags.get("env", ""), r.data.tags.get("method", ""), r.info.run_name))
+    if not runs:
+        extra = f"; not finished: {', '.join(skipped)}" if skipped else ""
+        raise SelectionError(f"{where} in {uri} has no finished tmcl runs{extra}")
+    rs = RunSet(uri, label, "experiment" if experiment else "sweep" if sweep else "runs", runs, parent, skipped)
+    empty = [r.info.run_name for r in runs if "iteration" not in r.data.metrics]
+    if empty:
+        raise SelectionError(f"run(s) {', '.join(empty)} logged no iteration: nothing to report")
+    return rs
+
+
+def _search(client, experiment_ids: list[str], filter_string: str = "") -> list:
+    runs, token = [], None
+    while True:
+        page = client.search_runs(experiment_ids, filter_string, max_results=1000, page_token=token)
+        runs += list(page)
+        token = page.token
+        if not token:
+            return runs
+
+
+def _check_store(uri: str) -> None:
+    """Reading must not create: MLflow makes a new, empty SQLite store at a path that has none."""
+    from workers.tracking import TrackingError, check_reachable
+
+    if uri.startswith("sqlite:///"):
+        path = Path(uri[len("sqlite:///"):])
+        if not path.is_file():
+            raise TrackingError(f"no MLflow store at {path} (from --tracking-uri {uri}): pass the store "
+                                "the runs were tracked in")
+    else:
+        check_reachable(uri)

@@ -1,0 +1,262 @@
+"""The report of a selection of runs: OUT_DIR/report.html (self-contained: images as data URIs), and
+beside it every figure (PNG) and table (CSV, markdown); a sweep's report is also logged as artifacts
+``report/...`` of the sweep's parent run."""
+
+from __future__ import annotations
+
+import base64
+import html
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pandas as pd
+
+from tmcl import envs as tenvs
+
+from . import context, figures, tables
+from .load import PARAMS_OF_INTEREST, RunSet, select
+
+# (file, heading, caption) of every figure the report can hold, in the paper's order
+FIGURES = {
+    "unseen_returns": ("Returns on unseen environments (paper Fig. 3)",
+                       "Mean (line) and std (band) over seeds of the average return on the test groups; "
+                       "the dotted line and dot mark the final value."),
+    "train_returns": ("Returns on training environments",
+                      "Average return of the training episodes collected in each iteration, mean and std over seeds."),
+    "assignment": ("Assignment of training trajectories to heads (paper Figs. 4-5)",
+                   "Member 0's fraction of each training parameter's windows assigned to each head in the final "
+                   "iteration; over several seeds, each seed's heads are aligned to the first seed's (best "
+                   "permutation) and the cells show mean ± std."),
+    "method_ablations": ("Method ablations (paper Fig. 6 a-c)",
+                         "Final unseen-env return: mean and std over seeds (squares and error bars), single seeds (dots)."),
+    "hyperparameter_ablations": ("Hyperparameter ablations (paper Fig. 7)",
+                                 "Final unseen-env return vs the number of heads H, the T-MCL horizon M and the "
+                                 "selection horizon N, over runs whose configs differ only in that key."),
+    "context": ("Context vectors on unseen environments (paper Fig. 6d)",
+                "Member 0's context vector at each step of random-action test-group episodes, projected on "
+                "its two principal axes (PCA; the paper uses t-SNE), coloured by the true parameter."),
+}
+
+
+@dataclass
+class Report:
+    out_dir: Path
+    html: Path
+    figures: list[Path]
+    results: pd.DataFrame  # long: variant, method, env, mean, std, seeds
+    results_markdown: str  # the paper's layout: rows methods, columns envs
+    notes: list[str] = field(default_factory=list)  # figures left out, and why
+    logged_to: str | None = None  # the sweep parent run the report was logged to
+
+
+def report(
+    out_dir: str | Path,
+    tracking_uri: str | None = None,
+    experiment: str | None = None,
+    sweep: str | None = None,
+    run_ids: Sequence[str] | None = None,
+    context_episodes: int = 4,
+    echo: Callable[[str], None] = print,
+) -> Report:
+    """Select the runs, write the report, and log it to the sweep's parent run when given a sweep."""
+    echo("[report] selecting runs")
+    rs = select(tracking_uri, experiment, sweep, run_ids)
+    rep = build(rs, out_dir, context_episodes, echo)
+    if rs.parent is not None:
+        echo(f"[report] logging the report to the sweep's parent run {rs.parent.info.run_id}")
+        rs.log_to_parent(rep.out_dir)
+        rep.logged_to = rs.parent.info.run_id
+    return rep
+
+
+def build(rs: RunSet, out_dir: str | Path, context_episodes: int = 4,
+          echo: Callable[[str], None] = print) -> Report:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    n = len(rs.run_ids)
+    echo(f"[report] 1/6 loading the metrics of {n} run(s) from {rs.tracking_uri}")
+    history, runs = rs.history, rs.runs
+    history.to_csv(out / "history.csv", index=False)
+    runs.to_csv(out / "runs.csv", index=False)
+
+    echo("[report] 2/6 results table")
+    long = tables.results(runs)
+    wide = tables.results_wide(long)
+    long.to_csv(out / "results.csv", index=False)
+    table_md = tables.markdown(wide)
+    (out / "results.md").write_text(table_md)
+    params = {r: rs.params(r) for r in rs.run_ids}
+    names = dict(zip(runs["run_id"], runs["run_name"], strict=True))
+    diff, common = tables.config_diff(params, names)
+    diff.to_csv(out / "configs.csv")
+
+    made: list[tuple[str, Path]] = []  # (figure kind, file)
+    notes: list[str] = []
+
+    def save(kind: str, fig, name: str | None = None) -> None:
+        path = out / f"{name or kind}.png"
+        figures.save(fig, path)
+        made.append((kind, path))
+
+    echo("[report] 3/6 learning curves")
+    for kind, metric, ylabel, title in (
+        ("unseen_returns", "test/return", "unseen-env return", "Unseen environments (test groups)"),
+        ("train_returns", "train/return", "training return", "Training environments"),
+    ):
+        if metric in history and history[metric].notna().any():
+            save(kind, figures.learning_curves(history, metric, ylabel, title))
+        else:
+            notes.append(f"{FIGURES[kind][0]}: no run logged {metric} (run.eval_episodes = 0?)")
+
+    echo("[report] 4/6 assignment tables")
+    for env in tables.env_order(runs["env"].unique()):
+        panels = _assignment_panels(rs, runs[runs["env"] == env])
+        if panels:
+            save("assignment", figures.assignment_tables(panels, f"{env}: assignment of training windows"),
+                 f"assignment_{env}")
+        else:
+            notes.append(f"assignment tables of {env}: no run with several heads trained by the oracle loss")
+
+    echo("[report] 5/6 ablations")
+    fig = figures.method_ablations(runs)
+    if fig is not None:
+        save("method_ablations", fig)
+    else:
+        notes.append("method ablations (Fig. 6 a-c): needs two of the methods of a panel, e.g. tmcl and "
+                     "tmcl_non_adaptive (the `compare` sweep runs them all)")
+    ablations = {k: tables.ablation_runs(runs, params, k) for k in tables.ABLATION_KEYS}
+    fig = figures.hyperparameter_ablations(ablations)
+    if fig is not None:
+        save("hyperparameter_ablations", fig)
+    else:
+        notes.append("hyperparameter ablations (Fig. 7): needs runs whose configs differ only in H, M or N "
+                     "(the `ablate-heads`, `ablate-segment`, `ablate-selection` sweeps)")
+
+    echo("[report] 6/6 context vectors on test environments")
+    for env in tables.env_order(runs["env"].unique()):
+        pick = _context_run(runs[runs["env"] == env])
+        if pick is None:
+            notes.append(f"context vectors of {env}: no run with a context encoder")
+            continue
+        model = rs.model(pick["run_id"])
+        if model is None:
+            notes.append(f"context vectors of {env}: run {pick['run_name']} has no model/model.pt")
+            continue
+        feats = context.context_features(model, env, context_episodes, seed=0)
+        points, frac = context.embed(feats)
+        points.to_csv(out / f"context_{env}.csv", index=False)
+        save("context", figures.context_embedding(points, tenvs.spec(env).param_name,
+                                                  f"{pick['run_name']}: member 0", frac), f"context_{env}")
+
+    path = out / "report.html"
+    path.write_text(_html(rs, runs, wide, diff, common, made, notes))
+    echo(f"[report] wrote {path} ({len(made)} figures)")
+    return Report(out, path, [p for _, p in made], long, table_md, notes)
+
+
+def _assignment_panels(rs: RunSet, runs: pd.DataFrame):
+    """T-MCL next to MCL where both ran, else every variant with several heads trained by the oracle
+    loss; a panel per variant, averaged over its seeds."""
+    multi = runs[(runs["model.num_heads"] > 1) & (runs["train.oracle"] == True)]  # noqa: E712
+    variants = [v for v in tables.label_order(multi) if v in ("tmcl", "mcl")] or tables.label_order(multi)
+    titles = {v: tables.variant_title(v, m) for v, m in zip(runs["variant"], runs["method"], strict=True)}
+    panels = []
+    for v in variants:
+        found = [t for t in (rs.assignment(r) for r in multi.loc[multi["variant"] == v, "run_id"]) if t is not None]
+        if not found:
+            continue
+        if len(found) == 1:
+            panels.append((f"{titles[v]}, 1 seed", tables.member_table(found[0]), None))
+        else:
+            mean, std = tables.average_assignments(found)
+            panels.append((f"{titles[v]}, mean of {len(found)} seeds", mean, std))
+    return panels
+
+
+def _context_run(runs: pd.DataFrame):
+    """The run whose context vectors are shown: T-MCL's first seed, else any run with a context."""
+    with_ctx = runs[runs["model.context_at"] != "none"].sort_values("seed")
+    if with_ctx.empty:
+        return None
+    tmcl = with_ctx[with_ctx["variant"] == "tmcl"]
+    return (tmcl if len(tmcl) else with_ctx).iloc[0]
+
+
+# ----- HTML ----------------------------------------------------------------------------------------
+CSS = """
+body { font-family: system-ui, sans-serif; margin: 2em auto; max-width: 1200px; color: #222; padding: 0 1em; }
+h1 { font-size: 1.5em; } h2 { font-size: 1.2em; margin-top: 2em; border-bottom: 1px solid #ddd; }
+table { border-collapse: collapse; font-size: 0.85em; margin: 0.5em 0; }
+th, td { border: 1px solid #ddd; padding: 0.25em 0.6em; text-align: left; }
+th { background: #f4f4f4; } code { background: #f4f4f4; padding: 0 0.2em; }
+figure { margin: 1em 0; } figure img { max-width: 100%; } figcaption { font-size: 0.85em; color: #555; }
+.note { color: #777; font-size: 0.85em; } .wide { overflow-x: auto; }
+"""
+
+
+def _table(frame: pd.DataFrame, index: bool = True) -> str:
+    if index:  # the index as an ordinary first column: one header row
+        frame, index = frame.reset_index(), False
+    return '<div class="wide">' + frame.to_html(index=index, escape=True, border=0, na_rep="–") + "</div>"
+
+
+def _img(path: Path) -> str:
+    data = base64.b64encode(path.read_bytes()).decode("ascii")
+    return f'<img src="data:image/png;base64,{data}" alt="{html.escape(path.stem)}">'
+
+
+def _html(rs: RunSet, runs: pd.DataFrame, wide: pd.DataFrame, diff: pd.DataFrame, common: dict[str, str],
+          made: list[tuple[str, Path]], notes: list[str]) -> str:
+    e = html.escape
+    what = {"experiment": f"experiment <code>{e(rs.label)}</code>",
+            "sweep": f"sweep <code>{e(rs.label)}</code> (parent run <code>{e(rs.parent.info.run_id) if rs.parent else ''}</code>)",
+            "runs": "the runs given"}[rs.source]
+    parts = [
+        "<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
+        f"<title>T-MCL report: {e(rs.label)}</title><style>{CSS}</style></head><body>",
+        f"<h1>T-MCL report: {e(rs.label)}</h1>",
+        f"<p>{what}: {len(runs)} run(s), envs {e(', '.join(tables.env_order(runs['env'].unique())))}, "
+        f"tracking URI <code>{e(rs.tracking_uri)}</code>, made {e(time.strftime('%Y-%m-%d %H:%M:%S'))}.</p>",
+    ]
+    if rs.skipped:
+        parts.append(f"<p class=\"note\">Left out (not finished): {e(', '.join(rs.skipped))}.</p>")
+    parts += ["<h2>Results</h2>",
+              "<p>Final unseen-env return (mean over the test groups, last iteration): mean ± std over seeds "
+              "(ddof 0), n = seeds. Also in <code>results.md</code> and <code>results.csv</code>.</p>",
+              _table(wide)]
+    shown = set()
+    for kind, path in made:
+        if kind not in shown:
+            heading, caption = FIGURES[kind]
+            parts += [f"<h2>{e(heading)}</h2>", f"<p class=\"note\">{e(caption)}</p>"]
+            shown.add(kind)
+        parts.append(f"<figure>{_img(path)}<figcaption>{e(path.name)}</figcaption></figure>")
+    if notes:
+        parts += ["<h2>Figures left out</h2>", "<ul>"] + [f"<li>{e(n)}</li>" for n in notes] + ["</ul>"]
+    parts += ["<h2>Configs compared</h2>",
+              f"<p>The config keys whose value differs between the runs ({diff.shape[1]} of "
+              f"{diff.shape[1] + len(common)}); also in <code>configs.csv</code>.</p>", _table(diff)]
+    parts.append("<details><summary>The keys all runs share</summary>"
+                 + _table(pd.DataFrame({"value": common}).rename_axis("key")) + "</details>")
+    parts += ["<h2>Runs</h2>", _runs_section(rs, runs), "</body></html>"]
+    return "\n".join(parts)
+
+
+def _runs_section(rs: RunSet, runs: pd.DataFrame) -> str:
+    e = html.escape
+    cols = ["run_name", "run_id", "env", "method", "seed", "variant", *PARAMS_OF_INTEREST, "iterations",
+            "env_steps", "test/return", "train/return"]
+    shown = runs[[c for c in cols if c in runs.columns]].copy()
+    if rs.ui_command is None:
+        shown["MLflow"] = [f'<a href="{e(rs.run_url(r))}">open</a>' for r in runs["run_id"]]
+        head = f"<p>Each run's page on the MLflow server <code>{e(rs.tracking_uri)}</code>:</p>"
+        table = '<div class="wide">' + shown.to_html(
+            index=False, escape=False, border=0, na_rep="–",
+            formatters={c: (lambda v: e(str(v))) for c in shown.columns if c != "MLflow"}) + "</div>"
+    else:
+        head = (f"<p>Browse them with <code>{e(rs.ui_command)}</code> and open the run ids below "
+                "(experiment → run).</p>")
+        table = _table(shown, index=False)
+    return head + table

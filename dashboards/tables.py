@@ -1,0 +1,166 @@
+"""Tables computed from the loaded frames: results, seed-averaged assignment tables, config differences,
+and which runs form an ablation. Plain pandas and numpy; nothing here reads MLflow."""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+import pandas as pd
+
+from sweeps.registry import ABLATION_VALUES, COMPARE_METHODS
+from tmcl.envs import SPECS
+from tmcl.methods import METHODS
+
+from .load import RUN_KEYS
+
+METRIC = "test/return"  # the unseen-env return (mean over test groups)
+ABLATION_KEYS = tuple(ABLATION_VALUES)  # H, M, N (paper Fig. 7)
+# paper Fig. 6 a-c: the methods each panel compares
+METHOD_ABLATIONS = {
+    "(a) multi-head architecture": ("pets", "mh_pets"),
+    "(b) adaptive planning": ("tmcl", "tmcl_non_adaptive"),
+    "(c) context learning": ("pets", "tmcl_no_context", "tmcl"),
+}
+MAX_EXHAUSTIVE_HEADS = 6  # 6! = 720 permutations; above, a greedy match
+
+
+def method_title(method: str) -> str:
+    return METHODS[method].title if method in METHODS else method
+
+
+def env_order(envs: Sequence[str]) -> list[str]:
+    known = [e for e in SPECS if e in set(envs)]
+    return known + sorted(set(envs) - set(known))
+
+
+def label_order(runs: pd.DataFrame) -> list[str]:
+    """Variant labels in the paper's method order (tmcl, pets, mh_pets, mcl, cadm, tmcl_no_context,
+    tmcl_non_adaptive, then any other), the variants of one method by their ablation values."""
+    rank = {m: i for i, m in enumerate(COMPARE_METHODS)}
+    keys = [k for k in ABLATION_KEYS if k in runs.columns]
+    firsts = [row for _, row in runs.drop_duplicates("variant").iterrows()]
+    firsts.sort(key=lambda r: (rank.get(r["method"], len(rank)), r["method"], tuple(r[k] for k in keys), r["variant"]))
+    return [r["variant"] for r in firsts]
+
+
+def variant_title(variant: str, method: str) -> str:
+    """"T-MCL" for the method itself, "T-MCL (model.num_heads=5)" for a variant of it."""
+    if variant == method:
+        return method_title(method)
+    rest = variant[len(method):].strip() if variant.startswith(method + " ") else variant
+    return f"{method_title(method)} ({rest})"
+
+
+# ----- results -----------------------------------------------------------------------------------
+def results(runs: pd.DataFrame, metric: str = METRIC) -> pd.DataFrame:
+    """Final ``metric`` per variant and env over seeds: variant, method, env, mean, std, seeds (std
+    over seeds with ddof=0, as the sweep's summary.csv). Rows in the paper's order."""
+    if metric not in runs:  # no run logged it (run.eval_episodes = 0): the table says nan, n=0
+        runs = runs.assign(**{metric: float("nan")})
+    g = runs.groupby(["variant", "env"], sort=False)[metric]
+    out = pd.DataFrame({"mean": g.mean(), "std": g.std(ddof=0), "seeds": g.count()}).reset_index()
+    out["method"] = out["variant"].map(runs.drop_duplicates("variant").set_index("variant")["method"])
+    rows, envs = label_order(runs), env_order(runs["env"].unique())
+    out["_r"], out["_e"] = out["variant"].map(rows.index), out["env"].map(envs.index)
+    return out.sort_values(["_r", "_e"]).drop(columns=["_r", "_e"])[["variant", "method", "env", "mean", "std", "seeds"]]
+
+
+def results_wide(long: pd.DataFrame, digits: int = 1) -> pd.DataFrame:
+    """The paper's layout: rows methods (variants), columns envs, cells "mean ± std (n=seeds)"."""
+    cell = long.apply(lambda r: f"{r['mean']:.{digits}f} ± {r['std']:.{digits}f} (n={int(r['seeds'])})", axis=1)
+    wide = long.assign(cell=cell).pivot(index="variant", columns="env", values="cell")
+    wide = wide.reindex(index=list(dict.fromkeys(long["variant"])), columns=env_order(long["env"].unique()))
+    methods = long.drop_duplicates("variant").set_index("variant")["method"]
+    wide.index = [variant_title(v, methods[v]) for v in wide.index]
+    wide.index.name, wide.columns.name = "method", None
+    return wide.fillna("–")
+
+
+def markdown(frame: pd.DataFrame) -> str:
+    """A GitHub markdown table of ``frame`` (its index as the first column)."""
+    frame = frame.reset_index()
+    head = [str(c) for c in frame.columns]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
+    lines += ["| " + " | ".join(str(v) for v in row) + " |" for row in frame.itertuples(index=False)]
+    return "\n".join(lines) + "\n"
+
+
+# ----- assignment tables (paper Figs. 4-5) --------------------------------------------------------
+def param_column(table: pd.DataFrame) -> str:
+    return next(c for c in table.columns if c != "member" and not c.startswith("head"))
+
+
+def member_table(table: pd.DataFrame, member: int = 0) -> pd.DataFrame:
+    """One member's table: index the true parameter, columns head0..; rows sum to 1."""
+    p = param_column(table)
+    t = table[table["member"] == member].drop(columns=["member"]).set_index(p).sort_index()
+    t.index.name = p
+    return t
+
+
+def best_permutation(table: np.ndarray, reference: np.ndarray) -> tuple[int, ...]:
+    """The order of ``table``'s heads that best matches ``reference``'s (max sum of products), both
+    [P, H]. Exhaustive up to MAX_EXHAUSTIVE_HEADS heads, else greedy on the largest overlaps."""
+    h = table.shape[1]
+    score = reference.T @ table  # [H_ref, H]: overlap of reference head i with head j
+    if h <= MAX_EXHAUSTIVE_HEADS:
+        return max(itertools.permutations(range(h)), key=lambda p: sum(score[i, p[i]] for i in range(h)))
+    perm, free_ref, free = [-1] * h, set(range(h)), set(range(h))
+    for i, j in sorted(itertools.product(range(h), range(h)), key=lambda ij: -score[ij]):
+        if i in free_ref and j in free:
+            perm[i] = j
+            free_ref.discard(i)
+            free.discard(j)
+    return tuple(perm)
+
+
+def average_assignments(tables: Sequence[pd.DataFrame], member: int = 0) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Member ``member``'s tables of several seeds, heads aligned to the first seed's, averaged.
+
+    Heads carry no identity across members or seeds, so each table's heads are permuted to best match
+    the reference before averaging. A parameter a seed never saw (short runs) is left out of that seed's
+    mean. Returns (mean, std) over seeds, indexed by the parameter."""
+    mts = [member_table(t, member) for t in tables]
+    params = sorted(set().union(*(m.index for m in mts)))
+    ref = mts[0].reindex(params).fillna(0.0)
+    aligned = []
+    for m in mts:
+        m = m.reindex(params)
+        perm = best_permutation(m.fillna(0.0).to_numpy(), ref.to_numpy())
+        aligned.append(pd.DataFrame(m.to_numpy()[:, list(perm)], index=m.index, columns=ref.columns))
+    stack = np.stack([a.to_numpy() for a in aligned])
+    mean = pd.DataFrame(np.nanmean(stack, 0), index=ref.index, columns=ref.columns)
+    std = pd.DataFrame(np.nanstd(stack, 0), index=ref.index, columns=ref.columns)
+    return mean, std
+
+
+# ----- configs -----------------------------------------------------------------------------------
+def config_diff(params: Mapping[str, Mapping[str, str]], names: Mapping[str, str]) -> tuple[pd.DataFrame, dict[str, str]]:
+    """The config keys whose value differs between runs (one row per run, named by ``names``) and the
+    keys all runs share with their common value."""
+    keys = sorted(set().union(*(p.keys() for p in params.values())))
+    differ = [k for k in keys if len({p.get(k) for p in params.values()}) > 1]
+    common = {k: next(iter(params.values())).get(k) for k in keys if k not in differ}
+    table = pd.DataFrame([{"run": names[r], **{k: p.get(k, "–") for k in differ}} for r, p in params.items()])
+    return table.set_index("run"), common
+
+
+# ----- ablations ---------------------------------------------------------------------------------
+def ablation_runs(runs: pd.DataFrame, params: Mapping[str, Mapping[str, str]], key: str) -> pd.DataFrame:
+    """Per env, the largest set of runs whose configs differ only in ``key`` (and the seed), with at
+    least two values of it: the runs of Fig. 7's panel for ``key``. MCL is T-MCL with
+    train.segment_len = 1, so it joins the M panel; a paper sweep's default T-MCL run joins all three."""
+    skip = set(RUN_KEYS) | {key}
+    found = []
+    for _, env_runs in runs.groupby("env", sort=False):
+        groups: dict[tuple, list[str]] = {}
+        for rid in env_runs["run_id"]:
+            rest = tuple(sorted((k, v) for k, v in params[rid].items() if k not in skip))
+            groups.setdefault(rest, []).append(rid)
+        sel = env_runs.set_index("run_id")
+        best = max(groups.values(), key=lambda ids: (sel.loc[ids, key].nunique(), len(ids)))
+        if sel.loc[best, key].nunique() >= 2:
+            found.append(env_runs[env_runs["run_id"].isin(best)])
+    return pd.concat(found, ignore_index=True) if found else runs.iloc[0:0]

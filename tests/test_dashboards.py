@@ -1,0 +1,293 @@
+"""Dashboards on real runs: a smoke `compare` sweep (7 methods x 2 seeds) in a temporary MLflow SQLite
+store, made once for the module. Every expected number is computed here from
+what MlflowClient returns, not through the loader."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import mlflow
+import numpy as np
+import pandas as pd
+import pytest
+
+from dashboards import context, report, tables
+from dashboards.load import PARAMS_OF_INTEREST, SelectionError, select
+from sweeps.registry import COMPARE_METHODS
+from tmcl import envs as tenvs
+from workers.tracking import TrackingError
+
+SEEDS = 2
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def tmcl(*args: str, cwd: Path, timeout: float = 600) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    env.pop("MLFLOW_TRACKING_URI", None)
+    return subprocess.run([sys.executable, "-m", "tmcl.cli", *args], cwd=cwd, capture_output=True, text=True,
+                          timeout=timeout, env=env)
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    """The store, the sweep's parent run id and the sweep command's stdout."""
+    d = tmp_path_factory.mktemp("dash")
+    uri = f"sqlite:///{d / 'mlflow.db'}"
+    sweep = tmcl("sweep", "compare", "--env", "pendulum", "--preset", "smoke", "--seeds", str(SEEDS),
+                 "--tracking-uri", uri, "--storage-path", "results", cwd=d)
+    assert sweep.returncode == 0, (sweep.stdout + sweep.stderr)[-4000:]
+    parent = re.search(r"MLflow parent run: (\w+)", sweep.stdout).group(1)
+    return {"dir": d, "uri": uri, "parent": parent, "sweep_out": sweep.stdout, "client": mlflow.MlflowClient(uri)}
+
+
+@pytest.fixture(scope="module")
+def children(store):
+    c = store["client"]
+    exp = c.get_run(store["parent"]).info.experiment_id
+    return c.search_runs([exp], f"tags.`mlflow.parentRunId` = '{store['parent']}'", max_results=100)
+
+
+@pytest.fixture(scope="module")
+def cli_report(store):
+    """`tmcl report --sweep ...` exactly as the sweep's summary prints it, with --out in the store dir."""
+    line = next(ln for ln in store["sweep_out"].splitlines() if ln.startswith("report: tmcl report --sweep"))
+    args = shlex.split(line[len("report: tmcl "):])
+    out = store["dir"] / "sweep-report"
+    args[args.index("--out") + 1] = str(out)
+    proc = tmcl(*args, cwd=store["dir"], timeout=300)
+    assert proc.returncode == 0, (proc.stdout + proc.stderr)[-4000:]
+    return proc, out
+
+
+def final(client, run_id: str, key: str) -> float:
+    hist = client.get_metric_history(run_id, key)
+    return max(hist, key=lambda m: m.step).value
+
+
+# ----- loading -----------------------------------------------------------------------------------
+def test_history_has_one_row_per_run_and_iteration_with_mlflows_values(store, children):
+    rs = select(store["uri"], sweep=store["parent"])
+    h, c = rs.history, store["client"]
+    assert len(children) == len(COMPARE_METHODS) * SEEDS
+    assert set(h["run_id"]) == {r.info.run_id for r in children}
+    assert len(h) == len(children) * 2  # smoke: 2 iterations
+    assert not [col for col in h.columns if col.startswith("system/")] and "test/random_return" not in h
+    for r in children:
+        rows = h[h["run_id"] == r.info.run_id].sort_values("iteration")
+        tags = r.data.tags
+        assert set(rows["run_name"]) == {r.info.run_name} and set(rows["env"]) == {tags["env"]}
+        assert set(rows["method"]) == {tags["method"]} and set(rows["seed"]) == {int(tags["seed"])}
+        assert set(rows["variant"]) == {tags["variant"]}
+        for key in ("test/return", "train/return", "model/loss", "test/group1/return", "iteration"):
+            logged = sorted((m.step, m.value) for m in c.get_metric_history(r.info.run_id, key))
+            assert list(rows["env_steps"]) == [step for step, _ in logged]
+            assert list(rows[key]) == pytest.approx([value for _, value in logged])
+        assert list(rows["iteration"]) == [0, 1] and list(rows["env_steps"]) == [40, 80]
+
+
+def test_runs_frame_has_final_values_and_params(store, children):
+    runs = select(store["uri"], sweep=store["parent"]).runs.set_index("run_id")
+    c = store["client"]
+    for r in children:
+        row, params = runs.loc[r.info.run_id], r.data.params
+        assert row["test/return"] == pytest.approx(final(c, r.info.run_id, "test/return"))
+        assert row["random_return"] == pytest.approx(r.data.metrics["test/random_return"])
+        assert row["iterations"] == 2 and row["env_steps"] == 80 and row["status"] == "FINISHED"
+        assert row["parent_run_id"] == store["parent"]
+        for key in PARAMS_OF_INTEREST:
+            assert str(row[key]) == params[key]
+        assert isinstance(row["model.num_heads"], int | np.integer)
+    assert set(runs.loc[runs["method"] == "pets", "model.num_heads"]) == {1}
+    assert set(runs.loc[runs["method"] == "mcl", "train.segment_len"]) == {1}
+
+
+def test_selecting_by_experiment_and_by_run_ids(store, children):
+    # a sweep's experiment holds its parent run too, which is not an experiment run
+    by_exp = select(store["uri"], experiment="sweep-compare")
+    assert set(by_exp.run_ids) == {r.info.run_id for r in children} and by_exp.source == "experiment"
+    assert by_exp.parent is None
+    picked = [children[0].info.run_id, children[-1].info.run_id]
+    by_ids = select(store["uri"], run_ids=[picked[0], picked[1], picked[0]])
+    assert sorted(by_ids.run_ids) == sorted(picked) and set(by_ids.history["run_id"]) == set(picked)
+
+
+@pytest.mark.parametrize(
+    "how, message",
+    [
+        ({"experiment": "nope"}, "no MLflow experiment named 'nope'"),
+        ({"run_ids": ["0123456789abcdef0123456789abcdef"]}, "no run with id '0123456789abcdef0123456789abcdef'"),
+        ({"run_ids": ["", " "]}, "no run ids given"),
+        ({"experiment": "Default"}, "has no finished tmcl runs"),
+        ({"sweep": "PARENT"}, None),
+    ],
+)
+def test_bad_selections_raise_selection_error(store, how, message):
+    if "sweep" in how:  # a sweep's trial run is not a sweep
+        how = {"sweep": store["client"].search_runs([store["client"].get_run(store["parent"]).info.experiment_id],
+                                                   "tags.method = 'tmcl'")[0].info.run_id}
+        message = "is not a sweep's parent run"
+    with pytest.raises(SelectionError, match=re.escape(message)):
+        select(store["uri"], **how)
+
+
+def test_a_missing_store_is_not_created(tmp_path):
+    with pytest.raises(TrackingError, match="no MLflow store"):
+        select(f"sqlite:///{tmp_path / 'none.db'}", experiment="tmcl")
+    assert not (tmp_path / "none.db").exists()
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--experiment", "nope"], "no MLflow experiment named 'nope'"),
+        (["--runs", "feedface"], "no run with id 'feedface'"),
+        (["--runs", ","], "no run ids given"),
+    ],
+)
+def test_cli_bad_selection_exits_2_with_the_message(store, args, message):
+    out = tmcl("report", *args, "--tracking-uri", store["uri"], "--out", str(store["dir"] / "bad"), cwd=store["dir"],
+               timeout=120)
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert f"tmcl report: error: {message}" in out.stderr and "Traceback" not in out.stderr
+    assert not (store["dir"] / "bad").exists()
+
+
+# ----- the report --------------------------------------------------------------------------------
+def test_cli_report_writes_html_and_logs_to_the_sweep_parent(store, cli_report):
+    proc, out = cli_report
+    html = (out / "report.html").read_text()
+    assert html.startswith("<!DOCTYPE html>") and "</html>" in html
+    assert "src=\"data:image/png;base64," in html and 'src="http' not in html and 'src="file' not in html
+    assert f"mlflow ui --backend-store-uri {store['uri']}" in html
+    for r in store["client"].search_runs([store["client"].get_run(store["parent"]).info.experiment_id]):
+        if r.info.run_id != store["parent"]:
+            assert r.info.run_id in html
+    logged = {a.path for a in store["client"].list_artifacts(store["parent"], "report")}
+    beside = {f"report/{p.name}" for p in out.iterdir()}
+    assert "report/report.html" in logged and logged == beside
+    assert f"logged to the sweep's parent run {store['parent']}" in proc.stdout
+    assert "| T-MCL |" in proc.stdout
+
+
+def test_every_figure_is_a_real_png(cli_report):
+    _, out = cli_report
+    expected = ["unseen_returns", "train_returns", "assignment_pendulum", "method_ablations",
+                "hyperparameter_ablations", "context_pendulum"]
+    html = (out / "report.html").read_text()
+    for name in expected:
+        data = (out / f"{name}.png").read_bytes()
+        assert data[:8] == PNG and len(data) > 10_000, name
+        import matplotlib.image
+
+        img = matplotlib.image.imread(out / f"{name}.png")
+        assert img.shape[0] > 200 and img.shape[1] > 300 and img.std() > 0.01, name  # drawn, not blank
+    assert html.count("data:image/png;base64,") == len(expected)
+    assert "Figures left out" not in html
+
+
+def test_results_table_equals_mean_and_std_over_seeds(store, children, cli_report):
+    _, out = cli_report
+    c = store["client"]
+    finals: dict[str, list[float]] = {}
+    for r in children:
+        finals.setdefault(r.data.tags["method"], []).append(final(c, r.info.run_id, "test/return"))
+    table = pd.read_csv(out / "results.csv")
+    assert list(table["method"]) == list(COMPARE_METHODS)  # the paper's row order
+    md = (out / "results.md").read_text().splitlines()
+    assert md[0] == "| method | pendulum |"
+    for i, (method, row) in enumerate(zip(table["method"], table.itertuples(), strict=True)):
+        v = np.array(finals[method])
+        assert row.mean == pytest.approx(v.mean()) and row.std == pytest.approx(v.std()) and row.seeds == SEEDS
+        assert md[2 + i] == f"| {tables.method_title(method)} | {v.mean():.1f} ± {v.std():.1f} (n={SEEDS}) |"
+
+
+def test_configs_compared_are_the_keys_that_differ(children, cli_report):
+    _, out = cli_report
+    diff = pd.read_csv(out / "configs.csv", index_col="run")
+    params = [r.data.params for r in children]
+    differ = {k for k in params[0] if len({p.get(k) for p in params}) > 1}
+    assert set(diff.columns) == differ
+    assert {"method", "seed", "model.num_heads", "model.context_at", "train.segment_len",
+            "plan.head_selection"} <= differ and "plan.horizon" not in differ
+
+
+def test_train_summary_points_to_a_working_report(store, children, capsys):
+    from tmcl.cli import _summary
+    from workers.driver import Summary
+
+    run = next(r for r in children if r.data.tags["method"] == "tmcl")
+    _summary(Summary(run.info.run_id, store["dir"] / "run", store["uri"]))
+    line = next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("report: tmcl report --runs"))
+    args = shlex.split(line[len("report: tmcl "):])
+    out = store["dir"] / "run-report"
+    args[args.index("--out") + 1] = str(out)
+    proc = tmcl(*args, cwd=store["dir"], timeout=300)
+    assert proc.returncode == 0, (proc.stdout + proc.stderr)[-4000:]
+    assert (out / "report.html").is_file() and (out / "unseen_returns.png").read_bytes()[:8] == PNG
+    # one run: no method comparison, and the report says so rather than drawing an empty figure
+    assert not (out / "method_ablations.png").exists()
+    assert "method ablations (Fig. 6 a-c): needs two of the methods" in (out / "report.html").read_text()
+    assert "logged to" not in proc.stdout  # only a sweep has a parent run to log to
+
+
+def test_runs_link_to_an_mlflow_server(store, children):
+    rs = select(store["uri"], sweep=store["parent"])
+    server = dataclasses.replace(rs, tracking_uri="http://mlflow.example:5000/")
+    r = children[0].info
+    assert server.run_url(r.run_id) == f"http://mlflow.example:5000/#/experiments/{r.experiment_id}/runs/{r.run_id}"
+    assert server.ui_command is None and rs.run_url(r.run_id) is None
+    assert rs.ui_command == f"mlflow ui --backend-store-uri {store['uri']}"
+    page = report._runs_section(server, rs.runs)
+    assert f'<a href="{server.run_url(r.run_id)}">open</a>' in page and "&lt;a" not in page
+
+
+# ----- the pieces --------------------------------------------------------------------------------
+def test_seed_average_aligns_heads_by_the_best_permutation(store, children):
+    rs = select(store["uri"], sweep=store["parent"])
+    tmcl_runs = [r.info.run_id for r in children if r.data.tags["method"] == "tmcl"]
+    table = rs.assignment(tmcl_runs[0])
+    assert set(table.columns) == {"member", "pole length", "head0", "head1", "head2"}
+    heads = ["head0", "head1", "head2"]
+    assert np.allclose(table[heads].sum(axis=1), 1.0)
+    # another seed that found the same clusters under other head indices averages to the same table
+    other = table.copy()
+    other[heads] = table[["head1", "head2", "head0"]].to_numpy()
+    ref = tables.member_table(table)
+    assert not np.allclose(tables.member_table(other).to_numpy(), ref.to_numpy())  # the test means something
+    mean, std = tables.average_assignments([table, other])
+    assert np.allclose(mean.to_numpy(), ref.to_numpy()) and np.allclose(std.to_numpy(), 0.0)
+    assert list(mean.index) == list(ref.index) and mean.index.name == "pole length"
+
+
+def test_best_permutation_exhaustive_and_greedy():
+    rng = np.random.default_rng(0)
+    for h in (3, 8):  # 8 heads: the greedy match
+        ref = rng.dirichlet(np.full(h, 0.2), size=h + 2)
+        perm = rng.permutation(h)
+        table = ref[:, np.argsort(perm)]  # table[:, perm[i]] == ref[:, i]
+        assert tables.best_permutation(table, ref) == tuple(perm)
+
+
+def test_context_features_of_test_episodes(store, children):
+    rs = select(store["uri"], sweep=store["parent"])
+    run = next(r for r in children if r.data.tags["method"] == "tmcl")
+    model = rs.model(run.info.run_id)
+    k, spec = model.context_len, tenvs.spec("pendulum")
+    feats = context.context_features(model, "pendulum", episodes_per_group=2, steps=30, seed=0)
+    assert len(feats) == len(spec.test_groups) * 2 * (30 - k + 1)  # pendulum episodes never terminate early
+    assert set(feats["group"]) == {0, 1} and set(feats["param"]) <= set(spec.test_params)
+    g = feats[[f"g{i}" for i in range(model.context_dim)]].to_numpy()
+    assert np.isfinite(g).all() and g.std(0).max() > 0
+    points, frac = context.embed(feats)
+    assert np.allclose(points[["pc1", "pc2"]].mean(), 0.0, atol=1e-5)
+    total = ((g - g.mean(0)) ** 2).sum()
+    assert frac[0] >= frac[1] and np.isclose((points["pc1"] ** 2).sum() / total, frac[0], rtol=1e-3)
+    pets = next(r for r in children if r.data.tags["method"] == "pets")
+    with pytest.raises(ValueError, match="takes no context"):
+        context.context_features(rs.model(pets.info.run_id), "pendulum")

@@ -1,0 +1,74 @@
+"""Configuration: registered methods and presets resolve for every env; bad input is refused by name."""
+
+import subprocess
+import sys
+
+import pytest
+
+from tmcl import config
+from tmcl.envs import SPECS
+from tmcl.methods import METHODS
+from tmcl.presets import PRESETS
+
+
+@pytest.mark.parametrize("preset", list(PRESETS))
+@pytest.mark.parametrize("method", list(METHODS))
+def test_every_method_and_preset_resolves_for_every_env(method, preset):
+    for env in SPECS:
+        cfg = config.resolve(env, method, preset, seed=3)
+        assert (cfg.env, cfg.method, cfg.preset, cfg.seed) == (env, method, preset, 3)
+        for key, value in METHODS[method].overrides.items():
+            assert cfg.flat()[key] == value
+
+
+def test_layers_apply_in_order():
+    cfg = config.resolve("pendulum", "tmcl", "paper")
+    assert cfg.train.epochs == 5 and cfg.plan.candidates == 200 and cfg.plan.horizon == 30  # paper, Pendulum
+    assert config.resolve("halfcheetah", "tmcl", "paper").train.epochs == 50
+    cfg = config.resolve("pendulum", "mcl", "quick", overrides=["plan.horizon=7", "model.hidden_sizes=[64, 64, 64]"])
+    assert cfg.train.segment_len == 1 and cfg.plan.horizon == 7 and cfg.model.hidden_sizes == (64, 64, 64)
+    assert cfg.run_name == "mcl-pendulum-s0"
+
+
+def test_paper_preset_is_the_paper():
+    cfg = config.resolve("halfcheetah", "tmcl", "paper")
+    assert (cfg.model.ensemble_size, cfg.model.num_heads, cfg.model.hidden_sizes) == (5, 3, (200,) * 4)
+    assert (cfg.model.context_len, cfg.model.context_dim, cfg.model.context_at) == (10, 10, "heads")
+    assert (cfg.train.segment_len, cfg.train.warmup_iterations, cfg.train.batch_size, cfg.train.lr) == (10, 3, 256, 1e-3)
+    p = cfg.plan
+    assert (p.candidates, p.elites, p.iterations, p.alpha, p.horizon, p.init_var) == (200, 50, 5, 0.1, 30, 0.25)
+    assert (p.particles_per_member * cfg.model.ensemble_size, p.selection_len) == (20, 10)
+    r = cfg.run
+    assert (r.iterations, r.train_episodes, r.eval_episodes, r.random_iterations) == (10, 10, 10, 1)
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (("moon", "tmcl", "quick"), "unknown env 'moon'"),
+        (("pendulum", "rebal", "quick"), "unknown method 'rebal'"),
+        (("pendulum", "tmcl", "huge"), "unknown preset 'huge'"),
+        (("pendulum", "tmcl", "quick", 0, ["model.num_heads=0"]), "model.num_heads: Input should be greater than or equal to 1"),
+        (("pendulum", "tmcl", "quick", 0, ["train.segment_len=0"]), "train.segment_len"),
+        (("pendulum", "tmcl", "quick", 0, ["model.context_len=-1"]), "model.context_len"),
+        (("pendulum", "tmcl", "quick", 0, ["plan.selection_len=0"]), "plan.selection_len"),
+        (("pendulum", "tmcl", "quick", 0, ["plan.alpha=1.5"]), "plan.alpha"),
+        (("pendulum", "tmcl", "quick", 0, ["model.context_at=middle"]), "model.context_at"),
+        (("pendulum", "tmcl", "quick", 0, ["run.device=tpu"]), "run.device"),
+        (("pendulum", "tmcl", "quick", 0, ["modle.num_heads=2"]), "unknown config key 'modle.num_heads'"),
+        (("pendulum", "tmcl", "quick", -1), "seed=-1 must be an integer >= 0"),
+        (("pendulum", "cadm", "quick", 0, ["model.context_at=heads"]), "contradicts method 'cadm'"),
+    ],
+)
+def test_bad_configuration_is_refused_by_name(args, message):
+    with pytest.raises(config.ConfigError, match=None) as err:
+        config.resolve(*args)
+    assert message in str(err.value)
+
+
+def test_core_imports_neither_ray_nor_mlflow():
+    code = ("import sys, tmcl, tmcl.config, tmcl.experiment, tmcl.collect, tmcl.planning, tmcl.training, "
+            "tmcl.models, tmcl.data, tmcl.cli; bad = [m for m in ('ray', 'mlflow') if m in sys.modules]; "
+            "assert not bad, bad")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr

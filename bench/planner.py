@@ -217,15 +217,26 @@ def make_agent(args, model=None):
     return spec, model, cfg, agent, obs
 
 
-def time_calls(fn, warmup: int, timed: int) -> list[float]:
+def time_calls(fn, warmup: int, timed: int) -> tuple[list[float], float]:
+    """Wall seconds of each timed call, and this process's CPU seconds per wall second over them (about
+    the thread count on an idle machine; less when other processes take the cores)."""
     for _ in range(warmup):
         fn()
     times = []
+    cpu0, wall0 = time.process_time(), time.perf_counter()
     for _ in range(timed):
         t = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t)
-    return times
+    return times, (time.process_time() - cpu0) / (time.perf_counter() - wall0)
+
+
+def wait_quiet(max_seconds: float, threshold: float = 0.5) -> float:
+    """Wait (up to max_seconds) for the 1-minute load average to drop below threshold; returns it."""
+    deadline = time.monotonic() + max_seconds
+    while os.getloadavg()[0] >= threshold and time.monotonic() < deadline:
+        time.sleep(5)
+    return os.getloadavg()[0]
 
 
 def main(argv=None) -> int:
@@ -238,6 +249,13 @@ def main(argv=None) -> int:
     p.add_argument("--no-reference", action="store_true", help="skip the plain reference")
     p.add_argument("--calls", type=int, nargs=2, metavar=("WARMUP", "TIMED"), help="override the call counts")
     p.add_argument("--json", type=Path, help="also write the results here")
+    p.add_argument(
+        "--wait-quiet",
+        type=float,
+        default=0,
+        metavar="SECONDS",
+        help="first wait up to this long for the load average to fall below 0.5 (shared machines)",
+    )
     p.add_argument("--no-results", action="store_true", help="do not append to bench/RESULTS.md")
     args = p.parse_args(argv)
     ensure_malloc(args.malloc)
@@ -249,10 +267,11 @@ def main(argv=None) -> int:
     dtype = torch.bfloat16 if args.dtype == "bfloat16" else torch.float32
     rows = args.envs * cfg.candidates * cfg.particles_per_member
     ceiling = matmul_ceiling(model.ensemble_size, rows, model.config.hidden_sizes[0], dtype)
+    wait_quiet(args.wait_quiet)
     load_before = os.getloadavg()[0]
 
     with torch.no_grad():
-        times = time_calls(lambda: agent.act(obs), warmup, timed)
+        times, cpu = time_calls(lambda: agent.act(obs), warmup, timed)
         ref_times = None
         if not args.no_reference:
             # the same agent (context, selection, CEM), its rollout replaced by the reference's
@@ -260,9 +279,9 @@ def main(argv=None) -> int:
             agent_ref.planner.rollout = ReferenceRollout(
                 model, spec, cfg, args.envs, torch.Generator().manual_seed(1)
             )
-            ref_times = time_calls(lambda: agent_ref.act(obs), warmup, timed)
+            ref_times, ref_cpu = time_calls(lambda: agent_ref.act(obs), warmup, timed)
 
-    def summary(ts):
+    def summary(ts, cpu_per_wall):
         call = statistics.median(ts)
         gflops = flops["total"] / call / 1e9
         return {
@@ -271,9 +290,10 @@ def main(argv=None) -> int:
             "gflops": gflops,
             "ratio": gflops / ceiling["ceiling"],
             "call_times": ts,
+            "cpu_per_wall": cpu_per_wall,
         }
 
-    mine = summary(times)
+    mine = summary(times, cpu)
     result = {
         "date": datetime.datetime.now().isoformat(timespec="seconds"),
         "command": "python -m bench.planner " + shlex.join(sys.argv[1:]),
@@ -292,9 +312,10 @@ def main(argv=None) -> int:
         "gflop_per_call": {k: v / 1e9 for k, v in flops.items()},
         **{k: mine[k] for k in ("seconds_per_action", "seconds_per_call", "gflops", "ratio")},
         "call_times": mine["call_times"],
+        "cpu_per_wall": mine["cpu_per_wall"],
         "ceiling_gflops": ceiling["ceiling"],
         "ceiling_detail": ceiling,
-        "reference": summary(ref_times) if ref_times else None,
+        "reference": summary(ref_times, ref_cpu) if ref_times else None,
     }
     if ref_times:
         result["speedup_vs_reference"] = result["reference"]["seconds_per_call"] / mine["seconds_per_call"]
@@ -315,7 +336,8 @@ def append_results(r: dict) -> None:
         "",
         f"- command: `{r['command']}`",
         f"- malloc: {r['malloc']}; torch {r['torch']}, {r['threads']} threads; "
-        f"load average before/after {r['load_avg_1min_before']:.2f}/{r['load_avg_1min_after']:.2f}",
+        f"load average before/after {r['load_avg_1min_before']:.2f}/{r['load_avg_1min_after']:.2f}, "
+        f"CPU seconds per wall second {r['cpu_per_wall']:.2f}",
         f"- ceiling {r['ceiling_gflops']:.1f} GFLOP/s (best of: "
         + ", ".join(f"{k} {v:.1f}" for k, v in r["ceiling_detail"].items() if k != "ceiling")
         + ")",

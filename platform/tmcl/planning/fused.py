@@ -5,17 +5,22 @@ plan (``bind``):
 
 - the input, action and target normalizations are folded into the first layer's and the heads' weights;
 - each layer's bias becomes one more weight row, fed by a constant column of ones in the layer's input
-  buffer, so a layer is one ``bmm`` into a preallocated buffer (no bias add, no allocation);
+  buffer, so a layer is one ``bmm`` into a preallocated buffer (no bias add, no allocation); buffer rows
+  are padded to 64 bytes;
 - the context, fixed over the horizon, is written once into the columns of the buffer that feeds the
   heads (or the first layer, for ``context_at="input"``);
 - only the selected head of every (member, environment) is computed: its weights are gathered to
-  [E * B, in, 2 D] and the heads' layer runs as a bmm over (member, environment) groups of rows.
-  The averaged ablation runs every head's log-variance and the heads' averaged mean layer.
+  [E * B, 2 D, in] and the heads' layer runs transposed, as a bmm over (member, environment) groups of
+  rows. The averaged ablation runs every head's log-variance and the heads' averaged mean layer;
+- the soft log-variance bounds are expanded to full, contiguous tensors.
 
-Per step this leaves one bmm per layer, an in-place SiLU per hidden layer and a few small ops on
-[E, N, D]. The model's attributes it reads: ``net.backbone.layers[i].weight/.bias``, ``net.head_weight``,
-``net.head_bias``, ``net.max_logvar``, ``net.min_logvar``, ``net.norm_input/norm_act/norm_target``
-(``.mean``, ``.std``), ``net.context_at``, ``net.context_dim``, ``transforms``, ``absolute_mask``.
+Per step this leaves one bmm per layer, an in-place SiLU per hidden layer and about ten small ops on
+[E, N, D]. The model's attributes it reads: ``config.hidden_sizes``, ``net.backbone.layers[i].weight``
+and ``.bias``, ``net.backbone.activation``, ``net.head_weight``, ``net.head_bias``, ``net.max_logvar``,
+``net.min_logvar``, ``net.norm_input`` / ``norm_act`` / ``norm_target`` (``.mean``, ``.std``),
+``net.context_at``, ``net.context_dim``, ``transforms``, ``absolute_mask``, ``ensemble_size``,
+``num_heads``, ``obs_dim``, ``act_dim``. Any other model goes through ``predict``
+(:class:`~tmcl.planning.rollout.ProtocolStep`).
 """
 
 from __future__ import annotations

@@ -114,7 +114,7 @@ def build(rs: RunSet, out_dir: str | Path, context_episodes: int = 4,
     for env in tables.env_order(runs["env"].unique()):
         panels = _assignment_panels(rs, runs[runs["env"] == env])
         if panels:
-            save("assignment", figures.assignment_tables(panels, f"{env}: assignment of training windows"),
+            save("assignment", figures.assignment_tables(panels, f"{env}: windows per head"),
                  f"assignment_{env}")
         else:
             notes.append(f"assignment tables of {env}: no run with several heads trained by the oracle loss")

@@ -38,42 +38,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from bench.common import ensure_malloc, malloc_setting
 from tmcl.data import TrajectoryStore
 from tmcl.envs import spec as env_spec
 from tmcl.models import DynamicsEnsemble, ModelConfig
 from tmcl.training import TrainConfig, Trainer, gaussian_nll, head_usage, oracle_loss
 
-TUNED_MALLOC = {
-    "MALLOC_MMAP_THRESHOLD_": "33554432",
-    "MALLOC_TRIM_THRESHOLD_": "4294967296",
-    "MALLOC_TOP_PAD_": "268435456",
-}
 RESULTS = Path(__file__).with_name("RESULTS.md")
 BATCH = 256
-
-
-def malloc_setting() -> str:
-    vals = {k: os.environ.get(k) for k in TUNED_MALLOC}
-    if all(v is None for v in vals.values()):
-        return "glibc default"
-    return " ".join(f"{k}={v}" for k, v in vals.items() if v is not None)
-
-
-def ensure_malloc(mode: str) -> None:
-    """Re-execute with the requested malloc environment (glibc reads it at process start)."""
-    if mode == "inherit" or os.environ.get("TMCL_BENCH_REEXEC"):
-        return
-    env = dict(os.environ, TMCL_BENCH_REEXEC="1")
-    if mode == "tuned":
-        if all(os.environ.get(k) == v for k, v in TUNED_MALLOC.items()):
-            return
-        env.update(TUNED_MALLOC)
-    else:
-        if not any(k in os.environ for k in TUNED_MALLOC):
-            return
-        for k in TUNED_MALLOC:
-            env.pop(k, None)
-    os.execve(sys.executable, [sys.executable, "-m", "bench.train_step", *sys.argv[1:]], env)
 
 
 # ----- the batch -------------------------------------------------------------------------------------
@@ -194,7 +166,7 @@ def main(argv=None) -> int:
     p.add_argument("--no-trainer", action="store_true", help="skip the full Trainer.fit measurement")
     p.add_argument("--no-results", action="store_true", help="do not append to bench/RESULTS.md")
     args = p.parse_args(argv)
-    ensure_malloc(args.malloc)
+    ensure_malloc(args.malloc, "bench.train_step")
     if args.threads:
         torch.set_num_threads(args.threads)
 

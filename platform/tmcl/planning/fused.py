@@ -61,8 +61,11 @@ class FusedStep:
         self.c_head = net.context_dim if net.context_at == "heads" else 0
         # first layer's input buffer X: [obs (D) | sin(angles) | cos(angles) | act (A) | context | 1];
         # obs entries that are not plain inputs get zero weight rows (a few wasted columns, no gather)
-        self.angles = list(t.angles)
-        na = len(self.angles)
+        na = len(t.angles)
+        self.has_angles = na > 0
+        # a slice when the angles are consecutive (a view, no gather per step)
+        consecutive = na > 0 and list(t.angles) == list(range(t.angles[0], t.angles[0] + na))
+        self.angles = slice(t.angles[0], t.angles[0] + na) if consecutive else list(t.angles)
         self.col_sin, self.col_cos, self.col_act = self.D, self.D + na, self.D + 2 * na
         self.col_ctx = self.col_act + self.A
         self.x_cols = self.col_ctx + self.c_in + 1
@@ -109,7 +112,7 @@ class FusedStep:
             (self.x if i == 0 else dst[i - 1][..., : w + 1], dst[i][..., :w]) for i in range(n_layers)
         ]
         head_in = w + 1 + self.c_head
-        self.head_in = self.buf_b[..., :head_in].view(groups, rows, head_in)
+        self.head_in_t = self.buf_b[..., :head_in].view(groups, rows, head_in).transpose(1, 2)
         # [E, B, D, r] (adaptive) or [E, H, D, N] (averaged) views of the transposed output
         self.out_mu = (
             self.out_t[:, :D].view(E, b, D, r) if self.adaptive else self.out_t[:, :D].view(E, 1, D, n)
@@ -188,7 +191,7 @@ class FusedStep:
     def mean_std(self, obs: torch.Tensor, act: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """obs [E, N, D], act [E, N, A] -> (mean, std) [E, B, r, D] views (the step's own buffers)."""
         self.x_obs.copy_(obs)
-        if self.angles:
+        if self.has_angles:
             ang = obs[..., self.angles]
             torch.sin(ang, out=self.x_sin)
             torch.cos(ang, out=self.x_cos)
@@ -196,7 +199,7 @@ class FusedStep:
         for (src, dst), weight in zip(self.layer_io, self.weights, strict=True):
             torch.bmm(src, weight, out=dst)
             F.silu(dst, inplace=True)
-        torch.bmm(self.head_t, self.head_in.transpose(1, 2), out=self.out_t)
+        torch.bmm(self.head_t, self.head_in_t, out=self.out_t)
         out_lv = self.out_lv.float() if self.dtype != torch.float32 else self.out_lv
         out_mu = self.out_mu.float() if self.dtype != torch.float32 else self.out_mu
         # soft bounds (PAPER.md §3): lv <- max - softplus(max - lv); lv <- min + softplus(lv - min)

@@ -31,11 +31,8 @@ from pathlib import Path
 
 import torch
 
-TUNED_MALLOC = {
-    "MALLOC_MMAP_THRESHOLD_": "33554432",
-    "MALLOC_TRIM_THRESHOLD_": "4294967296",
-    "MALLOC_TOP_PAD_": "268435456",
-}
+from bench.common import ensure_malloc, malloc_setting
+
 RESULTS = Path(__file__).with_name("RESULTS.md")
 # (warm-up calls, timed calls) per B: a paper-config call is ~1 s per environment on 2 cores
 CALLS = {1: (2, 5)}
@@ -51,31 +48,6 @@ PRESETS = {
         model={},
     ),
 }
-
-
-# ----- process set-up ------------------------------------------------------------------------------
-def malloc_setting() -> str:
-    vals = {k: os.environ.get(k) for k in TUNED_MALLOC}
-    if all(v is None for v in vals.values()):
-        return "glibc default"
-    return " ".join(f"{k}={v}" for k, v in vals.items() if v is not None)
-
-
-def ensure_malloc(mode: str) -> None:
-    """Re-execute with the requested malloc environment (it must be set before the process starts)."""
-    if mode == "inherit" or os.environ.get("TMCL_BENCH_REEXEC"):
-        return
-    env = dict(os.environ, TMCL_BENCH_REEXEC="1")
-    if mode == "tuned":
-        if all(os.environ.get(k) == v for k, v in TUNED_MALLOC.items()):
-            return
-        env.update(TUNED_MALLOC)
-    else:
-        if not any(k in os.environ for k in TUNED_MALLOC):
-            return
-        for k in TUNED_MALLOC:
-            env.pop(k, None)
-    os.execve(sys.executable, [sys.executable, "-m", "bench.planner", *sys.argv[1:]], env)
 
 
 # ----- FLOPs ---------------------------------------------------------------------------------------
@@ -258,7 +230,7 @@ def main(argv=None) -> int:
     )
     p.add_argument("--no-results", action="store_true", help="do not append to bench/RESULTS.md")
     args = p.parse_args(argv)
-    ensure_malloc(args.malloc)
+    ensure_malloc(args.malloc, "bench.planner")
 
     torch.manual_seed(0)
     spec, model, cfg, agent, obs = make_agent(args)

@@ -306,9 +306,13 @@ class Experiment:
     def _video(self) -> None:
         """A GIF of one test episode with the final model, or the reason there is none (tag ``video``)."""
         import imageio.v2 as imageio
+        from ray.exceptions import RayError
 
         seed = episode_seeds(self.cfg.seed, self.cfg.run.iterations, "test", 0, 1)[0]
-        out = self.ray.get(self.workers[0].record.remote(0, seed, seed, -2, self.learner.get_weights.remote()))
+        try:
+            out = self.ray.get(self.workers[0].record.remote(0, seed, seed, -2, self.learner.get_weights.remote()))
+        except RayError as e:  # the run is complete and checkpointed: a lost video is not a failed run
+            out = {"error": f"the recording worker failed ({type(e).__name__})"}
         if "error" in out:
             print(f"[tmcl] no episode video: {out['error']}")
             self.tracker.tag("video", f"skipped: {out['error']}"[:5000])

@@ -110,6 +110,7 @@ class ReferenceRollout:
     """Common PETS code's rollout, on the same model weights: per horizon step, shuffle the rows
     between members (TS1-style), normalize inputs in float64, run each layer as bmm + a separate bias
     add, evaluate every head and gather the chosen one, and un-shuffle. Drop-in for ``Rollout.returns``.
+    With ``plan.dtype = "bfloat16"`` the network runs under ``torch.autocast``, as such code would.
     """
 
     def __init__(self, model, spec, cfg, num_envs: int, generator: torch.Generator):
@@ -137,12 +138,13 @@ class ReferenceRollout:
             x = ((x - net.norm_input.mean.double()) / net.norm_input.std.double()).float()
             an = ((ac.double() - net.norm_act.mean.double()) / net.norm_act.std.double()).float()
             z = torch.cat([x, an], -1)
-            for layer in net.backbone.layers:
-                z = torch.nn.functional.silu(torch.bmm(z, layer.weight) + layer.bias)
-            if self.context is not None:
-                z = torch.cat([z, self.context[member, env.view(e, -1)]], -1)
-            out = torch.bmm(z, net.head_weight.view(e, z.shape[-1], -1)) + net.head_bias.view(e, 1, -1)
-            out = out.view(e, n // e, h, 2 * d)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.cfg.dtype == "bfloat16"):
+                for layer in net.backbone.layers:
+                    z = torch.nn.functional.silu(torch.bmm(z, layer.weight) + layer.bias)
+                if self.context is not None:
+                    z = torch.cat([z, self.context[member, env.view(e, -1)]], -1)
+                out = torch.bmm(z, net.head_weight.view(e, z.shape[-1], -1)) + net.head_bias.view(e, 1, -1)
+            out = out.float().view(e, n // e, h, 2 * d)
             if self.heads is not None:
                 hd = self.heads[member, env.view(e, -1)]
                 out = out.gather(2, hd[..., None, None].expand(e, n // e, 1, 2 * d)).squeeze(2)

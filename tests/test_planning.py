@@ -156,9 +156,12 @@ def test_non_finite_returns_never_become_elites(bad):
         return torch.where(first > 0, bad, first)
 
     mean = cem(score, torch.zeros(2, 3, 1), cfg, Noise(g))
-    # elites are all non-positive, so every smoothed mean stays <= 0; it still climbs towards 0
+    # from mean 0, half the candidates are non-finite, more than the 10 elites: the elites must be the
+    # best finite ones (all negative), so the mean moves below 0 but stays near it. Were non-finite
+    # returns ranked (torch.topk puts NaN first), the top 10 would hold no finite return and the mean
+    # would not move; were they elites, it would move above 0.
     assert torch.isfinite(mean).all()
-    assert (mean[:, 0, 0] <= 0).all() and (mean[:, 0, 0] > -0.3).all()
+    assert (mean[:, 0, 0] < 0).all() and (mean[:, 0, 0] > -0.3).all()
 
 
 def test_cem_keeps_its_sampler_when_every_return_is_nan():

@@ -11,7 +11,7 @@ from ..envs.spec import EnvSpec
 from ..models.interface import DynamicsModel
 from .config import PlanConfig
 from .noise import Noise
-from .rollout import Planner
+from .rollout import Planner, model_device
 from .selection import select_heads
 
 
@@ -36,13 +36,14 @@ class MPCAgent:
         spec: EnvSpec,
         cfg: PlanConfig | None = None,
         num_envs: int = 1,
-        device: torch.device | str = "cpu",
+        device: torch.device | str | None = None,
         seed: int | None = None,
         noise: Noise | None = None,
     ):
         self.model, self.spec = model, spec
         self.cfg = cfg = cfg if cfg is not None else PlanConfig()
-        self.num_envs, self.device = num_envs, torch.device(device)
+        self.num_envs = num_envs
+        self.device = model_device(model) if device is None else torch.device(device)
         if noise is None:
             gen = torch.Generator(device=self.device)
             if seed is not None:

@@ -4,14 +4,13 @@ Same arithmetic as ``DynamicsEnsemble.predict`` with the plan's heads, reorganiz
 plan (``bind``):
 
 - the input, action and target normalizations are folded into the first layer's and the heads' weights;
-- each layer's bias becomes one more weight row, fed by a constant column of ones in the layer's input
-  buffer, so a layer is one ``bmm`` into a preallocated buffer (no bias add, no allocation); buffer rows
-  are padded to 64 bytes;
-- the context, fixed over the horizon, is written once into the columns of the buffer that feeds the
-  heads (or the first layer, for ``context_at="input"``);
-- only the selected head of every (member, environment) is computed: its weights are gathered to
-  [E * B, 2 D, in] and the heads' layer runs transposed, as a bmm over (member, environment) groups of
-  rows. The averaged ablation runs every head's log-variance and the heads' averaged mean layer;
+- each layer's bias becomes one more weight row, fed by a constant column of the layer's input buffer,
+  so a layer is one ``bmm`` into a preallocated buffer (no bias add, no allocation); rows are padded to
+  64 bytes, and the hidden buffers' constant is a fixed point of SiLU, so SiLU runs over whole buffers;
+- the heads run per (member, environment) group: only the selected head of each group (its weights
+  gathered to [E * B, 2 D, in], the heads' layer run transposed), and the group's context, fixed over the
+  horizon, folded into its bias (``context_at="input"``: written once into the first layer's input).
+  The averaged ablation runs every head's log-variance and the heads' averaged mean;
 - the soft log-variance bounds are expanded to full, contiguous tensors.
 
 Per step this leaves one bmm per layer, an in-place SiLU per hidden layer and about ten small ops on
@@ -30,6 +29,11 @@ import torch.nn.functional as F
 
 from ..envs.spec import EnvSpec
 from ..models.dynamics import DynamicsEnsemble
+
+# The hidden buffers' constant column, which feeds the next layer's bias row (scaled by 1 / BIAS_IN).
+# 32 is a fixed point of float32 SiLU (32 * sigmoid(32) rounds to 32), so SiLU can run over whole buffers
+# (contiguous, ~25 % faster than over the hidden columns alone); a power of 2 keeps the scaling exact.
+BIAS_IN = 32.0
 
 
 def _padded(cols: int) -> int:
@@ -59,7 +63,7 @@ class FusedStep:
         self.width = model.config.hidden_sizes[0]
         self.c_in = net.context_dim if net.context_at == "input" else 0
         self.c_head = net.context_dim if net.context_at == "heads" else 0
-        # first layer's input buffer X: [obs (D) | sin(angles) | cos(angles) | act (A) | context | 1];
+        # the first layer's input X: [obs (D) | sin(angles) | cos(angles) | act (A) | input context | 1];
         # obs entries that are not plain inputs get zero weight rows (a few wasted columns, no gather)
         na = len(t.angles)
         self.has_angles = na > 0
@@ -79,7 +83,7 @@ class FusedStep:
 
     # ----- per plan ----------------------------------------------------------------------------------
     def _alloc(self, num_envs: int, rows_per_env: int, device) -> None:
-        E, D, w = self.E, self.D, self.width
+        E, D, H, w = self.E, self.D, self.H, self.width
         b, r = num_envs, rows_per_env
         n = b * r
         kw = dict(dtype=self.dtype, device=device)
@@ -87,48 +91,42 @@ class FusedStep:
         x = torch.zeros(E, n, _padded(self.x_cols), **kw)
         self.x = x[..., : self.x_cols]
         self.x[..., -1] = 1
-        # hidden ping-pong buffers: a = [h | 1], b = [h | 1 | head context]; the last hidden layer writes
-        # b, and a layer reading b uses its first w + 1 columns
-        buf_a = torch.zeros(E, n, _padded(w + 1), **kw)
-        self.buf_b = torch.zeros(E, n, _padded(w + 1 + self.c_head), **kw)
-        buf_a[..., w] = 1
-        self.buf_b[..., w] = 1
+        # hidden ping-pong buffers [h | BIAS_IN | 0 padding]; SiLU runs over whole (contiguous) buffers,
+        # which leaves the constant and the zeros as they are
+        bufs = [torch.zeros(E, n, _padded(w + 1), **kw) for _ in range(2)]
+        for buf in bufs:
+            buf[..., w] = BIAS_IN
+        n_layers = len(self.model.config.hidden_sizes)
+        self.layer_io = []
+        for i in range(n_layers):
+            dst = bufs[(n_layers - 1 - i) % 2]  # the last hidden layer writes bufs[0]
+            src = self.x if i == 0 else bufs[(n_layers - i) % 2][..., : w + 1]
+            self.layer_io.append((src, dst[..., :w], dst))
         # the heads' output, transposed ([groups, out, rows]: a wide, fast matmul, and the tail's loops
-        # run along rows); groups are (member, env) pairs with their own head, or members (averaged)
-        groups, rows = (E * b, r) if self.adaptive else (E, n)
-        out_cols = 2 * D if self.adaptive else D * (1 + self.H)
-        self.out_t = torch.empty(groups, out_cols, rows, **kw)
-        shape4 = (E, b, r, D) if self.adaptive else (E, 1, n, D)  # how mean and std view the rows
-        self.mean = torch.empty(shape4, dtype=torch.float32, device=device)
-        self.rows = (num_envs, rows_per_env, self.adaptive)
-        # the views the step uses, made once
+        # run along rows); a group is a (member, env) pair: its own head (or heads) and context
+        out_cols = 2 * D if self.adaptive else D * (1 + H)
+        self.out_t = torch.empty(E * b, out_cols, r, **kw)
+        self.head_in_t = bufs[0][..., : w + 1].view(E * b, r, w + 1).transpose(1, 2)
+        self.out_mu = self.out_t[:, :D].view(E, b, D, r)
+        self.out_lv = (
+            self.out_t[:, D:].view(E, b, D, r) if self.adaptive else self.out_t[:, D:].view(E, b, H, D, r)
+        )
+        self.mean = torch.empty(E, b, r, D, dtype=torch.float32, device=device)
         self.x_obs = self.x[..., :D]
         self.x_act = self.x[..., self.col_act : self.col_ctx]
         self.x_sin = self.x[..., self.col_sin : self.col_cos]
         self.x_cos = self.x[..., self.col_cos : self.col_act]
-        n_layers = len(self.model.config.hidden_sizes)
-        dst = [self.buf_b if (n_layers - 1 - i) % 2 == 0 else buf_a for i in range(n_layers)]
-        self.layer_io = [
-            (self.x if i == 0 else dst[i - 1][..., : w + 1], dst[i][..., :w]) for i in range(n_layers)
-        ]
-        head_in = w + 1 + self.c_head
-        self.head_in_t = self.buf_b[..., :head_in].view(groups, rows, head_in).transpose(1, 2)
-        # [E, B, D, r] (adaptive) or [E, H, D, N] (averaged) views of the transposed output
-        self.out_mu = (
-            self.out_t[:, :D].view(E, b, D, r) if self.adaptive else self.out_t[:, :D].view(E, 1, D, n)
-        )
-        self.out_lv = (
-            self.out_t[:, D:].view(E, b, D, r) if self.adaptive else self.out_t[:, D:].view(E, self.H, D, n)
-        )
+        self.rows = (num_envs, rows_per_env, self.adaptive)
 
     @torch.no_grad()
     def bind(self, context, heads, num_envs, rows_per_env):
         net = self.model.net
         device = net.head_weight.device
-        E, D, A, w = self.E, self.D, self.A, self.width
+        E, H, D, A, w = self.E, self.H, self.D, self.A, self.width
+        b, r = num_envs, rows_per_env
         self.adaptive = heads is not None
-        if self.rows != (num_envs, rows_per_env, self.adaptive):
-            self._alloc(num_envs, rows_per_env, device)
+        if self.rows != (b, r, self.adaptive):
+            self._alloc(b, r, device)
         layers = net.backbone.layers
         dt = self.dtype
 
@@ -145,47 +143,49 @@ class FusedStep:
         if self.c_in:
             first[:, self.col_ctx : self.col_ctx + self.c_in] = w0[:, n_in + A :]
         first[:, -1] = b0[:, 0] - (m_in[None, :, None] * w_in).sum(1) - (m_a[None, :, None] * w_act).sum(1)
-        self.weights = [first.to(dt)] + [torch.cat([lay.weight, lay.bias], 1).to(dt) for lay in layers[1:]]
+        hidden = [torch.cat([lay.weight, lay.bias / BIAS_IN], 1) for lay in layers[1:]]
+        self.weights = [first.to(dt)] + [wt.to(dt) for wt in hidden]
 
-        # heads: rows [h | bias | head context], target denormalization folded into the mean columns
+        # heads, per (member, env) group: rows [h | bias], the target denormalization folded into the mean
+        # columns and the group's context (fixed over the plan) into the bias: ctx @ W_ctx + b
         hw, hb = net.head_weight, net.head_bias  # [E, w + Ch, H, 2D], [E, 1, H, 2D]
-        head = torch.cat([hw[:, :w], hb, hw[:, w:]], 1)  # [E, w + 1 + Ch, H, 2D]
+        bias = hb.expand(E, b, H, 2 * D)
+        if self.c_head:
+            bias = bias + torch.einsum("ebc,echo->ebho", context, hw[:, w:])
         s_t, m_t = net.norm_target.std, net.norm_target.mean
-        mu = head[..., :D] * s_t
-        mu[:, w] += m_t  # the bias row
-        lv = head[..., D:]
+        weight = hw[:, None, :w].expand(E, b, w, H, 2 * D)
+        head = torch.cat([weight, bias[:, :, None] / BIAS_IN], 2)  # [E, B, w + 1, H, 2D]
+        shift = torch.zeros(w + 1, 1, 2 * D, device=device)
+        shift[w, 0, :D] = m_t / BIAS_IN  # + target mean, through the constant column
+        scale = torch.cat([s_t, torch.ones_like(s_t)])  # mean columns * s_t, log-variance as is
+        head = head * scale + shift
         # raw std = s_t exp(lv / 2): 2 log s_t joins the lower bound's offset, which is added last
         log_s2 = 2.0 * s_t.log()
         # the soft log-variance bounds and the absolute mask are expanded to the rows once, so that every
         # op of the step's tail runs over contiguous, same-shaped tensors (a broadcast [.., 1, D] operand
         # would cut the tail's loops to D elements)
-        r = rows_per_env
         if self.adaptive:
-            idx = torch.arange(E, device=device)[:, None]
-            both = torch.cat([mu, lv], -1).permute(0, 2, 3, 1)[idx, heads]  # [E, B, 2D, rows]
-            self.head_t = both.reshape(E * num_envs, 2 * D, -1).to(dt)
-            # the bounds of the chosen head, per (member, env), along the rows: [E, B, D, r]
-            bounds = [net.max_logvar[heads][..., None], net.min_logvar[heads][..., None]]
-            shape = (E, num_envs, D, r)
+            idx = (torch.arange(E, device=device)[:, None], torch.arange(b, device=device)[None, :])
+            chosen = head.permute(0, 1, 3, 4, 2)[idx[0], idx[1], heads]  # [E, B, 2D, w + 1]
+            self.head_t = chosen.reshape(E * b, 2 * D, w + 1).to(dt)
+            bounds = [net.max_logvar[heads][..., None], net.min_logvar[heads][..., None]]  # [E, B, D, 1]
+            shape = (E, b, D, r)
         else:
-            # mean of the heads' means is linear: average the mean columns; keep every log-variance
-            head_t = torch.cat([mu.mean(2), lv.flatten(2)], -1).transpose(1, 2)  # [E, D + H D, rows]
-            self.head_t = head_t.contiguous().to(dt)
+            # the heads' mean is linear: average the mean columns; keep every head's log-variance
+            mean_cols = head[..., :D].mean(3)  # [E, B, w + 1, D]
+            lv_cols = head[..., D:].flatten(3)  # [E, B, w + 1, H D]
+            self.head_t = torch.cat([mean_cols, lv_cols], -1).transpose(2, 3).reshape(E * b, -1, w + 1).to(dt)
             bounds = [net.max_logvar[..., None], net.min_logvar[..., None]]  # [H, D, 1]
-            shape = (E, self.H, D, num_envs * r)
+            shape = (E, b, H, D, r)
         max_lv, min_lv = bounds
         self.max_lv = max_lv.expand(shape).contiguous()
         self.min_lv = min_lv.expand(shape).contiguous()
         self.min_lv_s2 = (min_lv + log_s2[:, None]).expand(shape).contiguous()
         keep = 1.0 - self.model.absolute_mask  # next = obs * keep + target
         self.keep = keep.expand(self.mean.shape).contiguous()
-
-        if context is not None:
-            ctx = context[:, :, None, :].expand(E, num_envs, rows_per_env, context.shape[-1]).to(dt)
-            if self.c_in:
-                self.x.view(E, num_envs, rows_per_env, -1)[..., self.col_ctx : self.col_ctx + self.c_in] = ctx
-            if self.c_head:
-                self.buf_b.view(E, num_envs, rows_per_env, -1)[..., w + 1 : w + 1 + self.c_head] = ctx
+        if self.c_in:
+            ctx = context[:, :, None, :].expand(E, b, r, self.c_in).to(dt)
+            self.x.view(E, b, r, -1)[..., self.col_ctx : self.col_ctx + self.c_in] = ctx
 
     # ----- per step ----------------------------------------------------------------------------------
     def mean_std(self, obs: torch.Tensor, act: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -196,9 +196,9 @@ class FusedStep:
             torch.sin(ang, out=self.x_sin)
             torch.cos(ang, out=self.x_cos)
         self.x_act.copy_(act)
-        for (src, dst), weight in zip(self.layer_io, self.weights, strict=True):
+        for (src, dst, whole), weight in zip(self.layer_io, self.weights, strict=True):
             torch.bmm(src, weight, out=dst)
-            F.silu(dst, inplace=True)
+            F.silu(whole, inplace=True)
         torch.bmm(self.head_t, self.head_in_t, out=self.out_t)
         out_lv = self.out_lv.float() if self.dtype != torch.float32 else self.out_lv
         out_mu = self.out_mu.float() if self.dtype != torch.float32 else self.out_mu
@@ -209,7 +209,6 @@ class FusedStep:
         if self.adaptive:
             std = lv.mul_(0.5).exp_()
         else:  # the heads' average variance
-            std = lv.exp_().mean(1, keepdim=True).sqrt_()
-        obs4 = obs.view(self.mean.shape)
-        torch.addcmul(out_mu.transpose(2, 3), obs4, self.keep, out=self.mean)
+            std = lv.exp_().mean(2).sqrt_()
+        torch.addcmul(out_mu.transpose(2, 3), obs.view(self.mean.shape), self.keep, out=self.mean)
         return self.mean, std.transpose(2, 3)

@@ -20,6 +20,8 @@ from .config import PlanConfig
 from .fused import fused_step
 from .noise import Noise
 
+NOISE_BYTES = 16 * 2**20
+
 
 class StepModel(Protocol):
     """One batched model step with the plan's context and heads bound in advance."""
@@ -99,13 +101,17 @@ class Rollout:
         d, a = spec.obs_dim, spec.act_dim
         self.obs = torch.empty(2, e, n, d, **kw)  # ping-pong: current and next observation
         self.act = torch.empty(e, n, a, **kw)
-        self.eps = torch.empty(e, n, d, **kw)
+        # the sampling noise of several steps is drawn in one call: drawn between the matmuls, each step's
+        # draw runs ~1.5x slower (its output is evicted from cache); up to NOISE_BYTES at a time
+        self.noise_steps = max(1, min(cfg.horizon, NOISE_BYTES // (e * n * d * 4)))
+        self.eps = torch.empty(self.noise_steps, e, n, d, **kw)
         self.ret = torch.empty(e, n, **kw)
         self.alive = torch.empty(e, n, dtype=torch.bool, device=device)
         self.start = torch.empty(b, d, **kw)
         # views made once: the loop body is the arithmetic only
         self._act6 = self.act.view(e, b, m, q, a)
-        self._eps5 = self.eps.view(e, b, m, q, d)
+        self._eps6 = self.eps.view(-1, e, b, m, q, d)
+        self._eps_steps = list(self.eps)
         self._obs_pairs = [(self.obs[t % 2], self.obs[(t + 1) % 2]) for t in range(2)]
         self._step_fn = torch.compile(self._transition, dynamic=False) if cfg.compile else self._transition
 
@@ -137,9 +143,18 @@ class Rollout:
         for t in range(cand.shape[2]):
             obs, nxt = self._obs_pairs[t % 2]
             self._act6.copy_(per_step[t])
-            self.noise.normal_(self._eps5, env_dim=1)
-            self._step_fn(obs, self.act, self.eps, nxt, self.ret, self.alive)
+            k = t % self.noise_steps
+            if k == 0:
+                self.noise.normal_(self._eps6, env_dim=2)
+            self._step_fn(obs, self.act, self._eps_steps[k], nxt, self.ret, self.alive)
         return self.ret.view(e, b, m, q).mean((0, 3))
+
+
+def model_device(model) -> torch.device:
+    """The device of a model's parameters (CPU for a model without any)."""
+    params = getattr(model, "parameters", None)
+    first = next(iter(params()), None) if callable(params) else None
+    return first.device if first is not None else torch.device("cpu")
 
 
 class Planner:
@@ -156,8 +171,9 @@ class Planner:
         cfg: PlanConfig,
         num_envs: int = 1,
         noise: Noise | None = None,
-        device: torch.device | str = "cpu",
+        device: torch.device | str | None = None,
     ):
+        device = model_device(model) if device is None else device
         self.model, self.spec, self.cfg = model, spec, cfg
         self.num_envs = num_envs
         self.noise = noise if noise is not None else Noise()

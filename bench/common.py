@@ -1,4 +1,5 @@
-"""What the benchmarks share: the allocator setting they run under, and how they get it.
+"""What the benchmarks share: the allocator setting they run under (and how they get it), the facts
+every result records about its run, and the append-only ``bench/RESULTS.md``.
 
 glibc reads its malloc thresholds at process start, so a benchmark asked for another setting
 re-executes itself with the environment changed (PLATFORM.md, "The allocator matters").
@@ -6,8 +7,15 @@ re-executes itself with the environment changed (PLATFORM.md, "The allocator mat
 
 from __future__ import annotations
 
+import datetime
 import os
+import shlex
 import sys
+from pathlib import Path
+
+import torch
+
+RESULTS = Path(__file__).with_name("RESULTS.md")
 
 TUNED_MALLOC = {
     "MALLOC_MMAP_THRESHOLD_": "33554432",
@@ -39,3 +47,32 @@ def ensure_malloc(mode: str, module: str) -> None:
         for k in TUNED_MALLOC:
             env.pop(k, None)
     os.execve(sys.executable, [sys.executable, "-m", module, *sys.argv[1:]], env)
+
+
+def run_info(module: str, load_before: float) -> dict:
+    """The facts every benchmark result carries: when, the command, allocator, torch, threads, load."""
+    return {
+        "date": datetime.datetime.now().isoformat(timespec="seconds"),
+        "command": f"python -m {module} " + shlex.join(sys.argv[1:]),
+        "malloc": malloc_setting(),
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "load_avg_1min_before": load_before,
+        "load_avg_1min_after": os.getloadavg()[0],
+    }
+
+
+def run_line(r: dict) -> str:
+    """The markdown line that says under what a result was measured."""
+    return (
+        f"- malloc: {r['malloc']}; torch {r['torch']}, {r['threads']} threads; "
+        f"load average before/after {r['load_avg_1min_before']:.2f}/{r['load_avg_1min_after']:.2f}"
+    )
+
+
+def append_results(lines: list[str]) -> None:
+    """Append one section to bench/RESULTS.md (created with its header when missing)."""
+    with RESULTS.open("a") as f:
+        if f.tell() == 0:
+            f.write("# Benchmark results\n\nAppend-only; newest last.\n")
+        f.write("\n".join(lines) + "\n")

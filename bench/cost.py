@@ -29,8 +29,13 @@ def per_run(env: str, method: str, overrides: dict) -> dict[str, float]:
     planned_train = (r.iterations - r.random_iterations) * r.train_episodes * spec.episode_len
     planned_eval = r.iterations * r.eval_episodes * len(spec.test_groups) * spec.episode_len
     planned = planned_train + planned_eval
-    return {"train_steps": train_steps, "env_steps": train_steps + planned_eval, "planned": planned,
-            "flop": planned * flop, "gflop_per_action": flop / 1e9}
+    return {
+        "train_steps": train_steps,
+        "env_steps": train_steps + planned_eval,
+        "planned": planned,
+        "flop": planned * flop,
+        "gflop_per_action": flop / 1e9,
+    }
 
 
 def main(argv=None) -> int:
@@ -39,8 +44,10 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", type=int, default=3)
     args = p.parse_args(argv)
     sweep = SWEEPS["paper"]
-    print(f"paper sweep: {len(sweep.variants)} variants x {args.seeds} seeds per env; "
-          f"GPU-hours at an assumed {args.tflops:g} TFLOP/s")
+    print(
+        f"paper sweep: {len(sweep.variants)} variants x {args.seeds} seeds per env; "
+        f"GPU-hours at an assumed {args.tflops:g} TFLOP/s"
+    )
     print(f"{'env':18} {'GFLOP/action':>12} {'env steps':>12} {'planned':>12} {'PFLOP':>10} {'GPU-h':>8}")
     total = {"env_steps": 0.0, "planned": 0.0, "flop": 0.0}
     for env in SPECS:
@@ -49,11 +56,15 @@ def main(argv=None) -> int:
         for k in total:
             total[k] += env_total[k]
         gpu_h = env_total["flop"] / (args.tflops * 1e12) / 3600
-        print(f"{env:18} {runs[0]['gflop_per_action']:12.1f} {env_total['env_steps']:12,.0f} "
-              f"{env_total['planned']:12,.0f} {env_total['flop'] / 1e15:10,.0f} {gpu_h:8.1f}")
+        print(
+            f"{env:18} {runs[0]['gflop_per_action']:12.1f} {env_total['env_steps']:12,.0f} "
+            f"{env_total['planned']:12,.0f} {env_total['flop'] / 1e15:10,.0f} {gpu_h:8.1f}"
+        )
     gpu_h = total["flop"] / (args.tflops * 1e12) / 3600
-    print(f"{'all six':18} {'':12} {total['env_steps']:12,.0f} {total['planned']:12,.0f} "
-          f"{total['flop'] / 1e15:10,.0f} {gpu_h:8.1f}")
+    print(
+        f"{'all six':18} {'':12} {total['env_steps']:12,.0f} {total['planned']:12,.0f} "
+        f"{total['flop'] / 1e15:10,.0f} {gpu_h:8.1f}"
+    )
     return 0
 
 

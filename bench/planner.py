@@ -19,11 +19,9 @@ runs under whatever the environment has. The setting is reported.
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
 import platform
-import shlex
 import statistics
 import sys
 import time
@@ -31,9 +29,9 @@ from pathlib import Path
 
 import torch
 
-from bench.common import ensure_malloc, malloc_setting
+from bench import common
+from bench.common import ensure_malloc
 
-RESULTS = Path(__file__).with_name("RESULTS.md")
 # (warm-up calls, timed calls) per B: a paper-config call is ~1 s per environment on 2 cores
 CALLS = {1: (2, 5)}
 CALLS_MANY = (1, 3)
@@ -269,19 +267,13 @@ def main(argv=None) -> int:
 
     mine = summary(times, cpu)
     result = {
-        "date": datetime.datetime.now().isoformat(timespec="seconds"),
-        "command": "python -m bench.planner " + shlex.join(sys.argv[1:]),
+        **common.run_info("bench.planner", load_before),
         "preset": args.preset,
         "envs": args.envs,
         "dtype": args.dtype,
         "compile": args.compile,
         "fused": agent.planner.fused,
-        "malloc": malloc_setting(),
-        "torch": torch.__version__,
-        "threads": torch.get_num_threads(),
         "cpu": platform.processor() or platform.machine(),
-        "load_avg_1min_before": load_before,
-        "load_avg_1min_after": os.getloadavg()[0],
         "gflop_per_action": flops["total"] / args.envs / 1e9,
         "gflop_per_call": {k: v / 1e9 for k, v in flops.items()},
         **{k: mine[k] for k in ("seconds_per_action", "seconds_per_call", "gflops", "ratio")},
@@ -309,9 +301,7 @@ def append_results(r: dict) -> None:
         + (", compiled" if r["compile"] else ""),
         "",
         f"- command: `{r['command']}`",
-        f"- malloc: {r['malloc']}; torch {r['torch']}, {r['threads']} threads; "
-        f"load average before/after {r['load_avg_1min_before']:.2f}/{r['load_avg_1min_after']:.2f}, "
-        f"CPU seconds per wall second {r['cpu_per_wall']:.2f}",
+        common.run_line(r) + f", CPU seconds per wall second {r['cpu_per_wall']:.2f}",
         f"- ceiling {r['ceiling_gflops']:.1f} GFLOP/s (best of: "
         + ", ".join(f"{k} {v:.1f}" for k, v in r["ceiling_detail"].items() if k != "ceiling")
         + ")",
@@ -324,10 +314,7 @@ def append_results(r: dict) -> None:
             f"- plain reference: {ref['seconds_per_action']:.3f} s/action, {ref['gflops']:.1f} GFLOP/s, "
             f"ratio {ref['ratio']:.2f}; planner speed-up {r['speedup_vs_reference']:.2f}x"
         )
-    with RESULTS.open("a") as f:
-        if f.tell() == 0:
-            f.write("# Benchmark results\n\nAppend-only; newest last.\n")
-        f.write("\n".join(lines) + "\n")
+    common.append_results(lines)
 
 
 if __name__ == "__main__":

@@ -24,27 +24,24 @@ bench/RESULTS.md.
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import math
 import os
-import shlex
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from bench.common import ensure_malloc, malloc_setting
+from bench import common
+from bench.common import ensure_malloc
 from tmcl.data import TrajectoryStore
 from tmcl.envs import spec as env_spec
 from tmcl.models import DynamicsEnsemble, ModelConfig
 from tmcl.training import TrainConfig, Trainer, gaussian_nll, head_usage, oracle_loss
 
-RESULTS = Path(__file__).with_name("RESULTS.md")
 BATCH = 256
 
 
@@ -210,15 +207,9 @@ def main(argv=None) -> int:
 
     med = {k: statistics.median(v) for k, v in rates.items()}
     result = {
-        "date": datetime.datetime.now().isoformat(timespec="seconds"),
-        "command": "python -m bench.train_step " + shlex.join(sys.argv[1:]),
+        **common.run_info("bench.train_step", load_before),
         "env": spec.slug,
         "model": f"E={cfg.ensemble_size} H={cfg.num_heads} K={cfg.context_len} hidden={list(cfg.hidden_sizes)} batch={BATCH}",
-        "malloc": malloc_setting(),
-        "torch": torch.__version__,
-        "threads": torch.get_num_threads(),
-        "load_avg_1min_before": load_before,
-        "load_avg_1min_after": os.getloadavg()[0],
         "steps_per_s": med,
         "blocks": rates,
         "speedup_batched_vs_loop": med["batched"] / med["loop"],
@@ -236,8 +227,7 @@ def append_results(r: dict) -> None:
         f"\n## train_step, {r['date']}: {r['env']}, {r['model']}",
         "",
         f"- command: `{r['command']}`",
-        f"- malloc: {r['malloc']}; torch {r['torch']}, {r['threads']} threads; "
-        f"load average before/after {r['load_avg_1min_before']:.2f}/{r['load_avg_1min_after']:.2f}",
+        common.run_line(r),
         f"- batched ensemble: {s['batched']:.1f} steps/s; per-member loop: {s['loop']:.1f} steps/s; "
         f"batched is {r['speedup_batched_vs_loop']:.2f}x faster",
     ]
@@ -246,10 +236,7 @@ def append_results(r: dict) -> None:
             f"- Trainer.fit end to end (F = 5 samples per anchor, backward model, window scoring): "
             f"{r['trainer_fit_steps_per_s']:.1f} steps/s"
         )
-    with RESULTS.open("a") as f:
-        if f.tell() == 0:
-            f.write("# Benchmark results\n\nAppend-only; newest last.\n")
-        f.write("\n".join(lines) + "\n")
+    common.append_results(lines)
 
 
 if __name__ == "__main__":

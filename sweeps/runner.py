@@ -79,10 +79,12 @@ def run_trial(param: dict[str, Any]) -> None:
         state = ckpt.load(ckpt.checkpoint_dir(run_dir) / ckpt.LATEST)
         tracker.start(cfg.run_name, {}, {}, "", run_id=state["mlflow_run_id"])
     else:
+        trial_id = tune.get_context().get_trial_id()
         tags = {"env": cfg.env, "method": cfg.method, "seed": str(cfg.seed), "preset": cfg.preset,
-                "sweep": config["sweep"], "variant": config["variant"]}
+                "sweep": config["sweep"], "variant": config["variant"], "trial": trial_id}
         params = {**cfg.flat(), **{f"swept.{k}": v for k, v in config["swept"].items()}}
         tracker.start(cfg.run_name, tags, params, cfg.to_yaml(), parent_run_id=config["parent_run_id"])
+        tracker.supersede(config["parent_run_id"], trial_id)
 
     def report(row: dict[str, Any], ckpt_dir: Path) -> None:
         metrics = {k: v for k, v in row.items() if not k.startswith("_")}

@@ -95,6 +95,31 @@ def test_smoke_ablate_heads_sweep_nests_five_children(tmp_path):
     assert "mean" in out.stdout and "resume it: tmcl sweep --resume" in out.stdout
 
 
+def test_restarted_trial_supersedes_the_run_its_killed_attempt_left_running(tmp_path):
+    from workers.tracking import Tracker
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    tracker = Tracker(uri, "sweep-x")
+    parent = tracker.create_parent("x", {"sweep": "x"}, {})
+    # a killed attempt of trial "t1" (never ended), a finished "t2", and an unrelated RUNNING "t1" run
+    # outside the sweep: only the first may be touched
+    exp = tracker.client.get_experiment_by_name("sweep-x").experiment_id
+    orphan = tracker.client.create_run(exp, tags={"mlflow.parentRunId": parent, "trial": "t1"}).info.run_id
+    done = tracker.client.create_run(exp, tags={"mlflow.parentRunId": parent, "trial": "t2"}).info.run_id
+    tracker.client.set_terminated(done, "FINISHED")
+    other = tracker.client.create_run(exp, tags={"trial": "t1"}).info.run_id
+    new = tracker.start("again", {"trial": "t1"}, {}, "", parent_run_id=parent)
+    try:
+        assert tracker.supersede(parent, "t1") == [orphan]
+    finally:
+        tracker.end()
+    c = mlflow.MlflowClient(uri)
+    assert c.get_run(orphan).info.status == "KILLED"
+    assert c.get_run(orphan).data.tags["superseded_by"] == new
+    assert c.get_run(done).info.status == "FINISHED" and c.get_run(other).info.status == "RUNNING"
+    assert c.get_run(new).info.status == "FINISHED"
+
+
 LONG = ["--env", "pendulum", "--preset", "smoke", "--seeds", "1", "--set", "run.iterations=4",
         "--set", "run.episode_len=60", "--set", "plan.candidates=32"]
 
@@ -170,6 +195,9 @@ def test_interrupted_sweep_resumes_without_rerunning_finished_trials(tmp_path):
     for rs in by_heads.values():
         done = [r for r in rs if r.info.status == "FINISHED"]
         assert len(done) == 1  # each configuration finished exactly once
+        for r in rs:  # an attempt killed before its first checkpoint was superseded, not left RUNNING
+            if r.info.status != "FINISHED":
+                assert r.info.status == "KILLED" and r.data.tags["superseded_by"] == done[0].info.run_id
     for rid in finished_before:  # finished trials were not rerun: their runs are untouched and unique
         assert c.get_run(rid).info.status == "FINISHED"
         steps = [m.step for m in c.get_metric_history(rid, "test/return")]

@@ -105,6 +105,23 @@ class Tracker:
             self.client.log_param(run.info.run_id, k, _param(v))
         return run.info.run_id
 
+    def supersede(self, parent_run_id: str, trial: str) -> list[str]:
+        """End as KILLED the runs an earlier attempt of the same sweep trial left RUNNING (a trial killed
+        before its first checkpoint is restarted from scratch in a new run); each gets the tag
+        ``superseded_by`` naming this run. Returns their ids."""
+        exp = self.client.get_experiment_by_name(self.experiment)
+        found = self.client.search_runs(
+            [exp.experiment_id],
+            f"tags.`mlflow.parentRunId` = '{parent_run_id}' and tags.trial = '{trial}' "
+            "and attributes.status = 'RUNNING'",
+            max_results=1000,
+        )
+        old = [r.info.run_id for r in found if r.info.run_id != self.run_id]
+        for rid in old:
+            self.client.set_tag(rid, "superseded_by", self.run_id)
+            self.client.set_terminated(rid, "KILLED")
+        return old
+
     def log_to(self, run_id: str, tables: Mapping[str, Any], status: str) -> None:
         """Tables (pandas) as CSV artifacts of another run, then end it with ``status``."""
         for path, frame in tables.items():

@@ -68,8 +68,14 @@ def results(runs: pd.DataFrame, metric: str = METRIC) -> pd.DataFrame:
 
 
 def results_wide(long: pd.DataFrame, digits: int = 1) -> pd.DataFrame:
-    """The paper's layout: rows methods (variants), columns envs, cells "mean ± std (n=seeds)"."""
-    cell = long.apply(lambda r: f"{r['mean']:.{digits}f} ± {r['std']:.{digits}f} (n={int(r['seeds'])})", axis=1)
+    """The paper's layout: rows methods (variants), columns envs, cells "mean ± std (n=seeds)" ("mean
+    (n=1)" for one seed, whose spread is unknown, not zero)."""
+
+    def cell_text(r) -> str:
+        spread = f" ± {r['std']:.{digits}f}" if r["seeds"] > 1 else ""
+        return f"{r['mean']:.{digits}f}{spread} (n={int(r['seeds'])})"
+
+    cell = long.apply(cell_text, axis=1)
     wide = long.assign(cell=cell).pivot(index="variant", columns="env", values="cell")
     wide = wide.reindex(index=list(dict.fromkeys(long["variant"])), columns=env_order(long["env"].unique()))
     methods = long.drop_duplicates("variant").set_index("variant")["method"]

@@ -207,6 +207,13 @@ def test_results_table_equals_mean_and_std_over_seeds(store, children, cli_repor
         assert md[2 + i] == f"| {tables.method_title(method)} | {v.mean():.1f} ± {v.std():.1f} (n={SEEDS}) |"
 
 
+def test_one_seed_cell_shows_no_spread():
+    long = pd.DataFrame({"variant": ["tmcl", "pets"], "method": ["tmcl", "pets"], "env": ["pendulum"] * 2,
+                         "mean": [-869.14, -939.4], "std": [0.0, 3.0], "seeds": [1, 3]})
+    wide = tables.results_wide(long)
+    assert list(wide["pendulum"]) == ["-869.1 (n=1)", "-939.4 ± 3.0 (n=3)"]
+
+
 def test_configs_compared_are_the_keys_that_differ(children, cli_report):
     _, out = cli_report
     diff = pd.read_csv(out / "configs.csv", index_col="run")

@@ -462,13 +462,20 @@ def test_select_heads_with_the_learned_ensemble_prefers_the_head_that_generated_
     assert heads[0].tolist() == true_heads.tolist()
 
 
-@pytest.mark.slow
-def test_compiled_rollout_matches_eager():
+def _rollout_inputs():
+    """A HalfCheetah ensemble and one rollout's inputs for B = 2: obs, contexts, heads, 16 candidates
+    of horizon 4."""
     cheetah, model = _ensemble()
     g = torch.Generator().manual_seed(1)
     obs, ctx = torch.randn(2, 18, generator=g), torch.randn(5, 2, 10, generator=g)
     heads = torch.randint(0, 3, (5, 2), generator=g)
     cand = torch.rand(2, 16, 4, 6, generator=g) * 2 - 1
+    return cheetah, model, obs, ctx, heads, cand
+
+
+@pytest.mark.slow
+def test_compiled_rollout_matches_eager():
+    cheetah, model, obs, ctx, heads, cand = _rollout_inputs()
     out = []
     for compile in (False, True):
         cfg = PlanConfig(
@@ -483,11 +490,7 @@ def test_compiled_rollout_matches_eager():
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 def test_planner_on_cuda_matches_cpu():
-    cheetah, model = _ensemble()
-    g = torch.Generator().manual_seed(1)
-    obs, ctx = torch.randn(2, 18, generator=g), torch.randn(5, 2, 10, generator=g)
-    heads = torch.randint(0, 3, (5, 2), generator=g)
-    cand = torch.rand(2, 16, 4, 6, generator=g) * 2 - 1
+    cheetah, model, obs, ctx, heads, cand = _rollout_inputs()
     cfg = PlanConfig(candidates=16, elites=4, iterations=2, horizon=4, particles_per_member=2)
     out = []
     for device in ("cpu", "cuda"):

@@ -1,14 +1,16 @@
 """Planner speed at the paper's configuration against this machine's matmul ceiling (PLATFORM.md, Compute).
 
-    python -m bench.planner [--preset paper] [--envs B] [--dtype float32|bfloat16] [--json PATH]
+    python -m bench.planner [--preset paper] [--envs B] [--dtype float32|bfloat16] [--device cpu|cuda]
+                            [--no-tf32] [--json PATH]
 
 Times ``MPCAgent.act`` (context, head selection and CEM for B environments in one call) with the
 project's DynamicsEnsemble (random weights, HalfCheetah dimensions) and, in the same process, the same
 configuration through a plain reference rollout written as common PETS code is (a per-step Python loop
 that shuffles rows between members, a separate bias add, float64 input normalization, every head
 computed). Reports seconds per action, the matmul FLOPs per action counted from the configuration, the
-achieved GFLOP/s, the matmul ceiling measured here, and their ratio; appends a dated entry to
-bench/RESULTS.md.
+achieved GFLOP/s, the matmul ceiling measured on the same device at the same dtype (on CUDA, float32
+runs in TF32 unless ``--no-tf32``, the planner and its ceiling alike), and their ratio; appends a dated
+entry to bench/RESULTS.md.
 
 glibc's malloc thresholds change these numbers (~1.4x, PLATFORM.md "The allocator matters"), and must be
 set before the process starts: ``--malloc tuned`` (the default, the Makefile's values) re-executes this
@@ -31,6 +33,7 @@ import torch
 
 from bench import common
 from bench.common import ensure_malloc
+from tmcl.planning.rollout import matmul_precision
 
 # (warm-up calls, timed calls) per B: a paper-config call is ~1 s per environment on 2 cores
 CALLS = {1: (2, 5)}
@@ -84,21 +87,36 @@ def _best_time(fn, reps: int) -> float:
     return best
 
 
-def matmul_ceiling(e: int, rows: int, width: int, dtype: torch.dtype) -> dict[str, float]:
-    """GFLOP/s of (a) a 2048^2 square matmul, (b) a bmm of the dominant layer's shape [E, rows, w] x
-    [E, w, w] into a contiguous output, (c) the same into a strided output [E, rows, w + 1][..., :w], as
-    the planner runs it. The ceiling is the best of the three."""
+def synced(fn, device: torch.device):
+    """``fn`` followed by a wait for the device (CUDA runs asynchronously)."""
+    if device.type != "cuda":
+        return fn
+
+    def call():
+        out = fn()
+        torch.cuda.synchronize(device)
+        return out
+
+    return call
+
+
+def matmul_ceiling(e: int, rows: int, width: int, dtype: torch.dtype, device=None) -> dict[str, float]:
+    """GFLOP/s of (a) a square matmul (2048^2 on a CPU, 8192^2 on a GPU), (b) a bmm of the dominant
+    layer's shape [E, rows, w] x [E, w, w] into a contiguous output, (c) the same into a strided output
+    [E, rows, w + 1][..., :w], as the planner runs it; on ``device``. The ceiling is the best of the three."""
+    device = torch.device(device or "cpu")
+    kw = dict(dtype=dtype, device=device)
     out = {}
-    a, b = torch.randn(2048, 2048, dtype=dtype), torch.randn(2048, 2048, dtype=dtype)
-    c = torch.empty(2048, 2048, dtype=dtype)
-    out["square_2048"] = 2 * 2048**3 / _best_time(lambda: torch.mm(a, b, out=c), 10) / 1e9
-    x, w = torch.randn(e, rows, width, dtype=dtype), torch.randn(e, width, width, dtype=dtype)
-    y = torch.empty(e, rows, width, dtype=dtype)
-    ys = torch.empty(e, rows, width + 1, dtype=dtype)[..., :width]
+    n = 8192 if device.type == "cuda" else 2048
+    a, b, c = torch.randn(n, n, **kw), torch.randn(n, n, **kw), torch.empty(n, n, **kw)
+    out[f"square_{n}"] = 2 * n**3 / _best_time(synced(lambda: torch.mm(a, b, out=c), device), 10) / 1e9
+    x, w = torch.randn(e, rows, width, **kw), torch.randn(e, width, width, **kw)
+    y = torch.empty(e, rows, width, **kw)
+    ys = torch.empty(e, rows, width + 1, **kw)[..., :width]
     flop = 2 * e * rows * width * width
-    reps = max(3, int(2e10 // flop))
-    out["bmm_layer"] = flop / _best_time(lambda: torch.bmm(x, w, out=y), reps) / 1e9
-    out["bmm_layer_strided_out"] = flop / _best_time(lambda: torch.bmm(x, w, out=ys), reps) / 1e9
+    reps = max(3, int((2e12 if device.type == "cuda" else 2e10) // flop))
+    out["bmm_layer"] = flop / _best_time(synced(lambda: torch.bmm(x, w, out=y), device), reps) / 1e9
+    out["bmm_layer_strided_out"] = flop / _best_time(synced(lambda: torch.bmm(x, w, out=ys), device), reps) / 1e9
     out["ceiling"] = max(out.values())
     return out
 
@@ -124,19 +142,20 @@ class ReferenceRollout:
         e, h, d = model.ensemble_size, model.num_heads, model.obs_dim
         b, m, t, a = cand.shape
         n = b * m * self.p
-        env_of_row = torch.arange(b).repeat_interleave(m * self.p)
+        dev = cand.device
+        env_of_row = torch.arange(b, device=dev).repeat_interleave(m * self.p)
         obs = self.start[env_of_row]
-        ret = torch.zeros(n)
+        ret = torch.zeros(n, device=dev)
         for step in range(t):
             act = cand[:, :, None, step].expand(b, m, self.p, a).reshape(n, a)
-            perm = torch.randperm(n, generator=self.gen)
+            perm = torch.randperm(n, generator=self.gen, device=dev)
             o, ac, env = obs[perm].view(e, n // e, d), act[perm].view(e, n // e, a), env_of_row[perm]
-            member = torch.arange(e)[:, None].expand(e, n // e)
+            member = torch.arange(e, device=dev)[:, None].expand(e, n // e)
             x = model.transforms.obs_to_input(o).double()
             x = ((x - net.norm_input.mean.double()) / net.norm_input.std.double()).float()
             an = ((ac.double() - net.norm_act.mean.double()) / net.norm_act.std.double()).float()
             z = torch.cat([x, an], -1)
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.cfg.dtype == "bfloat16"):
+            with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=self.cfg.dtype == "bfloat16"):
                 for layer in net.backbone.layers:
                     z = torch.nn.functional.silu(torch.bmm(z, layer.weight) + layer.bias)
                 if self.context is not None:
@@ -156,7 +175,7 @@ class ReferenceRollout:
             var = lv.exp() * net.norm_target.std.square()
             if self.heads is None:
                 mean, var = mean.mean(2), var.mean(2)
-            sample = mean + var.sqrt() * torch.randn(mean.shape, generator=self.gen)
+            sample = mean + var.sqrt() * torch.randn(mean.shape, generator=self.gen, device=dev)
             nxt = torch.empty_like(obs)
             nxt[perm] = sample.view(n, d)
             ret += self.spec.reward(obs, act, nxt)
@@ -172,11 +191,14 @@ def make_agent(args, model=None):
 
     preset = PRESETS[args.preset]
     spec = tmcl.envs.spec(preset["env"])
+    device = torch.device(args.device)
     if model is None:
         model = DynamicsEnsemble(spec.transforms, spec.act_dim, ModelConfig(**preset["model"]), seed=0)
         model.requires_grad_(False)
-    cfg = PlanConfig(**{**preset["plan"], "dtype": args.dtype, "compile": args.compile})
-    agent = MPCAgent(model, spec, cfg, num_envs=args.envs, seed=0)
+        model.to(device)
+    plan = {**preset["plan"], "dtype": args.dtype, "compile": args.compile, "tf32": not args.no_tf32}
+    cfg = PlanConfig(**plan)
+    agent = MPCAgent(model, spec, cfg, num_envs=args.envs, seed=0, device=device)
     # a real history: selection scores N - 1 transitions, the context reads K
     g = torch.Generator().manual_seed(0)
     obs = torch.randn(args.envs, spec.obs_dim, generator=g)
@@ -186,7 +208,7 @@ def make_agent(args, model=None):
         nxt = obs + 0.1 * torch.randn(args.envs, spec.obs_dim, generator=g)
         agent.observe(obs, act, nxt)
         obs = nxt
-    return spec, model, cfg, agent, obs
+    return spec, model, cfg, agent, obs.to(device)
 
 
 def time_calls(fn, warmup: int, timed: int) -> tuple[list[float], float]:
@@ -217,6 +239,8 @@ def main(argv=None) -> int:
     p.add_argument("--envs", type=int, default=1, help="B, environments planned in one call")
     p.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32")
     p.add_argument("--compile", action="store_true", help="torch.compile the rollout step")
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="where the planner runs")
+    p.add_argument("--no-tf32", action="store_true", help="float32 on CUDA without TF32 (plan.tf32=False)")
     p.add_argument("--malloc", choices=("tuned", "default", "inherit"), default="tuned")
     p.add_argument("--no-reference", action="store_true", help="skip the plain reference")
     p.add_argument("--calls", type=int, nargs=2, metavar=("WARMUP", "TIMED"), help="override the call counts")
@@ -230,15 +254,21 @@ def main(argv=None) -> int:
     )
     p.add_argument("--no-results", action="store_true", help="do not append to bench/RESULTS.md")
     args = p.parse_args(argv)
+    if args.device == "cuda" and not torch.cuda.is_available():
+        p.error(f"--device cuda: torch {torch.__version__} sees no CUDA device here")
     ensure_malloc(args.malloc, "bench.planner")
 
     torch.manual_seed(0)
+    device = torch.device(args.device)
     spec, model, cfg, agent, obs = make_agent(args)
     warmup, timed = args.calls or CALLS.get(args.envs, CALLS_MANY)
+    if device.type == "cuda":  # a GPU call is milliseconds: time many
+        warmup, timed = args.calls or (5, 50)
     flops = flop_count(model, cfg, args.envs)
     dtype = torch.bfloat16 if args.dtype == "bfloat16" else torch.float32
     rows = args.envs * cfg.candidates * cfg.particles_per_member
-    ceiling = matmul_ceiling(model.ensemble_size, rows, model.config.hidden_sizes[0], dtype)
+    with matmul_precision(device, cfg.tf32):
+        ceiling = matmul_ceiling(model.ensemble_size, rows, model.config.hidden_sizes[0], dtype, device)
     wait_quiet(args.wait_quiet)
     load_before = os.getloadavg()[0]
 
@@ -249,7 +279,7 @@ def main(argv=None) -> int:
             # the same agent (context, selection, CEM), its rollout replaced by the reference's
             _, _, _, agent_ref, _ = make_agent(args, model)
             agent_ref.planner.rollout = ReferenceRollout(
-                model, spec, cfg, args.envs, torch.Generator().manual_seed(1)
+                model, spec, cfg, args.envs, torch.Generator(device=device).manual_seed(1)
             )
             ref_times, ref_cpu = time_calls(lambda: agent_ref.act(obs), warmup, timed)
 
@@ -271,9 +301,12 @@ def main(argv=None) -> int:
         "preset": args.preset,
         "envs": args.envs,
         "dtype": args.dtype,
+        "device": args.device,
+        "tf32": device.type == "cuda" and cfg.tf32 and args.dtype == "float32",
         "compile": args.compile,
         "fused": agent.planner.fused,
         "cpu": platform.processor() or platform.machine(),
+        "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
         "gflop_per_action": flops["total"] / args.envs / 1e9,
         "gflop_per_call": {k: v / 1e9 for k, v in flops.items()},
         **{k: mine[k] for k in ("seconds_per_action", "seconds_per_call", "gflops", "ratio")},
@@ -298,7 +331,9 @@ def append_results(r: dict) -> None:
     ref = r["reference"]
     lines = [
         f"\n## planner, {r['date']}: preset {r['preset']}, B = {r['envs']}, {r['dtype']}"
-        + (", compiled" if r["compile"] else ""),
+        + (" (TF32)" if r["tf32"] else "")
+        + (", compiled" if r["compile"] else "")
+        + f", {r['device']}" + (f" ({r['gpu']})" if r["gpu"] else ""),
         "",
         f"- command: `{r['command']}`",
         common.run_line(r) + f", CPU seconds per wall second {r['cpu_per_wall']:.2f}",

@@ -22,6 +22,7 @@ import pandas as pd
 from tmcl import config as tconfig
 from tmcl.config import ConfigError, ExperimentConfig
 from workers import checkpoint as ckpt
+from workers import resources as res
 from workers.tracking import Tracker, check_reachable, resolve_uri
 
 from .registry import Sweep, get
@@ -90,8 +91,9 @@ def run_trial(param: dict[str, Any]) -> None:
         metrics = {k: v for k, v in row.items() if not k.startswith("_")}
         tune.report(metrics, checkpoint=tune.Checkpoint.from_directory(str(ckpt_dir)))
 
-    exp = Experiment(cfg, run_dir, tracker, progress=False, worker_cpus=1.0, learner_cpus=0.9,
-                     placement_group=ray.util.get_current_placement_group())
+    group = ray.util.get_current_placement_group()
+    resources = res.from_bundles(group.bundle_specs, os.cpu_count() or 1)
+    exp = Experiment(cfg, run_dir, tracker, resources, progress=False, placement_group=group)
     try:
         exp.run(state, on_iteration=report)
     except BaseException:
@@ -104,13 +106,14 @@ def run_trial(param: dict[str, Any]) -> None:
 
 
 def _trainable(trials: list[dict[str, Any]]):
+    """The trainable with its placement group, planned on the running cluster (``init_ray`` first); a
+    sweep asking for GPUs the cluster lacks is refused here, before any MLflow run exists."""
     from ray import tune
 
-    from workers.driver import trial_bundles
-
     # every trial of a sweep has the same worker layout (presets and --set apply to all)
-    bundles = trial_bundles(ExperimentConfig.model_validate(trials[0]["cfg"]))
-    return tune.with_resources(run_trial, tune.PlacementGroupFactory(bundles))
+    cfg = ExperimentConfig.model_validate(trials[0]["cfg"])
+    resources = res.plan(cfg.run, res.cluster_info(), trial=True)
+    return tune.with_resources(run_trial, tune.PlacementGroupFactory(resources.bundles(cfg.run.num_workers)))
 
 
 def run_sweep(
@@ -138,6 +141,7 @@ def run_sweep(
     from workers.driver import init_ray
 
     init_ray()
+    trainable = _trainable(trials)
     tracker = Tracker(uri, experiment)
     parent = tracker.create_parent(name, {"sweep": name, "env": ",".join(envs), "preset": preset,
                                           "seeds": str(seeds)},
@@ -153,7 +157,7 @@ def run_sweep(
     from ray import tune
 
     tuner = tune.Tuner(
-        _trainable(trials),
+        trainable,
         param_space={"trial": tune.grid_search(trials)},
         tune_config=tune.TuneConfig(max_concurrent_trials=max_concurrent or None, reuse_actors=False),
         run_config=tune.RunConfig(

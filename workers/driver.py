@@ -25,9 +25,12 @@ from tmcl.experiment import chunk_seed, episode_seeds
 
 from . import checkpoint as ckpt
 from . import figures
+from . import resources as res
 from .tracking import Tracker
 
 MAX_WORKER_RESTARTS = 5
+# how long the actors may wait to be scheduled (an autoscaling cluster starts nodes on demand)
+ACTOR_START_TIMEOUT_S = float(os.environ.get("TMCL_ACTOR_START_TIMEOUT", 900))
 
 
 class RunDirError(RuntimeError):
@@ -81,13 +84,13 @@ class Experiment:
         cfg: ExperimentConfig,
         run_dir: Path,
         tracker: Tracker,
+        resources: res.Resources,
         progress: bool = True,
-        worker_cpus: float = 1.0,
-        learner_cpus: float = 1.0,
         placement_group=None,
     ):
-        """``placement_group``: a Tune trial's group, laid out as ``trial_bundles`` makes it (bundle 1
-        the learner, bundles 2.. the rollout workers); None schedules the actors anywhere."""
+        """``resources``: what each actor asks Ray for (``workers.resources.plan``). ``placement_group``:
+        a Tune trial's group, laid out as ``Resources.bundles`` makes it (bundle 1 the learner, bundles
+        2.. the rollout workers); None schedules the actors anywhere."""
         import ray
 
         self.ray = ray
@@ -103,23 +106,65 @@ class Experiment:
 
             return {"scheduling_strategy": PlacementGroupSchedulingStrategy(placement_group, bundle)}
 
-        gpu = 1 if cfg.run.device == "cuda" else 0
-        worker_gpu = gpu / (cfg.run.num_workers + 1)
+        r = self.resources = resources
         from .learner import Learner
         from .rollout import RolloutWorker
 
         self.learner = (
             ray.remote(Learner)
-            .options(num_cpus=learner_cpus, num_gpus=worker_gpu, max_restarts=0, **place(1))
-            .remote(cfg_dict)
+            .options(num_cpus=r.learner_cpus, num_gpus=r.learner_gpus, max_restarts=0, **place(1))
+            .remote(cfg_dict, r.learner_threads)
         )
         self.workers = [
             ray.remote(RolloutWorker)
-            .options(num_cpus=worker_cpus, num_gpus=worker_gpu, max_restarts=MAX_WORKER_RESTARTS, **place(2 + i))
-            .remote(cfg_dict, i)
+            .options(num_cpus=r.worker_cpus, num_gpus=r.worker_gpus, max_restarts=MAX_WORKER_RESTARTS,
+                     **place(2 + i))
+            .remote(cfg_dict, i, r.worker_threads)
             for i in range(cfg.run.num_workers)
         ]
-        ray.get([w.ping.remote() for w in self.workers] + [self.learner.num_transitions.remote()])
+        self.devices = self._started()
+
+    def _started(self) -> dict[str, Any]:
+        """Wait for every actor's constructor; tag the run with where each computes. An actor that
+        cannot use ``run.device`` (e.g. ``cuda`` under a CPU build of torch) raises DeviceError."""
+        from ray.exceptions import GetTimeoutError, RayActorError
+
+        from tmcl.experiment import DeviceError
+
+        r = self.resources
+        try:
+            learner, *workers = self.ray.get(
+                [self.learner.info.remote()] + [w.ping.remote() for w in self.workers], timeout=ACTOR_START_TIMEOUT_S
+            )
+        except GetTimeoutError:
+            raise res.ResourceError(
+                f"the learner and rollout workers were not all scheduled within {ACTOR_START_TIMEOUT_S:g} s "
+                f"({r.learner_cpus:g} CPU + {r.learner_gpus:g} GPU for the learner, {r.worker_cpus:g} CPU + "
+                f"{r.worker_gpus:g} GPU for each of {len(self.workers)} workers): free those resources, lower "
+                "run.*_cpus / run.*_gpus, or raise TMCL_ACTOR_START_TIMEOUT"
+            ) from None
+        except RayActorError as e:
+            if "DeviceError" in str(e):
+                msg = str(e).split("DeviceError:", 1)[-1].strip().splitlines()[0]
+                raise DeviceError(msg) from None
+            raise
+
+        def where(info: dict[str, Any]) -> str:
+            gpus = f", GPU ids {','.join(info['gpu_ids'])}" if info["gpu_ids"] else ""
+            return f"{info['device']} ({info['device_name']}), {info['threads']} threads{gpus}"
+
+        tags = {"device.learner": where(learner), "device.workers": "; ".join(sorted({where(w) for w in workers}))}
+        tags["resources"] = (f"learner {r.learner_cpus:g} CPU {r.learner_gpus:g} GPU; each of "
+                             f"{len(workers)} workers {r.worker_cpus:g} CPU {r.worker_gpus:g} GPU")
+        for key, value in tags.items():
+            self.tracker.tag(key, value)
+        for name, info, share in [("learner", learner, r.learner_gpus)] + [
+            (f"worker {i}", w, r.worker_gpus) for i, w in enumerate(workers)
+        ]:
+            if share and not info["device"].startswith("cuda") and self.cfg.run.device == "auto":
+                print(f"[tmcl] {name} holds a GPU share ({share:g}) but torch sees no CUDA device there: "
+                      "it computes on the CPU (install a CUDA build of torch on that node)")
+        return {"learner": learner, "workers": workers}
 
     # ----- collection ------------------------------------------------------------------------------
     def collect(
@@ -350,22 +395,6 @@ def _progress(total: int, initial: int, enabled: bool):
 
 
 # ----- entry points -------------------------------------------------------------------------------
-def trial_bundles(cfg: ExperimentConfig) -> list[dict[str, float]]:
-    """A Tune trial's placement group: the trial itself, its learner, its rollout workers."""
-    gpu = {"GPU": 1.0 / (cfg.run.num_workers + 1)} if cfg.run.device == "cuda" else {}
-    return [{"CPU": 0.1}, {"CPU": 0.9, **gpu}] + [{"CPU": 1.0, **gpu} for _ in range(cfg.run.num_workers)]
-
-
-def _resources(num_workers: int) -> tuple[float, float]:
-    """CPUs reserved per worker and for the learner: one each when the cluster has them, else an equal
-    share (collection and fitting never run at the same time, so sharing costs nothing)."""
-    import ray
-
-    total = float(ray.cluster_resources().get("CPU", 1.0))
-    share = min(1.0, total / (num_workers + 1))
-    return share, share
-
-
 def default_run_dir(cfg: ExperimentConfig) -> Path:
     return Path("runs") / f"{cfg.run_name}-{time.strftime('%Y%m%d-%H%M%S')}"
 
@@ -390,6 +419,7 @@ def train(
     if (ckpt.checkpoint_dir(run_dir) / ckpt.LATEST).exists() or (run_dir / "run.json").exists():
         raise RunDirError(f"{run_dir} already holds a run: continue it with `tmcl resume {run_dir}` or pick another --run-dir")
     init_ray()
+    resources = res.plan(cfg.run, res.cluster_info())  # refuses GPUs the cluster lacks: no run yet
     tracker = Tracker(uri, experiment)
     tags = {"env": cfg.env, "method": cfg.method, "seed": str(cfg.seed), "preset": cfg.preset, **(extra_tags or {})}
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -397,7 +427,7 @@ def train(
     tracker.start(cfg.run_name, tags, cfg.flat(), cfg.to_yaml(), parent_run_id=parent_run_id)
     meta = {"tracking_uri": uri, "experiment": experiment, "run_id": tracker.run_id}
     ckpt.atomic_write_text(run_dir / "run.json", json.dumps(meta, indent=2))
-    return _drive(cfg, run_dir, tracker, None, progress)
+    return _drive(cfg, run_dir, tracker, None, progress, resources)
 
 
 def resume(run_dir: str | os.PathLike, progress: bool = True) -> Summary:
@@ -419,16 +449,16 @@ def resume(run_dir: str | os.PathLike, progress: bool = True) -> Summary:
         raise ckpt.CheckpointError(f"checkpoint of run {state['mlflow_run_id']} in {run_dir}, which belongs to run {meta['run_id']}")
     check_reachable(meta["tracking_uri"])
     init_ray()
+    resources = res.plan(cfg.run, res.cluster_info())
     tracker = Tracker(meta["tracking_uri"], meta["experiment"])
     tracker.start(cfg.run_name, {}, {}, "", run_id=meta["run_id"])
-    return _drive(cfg, run_dir, tracker, state, progress)
+    return _drive(cfg, run_dir, tracker, state, progress, resources)
 
 
-def _drive(cfg, run_dir, tracker, state, progress) -> Summary:
+def _drive(cfg, run_dir, tracker, state, progress, resources) -> Summary:
     exp = None
     try:
-        worker_cpus, learner_cpus = _resources(cfg.run.num_workers)
-        exp = Experiment(cfg, run_dir, tracker, progress, worker_cpus, learner_cpus)
+        exp = Experiment(cfg, run_dir, tracker, resources, progress)
         summary = exp.run(state)
     except (KeyboardInterrupt, SystemExit):
         tracker.end("KILLED")

@@ -1,4 +1,9 @@
-"""The learner: the trajectory store, the model and its trainer in one Ray actor."""
+"""The learner: the trajectory store, the model and its trainer in one Ray actor.
+
+The model, its optimizer and each fit run on ``run.device`` ("auto": CUDA when Ray gave the actor a GPU
+share); the store stays on the CPU and is copied to the device once per fit. Everything the learner
+hands out (weights, model state, checkpoint state) is CPU tensors, so a GPU-less driver reads it.
+"""
 
 from __future__ import annotations
 
@@ -9,7 +14,8 @@ import numpy as np
 from tmcl.config import ExperimentConfig
 from tmcl.data import TrajectoryStore
 from tmcl.envs import spec as env_spec
-from tmcl.experiment import make_model, make_trainer, set_threads
+from tmcl.experiment import make_model, make_trainer, resolve_device, set_threads
+from tmcl.training.trainer import to_cpu
 
 
 class DivergedError(FloatingPointError):
@@ -17,13 +23,20 @@ class DivergedError(FloatingPointError):
 
 
 class Learner:
-    def __init__(self, config: dict):
+    def __init__(self, config: dict, threads: int = 1):
+        """``threads``: torch threads unless ``run.torch_threads`` says otherwise (the driver derives
+        them from the CPUs it reserved, ``workers.resources``)."""
         self.cfg = ExperimentConfig.model_validate(config)
-        set_threads(self.cfg)
+        self.threads = set_threads(self.cfg, threads)
+        self.device = resolve_device(self.cfg.run.device, given_gpu())
         spec = env_spec(self.cfg.env)
         self.model = make_model(self.cfg)
-        self.trainer = make_trainer(self.cfg, self.model)
+        self.trainer = make_trainer(self.cfg, self.model, self.device)
         self.store = TrajectoryStore(spec.obs_dim, spec.act_dim)
+
+    def info(self) -> dict:
+        """Health check: where the learner computes."""
+        return device_info(self.device, self.threads)
 
     def add(self, episodes: list[dict]) -> int:
         """Append episodes (dicts of ``tmcl.collect.Episode``); returns the store's transition count."""
@@ -56,18 +69,43 @@ class Learner:
         }
 
     def get_weights(self) -> dict:
-        return {k: v.detach().cpu().clone() for k, v in self.model.state_dict().items()}
+        return to_cpu(self.model.state_dict())
 
     def get_state(self) -> dict:
         """Everything a checkpoint needs: the trainer's state (model with normalizer, optimizer,
         generator, backward model) and the trajectory store. Tensors and plain data only."""
-        return {"trainer": self.trainer.state_dict(), "store": self.store.state_dict()}
+        return to_cpu({"trainer": self.trainer.state_dict(), "store": self.store.state_dict()})
 
     def model_state(self) -> dict:
         """The model alone, as ``DynamicsEnsemble.load`` reads it."""
-        return self.model.get_state()
+        return to_cpu(self.model.get_state())
 
     def set_state(self, state: dict) -> int:
         self.trainer.load_state_dict(state["trainer"])
         self.store = TrajectoryStore.from_state_dict(state["store"])
         return len(self.store)
+
+
+def given_gpu() -> bool | None:
+    """Whether Ray gave this process a GPU share; None outside Ray."""
+    try:
+        import ray
+    except ImportError:
+        return None
+    return bool(ray.get_gpu_ids()) if ray.is_initialized() else None
+
+
+def device_info(device, threads: int) -> dict:
+    """What an actor reports of where it computes: its device (and the GPU's name), threads, GPU ids."""
+    import os
+
+    import torch
+
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
+    try:
+        import ray
+
+        gpu_ids = [str(g) for g in ray.get_gpu_ids()] if ray.is_initialized() else []
+    except ImportError:
+        gpu_ids = []
+    return {"device": str(device), "device_name": name, "threads": threads, "gpu_ids": gpu_ids, "pid": os.getpid()}

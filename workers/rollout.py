@@ -10,31 +10,34 @@ from __future__ import annotations
 import os
 
 import numpy as np
-import torch
 
 from tmcl import envs as tenvs
 from tmcl.collect import collect
 from tmcl.config import ExperimentConfig
-from tmcl.experiment import make_agent, make_envs, make_model, set_threads
+from tmcl.experiment import make_agent, make_envs, make_model, resolve_device, set_threads
+
+from .learner import device_info, given_gpu
 
 
 class RolloutWorker:
-    def __init__(self, config: dict, worker_index: int):
+    def __init__(self, config: dict, worker_index: int, threads: int = 1):
+        """``threads``: torch threads unless ``run.torch_threads`` says otherwise. The model, the
+        planner's workspace, histories, warm start and noise all live on ``run.device``."""
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering for the episode video
         self.cfg = ExperimentConfig.model_validate(config)
         self.worker_index = worker_index
-        self.threads = set_threads(self.cfg, self.cfg.run.num_workers)
-        self.device = torch.device(self.cfg.run.device)
+        self.threads = set_threads(self.cfg, threads)
+        self.device = resolve_device(self.cfg.run.device, given_gpu())
         self.model = make_model(self.cfg).to(self.device)
         self.model.eval()
         self.num_envs = self.cfg.run.envs_per_worker
-        self.agent = make_agent(self.cfg, self.model, self.num_envs)
+        self.agent = make_agent(self.cfg, self.model, self.num_envs, self.device)
         self._envs: dict[tuple[str, int | None], list] = {}
         self._weights_version: int | None = None
 
     def ping(self) -> dict:
-        """Health check: who and where this worker is."""
-        return {"worker_index": self.worker_index, "pid": os.getpid(), "threads": self.threads}
+        """Health check: who and where this worker is, and where it computes."""
+        return {"worker_index": self.worker_index, **device_info(self.device, self.threads)}
 
     def _set_weights(self, version: int, weights: dict | None) -> None:
         if weights is None or version == self._weights_version:
@@ -89,7 +92,7 @@ class RolloutWorker:
             frames = [env.render()]
         except Exception as e:  # no GL context, no EGL: a reason, not a failed run
             return {"error": f"{type(e).__name__}: {e}"}
-        agent = make_agent(self.cfg, self.model, 1)
+        agent = make_agent(self.cfg, self.model, 1, self.device)
         agent.noise.generator.manual_seed(noise_seed)
         agent.reset()
         total, t, done = 0.0, 0, False

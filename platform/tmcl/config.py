@@ -13,7 +13,7 @@ from collections.abc import Iterable, Mapping
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from tmcl.models.config import ModelConfig
 from tmcl.planning.config import PlanConfig
@@ -37,9 +37,29 @@ class RunConfig(BaseModel):
     episode_len: int | None = Field(None, ge=1, description="cut episodes to this length; None = the env's")
     num_workers: int = Field(1, ge=1, description="rollout worker actors")
     envs_per_worker: int = Field(10, ge=1, description="environments a worker plans for in one call")
-    device: Literal["cpu", "cuda"] = "cpu"
-    torch_threads: int = Field(0, ge=0, description="torch threads per process; 0 = torch's default")
+    # "auto": CUDA in every process Ray gave a GPU share, else CPU; "cuda" refuses to start without GPUs
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    # what each actor asks Ray for; None derives it from the cluster (GPUs only where it has them, one GPU
+    # per experiment shared by its learner and workers: collection and fitting never overlap)
+    learner_gpus: float | None = Field(None, ge=0.0, description="GPU share of the learner; None = derived")
+    worker_gpus: float | None = Field(None, ge=0.0, description="GPU share of each rollout worker; None = derived")
+    learner_cpus: float | None = Field(None, gt=0.0, description="CPUs of the learner; None = derived")
+    worker_cpus: float | None = Field(None, gt=0.0, description="CPUs of each rollout worker; None = derived")
+    torch_threads: int = Field(0, ge=0, description="torch threads per process; 0 = from the CPUs Ray reserved")
     checkpoint_every: int = Field(1, ge=1, description="iterations between checkpoints")
+
+    @model_validator(mode="after")
+    def _resources(self) -> RunConfig:
+        for key in ("learner_gpus", "worker_gpus", "learner_cpus", "worker_cpus"):
+            v = getattr(self, key)
+            if v is not None and v > 1 and v != int(v):
+                raise ValueError(f"run.{key}={v}: Ray takes shares below 1 or whole numbers above it")
+        if self.device == "cuda" and 0 in (self.learner_gpus, self.worker_gpus):
+            raise ValueError(
+                "run.device=cuda needs a GPU share for every actor: leave run.learner_gpus and "
+                "run.worker_gpus unset (derived) or > 0, or use run.device=auto / cpu"
+            )
+        return self
 
 
 class ExperimentConfig(BaseModel):

@@ -40,23 +40,48 @@ def make_model(cfg: ExperimentConfig) -> DynamicsEnsemble:
     return DynamicsEnsemble(spec.transforms, spec.act_dim, cfg.model, seed=derive_seed(cfg.seed, 7))
 
 
-def make_trainer(cfg: ExperimentConfig, model: DynamicsEnsemble) -> Trainer:
-    return Trainer(model, cfg.train, seed=derive_seed(cfg.seed, 11))
+def make_trainer(cfg: ExperimentConfig, model: DynamicsEnsemble, device: torch.device | str = "cpu") -> Trainer:
+    return Trainer(model, cfg.train, seed=derive_seed(cfg.seed, 11), device=device)
 
 
 def make_envs(cfg: ExperimentConfig, split: str, test_group: int | None, n: int) -> list[gym.Env]:
     return [tenvs.make(cfg.env, split=split, test_group=test_group) for _ in range(n)]
 
 
-def make_agent(cfg: ExperimentConfig, model: DynamicsEnsemble, num_envs: int) -> MPCAgent:
-    return MPCAgent(model, tenvs.spec(cfg.env), cfg.plan, num_envs=num_envs, device=cfg.run.device, seed=0)
+def make_agent(
+    cfg: ExperimentConfig, model: DynamicsEnsemble, num_envs: int, device: torch.device | str = "cpu"
+) -> MPCAgent:
+    return MPCAgent(model, tenvs.spec(cfg.env), cfg.plan, num_envs=num_envs, device=device, seed=0)
 
 
-def set_threads(cfg: ExperimentConfig, sharers: int = 1) -> int:
-    """Torch threads of a process: ``run.torch_threads``, else this machine's cores split between the
-    ``sharers`` processes that compute at the same time (collection and fitting never overlap)."""
-    import os
+class DeviceError(RuntimeError):
+    """``run.device`` names a device this process cannot use."""
 
-    n = cfg.run.torch_threads or max(1, (os.cpu_count() or 1) // max(sharers, 1))
+
+def resolve_device(setting: str, given_gpu: bool | None = None) -> torch.device:
+    """The device of ``run.device`` in this process. ``given_gpu``: whether the scheduler (Ray) gave the
+    process a GPU share; None outside a scheduler. "auto" is CUDA when a GPU was given (or, outside a
+    scheduler, when one is visible) and torch can use it, else the CPU; "cuda" without a usable CUDA
+    device raises DeviceError."""
+    cuda = torch.cuda.is_available()
+    if setting == "cpu":
+        return torch.device("cpu")
+    if setting == "cuda":
+        if not cuda or given_gpu is False:
+            why = "no GPU share was given to it" if given_gpu is False else "torch sees no CUDA device"
+            raise DeviceError(
+                f"run.device=cuda, but {why} (torch {torch.__version__}, CUDA build: "
+                f"{torch.version.cuda or 'none'}); run on GPUs, or set run.device=auto or cpu"
+            )
+        return torch.device("cuda")
+    if setting == "auto":
+        return torch.device("cuda" if cuda and given_gpu is not False else "cpu")
+    raise DeviceError(f"run.device={setting!r}: use auto, cpu or cuda")
+
+
+def set_threads(cfg: ExperimentConfig, cpus: int) -> int:
+    """Torch threads of a process: ``run.torch_threads``, else ``cpus`` (the runtime derives it from
+    the CPUs it reserved for the process and for those that never compute at the same time)."""
+    n = cfg.run.torch_threads or max(1, int(cpus))
     torch.set_num_threads(n)
     return n

@@ -6,6 +6,11 @@ which transitions are consecutive. Internally everything is flat: transition j o
 s_{t+1}. Sampling, histories and futures are index arithmetic on these arrays, never a Python loop per
 sample. The true physical parameter of each episode is kept for assignment tables only; the algorithm
 never reads it.
+
+Episodes are kept on the CPU; ``store.to(device)`` is a snapshot whose flat layout lives on ``device``
+(copied once), and every index it computes or samples is made there. Every tensor is created with an
+explicit device, and input checks on an accelerator are asynchronous assertions, so sampling never
+waits for the device.
 """
 
 from __future__ import annotations
@@ -20,11 +25,27 @@ import torch
 STATE_FORMAT = "tmcl.data.TrajectoryStore/1"
 
 
+CPU = torch.device("cpu")
+
+
 def _as_tensor(x: Any, name: str) -> torch.Tensor:
-    t = torch.as_tensor(np.asarray(x) if not isinstance(x, torch.Tensor) else x).to(torch.float32)
+    if isinstance(x, torch.Tensor):
+        t = x.detach().to(device=CPU, dtype=torch.float32)
+    else:
+        t = torch.from_numpy(np.asarray(x, dtype=np.float32))
     if not torch.isfinite(t).all():
         raise ValueError(f"episode {name} contains non-finite values")
     return t
+
+
+def _check(ok: torch.Tensor, message: str) -> None:
+    """Raise ValueError(message) unless ``ok`` holds; on an accelerator an asynchronous device assertion
+    (no host sync; it fails the next synchronizing call)."""
+    if ok.device.type == "cpu":
+        if not bool(ok):
+            raise ValueError(message)
+    else:
+        torch._assert_async(ok, message)
 
 
 class TrajectoryStore:
@@ -36,7 +57,10 @@ class TrajectoryStore:
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self._episodes: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
         self._params: list[float] = []
+        self.device = CPU
         self._flat: dict[str, torch.Tensor] | None = None
+        self._windows: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+        self.max_len = 0  # the longest episode's steps
 
     # ----- adding ------------------------------------------------------------------------------------
     def add(self, obs: Any, act: Any, reward: Any, param: float) -> None:
@@ -51,7 +75,9 @@ class TrajectoryStore:
             raise ValueError(f"reward must be [T = {T}], got {list(reward.shape)}")
         self._episodes.append((obs, act, reward))
         self._params.append(float(param))
+        self.max_len = max(self.max_len, T)
         self._flat = None
+        self._windows = {}
 
     def __len__(self) -> int:
         """Number of transitions."""
@@ -61,23 +87,37 @@ class TrajectoryStore:
     def num_episodes(self) -> int:
         return len(self._episodes)
 
+    def to(self, device: torch.device | str) -> TrajectoryStore:
+        """A snapshot of this store whose flat layout is on ``device``, copied once (episodes added to
+        this store later are not in it); ``self`` when it is there already."""
+        device = torch.device(device)
+        if device == self.device:
+            return self
+        view = TrajectoryStore(self.obs_dim, self.act_dim)
+        view._episodes, view._params, view.max_len = list(self._episodes), list(self._params), self.max_len
+        view.device = device
+        if self._episodes:
+            view._flat = {k: v.to(device, non_blocking=True) for k, v in self.flat.items()}
+        return view
+
     # ----- the flat layout ---------------------------------------------------------------------------
     @property
     def flat(self) -> dict[str, torch.Tensor]:
         """obs, act, next_obs, delta (= next_obs - obs), reward, episode, step, param per transition
-        [N, ...]; ep_start, ep_len, ep_param per episode [num_episodes]."""
+        [N, ...]; ep_start, ep_len, ep_param per episode [num_episodes]. Built on the CPU, then moved
+        to the store's device."""
         if self._flat is None:
             if not self._episodes:
                 raise ValueError("the trajectory store is empty")
-            lengths = torch.tensor([a.shape[0] for _, a, _ in self._episodes])
-            episode = torch.repeat_interleave(torch.arange(len(lengths)), lengths)
+            lengths = torch.tensor([a.shape[0] for _, a, _ in self._episodes], device=CPU)
+            episode = torch.repeat_interleave(torch.arange(len(lengths), device=CPU), lengths)
             ep_start = torch.cumsum(lengths, 0) - lengths
-            step = torch.arange(int(lengths.sum())) - ep_start[episode]
+            step = torch.arange(int(lengths.sum()), device=CPU) - ep_start[episode]
             all_obs = torch.cat([o for o, _, _ in self._episodes])  # [N + num_episodes, obs_dim]
-            j = torch.arange(len(episode)) + episode  # row of s_t in all_obs: one extra row per episode
+            j = torch.arange(len(episode), device=CPU) + episode  # row of s_t: one extra row per episode
             obs, next_obs = all_obs[j], all_obs[j + 1]
-            ep_param = torch.tensor(self._params, dtype=torch.float64)
-            self._flat = {
+            ep_param = torch.tensor(self._params, dtype=torch.float64, device=CPU)
+            flat = {
                 "obs": obs,
                 "act": torch.cat([a for _, a, _ in self._episodes]),
                 "next_obs": next_obs,
@@ -90,6 +130,7 @@ class TrajectoryStore:
                 "ep_len": lengths,
                 "ep_param": ep_param,
             }
+            self._flat = {k: v.to(self.device) for k, v in flat.items()}
         return self._flat
 
     def episode(self, e: int) -> dict[str, Any]:
@@ -100,7 +141,7 @@ class TrajectoryStore:
     # ----- sampling ----------------------------------------------------------------------------------
     def sample_transitions(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """[n] transition indices, uniform with replacement."""
-        return torch.randint(len(self), (n,), generator=generator)
+        return torch.randint(len(self), (n,), generator=generator, device=self.device)
 
     def sample_episodes(
         self,
@@ -116,8 +157,7 @@ class TrajectoryStore:
         p = (f["ep_len"] * (f["ep_len"] >= min_len)).to(torch.float32)
         if weights is not None:
             p = weights.to(torch.float32) * p
-        if not (p.sum(-1) > 0).all():
-            raise ValueError(f"no episode of at least {min_len} steps to sample from")
+        _check((p.sum(-1) > 0).all(), f"no episode of at least {min_len} steps to sample from")
         return torch.multinomial(p, n, replacement=True, generator=generator)
 
     def windows(
@@ -127,10 +167,9 @@ class TrajectoryStore:
         The episodes must have at least M steps (draw them with ``sample_episodes(min_len=M)``)."""
         f = self.flat
         length = f["ep_len"][episodes]
-        if (length < M).any():
-            raise ValueError(f"windows of M={M} need episodes of at least {M} steps")
-        start = (torch.rand(episodes.shape, generator=generator) * (length - M + 1)).long()
-        return (f["ep_start"][episodes] + start).unsqueeze(-1) + torch.arange(M)
+        _check((length >= M).all(), f"windows of M={M} need episodes of at least {M} steps")
+        start = (torch.rand(episodes.shape, generator=generator, device=self.device) * (length - M + 1)).long()
+        return (f["ep_start"][episodes] + start).unsqueeze(-1) + torch.arange(M, device=self.device)
 
     def subsets(
         self, episodes: torch.Tensor, M: int, generator: torch.Generator | None = None
@@ -139,33 +178,36 @@ class TrajectoryStore:
         indices, in time order. The episodes must have at least M steps."""
         f = self.flat
         length = f["ep_len"][episodes]
-        if (length < M).any():
-            raise ValueError(f"segments of M={M} need episodes of at least {M} steps")
-        t_max = int(length.max())
-        keys = torch.rand((*episodes.shape, t_max), generator=generator)
+        _check((length >= M).all(), f"segments of M={M} need episodes of at least {M} steps")
+        t_max = self.max_len
+        keys = torch.rand((*episodes.shape, t_max), generator=generator, device=self.device)
         # steps past the episode's end get key 2: never among the M smallest
-        keys = keys.masked_fill(torch.arange(t_max) >= length.unsqueeze(-1), 2.0)
+        keys = keys.masked_fill(torch.arange(t_max, device=self.device) >= length.unsqueeze(-1), 2.0)
         steps = keys.topk(M, dim=-1, largest=False).indices.sort(dim=-1).values
         return f["ep_start"][episodes].unsqueeze(-1) + steps
 
     def window_ids(self, M: int) -> tuple[torch.Tensor, torch.Tensor]:
         """The fixed tiling of every episode into consecutive windows of M steps ([C]; the last window of
         an episode may be shorter). Returns (window id of each transition [N], episode of each window
-        [W]); windows never cross an episode boundary."""
+        [W]); windows never cross an episode boundary. Computed once per M (one host sync on an
+        accelerator: the number of windows)."""
         if M < 1:
             raise ValueError(f"M={M} must be >= 1")
-        f = self.flat
-        per_episode = (f["ep_len"] + M - 1) // M
-        first = torch.cumsum(per_episode, 0) - per_episode
-        ids = first[f["episode"]] + f["step"] // M
-        return ids, torch.repeat_interleave(torch.arange(len(per_episode)), per_episode)
+        if M not in self._windows:
+            f = self.flat
+            per_episode = (f["ep_len"] + M - 1) // M
+            first = torch.cumsum(per_episode, 0) - per_episode
+            ids = first[f["episode"]] + f["step"] // M
+            episode = torch.arange(len(per_episode), device=self.device)
+            self._windows[M] = (ids, torch.repeat_interleave(episode, per_episode))
+        return self._windows[M]
 
     # ----- history and future ------------------------------------------------------------------------
     def history_index(self, idx: torch.Tensor, K: int) -> tuple[torch.Tensor, torch.Tensor]:
         """The K transitions before each one: [...] -> (indices [..., K], mask [..., K] float).
         Position K - 1 is the newest (t - 1), position 0 the oldest (t - K); masked where t - k < 0
         (before the episode start). Masked indices point at the transition itself."""
-        k = torch.arange(K, 0, -1)  # K, ..., 1
+        k = torch.arange(K, 0, -1, device=idx.device)  # K, ..., 1
         valid = self.flat["step"][idx].unsqueeze(-1) >= k
         hist = torch.where(valid, idx.unsqueeze(-1) - k, idx.unsqueeze(-1))
         return hist, valid.to(torch.float32)
@@ -181,7 +223,7 @@ class TrajectoryStore:
         """The F transitions from each one on (itself first): [...] -> (indices [..., F], mask [..., F]
         float), masked past the end of the episode. Masked indices point at the transition itself."""
         f = self.flat
-        k = torch.arange(F)
+        k = torch.arange(F, device=idx.device)
         remaining = (f["ep_len"][f["episode"][idx]] - f["step"][idx]).unsqueeze(-1)  # steps t..T-1
         valid = k < remaining
         fut = torch.where(valid, idx.unsqueeze(-1) + k, idx.unsqueeze(-1))
@@ -199,13 +241,13 @@ class TrajectoryStore:
     def state_dict(self) -> dict[str, Any]:
         """Tensors and plain data only (loadable with ``torch.load(weights_only=True)``)."""
         if not self._episodes:
-            obs, act = torch.zeros(0, self.obs_dim), torch.zeros(0, self.act_dim)
-            reward, length = torch.zeros(0), torch.zeros(0, dtype=torch.long)
+            obs, act = torch.zeros(0, self.obs_dim, device=CPU), torch.zeros(0, self.act_dim, device=CPU)
+            reward, length = torch.zeros(0, device=CPU), torch.zeros(0, dtype=torch.long, device=CPU)
         else:
             obs = torch.cat([o for o, _, _ in self._episodes])
             act = torch.cat([a for _, a, _ in self._episodes])
             reward = torch.cat([r for _, _, r in self._episodes])
-            length = torch.tensor([a.shape[0] for _, a, _ in self._episodes])
+            length = torch.tensor([a.shape[0] for _, a, _ in self._episodes], device=CPU)
         return {
             "format": STATE_FORMAT,
             "obs_dim": self.obs_dim,
@@ -214,7 +256,7 @@ class TrajectoryStore:
             "act": act,
             "reward": reward,
             "length": length,
-            "param": torch.tensor(self._params, dtype=torch.float64),
+            "param": torch.tensor(self._params, dtype=torch.float64, device=CPU),
         }
 
     @classmethod

@@ -66,13 +66,13 @@ class RandomizedParam:
 
     def _reward(self, obs: np.ndarray, act: np.ndarray, next_obs: np.ndarray) -> float:
         """The spec's reward on one transition: the one source of truth for rewards."""
-        t = [torch.as_tensor(np.asarray(x, dtype=np.float64)) for x in (obs, act, next_obs)]
+        t = [torch.from_numpy(np.asarray(x, dtype=np.float64)) for x in (obs, act, next_obs)]
         return float(self.spec_data.reward(*t))
 
     def _terminated(self, obs: np.ndarray, act: np.ndarray, next_obs: np.ndarray) -> bool:
         if self.spec_data.termination is None:
             return False
-        t = [torch.as_tensor(np.asarray(x, dtype=np.float64)) for x in (obs, act, next_obs)]
+        t = [torch.from_numpy(np.asarray(x, dtype=np.float64)) for x in (obs, act, next_obs)]
         return bool(self.spec_data.termination(*t))
 
 

@@ -265,7 +265,7 @@ class DynamicsEnsemble(nn.Module):
 
     # ----- save and load -----------------------------------------------------------------------------
     def get_state(self) -> dict[str, Any]:
-        """Plain data and tensors only (loadable with ``torch.load(weights_only=True)``)."""
+        """Plain data and CPU tensors only (loadable with ``torch.load(weights_only=True)``)."""
         t = self.transforms
         return {
             "format": STATE_FORMAT,
@@ -277,7 +277,7 @@ class DynamicsEnsemble(nn.Module):
                 "angles": list(t.angles),
             },
             "act_dim": self.act_dim,
-            "state_dict": {k: v.detach().clone() for k, v in self.state_dict().items()},
+            "state_dict": {k: v.detach().to("cpu", copy=True) for k, v in self.state_dict().items()},
         }
 
     @classmethod

@@ -11,7 +11,7 @@ from ..envs.spec import EnvSpec
 from ..models.interface import DynamicsModel
 from .config import PlanConfig
 from .noise import Noise
-from .rollout import Planner, model_device
+from .rollout import Planner, matmul_precision, model_device
 from .selection import select_heads
 
 
@@ -86,7 +86,7 @@ class MPCAgent:
         self.hist_mask.copy_(torch.cat([self.hist_mask[:, 1:], self.hist_mask.new_ones(self.num_envs, 1)], 1))
 
     def _tensor(self, x, dim: int) -> torch.Tensor:
-        t = torch.as_tensor(np.asarray(x) if not isinstance(x, torch.Tensor) else x)
+        t = x if isinstance(x, torch.Tensor) else torch.from_numpy(np.asarray(x, dtype=np.float32))
         return t.to(device=self.device, dtype=torch.float32).reshape(self.num_envs, dim)
 
     def context(self) -> torch.Tensor | None:
@@ -140,10 +140,11 @@ class MPCAgent:
         """Plan from ``obs`` [B, obs_dim] and return the first planned action [B, act_dim] in [-1, 1]."""
         single = np.ndim(obs) == 1
         x = self._tensor(obs, self.spec.obs_dim)
-        context = self.context()
-        heads = self.heads(context)
-        self.last_heads = heads
-        plan = self.planner.plan(x, self.prev_plan, context, heads)
+        with matmul_precision(self.device, self.cfg.tf32):
+            context = self.context()
+            heads = self.heads(context)
+            self.last_heads = heads
+            plan = self.planner.plan(x, self.prev_plan, context, heads)
         self.prev_plan = torch.cat([plan[:, 1:], torch.zeros_like(plan[:, :1])], 1)
         action = plan[:, 0].clamp(-1.0, 1.0)
         if single:

@@ -29,6 +29,9 @@ class PlanConfig(BaseModel):
         "current", description="[C] current context for every history step, or [P] each step's own"
     )
     dtype: Literal["float32", "bfloat16"] = "float32"
+    # float32 matmuls on CUDA in TF32 (10-bit mantissa inputs, float32 accumulation) while planning;
+    # no effect on a CPU
+    tf32: bool = Field(True, description="TF32 matmuls when planning on CUDA")
     compile: bool = Field(False, description="torch.compile the rollout step")
 
     @model_validator(mode="after")

@@ -150,6 +150,21 @@ class Rollout:
         return self.ret.view(e, b, m, q).mean((0, 3))
 
 
+@contextlib.contextmanager
+def matmul_precision(device: torch.device, tf32: bool):
+    """float32 matmuls in TF32 inside the block when ``device`` is CUDA and ``tf32`` is set (``plan.tf32``);
+    the process's setting is restored after it. Nothing changes on a CPU."""
+    if device.type != "cuda" or not tf32:
+        yield
+        return
+    before = torch.backends.cuda.matmul.allow_tf32
+    torch.backends.cuda.matmul.allow_tf32 = True
+    try:
+        yield
+    finally:
+        torch.backends.cuda.matmul.allow_tf32 = before
+
+
 def model_device(model) -> torch.device:
     """The device of a model's parameters (CPU for a model without any)."""
     params = getattr(model, "parameters", None)
@@ -198,5 +213,6 @@ class Planner:
         context: torch.Tensor | None = None,
         heads: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        self.rollout.prepare(obs, context, heads)
-        return cem(self.rollout.returns, init_mean, self.cfg, self.noise)
+        with matmul_precision(obs.device, self.cfg.tf32):
+            self.rollout.prepare(obs, context, heads)
+            return cem(self.rollout.returns, init_mean, self.cfg, self.noise)

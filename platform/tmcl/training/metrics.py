@@ -15,7 +15,7 @@ def assignment_counts(
     """
     values, which = torch.unique(param, sorted=True, return_inverse=True)
     P, E = len(values), heads.shape[0]
-    flat = (torch.arange(E).unsqueeze(1) * P + which.unsqueeze(0)) * num_heads + heads
+    flat = (torch.arange(E, device=heads.device).unsqueeze(1) * P + which.unsqueeze(0)) * num_heads + heads
     counts = torch.bincount(flat.reshape(-1), minlength=E * P * num_heads).view(E, P, num_heads)
     return counts.to(torch.float64), tuple(float(v) for v in values.tolist())
 

@@ -16,11 +16,16 @@ One ``fit(store, iteration)`` per iteration of the protocol:
 A *sample* is a pair (anchor transition t, target transition t + k), k < F: the target transition is
 predicted with the anchor's context and the anchor's head (CaDM's multi-step loss; F = 1 without it).
 The backward model predicts s_{t+k} from (s_{t+k+1}, a_{t+k}) with the same context and its own head.
+
+Devices: the model, the backward model, the normalizers and Adam live on the trainer's device; each
+fit copies the store's flat layout there once, samples every index there, and reads the losses back
+once per epoch (one host sync). What the trainer hands out (``FitResult``, ``state_dict``) is on the CPU.
 """
 
 from __future__ import annotations
 
 import math
+import zlib
 from dataclasses import dataclass
 from typing import Any
 
@@ -62,25 +67,35 @@ class Trainer:
     """Fits a :class:`DynamicsEnsemble` (and, with CaDM's losses, its backward model) on a store.
 
     The optimizer (Adam) and the backward model persist across fits; ``state_dict`` /
-    ``load_state_dict`` carry them (and the sampling generator) for checkpoints.
+    ``load_state_dict`` carry them (and the sampling generator) for checkpoints. ``device`` (default:
+    where the model is) is where the model is moved and every fit runs.
     """
 
-    def __init__(self, model: DynamicsEnsemble, config: TrainConfig | None = None, seed: int = 0):
+    def __init__(
+        self,
+        model: DynamicsEnsemble,
+        config: TrainConfig | None = None,
+        seed: int = 0,
+        device: torch.device | str | None = None,
+    ):
         config = config or TrainConfig()
         if config.cadm_losses and not model.config.uses_context:
             raise ValueError(
                 "train.cadm_losses=True needs a model with a context (model.context_len > 0 and "
                 "model.context_at != 'none'); set train.cadm_losses=False for a model without one"
             )
-        self.model, self.config = model, config
-        self.generator = torch.Generator().manual_seed(seed)
+        self.device = torch.device(device) if device is not None else next(model.parameters()).device
+        self.model, self.config, self.seed = model.to(self.device), config, seed
+        self.generator = torch.Generator(device=self.device).manual_seed(seed)
         self.future_len = config.cadm_future_len if config.cadm_losses else 1
         self.backward: MultiHeadedEnsemble | None = None
         if config.cadm_losses and config.backward_weight > 0:
             t = model.transforms
+            # initialized on the CPU like the forward model (from the sampling generator there), then moved
+            init = self.generator if self.device.type == "cpu" else torch.Generator().manual_seed(seed)
             self.backward = MultiHeadedEnsemble(
-                model.config, t.input_dim, model.act_dim, model.obs_dim, model.context_dim, self.generator
-            )
+                model.config, t.input_dim, model.act_dim, model.obs_dim, model.context_dim, init
+            ).to(self.device)
         params = list(model.parameters()) + (list(self.backward.parameters()) if self.backward else [])
         # fused: one kernel for all parameters (~8 % of a CPU step at the paper's size); same arithmetic
         self.optimizer = torch.optim.Adam(params, lr=config.lr, fused=True)
@@ -91,6 +106,7 @@ class Trainer:
         ``train.warmup_iterations``)."""
         cfg = self.config
         use_oracle = cfg.oracle and iteration >= cfg.warmup_iterations and self.model.num_heads > 1
+        store = store.to(self.device)
         data = self._prepare(store)
         run_epoch = self._window_epoch if cfg.segments == "window" else self._random_epoch
         epoch_losses, last = [], {}
@@ -118,12 +134,14 @@ class Trainer:
     ) -> tuple[torch.Tensor, tuple[float, ...]]:
         """The assignment table of the current model: each member's argmin head on every fixed window
         of ``segment_len`` (default M) steps, counted per true parameter -> (counts [E, P, H], params).
-        Uses the normalizer statistics of the last fit."""
+        Uses the normalizer statistics of the last fit. On the CPU, wherever the model is."""
+        store = store.to(self.device)
         if data is None:
             data = self._prepare(store, refit=False)
         ids, window_episode = store.window_ids(segment_len or self.config.segment_len)
         heads, _ = self._score_windows(store, data, ids, len(window_episode), backward=False)
-        return assignment_counts(store.flat["ep_param"][window_episode], heads, self.model.num_heads)
+        param = store.flat["ep_param"][window_episode]
+        return assignment_counts(param.cpu(), heads.cpu(), self.model.num_heads)
 
     # ----- data --------------------------------------------------------------------------------------
     @torch.no_grad()
@@ -187,11 +205,11 @@ class Trainer:
         backward: bool = True,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Each member's argmin head on each window (forward, backward if asked and present): [E, W]."""
-        E, H, N = self.model.ensemble_size, self.model.num_heads, len(store)
-        nll = torch.empty(E, N, H)
-        back = torch.empty(E, N, H) if backward and self.backward is not None else None
+        E, H, N, dev = self.model.ensemble_size, self.model.num_heads, len(store), self.device
+        nll = torch.empty(E, N, H, device=dev)
+        back = torch.empty(E, N, H, device=dev) if backward and self.backward is not None else None
         for start in range(0, N, self.config.score_chunk):
-            idx = torch.arange(start, min(N, start + self.config.score_chunk)).expand(E, -1)
+            idx = torch.arange(start, min(N, start + self.config.score_chunk), device=dev).expand(E, -1)
             f, b = self._nll(store, data, idx, idx, backward=back is not None)
             nll[:, start : start + idx.shape[1]] = f
             if back is not None:
@@ -204,16 +222,17 @@ class Trainer:
         self, store: TrajectoryStore, data: dict[str, Any], use_oracle: bool
     ) -> dict[str, float]:
         """[C]: stamp heads on fixed windows, then minibatches of single samples."""
-        E, B = self.model.ensemble_size, self.config.batch_size
+        E, B, dev = self.model.ensemble_size, self.config.batch_size, self.device
         if "pairs" not in data:  # every (anchor, target) sample, and each member's (bootstrap) share
-            target, mask = store.future_index(torch.arange(len(store)), self.future_len)  # [N, F]
+            every = torch.arange(len(store), device=dev)
+            target, mask = store.future_index(every, self.future_len)  # [N, F]
             keep = mask.bool()
-            data["pairs"] = (torch.arange(len(store)).unsqueeze(-1).expand_as(target)[keep], target[keep])
+            data["pairs"] = (every.unsqueeze(-1).expand_as(target)[keep], target[keep])  # one sync per fit
             P = len(data["pairs"][0])
             if self.config.bootstrap and E > 1:
-                data["pool"] = torch.randint(P, (E, P), generator=self.generator)
+                data["pool"] = torch.randint(P, (E, P), generator=self.generator, device=dev)
             else:
-                data["pool"] = torch.arange(P).expand(E, -1)
+                data["pool"] = torch.arange(P, device=dev).expand(E, -1)
         pair_anchor, pair_target = data["pairs"]
         heads = back_heads = None
         if use_oracle:
@@ -222,7 +241,7 @@ class Trainer:
             heads = win[:, ids]  # [E, N], the window's head stamped on each of its transitions
             back_heads = back_win[:, ids] if back_win is not None else None
         pool = data["pool"]
-        order = pool.gather(1, torch.rand(pool.shape, generator=self.generator).argsort(1))
+        order = pool.gather(1, torch.rand(pool.shape, generator=self.generator, device=dev).argsort(1))
         sums: dict[str, torch.Tensor] = {}
         for s in range(0, order.shape[1], B):
             pid = order[:, s : s + B]
@@ -231,22 +250,23 @@ class Trainer:
             hf = heads.gather(1, anchor) if heads is not None else None
             hb = back_heads.gather(1, anchor) if back_heads is not None else None
             self._step(self._loss(nll, back, hf, hb, None), sums)
-        return {k: float(v) / math.ceil(order.shape[1] / B) for k, v in sums.items()}
+        return self._means(sums, math.ceil(order.shape[1] / B))
 
     def _random_epoch(
         self, store: TrajectoryStore, data: dict[str, Any], use_oracle: bool
     ) -> dict[str, float]:
         """[P]: each minibatch is S segments of M transitions drawn at random from one trajectory."""
-        cfg, E, F = self.config, self.model.ensemble_size, self.future_len
+        cfg, E, F, dev = self.config, self.model.ensemble_size, self.future_len, self.device
         M = cfg.segment_len
         S = max(1, cfg.batch_size // M)
         if "episode_weights" not in data:  # bootstrap: resample whole trajectories per member
             n = store.num_episodes
+            ones = torch.ones(E, n, device=dev)
             if cfg.bootstrap and E > 1:
-                draws = torch.randint(n, (E, n), generator=self.generator)
-                data["episode_weights"] = torch.zeros(E, n).scatter_add_(1, draws, torch.ones(E, n))
+                draws = torch.randint(n, (E, n), generator=self.generator, device=dev)
+                data["episode_weights"] = torch.zeros(E, n, device=dev).scatter_add_(1, draws, ones)
             else:
-                data["episode_weights"] = torch.ones(E, n)
+                data["episode_weights"] = ones
         steps = math.ceil(len(store) / (S * M))
         sums: dict[str, torch.Tensor] = {}
         for _ in range(steps):
@@ -261,7 +281,13 @@ class Trainer:
                 hf = self._segment_min(nll, S, M, F)
                 hb = self._segment_min(back, S, M, F) if back is not None else None
             self._step(self._loss(nll, back, hf, hb, weight), sums)
-        return {k: float(v) / steps for k, v in sums.items()}
+        return self._means(sums, steps)
+
+    @staticmethod
+    def _means(sums: dict[str, torch.Tensor], steps: int) -> dict[str, float]:
+        """An epoch's mean losses, read back from the device in one transfer."""
+        values = torch.stack([v.float() for v in sums.values()]).cpu().tolist()
+        return {k: v / steps for k, v in zip(sums, values, strict=True)}
 
     @staticmethod
     def _segment_min(nll: torch.Tensor, S: int, M: int, F: int) -> torch.Tensor:
@@ -294,7 +320,7 @@ class Trainer:
         forward, usage = model_loss(nll, heads)
         regularizer = self.model.regularizer(usage)
         total = forward + regularizer
-        out = {"forward": forward.detach(), "backward": torch.zeros(())}
+        out = {"forward": forward.detach(), "backward": forward.new_zeros(())}
         if self.backward is not None:
             backward, back_usage = model_loss(back, back_heads)
             bound = self.backward.logvar_bound_penalty(None if back_usage is None else back_usage.amax(0))
@@ -316,19 +342,40 @@ class Trainer:
 
     # ----- checkpoints -------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
-        """Model, backward model, optimizer and generator state: tensors and plain data only."""
-        return {
-            "model": self.model.get_state(),
-            "backward": self.backward.state_dict() if self.backward is not None else None,
-            "optimizer": self.optimizer.state_dict(),
-            "generator": self.generator.get_state(),
-        }
+        """Model, backward model, optimizer and generator state: CPU tensors and plain data only."""
+        return to_cpu(
+            {
+                "model": self.model.get_state(),
+                "backward": self.backward.state_dict() if self.backward is not None else None,
+                "optimizer": self.optimizer.state_dict(),
+                "generator": self.generator.get_state(),
+                "generator_device": self.device.type,
+            }
+        )
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore a ``state_dict`` from any device onto this trainer's. A generator state of another
+        device type cannot be set (CPU and CUDA generators differ): the generator is then reseeded from
+        it, deterministically, so a resumed run is reproducible but not the same stream."""
         self.model.load_state_dict(state["model"]["state_dict"])
         if (state["backward"] is None) != (self.backward is None):
             raise ValueError("checkpoint and trainer disagree on whether there is a backward model")
         if self.backward is not None:
             self.backward.load_state_dict(state["backward"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.generator.set_state(state["generator"])
+        self.optimizer.load_state_dict(state["optimizer"])  # moves its state to the parameters' device
+        gen = state["generator"]
+        if state.get("generator_device", "cpu") == self.device.type:
+            self.generator.set_state(gen)
+        else:
+            self.generator.manual_seed(zlib.crc32(gen.numpy().tobytes()))
+
+
+def to_cpu(tree: Any) -> Any:
+    """``tree`` (dicts, lists, tuples of tensors and plain data) with every tensor a detached CPU copy."""
+    if isinstance(tree, torch.Tensor):
+        return tree.detach().to("cpu", copy=True)
+    if isinstance(tree, dict):
+        return {k: to_cpu(v) for k, v in tree.items()}
+    if isinstance(tree, list | tuple):
+        return type(tree)(to_cpu(v) for v in tree)
+    return tree

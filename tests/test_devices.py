@@ -1,0 +1,250 @@
+"""Device and resource mistakes caught without a GPU (CI has none).
+
+- Fitting and planning run with ``torch.set_default_device("meta")`` in force: a tensor made without an
+  explicit device lands on ``meta`` and fails as soon as it meets real data.
+- What the learner hands out is CPU tensors that share no memory with the model.
+- The resources each actor asks Ray for, planned from a cluster's resources, and checked on a real local
+  Ray cluster started with logical GPUs (``ray.init(num_gpus=2)``), computing on the CPU.
+- ``run.device=cuda`` on a cluster without GPUs is refused with exit 2 before any MLflow run exists.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import subprocess
+import sys
+
+import mlflow
+import pytest
+import torch
+
+from tmcl import config
+from tmcl.experiment import DeviceError, resolve_device
+from tmcl.planning.rollout import matmul_precision
+from workers import resources as res
+from workers.learner import Learner
+from workers.rollout import RolloutWorker
+
+SMOKE_SETS = ["run.device=cpu"]
+
+
+def smoke(*sets: str, method: str = "tmcl"):
+    return config.resolve("pendulum", method, "smoke", 0, [*SMOKE_SETS, *sets])
+
+
+@contextlib.contextmanager
+def default_device_meta():
+    torch.set_default_device("meta")
+    try:
+        yield
+    finally:
+        torch.set_default_device(None)
+
+
+def tensors(tree):
+    if isinstance(tree, torch.Tensor):
+        yield tree
+    elif isinstance(tree, dict):
+        for v in tree.values():
+            yield from tensors(v)
+    elif isinstance(tree, list | tuple):
+        for v in tree:
+            yield from tensors(v)
+
+
+@pytest.mark.parametrize(
+    "method,sets",
+    [
+        ("tmcl", []),  # window segments, oracle, CaDM losses, backward model, adaptive selection
+        ("tmcl", ["train.segments=random", "plan.selection_context=per_step"]),
+        ("mh_pets", []),  # averaged heads in the planner
+    ],
+)
+def test_collect_fit_and_plan_with_meta_as_the_default_device(method, sets):
+    cfg = smoke("train.warmup_iterations=0", *sets, method=method).model_dump(mode="json")
+    learner = Learner(cfg, threads=1)
+    worker = RolloutWorker(cfg, 0, threads=1)
+    seeds = [11, 12]
+    with default_device_meta():
+        first = worker.sample("train", None, seeds, 1, True, -1, None)
+        learner.add(first["episodes"])
+        fit = learner.fit(0)
+        weights = learner.get_weights()
+        planned = worker.sample("test", 0, seeds, 2, False, 0, weights)
+        learner.add(planned["episodes"])
+        fit = learner.fit(1)
+        state, model_state = learner.get_state(), learner.model_state()
+    assert fit["oracle"] == (method == "tmcl") and len(fit["assignment"]) == 2
+    assert planned["planned_actions"] == 2 * 20
+    handed_out = [weights, state, model_state]
+    assert all(t.device.type == "cpu" for t in tensors(handed_out))
+    # copies, not views of the model: changing what was handed out leaves the learner as it was
+    before = {k: v.clone() for k, v in learner.model.state_dict().items()}
+    for t in tensors(handed_out):
+        if t.is_floating_point():
+            t.add_(1.0)
+    assert all(torch.equal(v, learner.model.state_dict()[k]) for k, v in before.items())
+
+
+def test_a_checkpoint_state_restores_into_a_new_learner_and_fits_the_same():
+    cfg = smoke("train.warmup_iterations=0").model_dump(mode="json")
+    a, worker = Learner(cfg), RolloutWorker(cfg, 0)
+    a.add(worker.sample("train", None, [5, 6], 1, True, -1, None)["episodes"])
+    a.fit(0)
+    b = Learner(cfg)
+    b.set_state(a.get_state())
+    assert a.fit(1)["losses"] == b.fit(1)["losses"]
+
+
+def test_device_resolution_without_a_gpu():
+    assert torch.cuda.is_available() is False  # this suite runs on CPU-only machines
+    assert resolve_device("auto", None).type == "cpu"
+    assert resolve_device("auto", True).type == "cpu"  # a (logical) GPU share, but torch sees none
+    assert resolve_device("cpu", True).type == "cpu"
+    for given in (None, True, False):
+        with pytest.raises(DeviceError, match="run.device=cuda"):
+            resolve_device("cuda", given)
+
+
+def test_tf32_only_inside_a_cuda_plan_and_restored():
+    flag = torch.backends.cuda.matmul
+    assert flag.allow_tf32 is False
+    with matmul_precision(torch.device("cpu"), True):
+        assert flag.allow_tf32 is False
+    with matmul_precision(torch.device("cuda"), False):
+        assert flag.allow_tf32 is False
+    with matmul_precision(torch.device("cuda"), True):
+        assert flag.allow_tf32 is True
+    assert flag.allow_tf32 is False
+
+
+# ----- resources -----------------------------------------------------------------------------------
+TWO_CORES = res.Cluster(cpus=2, gpus=0, node_cpus=2, node_gpus=0)
+GPU_NODE = res.Cluster(cpus=64, gpus=8, node_cpus=64, node_gpus=8)
+
+
+def run_section(*sets: str):
+    return smoke(*sets).run
+
+
+def test_resources_on_a_two_core_machine_match_the_cores():
+    r = res.plan(run_section("run.device=auto"), TWO_CORES)
+    assert (r.learner_cpus, r.worker_cpus, r.learner_gpus, r.worker_gpus) == (1, 1, 0, 0)
+    assert (r.learner_threads, r.worker_threads) == (2, 2)  # fitting and collection alternate
+    r = res.plan(run_section("run.num_workers=3"), TWO_CORES)
+    assert r.worker_cpus == 0.5 and (r.learner_threads, r.worker_threads) == (2, 1)
+    trial = res.plan(run_section(), TWO_CORES, trial=True)
+    assert trial.bundles(1) == [{"CPU": 0.1}, {"CPU": 0.9}, {"CPU": 1.0}]
+    assert (trial.learner_threads, trial.worker_threads) == (2, 2)
+
+
+def test_resources_on_a_gpu_node():
+    r = res.plan(run_section("run.device=auto", "run.num_workers=3"), GPU_NODE)
+    assert r.learner_gpus == r.worker_gpus == 0.25  # one GPU per experiment
+    assert r.learner_cpus == r.worker_cpus == 16 and (r.learner_threads, r.worker_threads) == (64, 21)
+    trial = res.plan(run_section("run.learner_gpus=0.5", "run.worker_gpus=0.25"), GPU_NODE, trial=True)
+    assert trial.bundles(1) == [{"CPU": 0.1}, {"CPU": 0.9, "GPU": 0.5}, {"CPU": 1.0, "GPU": 0.25}]
+    assert res.from_bundles(trial.bundles(1), 64) == trial
+    # device=cpu asks for no GPU unless told to; explicit shares are kept whatever the device
+    assert res.plan(run_section("run.device=cpu"), GPU_NODE).learner_gpus == 0
+    assert res.plan(run_section("run.device=cpu", "run.worker_gpus=0.5"), GPU_NODE).worker_gpus == 0.5
+    r = res.plan(run_section("run.torch_threads=3"), GPU_NODE)
+    assert r.learner_threads == 64  # the override is applied in the process (set_threads), not here
+
+
+@pytest.mark.parametrize("workers", [1, 2, 3, 6, 7, 12])
+@pytest.mark.parametrize("cluster", [TWO_CORES, GPU_NODE, res.Cluster(cpus=3, gpus=1, node_cpus=3, node_gpus=1)])
+def test_derived_resources_fit_the_cluster(cluster, workers):
+    r = res.plan(run_section("run.device=auto", f"run.num_workers={workers}"), cluster)
+    assert r.learner_cpus + workers * r.worker_cpus <= cluster.node_cpus
+    assert r.learner_gpus + workers * r.worker_gpus <= (1 if cluster.gpus else 0)  # one GPU per experiment
+    assert (r.learner_gpus > 0) == (cluster.gpus > 0)
+    for share in (r.learner_cpus, r.worker_cpus, r.learner_gpus, r.worker_gpus):
+        assert share < 1 or share == int(share)
+
+
+@pytest.mark.parametrize(
+    "sets,match",
+    [
+        (["run.device=cuda"], "no GPUs"),
+        (["run.device=auto", "run.learner_gpus=0.5"], "has 0 GPUs"),
+        (["run.device=cpu", "run.worker_cpus=4"], "largest node has 2 CPUs"),
+    ],
+)
+def test_resources_the_cluster_lacks_are_refused(sets, match):
+    with pytest.raises(res.ResourceError, match=match):
+        res.plan(run_section(*sets), TWO_CORES)
+
+
+@pytest.mark.parametrize(
+    "sets,match",
+    [
+        (["run.device=cuda", "run.learner_gpus=0"], "GPU share for every actor"),
+        (["run.worker_gpus=1.5"], "whole numbers"),
+        (["run.worker_gpus=-1"], "run.worker_gpus"),
+        (["run.device=gpu"], "run.device"),
+    ],
+)
+def test_bad_resource_settings_are_refused(sets, match):
+    with pytest.raises(config.ConfigError, match=match):
+        smoke(*sets)
+
+
+def test_logical_gpus_reserved_per_actor_while_computing_on_the_cpu(tmp_path):
+    """A real local cluster with 2 logical GPUs: explicit shares on a CPU run place the learner and the
+    workers on GPUs (Ray gives each its ids) and the experiment runs to the end on the CPU; with
+    device=auto the derived shares (one GPU per experiment) are held, and torch finds no CUDA there."""
+    import ray
+
+    from workers.driver import Experiment
+    from workers.tracking import Tracker
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    ray.init(num_cpus=2, num_gpus=2, include_dashboard=False)
+    try:
+        cluster = res.cluster_info()
+        assert (cluster.gpus, cluster.node_gpus) == (2, 2)
+        for sets, shares in [
+            (["run.device=cpu", "run.learner_gpus=1", "run.worker_gpus=0.5", "run.num_workers=2"], (1, 0.5)),
+            (["run.device=auto", "run.num_workers=1", "run.iterations=1"], (0.5, 0.5)),
+        ]:
+            cfg = smoke(*sets)
+            r = res.plan(cfg.run, cluster)
+            assert (r.learner_gpus, r.worker_gpus) == shares
+            tracker = Tracker(uri, "devices")
+            tracker.start(cfg.run_name, {}, cfg.flat(), cfg.to_yaml())
+            exp = Experiment(cfg, tmp_path / f"run-{cfg.run.device}", tracker, r, progress=False)
+            try:
+                learner, workers = exp.devices["learner"], exp.devices["workers"]
+                assert learner["device"] == "cpu" and all(w["device"] == "cpu" for w in workers)
+                assert len(learner["gpu_ids"]) == 1 and all(len(w["gpu_ids"]) == 1 for w in workers)
+                if shares == (1, 0.5):  # the learner holds a whole GPU: the workers share the other
+                    assert {w["gpu_ids"][0] for w in workers}.isdisjoint(learner["gpu_ids"])
+                    summary = exp.run(None)
+                    assert [row["iteration"] for row in summary.history] == [0, 1]
+            finally:
+                exp.shutdown()
+                tracker.end("FINISHED")
+            run = mlflow.MlflowClient(uri).get_run(tracker.run_id)
+            assert "GPU ids" in run.data.tags["device.learner"] and run.data.tags["device.learner"].startswith("cpu")
+            assert f"{shares[0]:g} GPU" in run.data.tags["resources"]
+    finally:
+        ray.shutdown()
+
+
+def test_cuda_on_a_cluster_without_gpus_exits_2_before_any_mlflow_run(tmp_path):
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    env.pop("MLFLOW_TRACKING_URI", None)
+    out = subprocess.run(
+        [sys.executable, "-m", "tmcl.cli", "train", "--env", "pendulum", "--preset", "smoke", "--no-progress",
+         "--set", "run.device=cuda", "--run-dir", "run"],
+        cwd=tmp_path, capture_output=True, text=True, timeout=120, env=env,
+    )
+    assert out.returncode == 2, out.stderr[-2000:]
+    assert "GPUs" in out.stderr and "Traceback" not in out.stderr
+    assert not (tmp_path / "run").exists()
+    db = tmp_path / "mlflow.db"
+    if db.exists():  # nothing may be tracked
+        c = mlflow.MlflowClient(f"sqlite:///{db}")
+        assert not [r for e in c.search_experiments() for r in c.search_runs([e.experiment_id])]

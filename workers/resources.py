@@ -1,0 +1,147 @@
+"""What one experiment asks Ray for: CPUs and GPU shares per actor, and the torch threads they run.
+
+``plan(run, cluster, trial=...)`` is plain arithmetic on the ``run`` section and the cluster's
+resources, so it is tested without a cluster; ``cluster_info()`` reads those resources from the
+running Ray cluster. Rules:
+
+- **GPUs** (``run.learner_gpus``, ``run.worker_gpus``; None = derived). Derived: one GPU per experiment,
+  shared equally by the learner and the workers (collection and fitting never overlap), where the
+  cluster has GPUs and ``run.device`` is not ``cpu``; else none. Explicit shares are kept whatever the
+  device (a CPU run may reserve GPUs, as the tests do with logical ones).
+- **CPUs** (``run.learner_cpus``, ``run.worker_cpus``; None = derived). ``tmcl train`` has the cluster to
+  itself: its largest node's CPUs split equally over the actors (whole CPUs above one). A sweep trial
+  takes one CPU per actor (its learner 0.9, beside the trial's own 0.1), so trials pack side by side.
+- **Threads** (``run.torch_threads`` overrides): collection and fitting alternate, so the learner runs
+  on all the CPUs reserved for its experiment, and each worker on an equal share of them.
+- **Refusals**: GPUs asked of a cluster that has none (``run.device=cuda``, or explicit shares), or more
+  of anything than its largest node has, raise :class:`ResourceError` before anything is scheduled:
+  Ray would otherwise wait for them forever.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+from tmcl.config import RunConfig
+
+TRIAL_CPUS = 0.1  # a Tune trial's own process: it only orchestrates its actors
+
+
+class ResourceError(RuntimeError):
+    """The experiment asks for resources the cluster does not have."""
+
+
+@dataclass(frozen=True)
+class Cluster:
+    """The resources of a Ray cluster: totals, and those of its largest node."""
+
+    cpus: float
+    gpus: float
+    node_cpus: float
+    node_gpus: float
+
+
+@dataclass(frozen=True)
+class Resources:
+    learner_cpus: float
+    worker_cpus: float
+    learner_gpus: float
+    worker_gpus: float
+    learner_threads: int
+    worker_threads: int
+    driver_cpus: float = 0.0  # reserved for the experiment's own process (a Tune trial), else 0
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+    def bundles(self, num_workers: int) -> list[dict[str, float]]:
+        """A Tune trial's placement group: the trial itself, its learner, its rollout workers."""
+
+        def bundle(cpus: float, gpus: float) -> dict[str, float]:
+            return {"CPU": cpus, **({"GPU": gpus} if gpus else {})}
+
+        return [{"CPU": self.driver_cpus}, bundle(self.learner_cpus, self.learner_gpus)] + [
+            bundle(self.worker_cpus, self.worker_gpus) for _ in range(num_workers)
+        ]
+
+
+def _share(total: float, parts: int) -> float:
+    """``total`` split in ``parts``: a whole number where each gets at least one, else a fraction (Ray
+    takes fractions below 1 only, to 4 decimals), rounded down so that the parts fit in ``total``."""
+    share = total / parts
+    return float(math.floor(share)) if share >= 1 else math.floor(share * 10_000) / 10_000
+
+
+def plan(run: RunConfig, cluster: Cluster, trial: bool = False) -> Resources:
+    """The resources of one experiment with this ``run`` section on this cluster (see the module doc)."""
+    n = run.num_workers
+    derived_gpu = 0.0 if run.device == "cpu" or not cluster.gpus else _share(1.0, n + 1)
+    if run.device == "cuda" and not cluster.gpus:
+        raise ResourceError(
+            "run.device=cuda, but this Ray cluster has no GPUs: run on a cluster with GPU nodes "
+            "(RAY_ADDRESS), or set run.device=auto (GPUs where there are any) or cpu"
+        )
+    learner_gpus = run.learner_gpus if run.learner_gpus is not None else derived_gpu
+    worker_gpus = run.worker_gpus if run.worker_gpus is not None else derived_gpu
+    if trial:
+        driver, derived_learner, derived_worker = TRIAL_CPUS, 1.0 - TRIAL_CPUS, 1.0
+    else:
+        each = _share(min(cluster.node_cpus, cluster.cpus), n + 1)
+        driver, derived_learner, derived_worker = 0.0, each, each
+    learner_cpus = run.learner_cpus if run.learner_cpus is not None else derived_learner
+    worker_cpus = run.worker_cpus if run.worker_cpus is not None else derived_worker
+
+    for what, need, have in (
+        ("learner_gpus", learner_gpus, cluster.node_gpus),
+        ("worker_gpus", worker_gpus, cluster.node_gpus),
+        ("learner_cpus", learner_cpus, cluster.node_cpus),
+        ("worker_cpus", worker_cpus, cluster.node_cpus),
+    ):
+        if need > have + 1e-9:
+            unit = "GPUs" if what.endswith("gpus") else "CPUs"
+            raise ResourceError(
+                f"run.{what}={need:g}, but the cluster's largest node has {have:g} {unit}"
+                + (" (this cluster has no GPUs)" if unit == "GPUs" and not cluster.gpus else "")
+                + f": lower run.{what}, or run on a cluster with more {unit}"
+            )
+    return _with_threads(driver, learner_cpus, worker_cpus, learner_gpus, worker_gpus, n, cluster.node_cpus)
+
+
+def from_bundles(bundles: list[dict[str, float]], node_cpus: float) -> Resources:
+    """The resources of a Tune trial from its placement group's bundles (as ``Resources.bundles`` laid
+    them out), so a trial always runs with what it actually holds."""
+    driver, learner, *workers = bundles
+    worker = workers[0] if workers else {}
+    return _with_threads(
+        driver.get("CPU", 0.0), learner.get("CPU", 0.0), worker.get("CPU", 0.0), learner.get("GPU", 0.0),
+        worker.get("GPU", 0.0), len(workers), node_cpus,
+    )
+
+
+def _with_threads(driver, learner_cpus, worker_cpus, learner_gpus, worker_gpus, n, node_cpus) -> Resources:
+    reserved = driver + learner_cpus + n * worker_cpus
+    cap = max(1, int(node_cpus))
+    return Resources(
+        learner_cpus=float(learner_cpus),
+        worker_cpus=float(worker_cpus),
+        learner_gpus=float(learner_gpus),
+        worker_gpus=float(worker_gpus),
+        learner_threads=min(cap, max(1, math.floor(reserved + 1e-6))),
+        worker_threads=min(cap, max(1, math.floor(reserved / max(n, 1) + 1e-6))),
+        driver_cpus=float(driver),
+    )
+
+
+def cluster_info() -> Cluster:
+    """The running Ray cluster's resources (``ray.init`` first)."""
+    import ray
+
+    total = ray.cluster_resources()
+    nodes = [nd.get("Resources", {}) for nd in ray.nodes() if nd.get("Alive")]
+    return Cluster(
+        cpus=float(total.get("CPU", 0.0)),
+        gpus=float(total.get("GPU", 0.0)),
+        node_cpus=max((float(r.get("CPU", 0.0)) for r in nodes), default=0.0),
+        node_gpus=max((float(r.get("GPU", 0.0)) for r in nodes), default=0.0),
+    )

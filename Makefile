@@ -10,7 +10,7 @@ export MALLOC_MMAP_THRESHOLD_ ?= 33554432
 export MALLOC_TRIM_THRESHOLD_ ?= 4294967296
 export MALLOC_TOP_PAD_ ?= 268435456
 
-.PHONY: setup run test test-slow test-browser lint bench clean
+.PHONY: setup run test test-slow test-browser gpu-check lint bench clean
 
 setup: $(STAMP)
 
@@ -35,6 +35,11 @@ test-slow: $(STAMP)
 test-browser: $(STAMP)
 	command -v chromium || (apt-get update && apt-get install -y chromium)
 	$(PY) -m pytest -m browser
+
+# everything that needs CUDA (tests, a smoke run, the benchmarks), on a machine with a GPU and a CUDA
+# build of torch; appends to bench/RESULTS.md. PY=... runs it under another interpreter.
+gpu-check: $(STAMP)
+	PY=$(PY) bash bench/gpu_check.sh
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check platform workers sweeps dashboards tests bench

@@ -1,18 +1,32 @@
-"""What a full ``paper`` sweep costs: env steps, planning FLOPs, and GPU-hours at a given throughput.
+"""What a full ``paper`` sweep costs: env steps, planning FLOPs, gradient steps, and device-hours for both.
 
-    python -m bench.cost [--tflops 50] [--seeds 3]
+    python -m bench.cost [--seeds 3] [--planner-gflops G] [--fit-steps-per-s S] [--device cuda|cpu]
 
-Counts, not timings: planned actions follow the protocol (PAPER.md §1: 10 iterations of 10 training
-episodes, iteration 0 random, then 10 evaluation episodes per test group), and each planned action
-costs the matmul FLOPs ``bench.planner.flop_count`` derives from the paper configuration of that env.
-GPU-hours divide the FLOPs by an *assumed* sustained throughput (``--tflops``); measure that with
-``python -m bench.planner`` on the GPU and pass it in.
+Counts, not timings. Per run, from the resolved ``paper`` configuration of each env and variant:
+
+- **planning**: planned actions follow the protocol (10 iterations of 10 training episodes, iteration 0
+  random, then the evaluation episodes of every test group after each iteration), each costing the
+  matmul FLOPs ``bench.planner.flop_count`` derives from the configuration;
+- **fitting**: one fit per iteration on everything collected so far (the data grows by
+  ``run.train_episodes`` episodes per iteration), ``train.epochs`` epochs each; an epoch is
+  ceil(samples / batch) gradient steps, a sample being an (anchor, target) pair of CaDM's F-step loss
+  (``train.segments=window``) or M transitions of a segment (``random``).
+
+Hours divide the counts by a throughput per device: ``--planner-gflops`` (sustained planner GFLOP/s, as
+``bench.planner`` measures at B = 10) and ``--fit-steps-per-s`` (``Trainer.fit`` gradient steps per
+second end to end, as ``bench.train_step`` measures). Their defaults are the latest such figures in
+bench/RESULTS.md for ``--device`` (default: cuda where RESULTS.md has a cuda figure, else cpu); the
+output says which entry each came from.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
+import re
+from dataclasses import dataclass
 
+from bench.common import RESULTS
 from bench.planner import flop_count
 from sweeps.registry import SWEEPS
 from tmcl import config
@@ -20,51 +34,124 @@ from tmcl.envs import SPECS
 from tmcl.experiment import make_model
 
 
+def gradient_steps(cfg) -> int:
+    """Gradient steps of all the fits of one run (see the module docstring)."""
+    r, t = cfg.run, cfg.train
+    T = r.episode_len or SPECS[cfg.env].episode_len
+    F = t.cadm_future_len if t.cadm_losses else 1
+    pairs_per_episode = sum(min(F, T - s) for s in range(T))
+    total = 0
+    for it in range(r.iterations):
+        episodes = (it + 1) * r.train_episodes
+        if t.segments == "window":
+            per_epoch = math.ceil(episodes * pairs_per_episode / t.batch_size)
+        else:
+            per_epoch = math.ceil(episodes * T / (max(1, t.batch_size // t.segment_len) * t.segment_len))
+        total += t.epochs * per_epoch
+    return total
+
+
 def per_run(env: str, method: str, overrides: dict) -> dict[str, float]:
     cfg = config.resolve(env, method, "paper", 0, overrides)
     spec, r = SPECS[env], cfg.run
-    model = make_model(cfg)
-    flop = flop_count(model, cfg.plan, 1)["total"]
-    train_steps = r.iterations * r.train_episodes * spec.episode_len
-    planned_train = (r.iterations - r.random_iterations) * r.train_episodes * spec.episode_len
-    planned_eval = r.iterations * r.eval_episodes * len(spec.test_groups) * spec.episode_len
+    T = r.episode_len or spec.episode_len
+    flop = flop_count(make_model(cfg), cfg.plan, 1)["total"]
+    train_steps = r.iterations * r.train_episodes * T
+    planned_train = (r.iterations - r.random_iterations) * r.train_episodes * T
+    planned_eval = r.iterations * r.eval_episodes * len(spec.test_groups) * T
     planned = planned_train + planned_eval
     return {
-        "train_steps": train_steps,
         "env_steps": train_steps + planned_eval,
         "planned": planned,
         "flop": planned * flop,
+        "grad_steps": gradient_steps(cfg),
         "gflop_per_action": flop / 1e9,
     }
 
 
+# ----- throughputs from bench/RESULTS.md ------------------------------------------------------------
+@dataclass(frozen=True)
+class Measured:
+    value: float
+    source: str  # the RESULTS.md section heading it came from
+
+
+PLANNER_LINE = re.compile(r"^- planner \(.*?\): .*?, ([\d.]+) GFLOP/s, ratio", re.M)
+FIT_LINE = re.compile(r"^- Trainer\.fit end to end .*?: ([\d.]+) steps/s", re.M)
+
+
+def _sections(text: str) -> list[tuple[str, str]]:
+    parts = re.split(r"^## ", text, flags=re.M)[1:]
+    return [(p.splitlines()[0].strip(), p) for p in parts]
+
+
+def _device(heading: str) -> str:
+    """The device of a RESULTS.md heading (entries from before devices were recorded ran on the CPU)."""
+    return "cuda" if re.search(r", cuda\b", heading) else "cpu"
+
+
+def latest(text: str, kind: str, device: str) -> Measured | None:
+    """The newest figure of ``kind`` ("planner": paper preset at B = 10, float32; "fit": Trainer.fit)
+    measured on ``device``."""
+    found = None
+    for heading, body in _sections(text):
+        if _device(heading) != device:
+            continue
+        if kind == "planner" and heading.startswith("planner,") and "preset paper, B = 10, float32" in heading:
+            m = PLANNER_LINE.search(body)
+        elif kind == "fit" and heading.startswith("train_step,"):
+            m = FIT_LINE.search(body)
+        else:
+            continue
+        if m:
+            found = Measured(float(m.group(1)), heading)
+    return found
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--tflops", type=float, default=50.0, help="assumed sustained planner TFLOP/s per GPU")
     p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--device", choices=("cuda", "cpu"), help="whose measured throughputs are the defaults")
+    p.add_argument("--planner-gflops", type=float, help="sustained planner GFLOP/s per device")
+    p.add_argument("--fit-steps-per-s", type=float, help="Trainer.fit gradient steps per second per device")
     args = p.parse_args(argv)
+    text = RESULTS.read_text() if RESULTS.is_file() else ""
+    device = args.device or ("cuda" if latest(text, "planner", "cuda") or latest(text, "fit", "cuda") else "cpu")
+    rates = {}
+    for kind, given in (("planner", args.planner_gflops), ("fit", args.fit_steps_per_s)):
+        if given is not None:
+            rates[kind] = Measured(given, "given on the command line")
+        else:
+            rates[kind] = latest(text, kind, device)
+            if rates[kind] is None:
+                flag = "--planner-gflops" if kind == "planner" else "--fit-steps-per-s"
+                p.error(f"bench/RESULTS.md has no {kind} figure measured on {device}: pass {flag}")
+    plan_rate, fit_rate = rates["planner"], rates["fit"]
     sweep = SWEEPS["paper"]
-    print(
-        f"paper sweep: {len(sweep.variants)} variants x {args.seeds} seeds per env; "
-        f"GPU-hours at an assumed {args.tflops:g} TFLOP/s"
-    )
-    print(f"{'env':18} {'GFLOP/action':>12} {'env steps':>12} {'planned':>12} {'PFLOP':>10} {'GPU-h':>8}")
-    total = {"env_steps": 0.0, "planned": 0.0, "flop": 0.0}
+    print(f"paper sweep: {len(sweep.variants)} variants x {args.seeds} seeds per env, one {device} per run")
+    print(f"planning at {plan_rate.value:g} GFLOP/s  ({device}; {plan_rate.source})")
+    print(f"fitting at {fit_rate.value:g} gradient steps/s  ({device}; {fit_rate.source})")
+    print()
+    cols = f"{'env':17} {'GFLOP/act':>9} {'env steps':>11} {'planned':>11} {'PFLOP':>7} {'grad steps':>12}"
+    print(f"{cols} {'plan h':>8} {'fit h':>8} {'total h':>8}")
+    keys = ("env_steps", "planned", "flop", "grad_steps")
+    total = dict.fromkeys(keys, 0.0)
+
+    def hours(t: dict[str, float]) -> tuple[float, float]:
+        return t["flop"] / (plan_rate.value * 1e9) / 3600, t["grad_steps"] / fit_rate.value / 3600
+
+    def line(name: str, gflop: str, t: dict[str, float]) -> str:
+        ph, fh = hours(t)
+        return (f"{name:17} {gflop:>9} {t['env_steps']:11,.0f} {t['planned']:11,.0f} {t['flop'] / 1e15:7,.0f} "
+                f"{t['grad_steps']:12,.0f} {ph:8,.1f} {fh:8,.1f} {ph + fh:8,.1f}")
+
     for env in SPECS:
         runs = [per_run(env, v.method, dict(v.overrides)) for v in sweep.variants]
-        env_total = {k: args.seeds * sum(r[k] for r in runs) for k in total}
-        for k in total:
+        env_total = {k: args.seeds * sum(r[k] for r in runs) for k in keys}
+        for k in keys:
             total[k] += env_total[k]
-        gpu_h = env_total["flop"] / (args.tflops * 1e12) / 3600
-        print(
-            f"{env:18} {runs[0]['gflop_per_action']:12.1f} {env_total['env_steps']:12,.0f} "
-            f"{env_total['planned']:12,.0f} {env_total['flop'] / 1e15:10,.0f} {gpu_h:8.1f}"
-        )
-    gpu_h = total["flop"] / (args.tflops * 1e12) / 3600
-    print(
-        f"{'all six':18} {'':12} {total['env_steps']:12,.0f} {total['planned']:12,.0f} "
-        f"{total['flop'] / 1e15:10,.0f} {gpu_h:8.1f}"
-    )
+        print(line(env, f"{runs[0]['gflop_per_action']:.1f}", env_total))
+    print(line("all six", "", total))
     return 0
 
 

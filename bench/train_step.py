@@ -1,7 +1,7 @@
 """Model-fitting speed at the paper's model size: gradient steps per second, batched vs a per-member loop.
 
-    python -m bench.train_step [--blocks 5] [--steps 20] [--threads N] [--malloc tuned|default|inherit]
-                               [--no-trainer] [--no-results]
+    python -m bench.train_step [--device cpu|cuda] [--blocks 5] [--steps 20] [--threads N]
+                               [--malloc tuned|default|inherit] [--no-trainer] [--no-results]
 
 One gradient step = context encoder, backbone, all heads, oracle loss (eq. 2) with per-head means,
 weight decay and log-variance bounds, backward pass, Adam step, for E = 5 members, H = 3 heads, K = 10,
@@ -16,7 +16,8 @@ a 4 x 200 backbone, minibatch 256, HalfCheetah's dimensions. Timed in the same p
   pass, the normalizer refit, data gathering), counted in its gradient steps.
 
 Blocks of steps alternate between the variants, so a busy neighbour slows both alike; the median block
-is reported. glibc's malloc thresholds change the numbers (PLATFORM.md "The allocator matters");
+is reported. ``--device cuda`` runs all three on the GPU (each block ends with a device sync); on CUDA
+float32 matmuls run as torch's default (full float32, no TF32) since the learner does not enable TF32. glibc's malloc thresholds change the numbers (PLATFORM.md "The allocator matters");
 ``--malloc tuned`` (default) re-executes with the Makefile's values. Appends a dated entry to
 bench/RESULTS.md.
 """
@@ -46,11 +47,11 @@ BATCH = 256
 
 
 # ----- the batch -------------------------------------------------------------------------------------
-def make_batch(model: DynamicsEnsemble, g: torch.Generator) -> dict[str, torch.Tensor]:
+def make_batch(model: DynamicsEnsemble, g: torch.Generator, device: torch.device) -> dict[str, torch.Tensor]:
     """Random data shaped as one training minibatch: [E, B, ...] rows, [E, B, K, ...] histories."""
     E, K, D, A, H = model.ensemble_size, model.context_len, model.obs_dim, model.act_dim, model.num_heads
     obs = torch.randn(E, BATCH, D, generator=g)
-    return {
+    batch = {
         "inputs": model.transforms.obs_to_input(obs),
         "act": torch.rand(E, BATCH, A, generator=g) * 2 - 1,
         "target": torch.randn(E, BATCH, D, generator=g),
@@ -59,6 +60,7 @@ def make_batch(model: DynamicsEnsemble, g: torch.Generator) -> dict[str, torch.T
         "hist_mask": (torch.rand(E, BATCH, K, generator=g) > 0.05).float(),
         "heads": torch.randint(H, (E, BATCH), generator=g),
     }
+    return {k: v.to(device) for k, v in batch.items()}
 
 
 def batched_loss(model: DynamicsEnsemble, b: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -104,8 +106,8 @@ class LoopEnsemble(nn.Module):
 
     def loss(self, b: dict[str, torch.Tensor]) -> torch.Tensor:
         net, cfg, D = self.model.net, self.model.config, self.model.obs_dim
-        total = torch.zeros(())
-        used = torch.zeros(len(self.max_logvar))
+        total = self.max_logvar.new_zeros(())
+        used = self.max_logvar.new_zeros(len(self.max_logvar))
         for e, member in enumerate(self.members):
             m = b["hist_mask"][e].unsqueeze(-1)
             feats = torch.cat(
@@ -145,6 +147,19 @@ def make_step(params, loss_fn):
     return step
 
 
+def synced(fn, device: torch.device):
+    """``fn`` followed by a wait for the device (CUDA runs asynchronously)."""
+    if device.type != "cuda":
+        return fn
+
+    def call():
+        out = fn()
+        torch.cuda.synchronize(device)
+        return out
+
+    return call
+
+
 def synthetic_store(spec, episodes: int, steps: int, g: torch.Generator) -> TrajectoryStore:
     store = TrajectoryStore(spec.obs_dim, spec.act_dim)
     for e in range(episodes):
@@ -162,19 +177,24 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's choice)")
     p.add_argument("--no-trainer", action="store_true", help="skip the full Trainer.fit measurement")
     p.add_argument("--no-results", action="store_true", help="do not append to bench/RESULTS.md")
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="where the steps run")
     args = p.parse_args(argv)
+    if args.device == "cuda" and not torch.cuda.is_available():
+        p.error(f"--device cuda: torch {torch.__version__} sees no CUDA device here")
     ensure_malloc(args.malloc, "bench.train_step")
     if args.threads:
         torch.set_num_threads(args.threads)
 
     torch.manual_seed(0)
+    device = torch.device(args.device)
     g = torch.Generator().manual_seed(0)
     spec = env_spec("halfcheetah")
     transforms, act_dim = spec.transforms, spec.act_dim
     cfg = ModelConfig()  # the paper's: E 5, H 3, K 10, 4 x 200
     model = DynamicsEnsemble(transforms, act_dim, cfg, seed=0)
-    batch = make_batch(model, g)
-    loop = LoopEnsemble(model)
+    loop = LoopEnsemble(model).to(device)  # built from the CPU model's weights, then moved
+    model.to(device)
+    batch = make_batch(model, g, device)
     with torch.no_grad():
         a, b = batched_loss(model, batch), loop.loss(batch)
     if not math.isclose(a.item(), b.item(), rel_tol=1e-4):
@@ -189,10 +209,11 @@ def main(argv=None) -> int:
         tc = TrainConfig(epochs=1, warmup_iterations=0)
         episodes = max(1, round(args.steps * BATCH / (tc.cadm_future_len * 200)))
         store = synthetic_store(spec, episodes, 200, g)
-        trainer = Trainer(DynamicsEnsemble(transforms, act_dim, cfg, seed=1), tc, seed=0)
+        trainer = Trainer(DynamicsEnsemble(transforms, act_dim, cfg, seed=1), tc, seed=0, device=device)
         pairs = int(store.future_index(torch.arange(len(store)), tc.cadm_future_len)[1].sum())
         variants["trainer"] = lambda: trainer.fit(store, 1)
         steps["trainer"] = math.ceil(pairs / tc.batch_size)
+    variants = {k: synced(v, device) for k, v in variants.items()}
     load_before = os.getloadavg()[0]
     for name, step in variants.items():  # warm-up
         for _ in range(3 if name != "trainer" else 1):
@@ -209,6 +230,8 @@ def main(argv=None) -> int:
     result = {
         **common.run_info("bench.train_step", load_before),
         "env": spec.slug,
+        "device": args.device,
+        "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
         "model": f"E={cfg.ensemble_size} H={cfg.num_heads} K={cfg.context_len} hidden={list(cfg.hidden_sizes)} batch={BATCH}",
         "steps_per_s": med,
         "blocks": rates,
@@ -224,7 +247,8 @@ def main(argv=None) -> int:
 def append_results(r: dict) -> None:
     s = r["steps_per_s"]
     lines = [
-        f"\n## train_step, {r['date']}: {r['env']}, {r['model']}",
+        f"\n## train_step, {r['date']}: {r['env']}, {r['model']}, {r['device']}"
+        + (f" ({r['gpu']})" if r["gpu"] else ""),
         "",
         f"- command: `{r['command']}`",
         common.run_line(r),

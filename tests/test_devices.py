@@ -248,3 +248,76 @@ def test_cuda_on_a_cluster_without_gpus_exits_2_before_any_mlflow_run(tmp_path):
     if db.exists():  # nothing may be tracked
         c = mlflow.MlflowClient(f"sqlite:///{db}")
         assert not [r for e in c.search_experiments() for r in c.search_runs([e.experiment_id])]
+
+
+# ----- on a GPU (make gpu-check) ---------------------------------------------------------------------
+needs_cuda = [pytest.mark.cuda, pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")]
+
+
+def collected(cfg: dict, n: int = 4) -> list[dict]:
+    worker = RolloutWorker({**cfg, "run": {**cfg["run"], "device": "cpu"}}, 0, threads=1)
+    return worker.sample("train", None, list(range(n)), 1, True, -1, None)["episodes"]
+
+
+def with_cuda(fn):
+    for m in needs_cuda:
+        fn = m(fn)
+    return fn
+
+
+@with_cuda
+def test_learner_on_cuda_hands_out_cpu_state_that_a_cpu_learner_reproduces():
+    cfg = smoke("train.warmup_iterations=0").model_dump(mode="json")
+    cfg["run"]["device"] = "cuda"
+    gpu = Learner(cfg)
+    assert next(gpu.model.parameters()).device.type == "cuda"
+    gpu.add(collected(cfg))
+    fit = gpu.fit(0)
+    assert all(map(torch.isfinite, map(torch.tensor, fit["losses"].values())))
+    state = gpu.get_state()
+    assert all(t.device.type == "cpu" for t in tensors([state, gpu.get_weights(), gpu.model_state()]))
+    cpu = Learner({**cfg, "run": {**cfg["run"], "device": "cpu"}})
+    cpu.set_state(state)
+    g = torch.Generator().manual_seed(0)
+    obs, act = torch.randn(2, 8, 3, generator=g), torch.rand(2, 8, 1, generator=g) * 2 - 1
+    hist = (torch.randn(8, 10, 3, generator=g), torch.rand(8, 10, 1, generator=g), torch.ones(8, 10))
+    with torch.no_grad():
+        a = cpu.model.predict(obs, act, cpu.model.encode_context(*hist))
+        b = gpu.model.predict(*(x.cuda() for x in (obs, act)), gpu.model.encode_context(*(h.cuda() for h in hist)))
+    for x, y in zip(a, b, strict=True):
+        assert torch.allclose(x, y.cpu(), rtol=1e-4, atol=1e-4)
+
+
+@with_cuda
+def test_cuda_fit_syncs_with_the_host_at_most_once_per_epoch():
+    """Host syncs counted by torch's sync debug mode: four more epochs add at most four syncs."""
+    import warnings
+
+    counts = []
+    for epochs in (1, 5):
+        cfg = smoke("train.warmup_iterations=0", f"train.epochs={epochs}").model_dump(mode="json")
+        cfg["run"]["device"] = "cuda"
+        learner = Learner(cfg)
+        learner.add(collected(cfg, 8))
+        learner.fit(0)  # warm-up: first-use allocations and kernel loads
+        torch.cuda.synchronize()
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            torch.cuda.set_sync_debug_mode("warn")
+            try:
+                learner.trainer.fit(learner.store, 1)
+            finally:
+                torch.cuda.set_sync_debug_mode("default")
+        counts.append(sum("synchroniz" in str(w.message) for w in caught))
+    assert counts[1] - counts[0] <= 4, counts
+
+
+@with_cuda
+def test_rollout_worker_plans_on_cuda():
+    cfg = smoke().model_dump(mode="json")
+    cfg["run"]["device"] = "cuda"
+    worker = RolloutWorker(cfg, 0, threads=1)
+    assert worker.agent.prev_plan.device.type == "cuda" and worker.agent.noise.generator.device.type == "cuda"
+    weights = Learner({**cfg, "run": {**cfg["run"], "device": "cpu"}}).get_weights()
+    out = worker.sample("test", 0, [1, 2], 3, False, 0, weights)
+    assert out["planned_actions"] == 2 * 20 and worker.agent.hist_obs.device.type == "cuda"

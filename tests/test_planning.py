@@ -488,6 +488,7 @@ def test_compiled_rollout_matches_eager():
     assert torch.allclose(out[0], out[1], atol=1e-4, rtol=1e-4)
 
 
+@pytest.mark.cuda
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 def test_planner_on_cuda_matches_cpu():
     cheetah, model, obs, ctx, heads, cand = _rollout_inputs()

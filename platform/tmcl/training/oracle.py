@@ -26,7 +26,8 @@ def segment_heads(nll: torch.Tensor, segment: torch.Tensor, num_segments: int) -
     """
     E, _, H = nll.shape
     total = nll.new_zeros(E, num_segments, H).index_add_(1, segment, nll)
-    count = torch.bincount(segment, minlength=num_segments).clamp_min(1).to(nll.dtype)
+    # counted with index_add_, not bincount, which waits for the device to size its output
+    count = nll.new_zeros(num_segments).index_add_(0, segment, nll.new_ones(segment.shape)).clamp_min(1)
     return (total / count.view(1, -1, 1)).argmin(-1)
 
 

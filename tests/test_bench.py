@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from bench import common
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -39,7 +41,7 @@ def test_planner_benchmark_json(tmp_path):
         "dtype",
     ):
         assert key in r, key
-    assert r["envs"] == 2 and r["dtype"] == "float32"
+    assert r["envs"] == 2 and r["dtype"] == "float32" and r["device"] == "cpu" and r["tf32"] is False
     assert r["seconds_per_action"] > 0 and r["gflop_per_action"] > 0
     assert math.isclose(r["ratio"], r["gflops"] / r["ceiling_gflops"], rel_tol=1e-9)
     assert math.isclose(r["gflops"], r["gflop_per_action"] / r["seconds_per_action"], rel_tol=1e-9)
@@ -51,7 +53,7 @@ def test_train_step_benchmark_reports_both_variants():
     p = run_bench("bench.train_step", "--steps", "2", "--blocks", "1", "--no-trainer", "--threads", "1")
     assert p.returncode == 0, p.stderr
     r = json.loads(p.stdout[p.stdout.index("{") :])
-    assert set(r["steps_per_s"]) == {"batched", "loop"}
+    assert set(r["steps_per_s"]) == {"batched", "loop"} and r["device"] == "cpu"
     assert r["threads"] == 1 and r["trainer_fit_steps_per_s"] is None
     assert math.isclose(
         r["speedup_batched_vs_loop"], r["steps_per_s"]["batched"] / r["steps_per_s"]["loop"], rel_tol=1e-9
@@ -66,3 +68,60 @@ def test_results_file_is_appended_with_one_header(tmp_path, monkeypatch):
     text = path.read_text()
     assert text.count("# Benchmark results") == 1
     assert text.index("## first") < text.index("## second")
+
+
+def test_cuda_benchmarks_refuse_a_machine_without_cuda():
+    for module in ("bench.planner", "bench.train_step"):
+        p = run_bench(module, "--device", "cuda")
+        assert p.returncode == 2 and "sees no CUDA device" in p.stderr, (module, p.stderr[-500:])
+
+
+def test_cost_counts_planning_and_fitting_with_the_throughputs_it_names():
+    from bench import cost
+    from tmcl import config
+
+    # fitting: Pendulum's paper fits are 5 epochs; CaDM's F = 5 pairs per anchor, 200-step episodes
+    cfg = config.resolve("pendulum", "tmcl", "paper", 0)
+    pairs = 200 * 5 - (4 + 3 + 2 + 1)
+    assert cost.gradient_steps(cfg) == sum(5 * -(-(i + 1) * 10 * pairs // 256) for i in range(10))
+    pets = config.resolve("pendulum", "pets", "paper", 0)  # no CaDM losses: one sample per transition
+    assert cost.gradient_steps(pets) == sum(5 * -(-(i + 1) * 10 * 200 // 256) for i in range(10))
+    p = subprocess.run(
+        [sys.executable, "-m", "bench.cost", "--planner-gflops", "1000", "--fit-steps-per-s", "100"],
+        cwd=ROOT, capture_output=True, text=True, timeout=120,
+    )
+    assert p.returncode == 0, p.stderr
+    assert "planning at 1000 GFLOP/s" in p.stdout and "fitting at 100 gradient steps/s" in p.stdout
+    total = next(line for line in p.stdout.splitlines() if line.startswith("all six")).split()
+    grad_steps, plan_h, fit_h, total_h = (float(x.replace(",", "")) for x in total[-4:])
+    assert math.isclose(fit_h, grad_steps / 100 / 3600, rel_tol=1e-3)
+    assert math.isclose(total_h, plan_h + fit_h, rel_tol=1e-3)
+
+
+def test_cost_defaults_name_their_results_entry(tmp_path, monkeypatch):
+    from bench import cost
+
+    text = """# Benchmark results
+
+## planner, 2026-01-01T00:00:00: preset paper, B = 10, float32
+- planner (fused path): 1.0 s/action (10 s/call), 158.8 GFLOP/action, 150.0 GFLOP/s, ratio 0.70
+
+## planner, 2026-01-02T00:00:00: preset paper, B = 10, float32 (TF32), cuda (NVIDIA H100)
+- planner (fused path): 0.004 s/action (0.04 s/call), 158.8 GFLOP/action, 40000.0 GFLOP/s, ratio 0.10
+
+## planner, 2026-01-03T00:00:00: preset paper, B = 1, float32, cuda (NVIDIA H100)
+- planner (fused path): 0.01 s/action (0.01 s/call), 158.8 GFLOP/action, 15880.0 GFLOP/s, ratio 0.05
+
+## train_step, 2026-01-01T00:00:00: halfcheetah, E=5 H=3 K=10 hidden=[200, 200, 200, 200] batch=256
+- Trainer.fit end to end (F = 5 samples per anchor, backward model, window scoring): 35.0 steps/s
+"""
+    assert cost.latest(text, "planner", "cpu").value == 150.0
+    newest_b10 = cost.latest(text, "planner", "cuda")
+    assert newest_b10.value == 40000.0 and "2026-01-02" in newest_b10.source
+    assert cost.latest(text, "fit", "cpu").value == 35.0 and cost.latest(text, "fit", "cuda") is None
+    path = tmp_path / "RESULTS.md"
+    path.write_text(text)
+    monkeypatch.setattr(cost, "RESULTS", path)
+    with pytest.raises(SystemExit):  # cuda planner figure but no cuda fit figure: asks for the flag
+        cost.main([])
+    assert cost.main(["--device", "cpu"]) == 0

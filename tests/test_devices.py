@@ -191,7 +191,7 @@ def test_bad_resource_settings_are_refused(sets, match):
         smoke(*sets)
 
 
-def test_logical_gpus_reserved_per_actor_while_computing_on_the_cpu(tmp_path):
+def test_logical_gpus_reserved_per_actor_while_computing_on_the_cpu(tmp_path, monkeypatch):
     """A real local cluster with 2 logical GPUs: explicit shares on a CPU run place the learner and the
     workers on GPUs (Ray gives each its ids) and the experiment runs to the end on the CPU; with
     device=auto the derived shares (one GPU per experiment) are held, and torch finds no CUDA there."""
@@ -201,6 +201,9 @@ def test_logical_gpus_reserved_per_actor_while_computing_on_the_cpu(tmp_path):
     from workers.tracking import Tracker
 
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    # the Tracker's mlflow.set_tracking_uri exports MLFLOW_TRACKING_URI: restored after the test, so that
+    # later tests' subprocesses don't inherit this store
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
     ray.init(num_cpus=2, num_gpus=2, include_dashboard=False)
     try:
         cluster = res.cluster_info()
@@ -321,3 +324,19 @@ def test_rollout_worker_plans_on_cuda():
     weights = Learner({**cfg, "run": {**cfg["run"], "device": "cpu"}}).get_weights()
     out = worker.sample("test", 0, [1, 2], 3, False, 0, weights)
     assert out["planned_actions"] == 2 * 20 and worker.agent.hist_obs.device.type == "cuda"
+
+
+def test_a_cuda_sweep_on_a_cluster_without_gpus_exits_2_before_its_parent_run(tmp_path):
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    env.pop("MLFLOW_TRACKING_URI", None)
+    out = subprocess.run(
+        [sys.executable, "-m", "tmcl.cli", "sweep", "compare", "--env", "pendulum", "--preset", "smoke",
+         "--seeds", "1", "--set", "run.device=cuda", "--storage-path", str(tmp_path / "results")],
+        cwd=tmp_path, capture_output=True, text=True, timeout=120, env=env,
+    )
+    assert out.returncode == 2, out.stderr[-2000:]
+    assert "no GPUs" in out.stderr and "Traceback" not in out.stderr
+    db = tmp_path / "mlflow.db"
+    if db.exists():
+        c = mlflow.MlflowClient(f"sqlite:///{db}")
+        assert not [r for e in c.search_experiments() for r in c.search_runs([e.experiment_id])]

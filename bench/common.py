@@ -49,6 +49,20 @@ def ensure_malloc(mode: str, module: str) -> None:
     os.execve(sys.executable, [sys.executable, "-m", module, *sys.argv[1:]], env)
 
 
+def synced(fn, device: torch.device):
+    """``fn`` followed by a wait for the device (CUDA runs asynchronously), so that timing it times the
+    work; ``fn`` itself on a CPU."""
+    if device.type != "cuda":
+        return fn
+
+    def call():
+        out = fn()
+        torch.cuda.synchronize(device)
+        return out
+
+    return call
+
+
 def run_info(module: str, load_before: float) -> dict:
     """The facts every benchmark result carries: when, the command, allocator, torch, threads, load."""
     return {

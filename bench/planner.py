@@ -32,7 +32,7 @@ from pathlib import Path
 import torch
 
 from bench import common
-from bench.common import ensure_malloc
+from bench.common import ensure_malloc, synced
 from tmcl.planning.rollout import matmul_precision
 
 # (warm-up calls, timed calls) per B: a paper-config call is ~1 s per environment on 2 cores
@@ -85,19 +85,6 @@ def _best_time(fn, reps: int) -> float:
         fn()
         best = min(best, time.perf_counter() - t)
     return best
-
-
-def synced(fn, device: torch.device):
-    """``fn`` followed by a wait for the device (CUDA runs asynchronously)."""
-    if device.type != "cuda":
-        return fn
-
-    def call():
-        out = fn()
-        torch.cuda.synchronize(device)
-        return out
-
-    return call
 
 
 def matmul_ceiling(e: int, rows: int, width: int, dtype: torch.dtype, device=None) -> dict[str, float]:

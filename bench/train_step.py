@@ -37,7 +37,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from bench import common
-from bench.common import ensure_malloc
+from bench.common import ensure_malloc, synced
 from tmcl.data import TrajectoryStore
 from tmcl.envs import spec as env_spec
 from tmcl.models import DynamicsEnsemble, ModelConfig
@@ -145,19 +145,6 @@ def make_step(params, loss_fn):
         return loss
 
     return step
-
-
-def synced(fn, device: torch.device):
-    """``fn`` followed by a wait for the device (CUDA runs asynchronously)."""
-    if device.type != "cuda":
-        return fn
-
-    def call():
-        out = fn()
-        torch.cuda.synchronize(device)
-        return out
-
-    return call
 
 
 def synthetic_store(spec, episodes: int, steps: int, g: torch.Generator) -> TrajectoryStore:

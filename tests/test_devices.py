@@ -63,8 +63,8 @@ def tensors(tree):
 )
 def test_collect_fit_and_plan_with_meta_as_the_default_device(method, sets):
     cfg = smoke("train.warmup_iterations=0", *sets, method=method).model_dump(mode="json")
-    learner = Learner(cfg, threads=1)
-    worker = RolloutWorker(cfg, 0, threads=1)
+    learner = Learner(cfg)
+    worker = RolloutWorker(cfg, 0)
     seeds = [11, 12]
     with default_device_meta():
         first = worker.sample("train", None, seeds, 1, True, -1, None)
@@ -232,6 +232,13 @@ def test_logical_gpus_reserved_per_actor_while_computing_on_the_cpu(tmp_path, mo
             run = mlflow.MlflowClient(uri).get_run(tracker.run_id)
             assert "GPU ids" in run.data.tags["device.learner"] and run.data.tags["device.learner"].startswith("cpu")
             assert f"{shares[0]:g} GPU" in run.data.tags["resources"]
+        # run.device=cuda on a cluster with (logical) GPUs but a CPU build of torch: the actors' own check
+        cfg = smoke("run.device=cuda")
+        tracker = Tracker(uri, "devices")
+        tracker.start(cfg.run_name, {}, cfg.flat(), cfg.to_yaml())
+        with pytest.raises(DeviceError, match="torch sees no CUDA device"):
+            Experiment(cfg, tmp_path / "run-cuda", tracker, res.plan(cfg.run, cluster), progress=False)
+        tracker.end("FAILED")
     finally:
         ray.shutdown()
 
@@ -258,7 +265,7 @@ needs_cuda = [pytest.mark.cuda, pytest.mark.skipif(not torch.cuda.is_available()
 
 
 def collected(cfg: dict, n: int = 4) -> list[dict]:
-    worker = RolloutWorker({**cfg, "run": {**cfg["run"], "device": "cpu"}}, 0, threads=1)
+    worker = RolloutWorker({**cfg, "run": {**cfg["run"], "device": "cpu"}}, 0)
     return worker.sample("train", None, list(range(n)), 1, True, -1, None)["episodes"]
 
 
@@ -319,7 +326,7 @@ def test_cuda_fit_syncs_with_the_host_at_most_once_per_epoch():
 def test_rollout_worker_plans_on_cuda():
     cfg = smoke().model_dump(mode="json")
     cfg["run"]["device"] = "cuda"
-    worker = RolloutWorker(cfg, 0, threads=1)
+    worker = RolloutWorker(cfg, 0)
     assert worker.agent.prev_plan.device.type == "cuda" and worker.agent.noise.generator.device.type == "cuda"
     weights = Learner({**cfg, "run": {**cfg["run"], "device": "cpu"}}).get_weights()
     out = worker.sample("test", 0, [1, 2], 3, False, 0, weights)

@@ -122,7 +122,11 @@ class Experiment:
             .remote(cfg_dict, i, r.worker_threads)
             for i in range(cfg.run.num_workers)
         ]
-        self.devices = self._started()
+        try:
+            self.devices = self._started()
+        except BaseException:
+            self.shutdown()
+            raise
 
     def _started(self) -> dict[str, Any]:
         """Wait for every actor's constructor; tag the run with where each computes. An actor that

@@ -17,15 +17,17 @@ from tmcl.envs import spec as env_spec
 from tmcl.experiment import make_model, make_trainer, resolve_device, set_threads
 from tmcl.training.trainer import to_cpu
 
+from .resources import device_info, given_gpu
+
 
 class DivergedError(FloatingPointError):
     """The model's loss became NaN or infinite, or exploded."""
 
 
 class Learner:
-    def __init__(self, config: dict, threads: int = 1):
-        """``threads``: torch threads unless ``run.torch_threads`` says otherwise (the driver derives
-        them from the CPUs it reserved, ``workers.resources``)."""
+    def __init__(self, config: dict, threads: int | None = None):
+        """``threads``: torch threads unless ``run.torch_threads`` says otherwise; the driver derives them
+        from the CPUs it reserved (``workers.resources``); None leaves them as they are."""
         self.cfg = ExperimentConfig.model_validate(config)
         self.threads = set_threads(self.cfg, threads)
         self.device = resolve_device(self.cfg.run.device, given_gpu())
@@ -85,27 +87,3 @@ class Learner:
         self.store = TrajectoryStore.from_state_dict(state["store"])
         return len(self.store)
 
-
-def given_gpu() -> bool | None:
-    """Whether Ray gave this process a GPU share; None outside Ray."""
-    try:
-        import ray
-    except ImportError:
-        return None
-    return bool(ray.get_gpu_ids()) if ray.is_initialized() else None
-
-
-def device_info(device, threads: int) -> dict:
-    """What an actor reports of where it computes: its device (and the GPU's name), threads, GPU ids."""
-    import os
-
-    import torch
-
-    name = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
-    try:
-        import ray
-
-        gpu_ids = [str(g) for g in ray.get_gpu_ids()] if ray.is_initialized() else []
-    except ImportError:
-        gpu_ids = []
-    return {"device": str(device), "device_name": name, "threads": threads, "gpu_ids": gpu_ids, "pid": os.getpid()}

@@ -145,3 +145,28 @@ def cluster_info() -> Cluster:
         node_cpus=max((float(r.get("CPU", 0.0)) for r in nodes), default=0.0),
         node_gpus=max((float(r.get("GPU", 0.0)) for r in nodes), default=0.0),
     )
+
+
+def given_gpu() -> bool | None:
+    """Whether Ray gave this process a GPU share; None outside Ray."""
+    try:
+        import ray
+    except ImportError:
+        return None
+    return bool(ray.get_gpu_ids()) if ray.is_initialized() else None
+
+
+def device_info(device, threads: int) -> dict:
+    """What an actor reports of where it computes: its device (and the GPU's name), threads, GPU ids."""
+    import os
+
+    import torch
+
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
+    try:
+        import ray
+
+        gpu_ids = [str(g) for g in ray.get_gpu_ids()] if ray.is_initialized() else []
+    except ImportError:
+        gpu_ids = []
+    return {"device": str(device), "device_name": name, "threads": threads, "gpu_ids": gpu_ids, "pid": os.getpid()}

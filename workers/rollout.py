@@ -16,13 +16,13 @@ from tmcl.collect import collect
 from tmcl.config import ExperimentConfig
 from tmcl.experiment import make_agent, make_envs, make_model, resolve_device, set_threads
 
-from .learner import device_info, given_gpu
+from .resources import device_info, given_gpu
 
 
 class RolloutWorker:
-    def __init__(self, config: dict, worker_index: int, threads: int = 1):
-        """``threads``: torch threads unless ``run.torch_threads`` says otherwise. The model, the
-        planner's workspace, histories, warm start and noise all live on ``run.device``."""
+    def __init__(self, config: dict, worker_index: int, threads: int | None = None):
+        """``threads``: torch threads unless ``run.torch_threads`` says otherwise (None: as they are).
+        The model, the planner's workspace, histories, warm start and noise all live on ``run.device``."""
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering for the episode video
         self.cfg = ExperimentConfig.model_validate(config)
         self.worker_index = worker_index

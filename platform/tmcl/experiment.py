@@ -79,9 +79,11 @@ def resolve_device(setting: str, given_gpu: bool | None = None) -> torch.device:
     raise DeviceError(f"run.device={setting!r}: use auto, cpu or cuda")
 
 
-def set_threads(cfg: ExperimentConfig, cpus: int) -> int:
+def set_threads(cfg: ExperimentConfig, cpus: int | None) -> int:
     """Torch threads of a process: ``run.torch_threads``, else ``cpus`` (the runtime derives it from
-    the CPUs it reserved for the process and for those that never compute at the same time)."""
-    n = cfg.run.torch_threads or max(1, int(cpus))
-    torch.set_num_threads(n)
-    return n
+    the CPUs it reserved for the process and for those that never compute at the same time), else
+    (None) as they are. Returns the number in force."""
+    n = cfg.run.torch_threads or cpus
+    if n:
+        torch.set_num_threads(max(1, int(n)))
+    return torch.get_num_threads()

@@ -58,6 +58,11 @@ def test_paper_preset_is_the_paper():
         (("pendulum", "tmcl", "quick", 0, ["modle.num_heads=2"]), "unknown config key 'modle.num_heads'"),
         (("pendulum", "tmcl", "quick", -1), "seed=-1 must be an integer >= 0"),
         (("pendulum", "cadm", "quick", 0, ["model.context_at=heads"]), "contradicts method 'cadm'"),
+        (("pendulum", "tmcl", "quick", 0, ["method=pets"]), "use --method pets"),
+        (("pendulum", "tmcl", "quick", 0, ["env=nosuch"]), "use --env nosuch"),
+        (("pendulum", "tmcl", "quick", 0, ["preset=paper"]), "use --preset paper"),
+        (("pendulum", "tmcl", "quick", 0, ["seed=3"]), "use --seed 3"),
+        (("pendulum", "tmcl", "quick", 0, {"method": "pets"}), "use --method pets"),
     ],
 )
 def test_bad_configuration_is_refused_by_name(args, message):

@@ -178,6 +178,8 @@ def test_killed_driver_resumes_with_identical_bookkeeping(tmp_path):
         (["--env", "pendulum", "--set", "train.segment_len=ten"], "train.segment_len: Input should be a valid integer"),
         (["--env", "pendulum", "--set", "plan.horizon"], "is not of the form key=value"),
         (["--env", "pendulum", "--method", "pets", "--set", "model.num_heads=3"], "contradicts method 'pets'"),
+        (["--env", "pendulum", "--set", "method=pets"], "method is not a config override; use --method pets"),
+        (["--env", "pendulum", "--set", "env=nosuch"], "env is not a config override; use --env nosuch"),
     ],
 )
 def test_bad_config_refused_before_anything_starts(tmp_path, args, message):
@@ -187,6 +189,15 @@ def test_bad_config_refused_before_anything_starts(tmp_path, args, message):
     assert "Traceback" not in out.stderr
     assert "Ray" not in out.stdout + out.stderr
     assert not (tmp_path / "mlflow.db").exists() and not (tmp_path / "run").exists()
+
+
+def test_unusable_run_dir_refused_before_anything_starts(tmp_path):
+    (tmp_path / "a-file").write_text("not a directory")
+    out = tmcl("train", *SMOKE, "--run-dir", "a-file/run", cwd=tmp_path, timeout=60)
+    assert out.returncode == 2, out.stderr[-2000:]
+    assert "cannot create the run directory a-file/run" in out.stderr and "is not a directory" in out.stderr
+    assert "Traceback" not in out.stderr and "Ray" not in out.stdout + out.stderr
+    assert not (tmp_path / "mlflow.db").exists()
 
 
 def test_unreachable_tracking_server_fails_fast(tmp_path):

@@ -422,6 +422,7 @@ def train(
     run_dir = Path(run_dir) if run_dir else default_run_dir(cfg)
     if (ckpt.checkpoint_dir(run_dir) / ckpt.LATEST).exists() or (run_dir / "run.json").exists():
         raise RunDirError(f"{run_dir} already holds a run: continue it with `tmcl resume {run_dir}` or pick another --run-dir")
+    _check_writable(run_dir)
     init_ray()
     resources = res.plan(cfg.run, res.cluster_info())  # refuses GPUs the cluster lacks: no run yet
     tracker = Tracker(uri, experiment)
@@ -432,6 +433,16 @@ def train(
     meta = {"tracking_uri": uri, "experiment": experiment, "run_id": tracker.run_id}
     ckpt.atomic_write_text(run_dir / "run.json", json.dumps(meta, indent=2))
     return _drive(cfg, run_dir, tracker, None, progress, resources)
+
+
+def _check_writable(run_dir: Path) -> None:
+    """Refuse a run directory that cannot be created or written, before anything starts."""
+    existing = run_dir.absolute()
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
+        what = "is not a directory" if not existing.is_dir() else "is not writable"
+        raise RunDirError(f"cannot create the run directory {run_dir}: {existing} {what}; pick another --run-dir")
 
 
 def resume(run_dir: str | os.PathLike, progress: bool = True) -> Summary:

@@ -190,6 +190,10 @@ def resolve(
     m = methods.get(method)
     p = presets.get(preset)
     user = dict(overrides) if isinstance(overrides, Mapping) else parse_overrides(overrides)
+    for key in TOP_KEYS:
+        # a method or preset is more than its tag: setting the tag alone would mislabel the run
+        if key in user:
+            raise ConfigError(f"--set {key}={user[key]}: {key} is not a config override; use --{key} {user[key]}")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ConfigError(f"seed={seed!r} must be an integer >= 0")
     cfg = build(

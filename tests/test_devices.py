@@ -6,6 +6,9 @@
 - The resources each actor asks Ray for, planned from a cluster's resources, and checked on a real local
   Ray cluster started with logical GPUs (``ray.init(num_gpus=2)``), computing on the CPU.
 - ``run.device=cuda`` on a cluster without GPUs is refused with exit 2 before any MLflow run exists.
+
+Ray and MLflow are imported inside the tests that use them, so that the CUDA tests (``-m cuda``) run on
+a GPU machine that has torch and the algorithm's dependencies only.
 """
 
 from __future__ import annotations
@@ -15,7 +18,6 @@ import os
 import subprocess
 import sys
 
-import mlflow
 import pytest
 import torch
 
@@ -195,6 +197,7 @@ def test_logical_gpus_reserved_per_actor_while_computing_on_the_cpu(tmp_path, mo
     """A real local cluster with 2 logical GPUs: explicit shares on a CPU run place the learner and the
     workers on GPUs (Ray gives each its ids) and the experiment runs to the end on the CPU; with
     device=auto the derived shares (one GPU per experiment) are held, and torch finds no CUDA there."""
+    import mlflow
     import ray
 
     from workers.driver import Experiment
@@ -244,6 +247,8 @@ def test_logical_gpus_reserved_per_actor_while_computing_on_the_cpu(tmp_path, mo
 
 
 def test_cuda_on_a_cluster_without_gpus_exits_2_before_any_mlflow_run(tmp_path):
+    import mlflow
+
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     env.pop("MLFLOW_TRACKING_URI", None)
     out = subprocess.run(
@@ -334,6 +339,8 @@ def test_rollout_worker_plans_on_cuda():
 
 
 def test_a_cuda_sweep_on_a_cluster_without_gpus_exits_2_before_its_parent_run(tmp_path):
+    import mlflow
+
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     env.pop("MLFLOW_TRACKING_URI", None)
     out = subprocess.run(

@@ -214,11 +214,16 @@ def test_resume_refuses_missing_and_corrupt_checkpoints(tmp_path):
     assert out.returncode == 2 and "is not a run directory" in out.stderr
     ok = tmcl("train", *SMOKE, "--run-dir", "run", cwd=tmp_path)
     assert ok.returncode == 0, ok.stderr[-3000:]
+    run_files = [p for p in (tmp_path / "run").rglob("*") if p.is_file()]
+    assert not [p for p in run_files if p.name.startswith(".")], run_files  # durable writes leave no temp
     latest = tmp_path / "run" / "checkpoints" / "latest.pt"
     good = latest.read_bytes()
     latest.write_bytes(good[: len(good) // 2])
+    stale = latest.parent / ".latest.pt.k1ll3d.tmp"  # what a kill in the middle of a checkpoint write leaves
+    stale.write_bytes(good[:100])
     out = tmcl("resume", "run", cwd=tmp_path, timeout=60)
     assert out.returncode == 2 and "is corrupt or not a checkpoint" in out.stderr
+    assert not stale.exists()
     latest.unlink()
     out = tmcl("resume", "run", cwd=tmp_path, timeout=60)
     assert out.returncode == 2 and "no checkpoint at" in out.stderr

@@ -3,17 +3,17 @@
 ``RUN_DIR/checkpoints/latest.pt`` is the state after the last completed iteration: the learner's state
 (model with normalizer, optimizer, generators, trajectory store), the iteration, the env-step count, the
 metric history and the MLflow run id. A driver killed at any moment leaves either the previous or the
-new file, never a half-written one (temp file + ``os.replace``).
+new file, never a half-written one (``tmcl.durable``: temp file, fsync, rename, fsync of the directory).
 """
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
+
+from tmcl.durable import atomic_copy, atomic_save, atomic_write_text, remove_stale_temps  # noqa: F401
 
 FORMAT = "tmcl-checkpoint-1"
 LATEST = "latest.pt"
@@ -28,24 +28,14 @@ def checkpoint_dir(run_dir: Path) -> Path:
     return Path(run_dir) / "checkpoints"
 
 
-def atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
-
-
 def save(path: Path, state: dict[str, Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".")
-    os.close(fd)
-    try:
-        torch.save({"format": FORMAT, **state}, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    atomic_save({"format": FORMAT, **state}, path)
+
+
+def clean(run_dir: Path) -> None:
+    """Remove the temp files of writes that a kill interrupted, in the run directory and its checkpoints."""
+    for d in (Path(run_dir), checkpoint_dir(run_dir)):
+        remove_stale_temps(d)
 
 
 def load(path: Path) -> dict[str, Any]:

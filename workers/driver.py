@@ -338,18 +338,15 @@ class Experiment:
             self._log_iteration(row, start["history"])
 
     def _finish(self, history: list[dict[str, Any]]) -> None:
-        import shutil
-
         d = ckpt.checkpoint_dir(self.run_dir)
-        shutil.copyfile(d / ckpt.LATEST, d / ckpt.FINAL)
+        ckpt.atomic_copy(d / ckpt.LATEST, d / ckpt.FINAL)
         self.tracker.artifact(d / ckpt.FINAL, "checkpoints")
         model_path = self.run_dir / "model.pt"
         from tmcl.models import DynamicsEnsemble
 
         DynamicsEnsemble.from_state(self.ray.get(self.learner.model_state.remote())).save(model_path)
         self.tracker.artifact(model_path, "model")
-        frame = returns_frame(history)
-        frame.to_csv(self.run_dir / "returns.csv", index=False)
+        ckpt.atomic_write_text(self.run_dir / "returns.csv", returns_frame(history).to_csv(index=False))
         self._video()
 
     def _video(self) -> None:
@@ -457,6 +454,7 @@ def resume(run_dir: str | os.PathLike, progress: bool = True) -> Summary:
     meta_path, cfg_path = run_dir / "run.json", run_dir / "config.yaml"
     if not meta_path.is_file() or not cfg_path.is_file():
         raise RunDirError(f"{run_dir} is not a run directory (no run.json / config.yaml): start a run with `tmcl train`")
+    ckpt.clean(run_dir)  # temp files of writes a kill interrupted
     meta = json.loads(meta_path.read_text())
     cfg = ExperimentConfig.model_validate(yaml.safe_load(cfg_path.read_text()))
     state = ckpt.load(ckpt.checkpoint_dir(run_dir) / ckpt.LATEST)

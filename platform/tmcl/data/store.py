@@ -22,6 +22,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..durable import atomic_save
+
 STATE_FORMAT = "tmcl.data.TrajectoryStore/1"
 
 
@@ -273,10 +275,8 @@ class TrajectoryStore:
         return store
 
     def save(self, path: str | os.PathLike) -> None:
-        path = Path(path)
-        tmp = path.with_name(path.name + ".tmp")
-        torch.save(self.state_dict(), tmp)
-        os.replace(tmp, path)
+        """Write the store to ``path`` atomically and durably (``tmcl.durable``)."""
+        atomic_save(self.state_dict(), path)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> TrajectoryStore:

@@ -20,6 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..durable import atomic_save
 from ..envs.spec import ModelTransforms
 from .config import ModelConfig
 from .ensemble import EnsembleMLP, init_weight_
@@ -298,12 +299,9 @@ class DynamicsEnsemble(nn.Module):
         return model
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write weights, normalizer statistics and config to ``path`` (atomically: a temp file, then a
-        rename, so a crash never leaves a half-written model)."""
-        path = Path(path)
-        tmp = path.with_name(path.name + ".tmp")
-        torch.save(self.get_state(), tmp)
-        os.replace(tmp, path)
+        """Write weights, normalizer statistics and config to ``path``, atomically and durably
+        (``tmcl.durable``: a crash never leaves a half-written model)."""
+        atomic_save(self.get_state(), path)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> DynamicsEnsemble:

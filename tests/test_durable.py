@@ -1,0 +1,65 @@
+"""Durable writes: a failure or a SIGKILL in the middle of a write leaves the old file whole, and the
+temp file it leaves is cleaned away."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from tmcl.data import TrajectoryStore
+from tmcl.durable import atomic_copy, atomic_save, atomic_write, atomic_write_text, remove_stale_temps
+
+
+def leftovers(directory):
+    return sorted(p.name for p in directory.iterdir() if p.name.startswith("."))
+
+
+def test_a_failing_writer_leaves_the_old_file_and_no_temp(tmp_path):
+    path = tmp_path / "state.pt"
+    atomic_save({"x": torch.arange(3)}, path)
+
+    def half_then_fail(f):
+        f.write(b"partial bytes")
+        raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        atomic_write(path, half_then_fail)
+    assert torch.equal(torch.load(path, weights_only=True)["x"], torch.arange(3))
+    assert leftovers(tmp_path) == []
+
+
+def test_a_sigkill_mid_write_leaves_the_old_file_and_a_temp_that_is_cleaned(tmp_path):
+    path = tmp_path / "run.json"
+    atomic_write_text(path, "old")
+    code = (
+        "import os, signal, sys\n"
+        "from tmcl.durable import atomic_write\n"
+        "def die(f):\n"
+        "    f.write(b'new, half written')\n"
+        "    f.flush()\n"
+        "    os.kill(os.getpid(), signal.SIGKILL)\n"
+        "atomic_write(sys.argv[1], die)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, timeout=60)
+    assert out.returncode == -signal.SIGKILL
+    assert path.read_text() == "old"
+    stale = leftovers(tmp_path)
+    assert len(stale) == 1 and stale[0].startswith(".run.json.") and stale[0].endswith(".tmp")
+    assert [p.name for p in remove_stale_temps(tmp_path)] == stale
+    assert leftovers(tmp_path) == [] and path.read_text() == "old"
+
+
+def test_copy_and_the_store_and_model_saves_are_atomic(tmp_path):
+    src = tmp_path / "a.bin"
+    atomic_write(src, lambda f: f.write(b"\x00\x01" * 1000))
+    atomic_copy(src, tmp_path / "b.bin")
+    assert (tmp_path / "b.bin").read_bytes() == src.read_bytes()
+    store = TrajectoryStore(2, 1)
+    store.add(torch.zeros(4, 2), torch.zeros(3, 1), torch.zeros(3), 1.0)
+    store.save(tmp_path / "store.pt")
+    assert len(TrajectoryStore.load(tmp_path / "store.pt")) == 3
+    assert leftovers(tmp_path) == []

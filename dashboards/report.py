@@ -51,6 +51,10 @@ class Report:
     logged_to: str | None = None  # the sweep parent run the report was logged to
 
 
+class OutputError(OSError):
+    """The report's output directory cannot be created or written."""
+
+
 def report(
     out_dir: str | Path,
     tracking_uri: str | None = None,
@@ -61,6 +65,11 @@ def report(
     echo: Callable[[str], None] = print,
 ) -> Report:
     """Select the runs, write the report, and log it to the sweep's parent run when given a sweep."""
+    from tmcl.durable import unwritable
+
+    why = unwritable(out_dir)
+    if why:
+        raise OutputError(f"cannot create the output directory {out_dir}: {why}; pick another --out")
     echo("[report] selecting runs")
     rs = select(tracking_uri, experiment, sweep, run_ids)
     rep = build(rs, out_dir, context_episodes, echo)

@@ -434,12 +434,11 @@ def train(
 
 def _check_writable(run_dir: Path) -> None:
     """Refuse a run directory that cannot be created or written, before anything starts."""
-    existing = run_dir.absolute()
-    while not existing.exists():
-        existing = existing.parent
-    if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
-        what = "is not a directory" if not existing.is_dir() else "is not writable"
-        raise RunDirError(f"cannot create the run directory {run_dir}: {existing} {what}; pick another --run-dir")
+    from tmcl.durable import unwritable
+
+    why = unwritable(run_dir)
+    if why:
+        raise RunDirError(f"cannot create the run directory {run_dir}: {why}; pick another --run-dir")
 
 
 def resume(run_dir: str | os.PathLike, progress: bool = True) -> Summary:

@@ -59,6 +59,19 @@ def atomic_copy(src: str | os.PathLike, dst: str | os.PathLike) -> None:
     atomic_write(dst, copy)
 
 
+def unwritable(path: str | os.PathLike) -> str | None:
+    """Why the directory ``path`` cannot be created or written (its nearest existing ancestor is a file,
+    or not writable), or None when it can."""
+    existing = Path(path).absolute()
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        return f"{existing} is not a directory"
+    if not os.access(existing, os.W_OK | os.X_OK):
+        return f"{existing} is not writable"
+    return None
+
+
 def fsync_dir(directory: str | os.PathLike) -> None:
     """Make a rename in ``directory`` durable (where the platform can open a directory)."""
     try:

@@ -145,6 +145,8 @@ def test_resources_on_a_gpu_node():
     r = res.plan(run_section("run.device=auto", "run.num_workers=3"), GPU_NODE)
     assert r.learner_gpus == r.worker_gpus == 0.25  # one GPU per experiment
     assert r.learner_cpus == r.worker_cpus == 16 and (r.learner_threads, r.worker_threads) == (64, 21)
+    with pytest.raises(res.ResourceError, match="need 10 GPUs in all"):
+        res.plan(run_section("run.learner_gpus=1", "run.worker_gpus=1", "run.num_workers=9"), GPU_NODE)
     trial = res.plan(run_section("run.learner_gpus=0.5", "run.worker_gpus=0.25"), GPU_NODE, trial=True)
     assert trial.bundles(1) == [{"CPU": 0.1}, {"CPU": 0.9, "GPU": 0.5}, {"CPU": 1.0, "GPU": 0.25}]
     assert res.from_bundles(trial.bundles(1), 64) == trial
@@ -172,6 +174,7 @@ def test_derived_resources_fit_the_cluster(cluster, workers):
         (["run.device=cuda"], "no GPUs"),
         (["run.device=auto", "run.learner_gpus=0.5"], "has 0 GPUs"),
         (["run.device=cpu", "run.worker_cpus=4"], "largest node has 2 CPUs"),
+        (["run.device=cpu", "run.worker_cpus=1", "run.num_workers=2"], "CPUs in all"),
     ],
 )
 def test_resources_the_cluster_lacks_are_refused(sets, match):

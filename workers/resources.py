@@ -105,6 +105,16 @@ def plan(run: RunConfig, cluster: Cluster, trial: bool = False) -> Resources:
                 + (" (this cluster has no GPUs)" if unit == "GPUs" and not cluster.gpus else "")
                 + f": lower run.{what}, or run on a cluster with more {unit}"
             )
+    for unit, need, have in (
+        ("GPUs", learner_gpus + n * worker_gpus, cluster.gpus),
+        ("CPUs", driver + learner_cpus + n * worker_cpus, cluster.cpus),
+    ):
+        if need > have + 1e-6:
+            kind = unit[:3].lower()
+            raise ResourceError(
+                f"the learner and {n} rollout workers need {need:g} {unit} in all (run.learner_{kind}s + "
+                f"run.num_workers x run.worker_{kind}s), but the cluster has {have:g}: lower them"
+            )
     return _with_threads(driver, learner_cpus, worker_cpus, learner_gpus, worker_gpus, n, cluster.node_cpus)
 
 

@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
-# glibc's default malloc thresholds page-fault every fresh activation tensor (PLATFORM.md,
+# glibc's default malloc thresholds page-fault every fresh activation tensor (docs/performance.md,
 # "The allocator matters"); these keep freed blocks for reuse.
 export MALLOC_MMAP_THRESHOLD_ ?= 33554432
 export MALLOC_TRIM_THRESHOLD_ ?= 4294967296

@@ -2,7 +2,7 @@
 every result records about its run, and the append-only ``bench/RESULTS.md``.
 
 glibc reads its malloc thresholds at process start, so a benchmark asked for another setting
-re-executes itself with the environment changed (PLATFORM.md, "The allocator matters").
+re-executes itself with the environment changed (docs/performance.md, "The allocator matters").
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Planner speed at the paper's configuration against this machine's matmul ceiling (PLATFORM.md, Compute).
+"""Planner speed at the paper's configuration against this machine's matmul ceiling (docs/performance.md, Compute).
 
     python -m bench.planner [--preset paper] [--envs B] [--dtype float32|bfloat16] [--device cpu|cuda]
                             [--no-tf32] [--json PATH]
@@ -12,7 +12,7 @@ achieved GFLOP/s, the matmul ceiling measured on the same device at the same dty
 runs in TF32 unless ``--no-tf32``, the planner and its ceiling alike), and their ratio; appends a dated
 entry to bench/RESULTS.md.
 
-glibc's malloc thresholds change these numbers (~1.4x, PLATFORM.md "The allocator matters"), and must be
+glibc's malloc thresholds change these numbers (~1.4x, docs/performance.md "The allocator matters"), and must be
 set before the process starts: ``--malloc tuned`` (the default, the Makefile's values) re-executes this
 script with them when they are missing, ``--malloc default`` with them removed, ``--malloc inherit``
 runs under whatever the environment has. The setting is reported.
@@ -40,7 +40,7 @@ CALLS = {1: (2, 5)}
 CALLS_MANY = (1, 3)
 
 PRESETS = {
-    # PAPER.md §3 and §5 on HalfCheetah: E = 5, H = 3, K = 10, 4 x 200 backbone
+    # docs/paper-and-code.md §3 and §5 on HalfCheetah: E = 5, H = 3, K = 10, 4 x 200 backbone
     "paper": dict(env="halfcheetah", plan={}, model={}),
     # a quick look (seconds), not a reference number
     "small": dict(

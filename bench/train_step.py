@@ -16,9 +16,10 @@ a 4 x 200 backbone, minibatch 256, HalfCheetah's dimensions. Timed in the same p
   pass, the normalizer refit, data gathering), counted in its gradient steps.
 
 Blocks of steps alternate between the variants, so a busy neighbour slows both alike; the median block
-is reported. ``--device cuda`` runs all three on the GPU (each block ends with a device sync); on CUDA
-float32 matmuls run as torch's default (full float32, no TF32) since the learner does not enable TF32. glibc's malloc thresholds change the numbers (PLATFORM.md "The allocator matters");
-``--malloc tuned`` (default) re-executes with the Makefile's values. Appends a dated entry to
+is reported. ``--device cuda`` runs all three on the GPU (each block ends with a device sync); there
+float32 matmuls run as torch's default (full float32, no TF32), as the learner does. glibc's malloc
+thresholds change the numbers (docs/performance.md, "The allocator matters"); ``--malloc tuned``
+(default) re-executes with the Makefile's values. Appends a dated entry to
 bench/RESULTS.md.
 """
 

@@ -1,4 +1,4 @@
-"""The six environments of PAPER.md §2: their specs, physics, parameters and rewards, on the real simulators."""
+"""The six environments of docs/paper-and-code.md §2: their specs, physics, parameters and rewards, on the real simulators."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ SLUGS = list(SPECS)
 MUJOCO = ["hopper", "slim_humanoid", "halfcheetah", "crippled_ant"]
 SPLITS = [("train", None), ("test", None), ("test", 0), ("test", 1)]
 
-# PAPER.md §2: train set, test groups, episode length; MuJoCo dt
+# docs/paper-and-code.md §2: train set, test groups, episode length; MuJoCo dt
 PAPER = {
     "cartpole_swingup": ((0.25, 0.5, 1.5, 2.5), ((0.1, 0.15), (2.75, 3.0)), 500, None),
     "pendulum": ((0.5, 0.75, 1.0, 1.25), ((0.25, 0.375), (1.5, 1.75)), 200, None),
@@ -211,7 +211,7 @@ def test_halfcheetah_model_input_drops_the_step_velocity_and_encodes_rooty():
 
 
 def expected_obs(slug, env, x_before):
-    """The observation layout of PAPER.md §2, written out from the simulator state."""
+    """The observation layout of docs/paper-and-code.md §2, written out from the simulator state."""
     qpos, qvel = env.data.qpos, env.data.qvel
     if slug == "halfcheetah":
         return np.concatenate([[(qpos[0] - x_before) / env.dt], qpos[1:], qvel])
@@ -236,7 +236,7 @@ def test_mujoco_observation_layout(slug):
         np.testing.assert_allclose(obs, expected_obs(slug, env, x_before), atol=1e-12)
 
 
-# PAPER.md §2 reset noise on (qpos, qvel): ("uniform", half-width) or ("normal", std)
+# docs/paper-and-code.md §2 reset noise on (qpos, qvel): ("uniform", half-width) or ("normal", std)
 RESET_NOISE = {
     "hopper": (("uniform", 0.005), ("uniform", 0.005)),
     "slim_humanoid": (("uniform", 0.01), ("uniform", 0.01)),

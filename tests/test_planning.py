@@ -1,4 +1,4 @@
-"""The planner (PAPER.md §5): CEM, TS-inf rollouts, termination, head selection, batching, the fast path."""
+"""The planner (docs/paper-and-code.md §5): CEM, TS-inf rollouts, termination, head selection, batching, the fast path."""
 
 import math
 

@@ -284,7 +284,7 @@ def test_context_predicts_unseen_parameters_better():
 # ----- the methods, checkpoints, errors ----------------------------------------------------------------------------
 @pytest.mark.parametrize("method", list(METHODS))
 def test_every_method_is_expressible(method):
-    """Each registered method of PAPER.md §6 is a set of model/train overrides these configs accept."""
+    """Each registered method of docs/paper-and-code.md §6 is a set of model/train overrides these configs accept."""
     overrides = METHODS[method].overrides
 
     def pick(section: str) -> dict:

@@ -1,4 +1,4 @@
-"""The driver of one experiment (PAPER.md §1): per iteration, collect, fit, evaluate, log, checkpoint.
+"""The driver of one experiment (docs/paper-and-code.md §1): per iteration, collect, fit, evaluate, log, checkpoint.
 
 Rollout workers and the learner are Ray actors; the driver alone talks to MLflow and writes the run
 directory. Episodes are dealt to workers in chunks of ``run.envs_per_worker`` (planned together in one

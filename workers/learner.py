@@ -46,9 +46,6 @@ class Learner:
             self.store.add(np.array(ep["obs"]), np.array(ep["act"]), np.array(ep["reward"]), ep["param"])
         return len(self.store)
 
-    def num_transitions(self) -> int:
-        return len(self.store)
-
     def fit(self, iteration: int) -> dict:
         """One fit on everything collected so far; losses, assignment table and clustering scores."""
         result = self.trainer.fit(self.store, iteration)

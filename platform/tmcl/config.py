@@ -25,7 +25,7 @@ class ConfigError(ValueError):
 
 
 class RunConfig(BaseModel):
-    """The experiment protocol (PAPER.md §1) and where it runs."""
+    """The experiment protocol (docs/paper-and-code.md §1) and where it runs."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 

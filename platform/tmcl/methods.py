@@ -1,4 +1,4 @@
-"""The methods of PAPER.md §6 as registered data: each is a set of config overrides on T-MCL's defaults.
+"""The methods of docs/paper-and-code.md §6 as registered data: each is a set of config overrides on T-MCL's defaults.
 
 A method is not a code path: the trainer and the planner read only the configuration, so a method
 here is exactly the keys it changes. ``check`` refuses an override that would turn a method into

@@ -1,6 +1,6 @@
 """Presets: registered data that scale an experiment to the hardware at hand.
 
-- ``paper``: the exact configuration of the paper (PAPER.md), for GPU clusters.
+- ``paper``: the exact configuration of the paper (docs/paper-and-code.md), for GPU clusters.
 - ``cpu``: reduced so that one Pendulum or CartPoleSwingUp run fits in about an hour on 2 cores.
 - ``quick``: the main job (``make run``), minutes on 2 cores, and still learns.
 - ``smoke``: seconds, for tests.

@@ -1,4 +1,4 @@
-"""The trajectory store: whole episodes, cumulative across iterations (PAPER.md §1, §4).
+"""The trajectory store: whole episodes, cumulative across iterations (docs/paper-and-code.md §1, §4).
 
 Episodes are kept whole because the oracle loss (paper eq. 2) and the context encoder need to know
 which transitions are consecutive. Internally everything is flat: transition j of the store is step

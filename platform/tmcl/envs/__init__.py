@@ -1,4 +1,4 @@
-"""The six randomized environments (PAPER.md §2) and their specs.
+"""The six randomized environments (docs/paper-and-code.md §2) and their specs.
 
 ``import tmcl`` registers the gymnasium ids (``tmcl/Pendulum-v0`` ...), each taking ``split``,
 ``test_group`` and ``params``. ``spec(slug)`` returns the immutable :class:`EnvSpec`.

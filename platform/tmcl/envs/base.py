@@ -77,12 +77,12 @@ class RandomizedParam:
 
 
 class RandomizedMujocoEnv(RandomizedParam, MujocoEnv):
-    """A gymnasium MuJoCo env whose parameter is re-drawn and applied at every reset (PAPER.md §2).
+    """A gymnasium MuJoCo env whose parameter is re-drawn and applied at every reset (docs/paper-and-code.md §2).
 
     The agent's action in [-1, 1]^nu is clipped and mapped linearly to the actuators' ctrlrange; a step
     runs ``frame_skip`` simulator steps and its reward is the spec's. The default parameter is a mass
     scale: ``model.body_mass = original body_mass * param`` (inertia untouched, as in [C]). Subclasses set
-    ``xml_file``, ``frame_skip`` and ``step_dt`` (PAPER.md's dt, checked against the model) and implement
+    ``xml_file``, ``frame_skip`` and ``step_dt`` (docs/paper-and-code.md's dt, checked against the model) and implement
     ``_obs`` and ``_reset_noise``; they override ``_apply_param`` (and ``_check_params``) for another kind
     of parameter.
     """

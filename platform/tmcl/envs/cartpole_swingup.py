@@ -1,4 +1,4 @@
-"""CartPoleSwingUp with randomized cart and pole mass (PAPER.md §2; gym-cartpole-swingup physics)."""
+"""CartPoleSwingUp with randomized cart and pole mass (docs/paper-and-code.md §2; gym-cartpole-swingup physics)."""
 
 from __future__ import annotations
 

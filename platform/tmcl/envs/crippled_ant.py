@@ -1,4 +1,4 @@
-"""CrippledAnt: which of the four legs is crippled (PAPER.md §2; gymnasium's ant.xml, frame_skip 5).
+"""CrippledAnt: which of the four legs is crippled (docs/paper-and-code.md §2; gymnasium's ant.xml, frame_skip 5).
 
 gymnasium's ant.xml is the rllab-style ant of [C]: RK4, timestep 0.01, gear 150, ctrl ±1, actuators
 [hip_4, ankle_4, hip_1, ankle_1, hip_2, ankle_2, hip_3, ankle_3].

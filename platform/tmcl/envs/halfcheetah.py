@@ -1,4 +1,4 @@
-"""HalfCheetah with a randomized mass scale (PAPER.md §2; gymnasium's half_cheetah.xml, frame_skip 5)."""
+"""HalfCheetah with a randomized mass scale (docs/paper-and-code.md §2; gymnasium's half_cheetah.xml, frame_skip 5)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Hopper with a randomized mass scale (PAPER.md §2; gymnasium's hopper.xml, frame_skip 4, no termination)."""
+"""Hopper with a randomized mass scale (docs/paper-and-code.md §2; gymnasium's hopper.xml, frame_skip 4, no termination)."""
 
 from __future__ import annotations
 

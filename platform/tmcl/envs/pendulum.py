@@ -1,4 +1,4 @@
-"""Pendulum with a randomized pole length (PAPER.md §2; gym's Pendulum physics, mass 1)."""
+"""Pendulum with a randomized pole length (docs/paper-and-code.md §2; gym's Pendulum physics, mass 1)."""
 
 from __future__ import annotations
 
@@ -68,7 +68,7 @@ class PendulumEnv(RandomizedParam, gym.Env):
         obs = self._obs()
         th, thdot = self._state
         length, u = self.param, MAX_TORQUE * act[0]
-        # PAPER.md §2: theta' uses the unclipped theta_dot', which is clipped afterwards
+        # docs/paper-and-code.md §2: theta' uses the unclipped theta_dot', which is clipped afterwards
         thdot_new = thdot + (3 * G / (2 * length) * math.sin(th) + 3.0 / (MASS * length**2) * u) * DT
         th_new = th + thdot_new * DT
         self._state = np.array([th_new, np.clip(thdot_new, -MAX_SPEED, MAX_SPEED)])

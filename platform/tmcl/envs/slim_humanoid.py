@@ -1,4 +1,4 @@
-"""SlimHumanoid with a randomized mass scale (PAPER.md §2; gymnasium's humanoid.xml, frame_skip 5).
+"""SlimHumanoid with a randomized mass scale (docs/paper-and-code.md §2; gymnasium's humanoid.xml, frame_skip 5).
 
 "Slim": the observation is only [qpos[2:], qvel], without gym's inertia, velocity and force terms.
 """

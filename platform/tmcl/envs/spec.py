@@ -3,7 +3,7 @@
 A spec is immutable data. Its ``reward`` and ``termination`` are pure, batched torch functions over any
 leading dimensions, ``(obs [..., obs_dim], act [..., act_dim], next_obs [..., obs_dim]) -> [...]``;
 ``act`` is the agent's action in [-1, 1]^act_dim. Each environment's own ``step`` computes its reward
-with the same function (PAPER.md §2, "Rewards"), so planner and environment cannot disagree.
+with the same function (docs/paper-and-code.md §2, "Rewards"), so planner and environment cannot disagree.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ RewardFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 
 @dataclass(frozen=True)
 class ModelTransforms:
-    """How observations become model inputs and targets (PAPER.md §2-3).
+    """How observations become model inputs and targets (docs/paper-and-code.md §2-3).
 
     - ``not_input``: observation entries the model does not take as input (e.g. HalfCheetah's step
       velocity, which is a function of the step, not of the state).

@@ -1,4 +1,4 @@
-"""Dynamics models (PAPER.md §3): the batched multi-headed ensemble, its context encoder, its config."""
+"""Dynamics models (docs/paper-and-code.md §3): the batched multi-headed ensemble, its context encoder, its config."""
 
 from .config import ModelConfig
 from .dynamics import ContextEncoder, DynamicsEnsemble, MultiHeadedEnsemble

@@ -1,4 +1,4 @@
-"""The dynamics model's configuration, the ``model`` section of an experiment (PAPER.md §3).
+"""The dynamics model's configuration, the ``model`` section of an experiment (docs/paper-and-code.md §3).
 
 Defaults are the paper's model. The methods of §6 differ only in these fields and the ``train`` ones:
 PETS is ``num_heads=1, context_at="none"``; multi-headed PETS ``num_heads=3, context_at="none"``; CaDM

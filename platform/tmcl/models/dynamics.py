@@ -1,4 +1,4 @@
-"""The context-conditional multi-headed probabilistic ensemble (PAPER.md §3; paper §4.1-4.2).
+"""The context-conditional multi-headed probabilistic ensemble (docs/paper-and-code.md §3; paper §4.1-4.2).
 
 Shapes: E members, H heads, N rows, K history steps, C context features, D = obs_dim targets.
 
@@ -130,7 +130,7 @@ class MultiHeadedEnsemble(nn.Module):
 class ContextEncoder(nn.Module):
     """g(tau; phi), one per member: features [E, N, K * (obs_dim + act_dim)] -> context [E, N, C].
 
-    Hidden layers ``context_hidden_sizes`` with ReLU, then a linear layer to C (PAPER.md §3).
+    Hidden layers ``context_hidden_sizes`` with ReLU, then a linear layer to C (docs/paper-and-code.md §3).
     """
 
     def __init__(

@@ -1,4 +1,4 @@
-"""Ensembles as stacked parameters run in one batched op (PAPER.md §3).
+"""Ensembles as stacked parameters run in one batched op (docs/paper-and-code.md §3).
 
 Every layer holds the weights of all E members as one tensor ``[E, in, out]`` and runs them with one
 ``torch.baddbmm``; there is no Python loop over members.

@@ -1,4 +1,4 @@
-"""The prediction interface the planner relies on (PAPER.md §3, §5).
+"""The prediction interface the planner relies on (docs/paper-and-code.md §3, §5).
 
 Shapes: E ensemble members, H heads, N rows, B environments, K history steps, C context features.
 Observations are raw (environment units); actions are the agent's, in [-1, 1]^act_dim.

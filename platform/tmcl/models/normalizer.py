@@ -9,7 +9,7 @@ from torch import nn
 class Normalizer(nn.Module):
     """``(x - mean) / std`` over the last dimension; ``std`` is floored at ``eps``.
 
-    Refit on the whole dataset at every model fit (PAPER.md §1, [C]). Before the first fit it is the
+    Refit on the whole dataset at every model fit (docs/paper-and-code.md §1, [C]). Before the first fit it is the
     identity (mean 0, std 1).
     """
 

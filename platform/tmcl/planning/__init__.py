@@ -1,4 +1,4 @@
-"""Model-predictive control with CEM, TS-inf particles and adaptive head selection (PAPER.md §5).
+"""Model-predictive control with CEM, TS-inf particles and adaptive head selection (docs/paper-and-code.md §5).
 
 - :class:`PlanConfig`: the planner's knobs (``plan.*``).
 - :func:`cem`: the optimizer core, any score over candidates [B, M, T, A] -> [B, M].

@@ -1,4 +1,4 @@
-"""The MPC agent: per-environment history, context, head selection and warm-started CEM (PAPER.md §5)."""
+"""The MPC agent: per-environment history, context, head selection and warm-started CEM (docs/paper-and-code.md §5)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from ..envs.spec import EnvSpec
 from ..models.interface import DynamicsModel
 from .config import PlanConfig
 from .noise import Noise
-from .rollout import Planner, matmul_precision, model_device
+from .rollout import Planner, model_device
 from .selection import select_heads
 
 
@@ -140,11 +140,10 @@ class MPCAgent:
         """Plan from ``obs`` [B, obs_dim] and return the first planned action [B, act_dim] in [-1, 1]."""
         single = np.ndim(obs) == 1
         x = self._tensor(obs, self.spec.obs_dim)
-        with matmul_precision(self.device, self.cfg.tf32):
-            context = self.context()
-            heads = self.heads(context)
-            self.last_heads = heads
-            plan = self.planner.plan(x, self.prev_plan, context, heads)
+        context = self.context()
+        heads = self.heads(context)
+        self.last_heads = heads
+        plan = self.planner.plan(x, self.prev_plan, context, heads)
         self.prev_plan = torch.cat([plan[:, 1:], torch.zeros_like(plan[:, :1])], 1)
         action = plan[:, 0].clamp(-1.0, 1.0)
         if single:

@@ -1,4 +1,4 @@
-"""The cross-entropy method over action sequences (PAPER.md §5), batched over environments.
+"""The cross-entropy method over action sequences (docs/paper-and-code.md §5), batched over environments.
 
 The optimizer is independent of the model: ``score`` maps candidates [B, M, T, A] to returns [B, M]
 (higher is better). Fixed shapes, no host synchronization: the only Python loop is over iterations.

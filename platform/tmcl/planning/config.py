@@ -1,4 +1,4 @@
-"""The planner's configuration (PAPER.md §5): one typed, validated place for every planning knob."""
+"""The planner's configuration (docs/paper-and-code.md §5): one typed, validated place for every planning knob."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 class PlanConfig(BaseModel):
     """CEM over action sequences with TS-inf particles and adaptive head selection.
 
-    Defaults are the paper's (PAPER.md §5). ``selection_len`` is N: head selection scores the N - 1
+    Defaults are the paper's (docs/paper-and-code.md §5). ``selection_len`` is N: head selection scores the N - 1
     transitions among the last N real observations, the newest transition excluded (eq. 3).
     """
 

@@ -202,7 +202,7 @@ class FusedStep:
         torch.bmm(self.head_t, self.head_in_t, out=self.out_t)
         out_lv = self.out_lv.float() if self.dtype != torch.float32 else self.out_lv
         out_mu = self.out_mu.float() if self.dtype != torch.float32 else self.out_mu
-        # soft bounds (PAPER.md §3): lv <- max - softplus(max - lv); lv <- min + softplus(lv - min)
+        # soft bounds (docs/paper-and-code.md §3): lv <- max - softplus(max - lv); lv <- min + softplus(lv - min)
         lv = F.softplus(self.max_lv - out_lv)
         torch.sub(self.max_lv, lv, out=lv)
         lv = F.softplus(lv.sub_(self.min_lv)).add_(self.min_lv_s2)  # + 2 log s_t: raw log-variance

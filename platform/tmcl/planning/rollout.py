@@ -1,4 +1,4 @@
-"""TS-inf rollouts of candidate action sequences and the planner that optimizes them (PAPER.md §5).
+"""TS-inf rollouts of candidate action sequences and the planner that optimizes them (docs/paper-and-code.md §5).
 
 Row layout of one rollout: every member sees N = B * M * Q rows ordered (environment, candidate,
 particle), Q = particles_per_member, so the P = E * Q particles of a candidate are the rows of that

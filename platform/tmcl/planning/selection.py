@@ -1,4 +1,4 @@
-"""Adaptive head selection (PAPER.md §5, eq. 3): each member picks the head that predicted the recent
+"""Adaptive head selection (docs/paper-and-code.md §5, eq. 3): each member picks the head that predicted the recent
 real transitions best."""
 
 from __future__ import annotations

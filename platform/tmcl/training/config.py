@@ -1,4 +1,4 @@
-"""How the model is fit, the ``train`` section of an experiment (PAPER.md §1, §3, §4).
+"""How the model is fit, the ``train`` section of an experiment (docs/paper-and-code.md §1, §3, §4).
 
 Defaults are T-MCL as [C] runs it. The methods of §6 set: PETS and multi-headed PETS ``oracle=False,
 cadm_losses=False``; MCL ``segment_len=1``; T-MCL without context ``cadm_losses=False``; CaDM
@@ -30,7 +30,7 @@ class TrainConfig(BaseModel):
     # [C]: per member and head, the mean loss of that head's samples, summed over heads;
     # False: [P]'s plain expectation over segments of the min-head loss
     per_head_mean: bool = True
-    # CaDM's auxiliary losses (PAPER.md §4): each sample also predicts its next cadm_future_len
+    # CaDM's auxiliary losses (docs/paper-and-code.md §4): each sample also predicts its next cadm_future_len
     # transitions with its own context, and a backward model is trained with weight backward_weight
     cadm_losses: bool = True
     cadm_future_len: int = Field(5, ge=1, description="F, transitions predicted from one context")

@@ -1,4 +1,4 @@
-"""The trajectory-wise oracle loss (paper eq. 2; PAPER.md §4), written to be read next to it.
+"""The trajectory-wise oracle loss (paper eq. 2; docs/paper-and-code.md §4), written to be read next to it.
 
     L = E_segments [ min_h  (1/M) sum_{i in segment}  -log f_h(s_{i+1} | s_i, a_i, g(tau_i)) ]
 

@@ -1,4 +1,4 @@
-"""Fitting the dynamics model with the trajectory-wise oracle loss (PAPER.md §1, §3, §4; Algorithm 1).
+"""Fitting the dynamics model with the trajectory-wise oracle loss (docs/paper-and-code.md §1, §3, §4; Algorithm 1).
 
 One ``fit(store, iteration)`` per iteration of the protocol:
 

@@ -22,6 +22,7 @@ import pandas as pd
 from tmcl import config as tconfig
 from tmcl.config import ConfigError, ExperimentConfig
 from workers import checkpoint as ckpt
+from workers import faults
 from workers import resources as res
 from workers.tracking import Tracker, check_reachable, resolve_uri
 
@@ -87,9 +88,10 @@ def run_trial(param: dict[str, Any]) -> None:
         tracker.start(cfg.run_name, tags, params, cfg.to_yaml(), parent_run_id=config["parent_run_id"])
         tracker.supersede(config["parent_run_id"], trial_id)
 
-    def report(row: dict[str, Any], ckpt_dir: Path) -> None:
+    def report(row: dict[str, Any], ckpt_dir: Path | None) -> None:
         metrics = {k: v for k, v in row.items() if not k.startswith("_")}
-        tune.report(metrics, checkpoint=tune.Checkpoint.from_directory(str(ckpt_dir)))
+        # a checkpoint only with the iterations that saved one (run.checkpoint_every): Tune keeps the last
+        tune.report(metrics, checkpoint=None if ckpt_dir is None else tune.Checkpoint.from_directory(str(ckpt_dir)))
 
     group = ray.util.get_current_placement_group()
     resources = res.from_bundles(group.bundle_specs, os.cpu_count() or 1)
@@ -129,6 +131,7 @@ def run_sweep(
     max_failures: int = 2,
 ) -> SweepResult:
     """Run a registered sweep from scratch."""
+    faults.active()  # a malformed TMCL_FAULT is refused before anything starts
     sweep = get(name)
     trials = plan_trials(sweep, envs, preset, seeds, list(overrides or []))
     uri = resolve_uri(tracking_uri)
@@ -150,8 +153,8 @@ def run_sweep(
     for t in trials:
         t.update(tracking_uri=uri, experiment=experiment, parent_run_id=parent, sweep=name)
     path.mkdir(parents=True, exist_ok=True)
-    meta = {"sweep": name, "envs": envs, "preset": preset, "seeds": seeds, "parent_run_id": parent,
-            "tracking_uri": uri, "experiment": experiment, "trials": len(trials)}
+    meta = {"sweep": name, "envs": envs, "preset": preset, "seeds": seeds, "overrides": list(overrides or []),
+            "parent_run_id": parent, "tracking_uri": uri, "experiment": experiment, "trials": len(trials)}
     ckpt.atomic_write_text(path / STATE_FILE, json.dumps(meta, indent=2))
 
     from ray import tune
@@ -165,10 +168,28 @@ def run_sweep(
             storage_path=str(root),
             failure_config=tune.FailureConfig(max_failures=max_failures),
             checkpoint_config=tune.CheckpointConfig(num_to_keep=1),
+            callbacks=_fault_callbacks(),
             verbose=1,
         ),
     )
     return _finish(tuner, path, meta, tracker)
+
+
+def _fault_callbacks() -> list:
+    """The fault point ``sweep_after_trial`` (workers/faults.py), only when ``TMCL_FAULT`` is set."""
+    from ray import tune
+
+    if faults.active() is None:
+        return []
+
+    class AfterTrial(tune.Callback):
+        ended = 0
+
+        def on_trial_complete(self, iteration, trials, trial, **info) -> None:
+            n, self.ended = self.ended, self.ended + 1
+            faults.hit("sweep_after_trial", n)
+
+    return [AfterTrial()]
 
 
 def resume_sweep(path: str | os.PathLike, max_failures: int = 2) -> SweepResult:
@@ -185,7 +206,8 @@ def resume_sweep(path: str | os.PathLike, max_failures: int = 2) -> SweepResult:
 
     init_ray()
     tracker = Tracker(meta["tracking_uri"], meta["experiment"])
-    trials = plan_trials(get(meta["sweep"]), meta["envs"], meta["preset"], meta["seeds"], [])
+    # the same trials as the interrupted sweep: its --set overrides are in its state file
+    trials = plan_trials(get(meta["sweep"]), meta["envs"], meta["preset"], meta["seeds"], meta.get("overrides", []))
     tuner = tune.Tuner.restore(str(path), trainable=_trainable(trials), resume_errored=True)
     return _finish(tuner, path, meta, tracker)
 

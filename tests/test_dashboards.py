@@ -5,12 +5,8 @@ what MlflowClient returns, not through the loader."""
 from __future__ import annotations
 
 import dataclasses
-import os
 import re
 import shlex
-import subprocess
-import sys
-from pathlib import Path
 
 import mlflow
 import numpy as np
@@ -19,19 +15,13 @@ import pytest
 
 from dashboards import context, report, tables
 from dashboards.load import PARAMS_OF_INTEREST, SelectionError, select
+from runs import tmcl
 from sweeps.registry import COMPARE_METHODS
 from tmcl import envs as tenvs
 from workers.tracking import TrackingError
 
 SEEDS = 2
 PNG = b"\x89PNG\r\n\x1a\n"
-
-
-def tmcl(*args: str, cwd: Path, timeout: float = 600) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    env.pop("MLFLOW_TRACKING_URI", None)
-    return subprocess.run([sys.executable, "-m", "tmcl.cli", *args], cwd=cwd, capture_output=True, text=True,
-                          timeout=timeout, env=env)
 
 
 @pytest.fixture(scope="module")

@@ -210,7 +210,7 @@ def test_logical_gpus_reserved_per_actor_while_computing_on_the_cpu(tmp_path, mo
     # the Tracker's mlflow.set_tracking_uri exports MLFLOW_TRACKING_URI: restored after the test, so that
     # later tests' subprocesses don't inherit this store
     monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
-    ray.init(num_cpus=2, num_gpus=2, include_dashboard=False)
+    ray.init(address="local", num_cpus=2, num_gpus=2, include_dashboard=False)
     try:
         cluster = res.cluster_info()
         assert (cluster.gpus, cluster.node_gpus) == (2, 2)

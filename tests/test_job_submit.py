@@ -118,6 +118,19 @@ def test_smoke_sweep_submitted_as_a_job(cluster):
 def test_submit_without_the_token_is_refused(cluster):
     env = {k: v for k, v in cluster["env"].items() if not k.startswith("RAY_AUTH")}
     env["HOME"] = str(cluster["tmp"])  # no ~/.ray/auth_token to fall back on
-    out = subprocess.run([str(BIN / "ray"), "job", "submit", "--address", cluster["dashboard"], "--", "true"],
-                         env=env, capture_output=True, text=True, timeout=120)
+    submit = [str(BIN / "ray"), "job", "submit", "--address", cluster["dashboard"], "--", "true"]
+    out = subprocess.run(submit, env=env, capture_output=True, text=True, timeout=120)
     assert out.returncode != 0
+    assert "AuthenticationError: Token authentication is enabled on this client, but it has no token" in out.stderr
+    # a wrong token reaches the dashboard, which refuses it
+    out = subprocess.run(submit, env={**env, "RAY_AUTH_TOKEN": secrets.token_hex(32)}, capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode != 0
+    assert "Authentication failed: Forbidden: Invalid authentication token" in out.stderr
+    # and so does the job API itself, to a request with no token at all
+    import urllib.error
+    import urllib.request
+
+    with pytest.raises(urllib.error.HTTPError) as e:
+        urllib.request.urlopen(f"{cluster['dashboard']}/api/jobs/", timeout=30)
+    assert e.value.code == 401

@@ -2,35 +2,19 @@
 
 from __future__ import annotations
 
-import os
 import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import mlflow
 import pytest
-from procs import descendants
 
+from runs import end_session, runs_of, start, tmcl
 from sweeps.registry import SWEEPS
 from sweeps.runner import plan_trials
 from tmcl.config import ConfigError
+from workers import faults
 
 SMOKE = ["--env", "pendulum", "--preset", "smoke", "--seeds", "1"]
-
-
-def tmcl(*args: str, cwd: Path, timeout: float = 600) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    env.pop("MLFLOW_TRACKING_URI", None)
-    return subprocess.run([sys.executable, "-m", "tmcl.cli", *args], cwd=cwd, capture_output=True, text=True,
-                          timeout=timeout, env=env)
-
-
-def runs_of(cwd: Path, experiment: str):
-    c = mlflow.MlflowClient(f"sqlite:///{cwd / 'mlflow.db'}")
-    exp = c.get_experiment_by_name(experiment)
-    return c, c.search_runs([exp.experiment_id], max_results=1000)
 
 
 def test_registered_sweeps_are_the_papers():
@@ -126,29 +110,15 @@ LONG = ["--env", "pendulum", "--preset", "smoke", "--seeds", "1", "--set", "run.
 
 @pytest.mark.slow
 def test_killed_trial_is_retried_from_its_checkpoint(tmp_path):
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "tmcl.cli", "sweep", "ablate-heads", *LONG, "--storage-path", "results"],
-        cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},
-    )
-    killed = False
-    deadline = time.time() + 300
-    try:
-        while not killed and time.time() < deadline and proc.poll() is None:
-            # a trial that has reported a checkpoint: kill its process (Tune's trainable actor)
-            ckpts = list((tmp_path / "results").glob("*/*/checkpoint_*"))
-            if ckpts:
-                for p in descendants(proc.pid, "ImplicitFunc"):
-                    p.kill()
-                    killed = True
-                    break
-            time.sleep(0.1)
-        out, _ = proc.communicate(timeout=600)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert killed, "never caught a trial with a checkpoint"
+    # checkpoints after iterations 1 and 3 only; the first trial to log iteration 2 is SIGKILLed before it
+    # reports it to Tune: Tune retries it from iteration 1's checkpoint, so iteration 2 runs again, and
+    # is logged only once
+    proc = start("sweep", "ablate-heads", *LONG, "--set", "run.checkpoint_every=2", "--storage-path", "results",
+                 cwd=tmp_path, env={faults.ENV: "after_artifacts:2", faults.ONCE_ENV: str(tmp_path / "fired")})
+    out, _ = proc.communicate(timeout=900)
+    end_session(proc.pid)
     assert proc.returncode == 0, out[-4000:]
+    assert (tmp_path / "fired").exists()
     c, runs = runs_of(tmp_path, "sweep-ablate-heads")
     children = [r for r in runs if "mlflow.parentRunId" in r.data.tags]
     assert len(children) == 5  # the retried trial continued its own MLflow run
@@ -160,29 +130,18 @@ def test_killed_trial_is_retried_from_its_checkpoint(tmp_path):
 
 @pytest.mark.slow
 def test_interrupted_sweep_resumes_without_rerunning_finished_trials(tmp_path):
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "tmcl.cli", "sweep", "ablate-heads", *LONG, "--storage-path", "results",
-         "--max-concurrent", "1"],
-        cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
-    )
-    deadline = time.time() + 400
-    c = None
-    finished_before: set[str] = set()
-    while time.time() < deadline:
-        time.sleep(1.0)
-        if not (tmp_path / "mlflow.db").exists():
-            continue
-        try:
-            c, runs = runs_of(tmp_path, "sweep-ablate-heads")
-        except Exception:
-            continue
-        finished_before = {r.info.run_id for r in runs
-                           if "mlflow.parentRunId" in r.data.tags and r.info.status == "FINISHED"}
-        if len(finished_before) >= 2:
-            break
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
-    assert 2 <= len(finished_before) < 5, "the sweep finished before it could be interrupted"
+    # the sweep driver SIGKILLs itself once its second trial has ended; two rollout workers per trial
+    # on half a CPU each (--set that the resumed sweep must keep to schedule its trials)
+    proc = start("sweep", "ablate-heads", *LONG, "--set", "run.num_workers=2", "--set", "run.worker_cpus=0.5",
+                 "--storage-path", "results",
+                 "--max-concurrent", "1", cwd=tmp_path, env={faults.ENV: "sweep_after_trial:1"})
+    out, _ = proc.communicate(timeout=900)
+    end_session(proc.pid)
+    assert proc.returncode == -signal.SIGKILL and "fault point sweep_after_trial:1: kill" in out, out[-4000:]
+    c, runs = runs_of(tmp_path, "sweep-ablate-heads")
+    finished_before = {r.info.run_id for r in runs
+                       if "mlflow.parentRunId" in r.data.tags and r.info.status == "FINISHED"}
+    assert len(finished_before) == 2
     path = next((tmp_path / "results").glob("ablate-heads-*"))
     out = tmcl("sweep", "--resume", str(path), cwd=tmp_path)
     assert out.returncode == 0, (out.stdout + out.stderr)[-4000:]

@@ -28,8 +28,8 @@ def checkpoint_dir(run_dir: Path) -> Path:
     return Path(run_dir) / "checkpoints"
 
 
-def save(path: Path, state: dict[str, Any]) -> None:
-    atomic_save({"format": FORMAT, **state}, path)
+def save(path: Path, state: dict[str, Any], before_rename=None) -> None:
+    atomic_save({"format": FORMAT, **state}, path, before_rename)
 
 
 def clean(run_dir: Path) -> None:

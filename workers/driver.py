@@ -24,7 +24,7 @@ from tmcl.config import ExperimentConfig
 from tmcl.experiment import chunk_seed, episode_seeds
 
 from . import checkpoint as ckpt
-from . import figures
+from . import faults, figures
 from . import resources as res
 from .tracking import Tracker
 
@@ -52,20 +52,48 @@ class Summary:
 
 
 def init_ray(num_cpus: int | None = None) -> None:
-    """Join ``RAY_ADDRESS`` if set, else start a local cluster (``ray.init()``). A SIGTERM then ends
-    the driver like Ctrl-C does, so its MLflow run is marked KILLED rather than left RUNNING."""
+    """Join the cluster at ``RAY_ADDRESS`` if it is set (refused with ClusterError when nothing answers
+    there), else start a new local cluster of this process's own (``address="local"``: never a leftover
+    one that an earlier ``ray start`` left behind, alive or dead). SIGTERM ends the command like Ctrl-C
+    does, from before Ray starts, so its MLflow run is marked KILLED rather than left RUNNING."""
     import signal
 
     import ray
 
     if ray.is_initialized():
         return
-    if os.environ.get("RAY_ADDRESS"):
-        ray.init(log_to_driver=True)
-    else:
-        ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=True)
     if threading_is_main():
         signal.signal(signal.SIGTERM, _terminate)
+    address = os.environ.get("RAY_ADDRESS")
+    if address:
+        check_ray_address(address)
+        ray.init(log_to_driver=True)
+    else:
+        ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, log_to_driver=True)
+    if threading_is_main():  # Ray installs its own SIGTERM handler on init
+        signal.signal(signal.SIGTERM, _terminate)
+
+
+class ClusterError(RuntimeError):
+    """The Ray cluster named by ``RAY_ADDRESS`` cannot be reached."""
+
+
+def check_ray_address(address: str, timeout: float = 10.0) -> None:
+    """Fail within ``timeout`` when no Ray GCS answers at ``address`` (``host:port``; other forms, such as
+    ``auto`` or ``ray://``, are left to Ray)."""
+    import socket
+
+    host, sep, port = address.rpartition(":")
+    if not sep or not port.isdigit() or "://" in address:
+        return
+    try:
+        with socket.create_connection((host or "127.0.0.1", int(port)), timeout=timeout):
+            return
+    except OSError as e:
+        raise ClusterError(
+            f"no Ray cluster answers at RAY_ADDRESS={address} ({e.strerror or e}): start it (`ray start --head`), "
+            "fix RAY_ADDRESS, or unset it to run on a new local cluster"
+        ) from None
 
 
 def threading_is_main() -> bool:
@@ -110,18 +138,21 @@ class Experiment:
         from .learner import Learner
         from .rollout import RolloutWorker
 
+        # the fault variables of a developer's test reach the actors on any cluster (nothing when off)
+        extra = {"runtime_env": {"env_vars": faults.env_vars()}} if faults.env_vars() else {}
         self.learner = (
             ray.remote(Learner)
-            .options(num_cpus=r.learner_cpus, num_gpus=r.learner_gpus, max_restarts=0, **place(1))
+            .options(num_cpus=r.learner_cpus, num_gpus=r.learner_gpus, max_restarts=0, **place(1), **extra)
             .remote(cfg_dict, r.learner_threads)
         )
         self.workers = [
             ray.remote(RolloutWorker)
             .options(num_cpus=r.worker_cpus, num_gpus=r.worker_gpus, max_restarts=MAX_WORKER_RESTARTS,
-                     **place(2 + i))
+                     **place(2 + i), **extra)
             .remote(cfg_dict, i, r.worker_threads)
             for i in range(cfg.run.num_workers)
         ]
+        self._logged: dict[str, set[int]] = {}
         try:
             self.devices = self._started()
         except BaseException:
@@ -175,32 +206,45 @@ class Experiment:
         self, phase: str, split: str, group: int | None, n: int, iteration: int, random_actions: bool,
         weights_version: int, weights_ref,
     ) -> tuple[list[dict], dict[str, float]]:
-        """``n`` episodes of one phase, dealt to the workers in chunks; a dead worker's chunk is redone."""
+        """``n`` episodes of one phase, dealt to the workers in chunks. A dead worker's chunk is redone on
+        the worker Ray restarts; so is the chunk of a worker that has not answered in
+        ``run.chunk_timeout_s`` (it is killed first)."""
         from ray.exceptions import ActorUnavailableError, RayActorError
 
         ray, b = self.ray, self.cfg.run.envs_per_worker
+        limit = self.cfg.run.chunk_timeout_s
         seeds = episode_seeds(self.cfg.seed, iteration, phase, group or 0, n)
         chunks = [seeds[i : i + b] for i in range(0, n, b)]
         results: list[dict | None] = [None] * len(chunks)
         queue, free = list(range(len(chunks))), list(range(len(self.workers)))
-        pending: dict[Any, tuple[int, int]] = {}
+        pending: dict[Any, tuple[int, int, float]] = {}
         while queue or pending:
             while queue and free:
                 c, w = queue.pop(0), free.pop(0)
                 ref = self.workers[w].sample.remote(
                     split, group, chunks[c], chunk_seed(self.cfg.seed, iteration, phase, group or 0, c),
                     random_actions, weights_version, None if random_actions else weights_ref,
+                    phase=phase, iteration=iteration,
                 )
-                pending[ref] = (c, w)
-            [done], _ = ray.wait(list(pending), num_returns=1)
-            c, w = pending.pop(done)
+                pending[ref] = (c, w, time.monotonic())
+            wait = None
+            if limit is not None:
+                wait = max(0.0, min(t for _, _, t in pending.values()) + limit - time.monotonic())
+            done, _ = ray.wait(list(pending), num_returns=1, timeout=wait)
+            if not done:  # the oldest chunk is overdue: its worker hangs
+                ref = min(pending, key=lambda k: pending[k][2])
+                c, w, _ = pending.pop(ref)
+                self._retry(w, f"did not answer within run.chunk_timeout_s={limit:g} s; killed it")
+                ray.kill(self.workers[w], no_restart=False)  # Ray restarts it (max_restarts)
+                self._wait_restarted(w)
+                queue.insert(0, c)
+                free.append(w)
+                continue
+            c, w, _ = pending.pop(done[0])
             try:
-                results[c] = ray.get(done)
+                results[c] = ray.get(done[0])
             except (RayActorError, ActorUnavailableError) as e:
-                self.restarts += 1
-                if self.restarts > MAX_WORKER_RESTARTS * len(self.workers):
-                    raise RuntimeError(f"rollout workers died {self.restarts} times; giving up: {e}") from e
-                print(f"[tmcl] rollout worker {w} died ({type(e).__name__}); collecting its chunk again")
+                self._retry(w, f"died ({type(e).__name__})", e)
                 self._wait_restarted(w)
                 queue.insert(0, c)
             free.append(w)
@@ -211,6 +255,13 @@ class Experiment:
             "planned_actions": sum(r["planned_actions"] for r in results),
         }
         return episodes, stats
+
+    def _retry(self, w: int, what: str, cause: BaseException | None = None) -> None:
+        self.restarts += 1
+        if self.restarts > MAX_WORKER_RESTARTS * len(self.workers):
+            raise RuntimeError(f"rollout workers failed {self.restarts} times; giving up (last: worker {w} "
+                               f"{what})") from cause
+        print(f"[tmcl] rollout worker {w} {what}; collecting its chunk again", flush=True)
 
     def _wait_restarted(self, w: int, timeout: float = 120.0) -> None:
         """Block until Ray has restarted worker ``w`` (its constructor has run again)."""
@@ -236,19 +287,25 @@ class Experiment:
             rets.append(np.mean([float(np.sum(e["reward"])) for e in eps]))
         return float(np.mean(rets))
 
-    def run(self, start: dict[str, Any] | None, on_iteration=None) -> Summary:
+    def run(self, start: dict[str, Any] | None, on_iteration=None, reopened: bool = False) -> Summary:
         """Iterations from ``start`` (a checkpoint's state; None: from scratch) to the end.
-        ``on_iteration(row, checkpoint_dir)`` is called after each iteration is checkpointed and logged."""
+        ``on_iteration(row, checkpoint_dir)`` is called after each iteration is logged, with the directory
+        of the checkpoint saved at that iteration, or None where ``run.checkpoint_every`` saved none.
+        ``reopened``: the MLflow run existed before (a resume from scratch: killed before its first
+        checkpoint). In a reopened run, a metric is logged only at the steps it lacks: iterations redone
+        after an older checkpoint, or half logged before a kill, end up logged exactly once."""
         ray, cfg, tracker = self.ray, self.cfg, self.tracker
+        if start is not None or reopened:
+            self._logged = tracker.all_logged_steps()
         history: list[dict[str, Any]] = list(start["history"]) if start else []
         first = start["iteration"] + 1 if start else 0
         total_steps = start["total_steps"] if start else 0
         random_return = start["random_return"] if start else self.random_baseline()
         if not start:
-            tracker.metrics({"test/random_return": random_return}, step=0)
+            self._metrics({"test/random_return": random_return}, step=0)
         if start:
             ray.get(self.learner.set_state.remote(start["learner"]))
-            self._reconcile(start)
+            self._log_iteration(start["history"][-1], start["history"], saved=True)  # a kill may have cut it short
         weights_ref = self.learner.get_weights.remote()
         bar = _progress(cfg.run.iterations, first, self.progress)
         for it in range(first, cfg.run.iterations):
@@ -258,9 +315,11 @@ class Experiment:
             eps, st = self.collect("train", "train", None, cfg.run.train_episodes, it, random_actions, it, weights_ref)
             n_total = ray.get(self.learner.add.remote(eps))
             total_steps += st["steps"]
+            faults.hit("after_collect", it)
             bar.set_description(f"iter {it}: fit")
             fit = ray.get(self.learner.fit.remote(it))
             weights_ref = self.learner.get_weights.remote()
+            faults.hit("after_fit", it)
             bar.set_description(f"iter {it}: evaluate")
             row: dict[str, Any] = {
                 "iteration": it,
@@ -292,21 +351,24 @@ class Experiment:
             row["time/iteration_s"] = time.perf_counter() - tic
             row["_assignment"] = {"params": fit["params"], "table": fit["assignment"], "counts": fit["counts"]}
             history.append(row)
-            # checkpoint first, then log: a driver killed in between is reconciled on resume
-            state = {
-                "iteration": it,
-                "total_steps": total_steps,
-                "history": history,
-                "random_return": random_return,
-                "mlflow_run_id": tracker.run_id,
-                "config": cfg.model_dump(mode="json"),
-                "learner": ray.get(self.learner.get_state.remote()),
-            }
-            if (it + 1) % cfg.run.checkpoint_every == 0 or it == cfg.run.iterations - 1:
-                ckpt.save(ckpt.checkpoint_dir(self.run_dir) / ckpt.LATEST, state)
-            self._log_iteration(row, history)
+            # checkpoint first, then log: a driver killed in between logs the iteration on resume
+            saved = (it + 1) % cfg.run.checkpoint_every == 0 or it == cfg.run.iterations - 1
+            if saved:  # the learner's whole state (store included) only when it is saved
+                state = {
+                    "iteration": it,
+                    "total_steps": total_steps,
+                    "history": history,
+                    "random_return": random_return,
+                    "mlflow_run_id": tracker.run_id,
+                    "config": cfg.model_dump(mode="json"),
+                    "learner": ray.get(self.learner.get_state.remote()),
+                }
+                ckpt.save(ckpt.checkpoint_dir(self.run_dir) / ckpt.LATEST, state,
+                          before_rename=lambda _tmp, it=it: faults.hit("mid_checkpoint", it))
+                faults.hit("after_checkpoint", it)
+            self._log_iteration(row, history, saved)
             if on_iteration is not None:
-                on_iteration(row, ckpt.checkpoint_dir(self.run_dir))
+                on_iteration(row, ckpt.checkpoint_dir(self.run_dir) if saved else None)
             bar.set_postfix_str(_postfix(row))
             bar.update(1)
         bar.close()
@@ -314,11 +376,23 @@ class Experiment:
         return Summary(tracker.run_id, self.run_dir, tracker.uri, history, random_return, self.restarts)
 
     # ----- logging ---------------------------------------------------------------------------------
-    def _log_iteration(self, row: dict[str, Any], history: list[dict[str, Any]]) -> None:
+    def _metrics(self, values: dict[str, float], step: int) -> None:
+        """Log the metrics that this run does not have at ``step`` yet."""
+        new = {k: v for k, v in values.items() if step not in self._logged.get(k, ())}
+        if new:
+            self.tracker.metrics(new, step=step)
+        for k in new:
+            self._logged.setdefault(k, set()).add(step)
+
+    def _log_iteration(self, row: dict[str, Any], history: list[dict[str, Any]], saved: bool) -> None:
+        """The iteration's metrics (each once), its assignment table and figure, the returns so far, and
+        the checkpoint where one was saved at this iteration. Artifacts are rewritten whole, so logging
+        an iteration again (on resume) completes what a kill cut short."""
         tr, it = self.tracker, row["iteration"]
         metrics = {k: v for k, v in row.items() if "/" in k and isinstance(v, int | float) and math.isfinite(v)}
         metrics["iteration"] = it
-        tr.metrics(metrics, step=row["env_steps"])
+        self._metrics(metrics, step=row["env_steps"])
+        faults.hit("after_metrics", it)
         a = row["_assignment"]
         table = figures.assignment_frame(a["params"], a["table"], self.spec.param_name)
         tr.csv(table, f"assignment/iter_{it:03d}.csv")
@@ -328,14 +402,9 @@ class Experiment:
         figures.close(fig)
         tr.csv(returns_frame(history), "returns.csv")
         latest = ckpt.checkpoint_dir(self.run_dir) / ckpt.LATEST
-        if latest.is_file():
+        if saved and latest.is_file():
             tr.artifact(latest, "checkpoints")
-
-    def _reconcile(self, start: dict[str, Any]) -> None:
-        """Log the checkpointed iteration if the driver died after the checkpoint, before the log."""
-        row = start["history"][-1]
-        if row["env_steps"] not in self.tracker.logged_steps("time/iteration_s"):
-            self._log_iteration(row, start["history"])
+        faults.hit("after_artifacts", it)
 
     def _finish(self, history: list[dict[str, Any]]) -> None:
         d = ckpt.checkpoint_dir(self.run_dir)
@@ -414,6 +483,7 @@ def train(
 
     from .tracking import check_reachable, resolve_uri
 
+    faults.active()  # a malformed TMCL_FAULT is refused before anything starts
     uri = resolve_uri(tracking_uri)
     check_reachable(uri)
     run_dir = Path(run_dir) if run_dir else default_run_dir(cfg)
@@ -449,6 +519,7 @@ def resume(run_dir: str | os.PathLike, progress: bool = True) -> Summary:
 
     from .tracking import check_reachable
 
+    faults.active()
     run_dir = Path(run_dir)
     meta_path, cfg_path = run_dir / "run.json", run_dir / "config.yaml"
     if not meta_path.is_file() or not cfg_path.is_file():
@@ -456,22 +527,38 @@ def resume(run_dir: str | os.PathLike, progress: bool = True) -> Summary:
     ckpt.clean(run_dir)  # temp files of writes a kill interrupted
     meta = json.loads(meta_path.read_text())
     cfg = ExperimentConfig.model_validate(yaml.safe_load(cfg_path.read_text()))
-    state = ckpt.load(ckpt.checkpoint_dir(run_dir) / ckpt.LATEST)
-    if state["mlflow_run_id"] != meta["run_id"]:
-        raise ckpt.CheckpointError(f"checkpoint of run {state['mlflow_run_id']} in {run_dir}, which belongs to run {meta['run_id']}")
+    d = ckpt.checkpoint_dir(run_dir)
     check_reachable(meta["tracking_uri"])
+    tracker = Tracker(meta["tracking_uri"], meta["experiment"])
+    state = None
+    if (d / ckpt.LATEST).exists() or (d / ckpt.FINAL).exists():
+        state = ckpt.load(d / ckpt.LATEST)
+        if state["mlflow_run_id"] != meta["run_id"]:
+            raise ckpt.CheckpointError(
+                f"checkpoint of run {state['mlflow_run_id']} in {run_dir}, which belongs to run {meta['run_id']}"
+            )
+    else:  # killed before its first checkpoint: start again from scratch, in the same MLflow run
+        try:
+            status = tracker.client.get_run(meta["run_id"]).info.status
+        except Exception as e:  # noqa: BLE001 - MLflow raises its own kinds for a missing run
+            raise ckpt.CheckpointError(f"{run_dir} belongs to MLflow run {meta['run_id']}, which "
+                                       f"{meta['tracking_uri']} does not have ({type(e).__name__})") from None
+        if status == "FINISHED":
+            raise ckpt.CheckpointError(f"no checkpoint at {d / ckpt.LATEST}, but the run finished: its checkpoints "
+                                       "were removed; nothing to resume")
+        print(f"[tmcl] {run_dir} has no checkpoint yet (killed during its first iteration): starting it again "
+              f"from scratch in MLflow run {meta['run_id']}")
     init_ray()
     resources = res.plan(cfg.run, res.cluster_info())
-    tracker = Tracker(meta["tracking_uri"], meta["experiment"])
     tracker.start(cfg.run_name, {}, {}, "", run_id=meta["run_id"])
-    return _drive(cfg, run_dir, tracker, state, progress, resources)
+    return _drive(cfg, run_dir, tracker, state, progress, resources, reopened=True)
 
 
-def _drive(cfg, run_dir, tracker, state, progress, resources) -> Summary:
+def _drive(cfg, run_dir, tracker, state, progress, resources, reopened: bool = False) -> Summary:
     exp = None
     try:
         exp = Experiment(cfg, run_dir, tracker, resources, progress)
-        summary = exp.run(state)
+        summary = exp.run(state, reopened=reopened)
     except (KeyboardInterrupt, SystemExit):
         tracker.end("KILLED")
         raise

@@ -17,6 +17,7 @@ from tmcl.envs import spec as env_spec
 from tmcl.experiment import make_model, make_trainer, resolve_device, set_threads
 from tmcl.training.trainer import to_cpu
 
+from . import faults
 from .resources import device_info, given_gpu
 
 
@@ -48,6 +49,9 @@ class Learner:
 
     def fit(self, iteration: int) -> dict:
         """One fit on everything collected so far; losses, assignment table and clustering scores."""
+        if faults.due("learner_fit", iteration):  # TMCL_FAULT=learner_fit:<i>:diverge, for tests
+            for group in self.trainer.optimizer.param_groups:
+                group["lr"] = 1e12
         result = self.trainer.fit(self.store, iteration)
         bad = {k: v for k, v in result.losses.items() if not math.isfinite(v) or abs(v) > 1e12}
         if bad or not all(math.isfinite(v) for v in result.epoch_losses):

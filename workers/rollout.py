@@ -16,6 +16,7 @@ from tmcl.collect import collect
 from tmcl.config import ExperimentConfig
 from tmcl.experiment import make_agent, make_envs, make_model, resolve_device, set_threads
 
+from . import faults
 from .resources import device_info, given_gpu
 
 
@@ -54,11 +55,15 @@ class RolloutWorker:
         random_actions: bool,
         weights_version: int,
         weights: dict | None,
+        phase: str = "",
+        iteration: int = -1,
     ) -> dict:
         """Run one episode per seed (in rounds of B envs) and return them as plain arrays.
 
         ``weights``: the model state (Ray resolves the driver's object ref; the worker loads it once
         per version). ``random_actions``: uniform actions in [-1, 1] (the protocol's iteration 0).
+        ``phase``, ``iteration``: which part of the protocol this is (for the fault point
+        ``worker_mid_chunk``, which fires in the training chunks of its iteration).
         """
         key = (split, test_group)
         if key not in self._envs:
@@ -68,7 +73,16 @@ class RolloutWorker:
             self._set_weights(weights_version, weights)
             self.agent.noise.generator.manual_seed(noise_seed)
             agent = self.agent
-        episodes, stats = collect(self._envs[key], seeds, agent, episode_len=self.cfg.run.episode_len)
+        on_episode = None
+        if phase == "train" and faults.active() is not None:
+            # halfway through the chunk's steps when planning; after its episodes when acting at random
+            steps = self.cfg.run.episode_len or tenvs.spec(self.cfg.env).episode_len
+            if agent is not None:
+                agent = _FaultAfter(agent, max(1, steps // 2), iteration)
+            else:
+                on_episode = lambda _ep: faults.hit("worker_mid_chunk", iteration)  # noqa: E731
+        episodes, stats = collect(self._envs[key], seeds, agent, episode_len=self.cfg.run.episode_len,
+                                  on_episode=on_episode)
         return {
             "episodes": [ep.to_dict() for ep in episodes],
             "steps": stats.steps,
@@ -106,3 +120,23 @@ class RolloutWorker:
                 frames.append(env.render())
         env.close()
         return {"frames": np.stack(frames), "return": total, "fps": env.metadata.get("render_fps", 30) / every}
+
+
+class _FaultAfter:
+    """The agent, with the fault point ``worker_mid_chunk`` after its ``n``-th planning call."""
+
+    def __init__(self, agent, n: int, iteration: int):
+        self.agent, self.n, self.iteration, self.calls = agent, n, iteration, 0
+        self.num_envs = agent.num_envs
+
+    def reset(self, env_ids=None) -> None:
+        self.agent.reset(env_ids)
+
+    def act(self, obs):
+        self.calls += 1
+        if self.calls == self.n:
+            faults.hit("worker_mid_chunk", self.iteration)
+        return self.agent.act(obs)
+
+    def observe(self, obs, action, next_obs) -> None:
+        self.agent.observe(obs, action, next_obs)

@@ -136,6 +136,14 @@ class Tracker:
     def logged_steps(self, key: str) -> set[int]:
         return {m.step for m in self.client.get_metric_history(self.run_id, key)}
 
+    def all_logged_steps(self) -> dict[str, set[int]]:
+        """Every metric of this run and the steps it was logged at."""
+        keys = self.client.get_run(self.run_id).data.metrics
+        return {k: self.logged_steps(k) for k in keys}
+
+    def status(self) -> str:
+        return self.client.get_run(self.run_id).info.status
+
     def tag(self, key: str, value: str) -> None:
         self.mlflow.set_tag(key, value)
 

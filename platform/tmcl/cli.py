@@ -207,7 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
 # errors that are the user's to fix: a clear message and exit code 2, no traceback
 USER_ERRORS = (
     "ConfigError", "TrackingError", "RunDirError", "CheckpointError", "SelectionError", "ResourceError", "DeviceError",
-    "OutputError",
+    "OutputError", "ClusterError", "FaultSpecError",
 )
 
 

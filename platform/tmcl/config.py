@@ -46,7 +46,10 @@ class RunConfig(BaseModel):
     learner_cpus: float | None = Field(None, gt=0.0, description="CPUs of the learner; None = derived")
     worker_cpus: float | None = Field(None, gt=0.0, description="CPUs of each rollout worker; None = derived")
     torch_threads: int = Field(0, ge=0, description="torch threads per process; 0 = from the CPUs Ray reserved")
-    checkpoint_every: int = Field(1, ge=1, description="iterations between checkpoints")
+    checkpoint_every: int = Field(1, ge=1, description="iterations between checkpoints (the last is always saved)")
+    # a rollout worker that has not answered a chunk in this time is killed, restarted by Ray, and the chunk
+    # collected again from the same seeds; None waits forever
+    chunk_timeout_s: float | None = Field(3600.0, gt=0.0, description="seconds a chunk may take; None = no limit")
 
     @model_validator(mode="after")
     def _resources(self) -> RunConfig:

@@ -20,8 +20,11 @@ from typing import IO, Any
 TEMP_SUFFIX = ".tmp"
 
 
-def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], Any]) -> None:
-    """Call ``write(f)`` on a temp file beside ``path``, then make it ``path`` atomically and durably."""
+def atomic_write(
+    path: str | os.PathLike, write: Callable[[IO[bytes]], Any], before_rename: Callable[[Path], Any] | None = None
+) -> None:
+    """Call ``write(f)`` on a temp file beside ``path``, then make it ``path`` atomically and durably.
+    ``before_rename(temp)`` runs once the temp file is complete and synced (a hook for fault tests)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=TEMP_SUFFIX)
@@ -30,6 +33,8 @@ def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], Any]) -> 
             write(f)
             f.flush()
             os.fsync(f.fileno())
+        if before_rename is not None:
+            before_rename(Path(tmp))
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
@@ -42,11 +47,11 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     atomic_write(path, lambda f: f.write(text.encode()))
 
 
-def atomic_save(obj: Any, path: str | os.PathLike) -> None:
+def atomic_save(obj: Any, path: str | os.PathLike, before_rename: Callable[[Path], Any] | None = None) -> None:
     """``torch.save(obj, path)``, atomically and durably."""
     import torch
 
-    atomic_write(path, lambda f: torch.save(obj, f))
+    atomic_write(path, lambda f: torch.save(obj, f), before_rename)
 
 
 def atomic_copy(src: str | os.PathLike, dst: str | os.PathLike) -> None:

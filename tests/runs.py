@@ -1,0 +1,75 @@
+"""Running the ``tmcl`` command as a user does (a subprocess), and reading what it tracked."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import mlflow
+import psutil
+
+
+def cli_env(env: dict | None = None) -> dict[str, str]:
+    """This environment, unbuffered, without a tracking URI a test may have exported, plus ``env``."""
+    full = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    full.pop("MLFLOW_TRACKING_URI", None)
+    full.pop("RAY_ADDRESS", None)
+    full.update(env or {})
+    return full
+
+
+def tmcl(*args: str, cwd: Path, timeout: float = 600, env: dict | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "tmcl.cli", *args], cwd=cwd, capture_output=True, text=True,
+                          timeout=timeout, env=cli_env(env))
+
+
+def start(*args: str, cwd: Path, env: dict | None = None) -> subprocess.Popen:
+    """``tmcl`` in a session of its own (stdout and stderr together, as text), so that the test can end
+    everything it started with ``end_session``."""
+    return subprocess.Popen([sys.executable, "-m", "tmcl.cli", *args], cwd=cwd, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, env=cli_env(env), start_new_session=True)
+
+
+def session_processes(sid: int) -> list[psutil.Process]:
+    found = []
+    for p in psutil.process_iter():
+        try:
+            if os.getsid(p.pid) == sid:
+                found.append(p)
+        except (OSError, psutil.Error):
+            pass
+    return found
+
+
+def end_session(sid: int) -> None:
+    """SIGKILL whatever is left of the session ``sid`` (the Ray processes of a killed driver, if any)."""
+    procs = session_processes(sid)
+    for p in procs:
+        try:
+            p.send_signal(signal.SIGKILL)
+        except psutil.Error:
+            pass
+    psutil.wait_procs(procs, timeout=30)
+
+
+def client(cwd: Path) -> mlflow.MlflowClient:
+    return mlflow.MlflowClient(f"sqlite:///{cwd / 'mlflow.db'}")
+
+
+def runs_of(cwd: Path, experiment: str):
+    c = client(cwd)
+    exp = c.get_experiment_by_name(experiment)
+    return c, c.search_runs([exp.experiment_id], max_results=1000)
+
+
+def only_run(cwd: Path, experiment: str = "tmcl"):
+    c, runs = runs_of(cwd, experiment)
+    assert len(runs) == 1, [r.info.run_id for r in runs]
+    return c, runs[0]
+
+
+def steps(c: mlflow.MlflowClient, run_id: str, key: str) -> list[int]:
+    return sorted(m.step for m in c.get_metric_history(run_id, key))

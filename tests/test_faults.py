@@ -1,0 +1,263 @@
+"""Interruptions at named fault points (``TMCL_FAULT``, workers/faults.py), each compared with the
+uninterrupted run of the same seed: a real driver, real Ray actors, a real MLflow SQLite store, and
+real SIGKILLs, SIGTERMs and hangs. No sleeps: every fault happens where its point says.
+
+The default suite kills at the points that once had no way back (before the first checkpoint, in the
+middle of a checkpoint write, between the checkpoint and the log, in a worker); ``test_resume_matrix``
+(slow) kills at every point."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import psutil
+import pytest
+import torch
+from procs import with_marker
+
+from runs import client, end_session, only_run, session_processes, start, steps, tmcl
+from workers import faults
+
+RUN = ["--env", "pendulum", "--method", "tmcl", "--preset", "smoke", "--no-progress", "--set", "run.iterations=3",
+       "--run-dir", "run"]
+STEPS = [40, 80, 120]  # 3 iterations x 2 episodes x 20 steps
+VARIES = ("time/", "plan/ms_per_action", "worker/restarts", "system/")  # wall-clock and fault bookkeeping
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> Path:
+    """The uninterrupted run every interrupted one is compared with."""
+    d = tmp_path_factory.mktemp("reference")
+    out = tmcl("train", *RUN, cwd=d)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return d
+
+
+def killed_run(cwd: Path, fault: str, *args: str) -> str:
+    """``tmcl train`` killed by itself at ``fault``; whatever it started is then gone too."""
+    proc = start("train", *RUN, *args, cwd=cwd, env={faults.ENV: fault, faults.ONCE_ENV: str(cwd / "fired")})
+    out, _ = proc.communicate(timeout=300)
+    end_session(proc.pid)
+    assert proc.returncode == -signal.SIGKILL, out[-3000:]
+    assert f"fault point {fault}: kill" in out
+    return out
+
+
+def resumed(cwd: Path) -> str:
+    out = tmcl("resume", "run", "--no-progress", cwd=cwd, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return out.stdout
+
+
+def assert_same_run(ref: Path, cut: Path) -> None:
+    """The interrupted run ended as the reference did: the same transitions, history and metrics (each
+    logged exactly once per step), every iteration's artifacts, FINISHED, and no temp files."""
+    a = torch.load(ref / "run" / "checkpoints" / "final.pt", weights_only=True)
+    b = torch.load(cut / "run" / "checkpoints" / "final.pt", weights_only=True)
+    for k, v in a["learner"]["store"].items():
+        assert torch.equal(v, b["learner"]["store"][k]) if torch.is_tensor(v) else v == b["learner"]["store"][k], k
+    assert a["iteration"] == b["iteration"] and a["total_steps"] == b["total_steps"] == STEPS[-1]
+    for ra, rb in zip(a["history"], b["history"], strict=True):
+        assert {k: v for k, v in ra.items() if not k.startswith(VARIES)} == \
+               {k: v for k, v in rb.items() if not k.startswith(VARIES)}
+    ca, run_a = only_run(ref)
+    cb, run_b = only_run(cut)
+    assert run_b.info.status == "FINISHED"
+    keys = {k for k in run_a.data.metrics if not k.startswith("system/")}
+    assert {k for k in run_b.data.metrics if not k.startswith("system/")} == keys
+    for key in keys:
+        ha = sorted((m.step, m.value) for m in ca.get_metric_history(run_a.info.run_id, key))
+        hb = sorted((m.step, m.value) for m in cb.get_metric_history(run_b.info.run_id, key))
+        assert [s for s, _ in hb] == [s for s, _ in ha], key  # once per step, none missing
+        if not key.startswith(VARIES):
+            assert hb == ha, key
+    def artifacts(c, run, folder=None):
+        return {f.path for f in c.list_artifacts(run.info.run_id, folder)}
+
+    assert artifacts(cb, run_b) == artifacts(ca, run_a)
+    for folder in ("assignment", "checkpoints", "model", "video"):
+        assert artifacts(cb, run_b, folder) == artifacts(ca, run_a, folder), folder
+    assert {f"assignment/iter_{i:03d}.csv" for i in range(3)} <= artifacts(cb, run_b, "assignment")
+    for i in range(3):  # the tables themselves
+        path = f"assignment/iter_{i:03d}.csv"
+        got = [Path(c.download_artifacts(r.info.run_id, path, str(d / "downloaded"))).read_text()
+               for c, r, d in ((ca, run_a, cut / "a"), (cb, run_b, cut / "b"))]
+        assert got[0] == got[1], path
+    temps = [p for p in (cut / "run").rglob("*") if p.name.endswith(".tmp")]
+    assert not temps, temps
+
+
+def test_fault_specs_are_checked():
+    assert faults.parse("after_fit:1") == faults.Fault("after_fit", 1, "kill")
+    assert faults.parse("worker_mid_chunk:0:hang").action == "hang"
+    for bad in ("after_fit", "after_fit:x", "nowhere:1", "after_fit:1:diverge", "learner_fit:1:kill", "a:1:2:3"):
+        with pytest.raises(faults.FaultSpecError):
+            faults.parse(bad)
+
+
+def test_malformed_fault_refused_before_anything_starts(tmp_path):
+    out = tmcl("train", *RUN, cwd=tmp_path, timeout=60, env={faults.ENV: "after_fitt:1"})
+    assert out.returncode == 2 and "TMCL_FAULT='after_fitt:1': expected <point>:<iteration>" in out.stderr
+    assert not (tmp_path / "run").exists() and not (tmp_path / "mlflow.db").exists()
+
+
+def test_run_killed_before_its_first_checkpoint_resumes_from_scratch_in_the_same_run(tmp_path, reference):
+    killed_run(tmp_path, "after_fit:0")
+    assert not (tmp_path / "run" / "checkpoints" / "latest.pt").exists()
+    c, run = only_run(tmp_path)
+    assert run.info.status == "RUNNING"  # SIGKILL: nothing could end it
+    out = resumed(tmp_path)
+    assert "starting it again from scratch in MLflow run" in out
+    assert_same_run(reference, tmp_path)
+
+
+def test_kill_in_the_middle_of_a_checkpoint_write(tmp_path, reference):
+    killed_run(tmp_path, "mid_checkpoint:1")
+    ckpts = tmp_path / "run" / "checkpoints"
+    temps = list(ckpts.glob(".latest.pt.*.tmp"))
+    assert len(temps) == 1 and temps[0].stat().st_size > 0  # complete, synced, not renamed
+    assert torch.load(ckpts / "latest.pt", weights_only=True)["iteration"] == 0  # the previous one, whole
+    resumed(tmp_path)
+    assert_same_run(reference, tmp_path)
+
+
+def test_kill_between_the_checkpoint_and_the_log(tmp_path, reference):
+    killed_run(tmp_path, "after_checkpoint:1")
+    c, run = only_run(tmp_path)
+    assert steps(c, run.info.run_id, "test/return") == STEPS[:1]  # iteration 1 checkpointed, not logged
+    resumed(tmp_path)
+    assert_same_run(reference, tmp_path)
+
+
+def test_checkpoint_every_two_iterations_resumes_without_logging_twice(tmp_path, reference):
+    # checkpoints after iterations 1 and 2 only: a kill once iteration 0 is logged leaves no checkpoint,
+    # so the resume runs iteration 0 again, and must not log it again
+    killed_run(tmp_path, "after_artifacts:0", "--set", "run.checkpoint_every=2")
+    assert not (tmp_path / "run" / "checkpoints" / "latest.pt").exists()
+    c, run = only_run(tmp_path)
+    assert steps(c, run.info.run_id, "test/return") == STEPS[:1]
+    resumed(tmp_path)
+    assert_same_run(reference, tmp_path)  # the same run as one checkpointed every iteration
+
+
+def test_killed_rollout_worker_is_survived_with_the_same_transitions(tmp_path, reference):
+    proc = start("train", *RUN, cwd=tmp_path,
+                 env={faults.ENV: "worker_mid_chunk:1", faults.ONCE_ENV: str(tmp_path / "fired")})
+    out, _ = proc.communicate(timeout=300)
+    end_session(proc.pid)
+    assert proc.returncode == 0, out[-3000:]
+    assert "fault point worker_mid_chunk:1: kill" in out
+    assert "rollout worker 0 died" in out and "collecting its chunk again" in out
+    assert_same_run(reference, tmp_path)
+    c, run = only_run(tmp_path)
+    assert max(m.value for m in c.get_metric_history(run.info.run_id, "worker/restarts")) == 1
+
+
+def test_hung_rollout_worker_is_killed_and_its_chunk_collected_again(tmp_path, reference):
+    proc = start("train", *RUN, "--set", "run.chunk_timeout_s=20", cwd=tmp_path,
+                 env={faults.ENV: "worker_mid_chunk:1:hang", faults.ONCE_ENV: str(tmp_path / "fired")})
+    out, _ = proc.communicate(timeout=300)
+    end_session(proc.pid)
+    assert proc.returncode == 0, out[-3000:]
+    assert "fault point worker_mid_chunk:1: hang" in out
+    assert "rollout worker 0 did not answer within run.chunk_timeout_s=20 s; killed it" in out
+    assert_same_run(reference, tmp_path)
+
+
+def test_divergence_after_a_good_checkpoint_leaves_it_byte_identical(tmp_path):
+    killed_run(tmp_path, "after_artifacts:0")  # iteration 0 complete: a good checkpoint
+    latest = tmp_path / "run" / "checkpoints" / "latest.pt"
+    good = latest.read_bytes()
+    out = tmcl("resume", "run", "--no-progress", cwd=tmp_path, timeout=300, env={faults.ENV: "learner_fit:1:diverge"})
+    assert out.returncode == 1, out.stderr[-3000:]
+    assert "model loss diverged at iteration 1" in out.stderr
+    assert latest.read_bytes() == good
+    assert not (tmp_path / "run" / "checkpoints" / "final.pt").exists()
+    _, run = only_run(tmp_path)
+    assert run.info.status == "FAILED"
+
+
+def test_sigterm_ends_a_run_promptly_and_it_resumes(tmp_path, reference):
+    proc = start("train", *RUN, cwd=tmp_path, env={faults.ENV: "after_collect:0:hang"})
+    for line in proc.stdout:  # the driver now hangs inside iteration 0
+        if "fault point after_collect:0: hang" in line:
+            break
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.communicate(timeout=60)
+        # nothing left running: the command stopped its Ray cluster on the way out
+        _, alive = psutil.wait_procs(session_processes(proc.pid), timeout=30)
+        assert not alive, [p.cmdline() for p in alive]
+    finally:
+        end_session(proc.pid)
+    assert proc.returncode == 128 + signal.SIGTERM
+    _, run = only_run(tmp_path)
+    assert run.info.status == "KILLED"
+    resumed(tmp_path)
+    assert_same_run(reference, tmp_path)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_unreachable_ray_address_is_refused(tmp_path):
+    out = tmcl("train", *RUN, cwd=tmp_path, timeout=60, env={"RAY_ADDRESS": f"127.0.0.1:{free_port()}"})
+    assert out.returncode == 2, out.stderr[-3000:]
+    assert "no Ray cluster answers at RAY_ADDRESS=127.0.0.1:" in out.stderr and "Traceback" not in out.stderr
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_dead_leftover_cluster_is_not_joined(tmp_path):
+    """``ray start --head`` whose processes died without ``ray stop`` leaves its address behind (Ray's
+    ``ray_current_cluster`` file); a command without RAY_ADDRESS starts its own cluster regardless."""
+    ray_tmp = Path("/tmp") / f"tmclr-{os.getpid()}"  # short: Ray's socket paths have a limit
+    env = {"RAY_TMPDIR": str(ray_tmp), "RAY_USAGE_STATS_ENABLED": "0"}
+    ray = Path(sys.executable).parent / "ray"
+    try:
+        subprocess.run([str(ray), "start", "--head", "--port", str(free_port()), "--num-cpus", "1",
+                        "--include-dashboard=false", "--disable-usage-stats"],
+                       env={**os.environ, **env}, check=True, capture_output=True, timeout=120)
+        address_file = ray_tmp / "ray" / "ray_current_cluster"
+        assert address_file.exists()
+        cluster = with_marker(str(ray_tmp))  # every process of that cluster names its temp dir
+        assert cluster
+        for p in cluster:  # SIGKILLed: no `ray stop`, the address file stays
+            p.kill()
+        psutil.wait_procs(cluster, timeout=30)
+        assert address_file.exists() and not with_marker(str(ray_tmp))
+        out = tmcl("train", *RUN, cwd=tmp_path, timeout=180, env=env)
+        assert out.returncode == 0, out.stderr[-3000:]
+        assert only_run(tmp_path)[1].info.status == "FINISHED"
+    finally:
+        for p in with_marker(str(ray_tmp)):
+            p.kill()
+        shutil.rmtree(ray_tmp, ignore_errors=True)
+
+
+# every point of an iteration, and the points of iteration 0 (no checkpoint yet), in the slow suite
+MATRIX = [(p, i) for i in (0, 1) for p in faults.ITERATION_POINTS]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("point, iteration", MATRIX, ids=[f"{p}:{i}" for p, i in MATRIX])
+def test_resume_matrix(tmp_path, reference, point, iteration):
+    fault = f"{point}:{iteration}"
+    if point == "worker_mid_chunk":  # survived in the run itself: Ray restarts the worker
+        proc = start("train", *RUN, cwd=tmp_path, env={faults.ENV: fault, faults.ONCE_ENV: str(tmp_path / "fired")})
+        out, _ = proc.communicate(timeout=300)
+        end_session(proc.pid)
+        assert proc.returncode == 0 and f"fault point {fault}: kill" in out, out[-3000:]
+    else:
+        killed_run(tmp_path, fault)
+        resumed(tmp_path)
+    assert_same_run(reference, tmp_path)
+    assert client(tmp_path).get_run(only_run(tmp_path)[1].info.run_id).info.status == "FINISHED"

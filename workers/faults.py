@@ -1,0 +1,100 @@
+"""Named fault points: a process kills itself, hangs or diverges at a chosen moment (for developers'
+tests of the runtime's recovery; off unless ``TMCL_FAULT`` is set).
+
+``TMCL_FAULT="<point>:<iteration>[:<action>]"``, e.g. ``after_fit:1`` or ``worker_mid_chunk:1:hang``.
+Actions: ``kill`` (SIGKILL, the default: nothing is cleaned up, as after a power cut or the OOM killer),
+``hang`` (sleep until killed; a signal still ends it), ``diverge`` (``learner_fit`` only: the fit of that
+iteration runs with a learning rate of 1e12 and diverges for real).
+``TMCL_FAULT_ONCE=<path>``: fire only in the first process that creates ``<path>``, so a restarted actor
+or a retried trial runs normally afterwards (without it, every process that reaches the point fires).
+
+The points, in the order of one iteration (docs/developing.md lists them with what each exercises):
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from dataclasses import dataclass
+
+ENV, ONCE_ENV = "TMCL_FAULT", "TMCL_FAULT_ONCE"
+
+POINTS = {
+    "after_collect": "driver: the iteration's training episodes are in the learner's store, not fitted",
+    "after_fit": "driver: the model is fitted, nothing evaluated or saved",
+    "mid_checkpoint": "driver: the checkpoint's temp file is written and synced, not renamed",
+    "after_checkpoint": "driver: latest.pt is the new iteration, no metric of it logged",
+    "after_metrics": "driver: the iteration's metrics are logged, not its artifacts",
+    "after_artifacts": "driver: the iteration is logged completely (the next one not started)",
+    "worker_mid_chunk": "rollout worker: halfway through a chunk of the iteration's training episodes",
+    "learner_fit": "learner: in the fit of the iteration (action diverge)",
+    "sweep_after_trial": "sweep driver: the trial numbered <iteration> (from 0, in completion order) has ended",
+}
+# the points of one experiment's iteration (the resume matrix kills at each)
+ITERATION_POINTS = ("after_collect", "after_fit", "mid_checkpoint", "after_checkpoint", "after_metrics",
+                    "after_artifacts", "worker_mid_chunk")
+ACTIONS = ("kill", "hang", "diverge")
+
+
+class FaultSpecError(ValueError):
+    """``TMCL_FAULT`` is not of the form ``<point>:<iteration>[:<action>]``."""
+
+
+@dataclass(frozen=True)
+class Fault:
+    point: str
+    iteration: int
+    action: str = "kill"
+
+
+def parse(text: str) -> Fault:
+    parts = text.split(":")
+    if len(parts) not in (2, 3) or parts[0] not in POINTS or not parts[1].isdigit():
+        raise FaultSpecError(
+            f"{ENV}={text!r}: expected <point>:<iteration>[:<action>], point one of {', '.join(POINTS)}"
+        )
+    action = parts[2] if len(parts) == 3 else "kill"
+    if action not in ACTIONS or (action == "diverge") != (parts[0] == "learner_fit"):
+        raise FaultSpecError(f"{ENV}={text!r}: action {action!r} does not apply to {parts[0]} "
+                             f"(kill or hang; diverge only at learner_fit)")
+    return Fault(parts[0], int(parts[1]), action)
+
+
+def active() -> Fault | None:
+    text = os.environ.get(ENV)
+    return parse(text) if text else None
+
+
+def env_vars() -> dict[str, str]:
+    """The fault variables of this process, for the actors it starts (empty when off)."""
+    return {k: os.environ[k] for k in (ENV, ONCE_ENV) if os.environ.get(k)}
+
+
+def due(point: str, iteration: int) -> Fault | None:
+    """The fault to act on at ``point`` of ``iteration`` (claiming ``TMCL_FAULT_ONCE``), or None."""
+    fault = active()
+    if fault is None or fault.point != point or fault.iteration != iteration:
+        return None
+    once = os.environ.get(ONCE_ENV)
+    if once:
+        try:
+            os.close(os.open(once, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+        except FileExistsError:
+            return None
+    return fault
+
+
+def hit(point: str, iteration: int) -> None:
+    """Kill or hang this process here if ``TMCL_FAULT`` names this point and iteration."""
+    fault = due(point, iteration)
+    if fault is None:
+        return
+    print(f"[tmcl] fault point {point}:{iteration}: {fault.action} (TMCL_FAULT)", flush=True)
+    if fault.action == "kill":
+        os.kill(os.getpid(), signal.SIGKILL)
+    while True:  # hang; a signal handler (SIGTERM, Ctrl-C) still ends the process
+        time.sleep(0.2)
+
+
+__doc__ += "".join(f"\n- ``{k}``: {v}" for k, v in POINTS.items()) + "\n"

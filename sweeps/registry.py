@@ -14,6 +14,10 @@ ABLATION_VALUES = {
 }
 
 
+# the paper's symbols for the swept keys, in run names (tmcl-H5-pendulum-s0)
+SYMBOLS = {"model.num_heads": "H", "train.segment_len": "M", "plan.selection_len": "N"}
+
+
 @dataclass(frozen=True)
 class Variant:
     method: str
@@ -22,6 +26,15 @@ class Variant:
     @property
     def label(self) -> str:
         return self.method + "".join(f" {k}={v}" for k, v in self.overrides)
+
+    @property
+    def param(self) -> dict[str, Any]:
+        """The variant as Tune's ``param_space`` shows it: the method and each swept key."""
+        return {"method": self.method, **dict(self.overrides)}
+
+    def run_name(self, env: str, seed: int) -> str:
+        parts = [f"{SYMBOLS.get(k, k.rsplit('.', 1)[-1])}{v}" for k, v in self.overrides]
+        return "-".join([self.method, *parts, env, f"s{seed}"])
 
 
 @dataclass(frozen=True)

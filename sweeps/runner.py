@@ -8,11 +8,13 @@ resumes (``Tuner.restore``) without redoing finished trials.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
 import tempfile
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -22,9 +24,9 @@ import pandas as pd
 from tmcl import config as tconfig
 from tmcl.config import ConfigError, ExperimentConfig
 from workers import checkpoint as ckpt
-from workers import faults
+from workers import faults, provenance
 from workers import resources as res
-from workers.tracking import Tracker, check_reachable, resolve_uri
+from workers.tracking import Tracker, TrackingError, check_reachable, resolve_uri
 
 from .registry import Sweep, get
 
@@ -34,11 +36,16 @@ METRIC = "test/return"
 
 @dataclass
 class SweepResult:
-    path: Path
+    path: Path | str  # a str where Tune's storage is a URI
     parent_run_id: str
     table: pd.DataFrame
     trials: pd.DataFrame
     tracking_uri: str
+
+
+def trial_key(env: str, variant: dict[str, Any], seed: int) -> str:
+    """The key of a trial in the sweep's plan, from the Tune config of that trial."""
+    return json.dumps([env, variant, seed], sort_keys=True)
 
 
 def plan_trials(
@@ -57,36 +64,48 @@ def plan_trials(
             for seed in range(seeds):
                 cfg = tconfig.resolve(env, variant.method, preset, seed, {**user, **dict(variant.overrides)})
                 trials.append({"cfg": cfg.model_dump(mode="json"), "variant": variant.label,
-                               "swept": {k: v for k, v in variant.overrides}})
+                               "swept": {k: v for k, v in variant.overrides}, "name": variant.run_name(env, seed),
+                               "key": trial_key(env, variant.param, seed)})
     return trials
 
 
-def run_trial(param: dict[str, Any]) -> None:
-    """The Tune trainable: one experiment, resumed from Tune's checkpoint when the trial is retried."""
+def param_space(sweep: Sweep, envs: list[str], seeds: int) -> dict[str, Any]:
+    """What Tune sweeps (and shows in its table): the env, the variant (its method and swept keys), the
+    seed; the grid's product is exactly ``plan_trials``."""
+    from ray import tune
+
+    return {"env": tune.grid_search(list(envs)), "variant": tune.grid_search([v.param for v in sweep.variants]),
+            "seed": tune.grid_search(list(range(seeds)))}
+
+
+def run_trial(param: dict[str, Any], plan: dict[str, dict[str, Any]], tracking: dict[str, str]) -> None:
+    """The Tune trainable: one experiment, resumed from Tune's checkpoint when the trial is retried.
+    ``plan``: the sweep's trials by key; ``tracking``: the MLflow URI, experiment, parent run and sweep
+    name (given again on resume, so a restored sweep logs to its new tracking server)."""
     import ray
     from ray import tune
 
     from workers.driver import Experiment
 
-    config = param["trial"]
+    config = plan[trial_key(param["env"], param["variant"], param["seed"])]
     cfg = ExperimentConfig.model_validate(config["cfg"])
     trial_dir = Path(tempfile.mkdtemp(prefix="tmcl-trial-"))
     run_dir = trial_dir / "run"
-    tracker = Tracker(config["tracking_uri"], config["experiment"])
+    tracker = Tracker(tracking["uri"], tracking["experiment"])
     state = None
     checkpoint = tune.get_checkpoint()
     if checkpoint is not None:
         with checkpoint.as_directory() as d:
             shutil.copytree(d, ckpt.checkpoint_dir(run_dir), dirs_exist_ok=True)
         state = ckpt.load(ckpt.checkpoint_dir(run_dir) / ckpt.LATEST)
-        tracker.start(cfg.run_name, {}, {}, "", run_id=state["mlflow_run_id"])
+        tracker.start(config["name"], {}, {}, "", run_id=state["mlflow_run_id"])
     else:
         trial_id = tune.get_context().get_trial_id()
         tags = {"env": cfg.env, "method": cfg.method, "seed": str(cfg.seed), "preset": cfg.preset,
-                "sweep": config["sweep"], "variant": config["variant"], "trial": trial_id}
+                "sweep": tracking["sweep"], "variant": config["variant"], "trial": trial_id, **tracking["tags"]}
         params = {**cfg.flat(), **{f"swept.{k}": v for k, v in config["swept"].items()}}
-        tracker.start(cfg.run_name, tags, params, cfg.to_yaml(), parent_run_id=config["parent_run_id"])
-        tracker.supersede(config["parent_run_id"], trial_id)
+        tracker.start(config["name"], tags, params, cfg.to_yaml(), parent_run_id=tracking["parent_run_id"])
+        tracker.supersede(tracking["parent_run_id"], trial_id)
 
     def report(row: dict[str, Any], ckpt_dir: Path | None) -> None:
         metrics = {k: v for k, v in row.items() if not k.startswith("_")}
@@ -107,15 +126,82 @@ def run_trial(param: dict[str, Any]) -> None:
     tracker.end("FINISHED")
 
 
-def _trainable(trials: list[dict[str, Any]]):
-    """The trainable with its placement group, planned on the running cluster (``init_ray`` first); a
-    sweep asking for GPUs the cluster lacks is refused here, before any MLflow run exists."""
+def placement(trials: list[dict[str, Any]], max_concurrent: int = 0):
+    """Each trial's placement group (packed on one node), planned on the running cluster (``init_ray``
+    first); a sweep asking for what the cluster lacks is refused here, before any MLflow run exists."""
     from ray import tune
 
     # every trial of a sweep has the same worker layout (presets and --set apply to all)
     cfg = ExperimentConfig.model_validate(trials[0]["cfg"])
-    resources = res.plan(cfg.run, res.cluster_info(), trial=True)
-    return tune.with_resources(run_trial, tune.PlacementGroupFactory(resources.bundles(cfg.run.num_workers)))
+    resources = res.plan(cfg.run, res.cluster_info(), trial=True, concurrent=max_concurrent)
+    return tune.PlacementGroupFactory(resources.bundles(cfg.run.num_workers), strategy="STRICT_PACK")
+
+
+def _trainable(trials: list[dict[str, Any]], tracking: dict[str, str], group):
+    from ray import tune
+
+    plan = {t["key"]: t for t in trials}
+    return tune.with_resources(tune.with_parameters(run_trial, plan=plan, tracking=tracking), group)
+
+
+def storage_root(storage_path: str | None) -> str:
+    """Tune's storage: a URI (``s3://``, ``gs://``, ...) exactly as given; a local path made absolute."""
+    if storage_path and "://" in storage_path:
+        return storage_path.rstrip("/")
+    return str(Path(storage_path or "results/sweeps").resolve())
+
+
+def _join(root: str, name: str) -> str:
+    return f"{root}/{name}" if "://" in root else str(Path(root) / name)
+
+
+def write_state(path: str, meta: dict[str, Any]) -> None:
+    text = json.dumps(meta, indent=2)
+    if "://" not in path:
+        ckpt.atomic_write_text(Path(path) / STATE_FILE, text)
+        return
+    import pyarrow.fs
+
+    fs, base = pyarrow.fs.FileSystem.from_uri(path)
+    fs.create_dir(base, recursive=True)
+    with fs.open_output_stream(f"{base}/{STATE_FILE}") as f:
+        f.write(text.encode())
+
+
+def read_state(path: str) -> dict[str, Any] | None:
+    if "://" not in path:
+        f = Path(path) / STATE_FILE
+        return json.loads(f.read_text()) if f.is_file() else None
+    import pyarrow.fs
+
+    fs, base = pyarrow.fs.FileSystem.from_uri(path)
+    if fs.get_file_info(f"{base}/{STATE_FILE}").type != pyarrow.fs.FileType.File:
+        return None
+    with fs.open_input_stream(f"{base}/{STATE_FILE}") as f:
+        return json.loads(f.read().decode())
+
+
+def check_store(uri: str, cluster: res.Cluster) -> None:
+    """A store that is a file on this machine cannot take the trials of other nodes."""
+    if cluster.nodes > 1 and not uri.startswith(("http://", "https://", "databricks", "postgresql", "mysql")):
+        raise TrackingError(
+            f"{uri} is a file on this machine, but this Ray cluster has {cluster.nodes} nodes: trials on the "
+            "others would each write a store of their own. Run an MLflow server that every node reaches and "
+            "pass it as --tracking-uri http://<host>:5000 (docker/compose.yaml runs one)"
+        )
+
+
+@contextlib.contextmanager
+def one_writer(uri: str) -> Iterator[str]:
+    """The URI the trials log to: a SQLite store is served by an ``mlflow server`` of the sweep's own
+    (sweeps/tracking_server.py) for as long as the sweep runs; any other URI as it is."""
+    if not uri.startswith("sqlite:"):
+        yield uri
+        return
+    from .tracking_server import serve
+
+    with serve(uri, Path.cwd() / "mlruns") as url:
+        yield url
 
 
 def run_sweep(
@@ -132,47 +218,54 @@ def run_sweep(
 ) -> SweepResult:
     """Run a registered sweep from scratch."""
     faults.active()  # a malformed TMCL_FAULT is refused before anything starts
+    provenance.tags()  # while the working directory exists (see there)
+    if max_concurrent < 0:
+        raise ConfigError(f"--max-concurrent={max_concurrent} must be >= 1 (or 0: as resources allow)")
     sweep = get(name)
     trials = plan_trials(sweep, envs, preset, seeds, list(overrides or []))
     uri = resolve_uri(tracking_uri)
     check_reachable(uri)
     experiment = experiment or f"sweep-{name}"
-    root = Path(storage_path or "results/sweeps").resolve()
+    root = storage_root(storage_path)
     tune_name = f"{name}-{'_'.join(envs)}-{preset}-{time.strftime('%Y%m%d-%H%M%S')}"
-    path = root / tune_name
+    path = _join(root, tune_name)
 
     from workers.driver import init_ray
 
     init_ray()
-    trainable = _trainable(trials)
-    tracker = Tracker(uri, experiment)
-    parent = tracker.create_parent(name, {"sweep": name, "env": ",".join(envs), "preset": preset,
-                                          "seeds": str(seeds)},
-                                   {"sweep": name, "envs": ",".join(envs), "preset": preset, "seeds": seeds,
-                                    "trials": len(trials), "overrides": " ".join(overrides or [])})
-    for t in trials:
-        t.update(tracking_uri=uri, experiment=experiment, parent_run_id=parent, sweep=name)
-    path.mkdir(parents=True, exist_ok=True)
+    check_store(uri, res.cluster_info())
     meta = {"sweep": name, "envs": envs, "preset": preset, "seeds": seeds, "overrides": list(overrides or []),
-            "parent_run_id": parent, "tracking_uri": uri, "experiment": experiment, "trials": len(trials)}
-    ckpt.atomic_write_text(path / STATE_FILE, json.dumps(meta, indent=2))
+            "tracking_uri": uri, "experiment": experiment, "trials": len(trials), "max_concurrent": max_concurrent}
+    group = placement(trials, max_concurrent)  # refuses what the cluster lacks: no run yet
+    with one_writer(uri) as writer:
+        tracker = Tracker(writer, experiment)
+        parent = tracker.create_parent(name, {"sweep": name, "env": ",".join(envs), "preset": preset,
+                                              "seeds": str(seeds), **provenance.tags()},
+                                       {"sweep": name, "envs": ",".join(envs), "preset": preset, "seeds": seeds,
+                                        "trials": len(trials), "overrides": " ".join(overrides or [])})
+        meta["parent_run_id"] = parent
+        write_state(path, meta)
+        # the sweep driver's provenance: a trial's process runs in Tune's trial directory
+        tracking = {"uri": writer, "experiment": experiment, "sweep": name, "parent_run_id": parent,
+                    "tags": provenance.tags()}
 
-    from ray import tune
+        from ray import tune
 
-    tuner = tune.Tuner(
-        trainable,
-        param_space={"trial": tune.grid_search(trials)},
-        tune_config=tune.TuneConfig(max_concurrent_trials=max_concurrent or None, reuse_actors=False),
-        run_config=tune.RunConfig(
-            name=tune_name,
-            storage_path=str(root),
-            failure_config=tune.FailureConfig(max_failures=max_failures),
-            checkpoint_config=tune.CheckpointConfig(num_to_keep=1),
-            callbacks=_fault_callbacks(),
-            verbose=1,
-        ),
-    )
-    return _finish(tuner, path, meta, tracker)
+        tuner = tune.Tuner(
+            _trainable(trials, tracking, group),
+            param_space=param_space(sweep, envs, seeds),
+            tune_config=tune.TuneConfig(metric=METRIC, mode="max", max_concurrent_trials=max_concurrent or None,
+                                        reuse_actors=False),
+            run_config=tune.RunConfig(
+                name=tune_name,
+                storage_path=root,
+                failure_config=tune.FailureConfig(max_failures=max_failures),
+                checkpoint_config=tune.CheckpointConfig(num_to_keep=1),
+                callbacks=_fault_callbacks(),
+                verbose=1,
+            ),
+        )
+        return _finish(tuner, path, meta, tracker, trials)
 
 
 def _fault_callbacks() -> list:
@@ -196,46 +289,54 @@ def resume_sweep(path: str | os.PathLike, max_failures: int = 2) -> SweepResult:
     """Continue an interrupted sweep; finished trials are kept, not rerun."""
     from ray import tune
 
-    path = Path(path).resolve()
-    state_file = path / STATE_FILE
-    if not state_file.is_file() or not tune.Tuner.can_restore(str(path)):
+    provenance.tags()  # while the working directory exists
+    path = str(path) if "://" in str(path) else str(Path(path).resolve())
+    meta = read_state(path)
+    if meta is None or not tune.Tuner.can_restore(path):
         raise ConfigError(f"{path} is not a sweep directory that can be resumed (no {STATE_FILE} / Tune state)")
-    meta = json.loads(state_file.read_text())
     check_reachable(meta["tracking_uri"])
     from workers.driver import init_ray
 
     init_ray()
-    tracker = Tracker(meta["tracking_uri"], meta["experiment"])
+    check_store(meta["tracking_uri"], res.cluster_info())
     # the same trials as the interrupted sweep: its --set overrides are in its state file
     trials = plan_trials(get(meta["sweep"]), meta["envs"], meta["preset"], meta["seeds"], meta.get("overrides", []))
-    tuner = tune.Tuner.restore(str(path), trainable=_trainable(trials), resume_errored=True)
-    return _finish(tuner, path, meta, tracker)
+    group = placement(trials, meta.get("max_concurrent", 0))
+    with one_writer(meta["tracking_uri"]) as writer:
+        tracking = {"uri": writer, "experiment": meta["experiment"], "sweep": meta["sweep"],
+                    "parent_run_id": meta["parent_run_id"], "tags": provenance.tags()}
+        tracker = Tracker(writer, meta["experiment"])
+        tuner = tune.Tuner.restore(path, trainable=_trainable(trials, tracking, group), resume_errored=True)
+        return _finish(tuner, path, meta, tracker, trials)
 
 
-def _finish(tuner, path: Path, meta: dict[str, Any], tracker: Tracker) -> SweepResult:
+def _finish(tuner, path: str, meta: dict[str, Any], tracker: Tracker, trials: list[dict[str, Any]]) -> SweepResult:
     # Under `ray job submit` the working directory is Ray's unpacked copy of the upload, which Ray may
     # delete once the trials' actors end; Tune then fails on os.getcwd(). Every path here is absolute.
-    os.chdir(path)
+    os.chdir(path if "://" not in path else tempfile.gettempdir())
     results = tuner.fit()
+    plan = {t["key"]: t for t in trials}
     rows = []
     for r in results:
-        trial = r.config["trial"]
+        c = r.config
+        trial = plan[trial_key(c["env"], c["variant"], c["seed"])]
         cfg = trial["cfg"]
         row = {"env": cfg["env"], "method": cfg["method"], **trial["swept"], "seed": cfg["seed"],
                "variant": trial["variant"], "iterations": (r.metrics or {}).get("iteration", -1) + 1,
                "final_test_return": (r.metrics or {}).get(METRIC, float("nan")),
                "error": "" if r.error is None else type(r.error).__name__}
         rows.append(row)
-    trials = pd.DataFrame(rows)
-    table = summarize(trials)
+    trials_frame = pd.DataFrame(rows)
+    table = summarize(trials_frame)
     status = "FINISHED" if not results.errors else "FAILED"
-    tracker.log_to(meta["parent_run_id"], {"summary.csv": table, "trials.csv": trials}, status)
-    return SweepResult(path, meta["parent_run_id"], table, trials, meta["tracking_uri"])
+    tracker.log_to(meta["parent_run_id"], {"summary.csv": table, "trials.csv": trials_frame}, status)
+    return SweepResult(Path(path) if "://" not in path else path, meta["parent_run_id"], table, trials_frame,
+                       meta["tracking_uri"])
 
 
 def summarize(trials: pd.DataFrame) -> pd.DataFrame:
-    """Mean and std over seeds of the final unseen-env return, per env and variant."""
+    """Mean and std over seeds of the final unseen-env return, per env and variant (one decimal)."""
     ok = trials[trials["error"] == ""]
     g = ok.groupby(["env", "variant"], sort=False)["final_test_return"]
-    out = pd.DataFrame({"mean": g.mean(), "std": g.std(ddof=0), "seeds": g.count()}).reset_index()
+    out = pd.DataFrame({"mean": g.mean().round(1), "std": g.std(ddof=0).round(1), "seeds": g.count()}).reset_index()
     return out

@@ -77,7 +77,8 @@ def cluster():
         )
         wait_http(f"http://127.0.0.1:{mlf}/health", 60)
         wait_http(f"http://127.0.0.1:{dash}/api/version", 60)
-        yield {"tmp": tmp, "env": env, "dashboard": f"http://127.0.0.1:{dash}", "mlflow": f"http://127.0.0.1:{mlf}"}
+        yield {"tmp": tmp, "env": env, "dashboard": f"http://127.0.0.1:{dash}", "mlflow": f"http://127.0.0.1:{mlf}",
+               "gcs": f"127.0.0.1:{gcs}"}
     finally:
         started = with_marker(str(ray_tmp))  # every process of this cluster names its temp dir
         if mlflow_proc is not None and mlflow_proc.poll() is None:
@@ -93,13 +94,14 @@ def cluster():
 
 
 def test_smoke_sweep_submitted_as_a_job(cluster):
-    excludes = '{"excludes": [".venv", "mlflow.db", "mlruns", "runs", "results", ".git", "*.egg-info"]}'
-    cmd = [str(BIN / "ray"), "job", "submit", "--address", cluster["dashboard"], "--working-dir", str(ROOT),
-           "--runtime-env-json", excludes, "--",
+    # the README's command: the checked-in runtime environment (with the checkout's commit), from the root
+    env_json = subprocess.run([sys.executable, "-m", "workers.runtime_env"], cwd=ROOT, capture_output=True, text=True,
+                              check=True).stdout
+    cmd = [str(BIN / "ray"), "job", "submit", "--address", cluster["dashboard"], "--runtime-env-json", env_json, "--",
            "tmcl", "sweep", "ablate-heads", "--env", "pendulum", "--preset", "smoke", "--seeds", "1",
            "--tracking-uri", cluster["mlflow"], "--storage-path", str(cluster["tmp"] / "results")]
     for _ in range(30):  # the job agent of a fresh head takes a few seconds to register
-        out = subprocess.run(cmd, env=cluster["env"], capture_output=True, text=True, timeout=900)
+        out = subprocess.run(cmd, cwd=ROOT, env=cluster["env"], capture_output=True, text=True, timeout=900)
         if "No available agent to submit job" not in out.stdout + out.stderr:
             break
         time.sleep(2)
@@ -113,6 +115,30 @@ def test_smoke_sweep_submitted_as_a_job(cluster):
     assert len(runs) == 6 and len(children) == 5
     assert all(r.info.status == "FINISHED" for r in runs)
     assert all(len(c.get_metric_history(r.info.run_id, "test/return")) == 2 for r in children)
+    assert sorted(r.info.run_name for r in children) == [f"tmcl-H{h}-pendulum-s0" for h in (2, 3, 4, 5, 8)]
+    # the code that ran is the code submitted: tmcl imported from Ray's upload, not from this checkout
+    # (installed here in editable mode), and the commit of the submitted tree
+    head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    for r in runs:
+        tags = r.data.tags
+        assert tags.get("mlflow.source.git.commit") == head, tags
+        package = Path(tags["tmcl.package_dir"])
+        assert package.name == "tmcl" and "runtime_resources" in package.parts and ROOT not in package.parents
+        assert str(cluster["tmp"]) in tags["tmcl.package_dir"]  # under this cluster's temp dir
+        assert tags["versions.torch"] and tags["versions.ray"] and tags["versions.mlflow"] and tags["versions.tmcl"]
+
+
+def test_a_sqlite_store_is_refused_on_a_cluster_of_several_nodes(cluster, tmp_path):
+    from runs import tmcl
+
+    address = cluster["gcs"]
+    out = tmcl("sweep", "ablate-heads", "--env", "pendulum", "--preset", "smoke", "--seeds", "1", cwd=tmp_path,
+               timeout=120, env={**{k: v for k, v in cluster["env"].items() if k.startswith("RAY_AUTH")},
+                                 "RAY_ADDRESS": address})
+    assert out.returncode == 2, out.stderr[-3000:]
+    assert "is a file on this machine, but this Ray cluster has 2 nodes" in out.stderr
+    assert "--tracking-uri http://<host>:5000" in out.stderr and "Traceback" not in out.stderr
+    assert not list(tmp_path.glob("results/sweeps/*"))
 
 
 def test_submit_without_the_token_is_refused(cluster):

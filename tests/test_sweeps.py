@@ -6,7 +6,9 @@ import signal
 from pathlib import Path
 
 import mlflow
+import psutil
 import pytest
+from procs import with_marker
 
 from runs import end_session, runs_of, start, tmcl
 from sweeps.registry import SWEEPS
@@ -54,8 +56,13 @@ def test_plan_refuses_bad_values():
 
 
 def test_smoke_ablate_heads_sweep_nests_five_children(tmp_path):
-    out = tmcl("sweep", "ablate-heads", *SMOKE, "--storage-path", "results", cwd=tmp_path)
+    # two trials at a time on the default SQLite store: through the sweep's own mlflow server
+    out = tmcl("sweep", "ablate-heads", *SMOKE, "--storage-path", "results", "--max-concurrent", "2", cwd=tmp_path)
     assert out.returncode == 0, (out.stdout + out.stderr)[-4000:]
+    assert "trials log through an mlflow server on http://127.0.0.1:" in out.stdout
+    assert "database is locked" not in out.stdout + out.stderr
+    _, alive = psutil.wait_procs(with_marker(str(tmp_path / "mlflow.db")), timeout=30)
+    assert not alive, "the sweep's mlflow server outlived it"
     c, runs = runs_of(tmp_path, "sweep-ablate-heads")
     parents = [r for r in runs if "mlflow.parentRunId" not in r.data.tags]
     children = [r for r in runs if "mlflow.parentRunId" in r.data.tags]
@@ -68,6 +75,10 @@ def test_smoke_ablate_heads_sweep_nests_five_children(tmp_path):
         assert r.info.status == "FINISHED"
         assert sorted(m.step for m in c.get_metric_history(r.info.run_id, "test/return")) == [40, 80]
         assert {"config.yaml", "returns.csv", "assignment"} <= {a.path for a in c.list_artifacts(r.info.run_id)}
+        assert r.info.artifact_uri.startswith(str(tmp_path / "mlruns"))  # where a direct SQLite client puts them
+    assert sorted(r.info.run_name for r in children) == [f"tmcl-H{h}-pendulum-s0" for h in (2, 3, 4, 5, 8)]
+    spans = sorted((r.info.start_time, r.info.end_time) for r in children)
+    assert any(b[0] < a[1] for a, b in zip(spans, spans[1:], strict=False)), "no two trials ran at once"
     summary = Path(c.download_artifacts(parent.info.run_id, "summary.csv", str(tmp_path)))
     import pandas as pd
 
@@ -75,7 +86,7 @@ def test_smoke_ablate_heads_sweep_nests_five_children(tmp_path):
     assert len(table) == 5 and set(table["seeds"]) == {1}
     finals = {r.data.tags["variant"]: r.data.metrics["test/return"] for r in children}
     for _, row in table.iterrows():
-        assert row["mean"] == pytest.approx(finals[row["variant"]])
+        assert row["mean"] == pytest.approx(finals[row["variant"]], abs=0.05)  # rounded to one decimal
     assert "mean" in out.stdout and "resume it: tmcl sweep --resume" in out.stdout
 
 

@@ -484,6 +484,9 @@ def train(
     from .tracking import check_reachable, resolve_uri
 
     faults.active()  # a malformed TMCL_FAULT is refused before anything starts
+    from . import provenance
+
+    provenance.tags()  # read while the working directory exists
     uri = resolve_uri(tracking_uri)
     check_reachable(uri)
     run_dir = Path(run_dir) if run_dir else default_run_dir(cfg)
@@ -493,7 +496,8 @@ def train(
     init_ray()
     resources = res.plan(cfg.run, res.cluster_info())  # refuses GPUs the cluster lacks: no run yet
     tracker = Tracker(uri, experiment)
-    tags = {"env": cfg.env, "method": cfg.method, "seed": str(cfg.seed), "preset": cfg.preset, **(extra_tags or {})}
+    tags = {"env": cfg.env, "method": cfg.method, "seed": str(cfg.seed), "preset": cfg.preset,
+            **provenance.tags(), **(extra_tags or {})}
     run_dir.mkdir(parents=True, exist_ok=True)
     ckpt.atomic_write_text(run_dir / "config.yaml", cfg.to_yaml())
     tracker.start(cfg.run_name, tags, cfg.flat(), cfg.to_yaml(), parent_run_id=parent_run_id)

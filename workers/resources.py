@@ -10,7 +10,8 @@ running Ray cluster. Rules:
   device (a CPU run may reserve GPUs, as the tests do with logical ones).
 - **CPUs** (``run.learner_cpus``, ``run.worker_cpus``; None = derived). ``tmcl train`` has the cluster to
   itself: its largest node's CPUs split equally over the actors (whole CPUs above one). A sweep trial
-  takes one CPU per actor (its learner 0.9, beside the trial's own 0.1), so trials pack side by side.
+  takes one CPU per actor (its learner 0.9, beside the trial's own 0.1), so trials pack side by side;
+  with ``--max-concurrent N`` where that would not fit N trials, each trial gets 1/N of the cluster.
 - **Threads** (``run.torch_threads`` overrides): collection and fitting alternate, so the learner runs
   on all the CPUs reserved for its experiment, and each worker on an equal share of them.
 - **Refusals**: GPUs asked of a cluster that has none (``run.device=cuda``, or explicit shares), or more
@@ -40,6 +41,7 @@ class Cluster:
     gpus: float
     node_cpus: float
     node_gpus: float
+    nodes: int = 1
 
 
 @dataclass(frozen=True)
@@ -73,8 +75,10 @@ def _share(total: float, parts: int) -> float:
     return float(math.floor(share)) if share >= 1 else math.floor(share * 10_000) / 10_000
 
 
-def plan(run: RunConfig, cluster: Cluster, trial: bool = False) -> Resources:
-    """The resources of one experiment with this ``run`` section on this cluster (see the module doc)."""
+def plan(run: RunConfig, cluster: Cluster, trial: bool = False, concurrent: int = 0) -> Resources:
+    """The resources of one experiment with this ``run`` section on this cluster (see the module doc).
+    ``concurrent``: a sweep's ``--max-concurrent``; where one CPU per actor would not let that many
+    trials run at once, derived CPUs are the cluster's split over them."""
     n = run.num_workers
     derived_gpu = 0.0 if run.device == "cpu" or not cluster.gpus else _share(1.0, n + 1)
     if run.device == "cuda" and not cluster.gpus:
@@ -86,6 +90,12 @@ def plan(run: RunConfig, cluster: Cluster, trial: bool = False) -> Resources:
     worker_gpus = run.worker_gpus if run.worker_gpus is not None else derived_gpu
     if trial:
         driver, derived_learner, derived_worker = TRIAL_CPUS, 1.0 - TRIAL_CPUS, 1.0
+        budget = cluster.cpus / concurrent if concurrent else math.inf
+        if budget < n + 1:
+            derived_learner = derived_worker = _share(budget - TRIAL_CPUS, n + 1)
+            if derived_worker < 0.01:
+                raise ResourceError(f"--max-concurrent {concurrent}: the cluster's {cluster.cpus:g} CPUs cannot hold "
+                                    f"{concurrent} trials of {n + 1} actors each: lower it")
     else:
         each = _share(min(cluster.node_cpus, cluster.cpus), n + 1)
         driver, derived_learner, derived_worker = 0.0, each, each
@@ -154,6 +164,7 @@ def cluster_info() -> Cluster:
         gpus=float(total.get("GPU", 0.0)),
         node_cpus=max((float(r.get("CPU", 0.0)) for r in nodes), default=0.0),
         node_gpus=max((float(r.get("GPU", 0.0)) for r in nodes), default=0.0),
+        nodes=len(nodes),
     )
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import io
 import os
 import urllib.error
+import urllib.parse
 import urllib.request
 from collections.abc import Mapping
 from pathlib import Path
@@ -33,11 +34,24 @@ def resolve_uri(uri: str | None) -> str:
 def check_reachable(uri: str, timeout: float = 5.0) -> None:
     """Fail fast, before any compute, when the store cannot be reached or written."""
     if uri.startswith(("http://", "https://")):
-        url = uri.rstrip("/") + "/health"
+        # an API call, not /health: MLflow exempts /health from its host check, so only a real endpoint
+        # shows a server that would answer every logging call with 403 Invalid Host header
+        url = uri.rstrip("/") + "/api/2.0/mlflow/experiments/search?max_results=1"
         try:
             with urllib.request.urlopen(url, timeout=timeout) as resp:
-                if resp.status != 200:
-                    raise TrackingError(f"MLflow server at {uri} answered {resp.status} on /health")
+                resp.read()
+        except urllib.error.HTTPError as e:
+            body = e.read().decode(errors="replace")[:300].strip()
+            if e.code == 403:
+                raise TrackingError(
+                    f"the MLflow server at {uri} refused this client (403: {body or e.reason}). A server that "
+                    "checks Host headers (MLflow 3's default: localhost and private IPs) must be started with "
+                    f"--allowed-hosts naming the host in this URI ({urllib.parse.urlsplit(uri).netloc})"
+                ) from None
+            if e.code == 401:
+                raise TrackingError(f"the MLflow server at {uri} needs credentials (401): set "
+                                    "MLFLOW_TRACKING_USERNAME and MLFLOW_TRACKING_PASSWORD") from None
+            raise TrackingError(f"the MLflow server at {uri} answered {e.code} to {url}: {body}") from None
         except (urllib.error.URLError, OSError, ValueError) as e:
             reason = getattr(e, "reason", e)
             raise TrackingError(

@@ -28,7 +28,9 @@ run: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest
 
+# the slow tests; PostgreSQL (Debian's package, installed when missing) for the MLflow-on-PostgreSQL test
 test-slow: $(STAMP)
+	command -v initdb || ls /usr/lib/postgresql/*/bin/initdb || (apt-get update && apt-get install -y postgresql)
 	$(PY) -m pytest -m slow
 
 # the HTML report in real headless Chromium (Debian's package, installed when missing)

@@ -23,8 +23,9 @@ COPY --chown=ray:users platform ./platform
 COPY --chown=ray:users workers ./workers
 COPY --chown=ray:users sweeps ./sweeps
 COPY --chown=ray:users dashboards ./dashboards
-# the project with its pinned ranges, plus the PostgreSQL driver for the MLflow server's backend store
-RUN pip install --no-cache-dir ".[test]" "psycopg2-binary>=2.9" \
+# the project with its pinned ranges, plus the PostgreSQL driver (psycopg 3: SQLAlchemy 2.1 takes it for
+# postgresql:// URIs) for the MLflow server's backend store
+RUN pip install --no-cache-dir ".[test]" "psycopg[binary]>=3.2" \
     && python -c "import tmcl, ray, mlflow, mujoco; assert ray.__version__ == '${RAY_VERSION}', ray.__version__"
 
 ENV MUJOCO_GL=egl \

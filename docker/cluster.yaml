@@ -1,8 +1,10 @@
 # Ray cluster launcher config for a cloud (AWS shown; see Ray's cluster-launcher docs for GCP/Azure):
 #   ray up docker/cluster.yaml
-#   ray job submit --address http://<head>:8265 --working-dir . -- tmcl sweep paper --env halfcheetah \
-#       --preset paper --tracking-uri http://<mlflow-host>:5000 --storage-path s3://<bucket>/tmcl
+#   ray job submit --address http://<head>:8265 --runtime-env-json "$(python -m workers.runtime_env)" -- \
+#       tmcl sweep paper --env halfcheetah --preset paper --tracking-uri http://<mlflow-host>:5000 \
+#       --storage-path s3://<bucket>/tmcl
 # The image is this repository's docker/Dockerfile built with VARIANT=-gpu and pushed to your registry.
+# Ray's launcher detects the NVIDIA runtime on GPU nodes and starts the container with the GPUs.
 cluster_name: tmcl
 max_workers: 8
 upscaling_speed: 1.0
@@ -26,16 +28,18 @@ docker:
 
 available_node_types:
   head:
-    resources: {}
+    # the head runs the job's driver and the sweep's processes, no trial (CPU 0 keeps them off it)
+    resources: {"CPU": 0}
     node_config:
       InstanceType: m6i.2xlarge
       ImageId: latest_dlami
   gpu-worker:
+    # one trial per node: its learner and workers share the GPU (run.learner_gpus / run.worker_gpus)
     min_workers: 0
     max_workers: 8
-    resources: {}
+    resources: {"CPU": 4, "GPU": 1}
     node_config:
-      InstanceType: g5.xlarge
+      InstanceType: g5.xlarge  # 4 vCPUs, 1 NVIDIA A10G
       ImageId: latest_dlami
 
 head_node_type: head

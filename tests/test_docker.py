@@ -70,3 +70,33 @@ def test_cluster_launcher_config():
     assert cfg["head_node_type"] in cfg["available_node_types"]
     assert cfg["docker"]["image"].endswith("tmcl-platform:gpu")
     assert any("ray start --head" in c for c in cfg["head_start_ray_commands"])
+
+
+def test_compose_is_safe_and_reachable():
+    text = (ROOT / "docker" / "compose.yaml").read_text()
+    services = yaml.safe_load(text)["services"]
+    # secrets required, never defaulted
+    assert "POSTGRES_PASSWORD:?" in services["postgres"]["environment"]["POSTGRES_PASSWORD"]
+    assert ":-" not in text
+    # the names the clients use are allowed hosts (MLflow 3 answers 403 to others)
+    cmd = services["mlflow"]["command"]
+    allowed = cmd.split("--allowed-hosts", 1)[1].split()[0].split(",")
+    assert {"mlflow:5000", "localhost:5000"} <= set(allowed)
+    # published ports on the loopback only
+    for name, service in services.items():
+        for port in service.get("ports", []):
+            assert port.startswith("127.0.0.1:"), (name, port)
+    gpu = services["ray-gpu-worker"]
+    assert gpu["image"] == "tmcl-platform:gpu" and gpu["build"]["args"]["VARIANT"] == "-gpu"
+    assert gpu["deploy"]["resources"]["reservations"]["devices"][0]["capabilities"] == ["gpu"]
+    ignored = (ROOT / ".gitignore").read_text().split()
+    assert ".env" in ignored and "docker/.env" in ignored
+    excludes = yaml.safe_load((ROOT / "workers" / "runtime_env.yaml").read_text())["excludes"]
+    assert {".env", "docker/.env", ".git"} <= set(excludes)
+
+
+def test_cluster_launcher_has_gpu_workers():
+    cfg = yaml.safe_load((ROOT / "docker" / "cluster.yaml").read_text())
+    nodes = cfg["available_node_types"]
+    assert any(n["resources"].get("GPU", 0) >= 1 for n in nodes.values())
+    assert nodes[cfg["head_node_type"]]["resources"] == {"CPU": 0}

@@ -1,0 +1,264 @@
+"""Sweeps and jobs on a cluster: the pieces that need no cluster (storage URIs, CPUs per concurrent
+trial, the store a cluster can use, provenance), and the tracking check against a real mlflow server
+that refuses this client's Host header. (Concurrent trials through the sweep's own server:
+tests/test_sweeps.py; a two-node cluster and `ray job submit`: tests/test_job_submit.py; PostgreSQL:
+test_concurrent_sweep_on_postgresql, slow.)"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from runs import tmcl
+from sweeps import runner
+from sweeps.registry import SWEEPS
+from tmcl import config
+from workers import provenance
+from workers import resources as res
+from workers.tracking import TrackingError, check_reachable
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_storage_uris_pass_unchanged_and_local_paths_are_resolved(tmp_path, monkeypatch):
+    assert runner.storage_root("s3://bucket/tmcl") == "s3://bucket/tmcl"
+    assert runner.storage_root("gs://bucket/a/b/") == "gs://bucket/a/b"
+    monkeypatch.chdir(tmp_path)
+    assert runner.storage_root("results") == str(tmp_path / "results")
+    assert runner.storage_root(None) == str(tmp_path / "results" / "sweeps")
+    assert runner._join("s3://bucket/tmcl", "x") == "s3://bucket/tmcl/x"
+
+
+def test_sweep_state_round_trips_through_a_filesystem_uri(tmp_path):
+    meta = {"sweep": "compare", "overrides": ["run.num_workers=2"]}
+    runner.write_state(f"file://{tmp_path}/sweep", meta)  # pyarrow's filesystem, as for s3:// or gs://
+    assert runner.read_state(f"file://{tmp_path}/sweep") == meta
+    assert json.loads((tmp_path / "sweep" / runner.STATE_FILE).read_text()) == meta
+    assert runner.read_state(f"file://{tmp_path}/nothing") is None
+
+
+def smoke_run(*sets: str):
+    return config.resolve("pendulum", "tmcl", "smoke", 0, list(sets)).run
+
+
+def test_max_concurrent_splits_the_cpus_between_trials():
+    two = res.Cluster(cpus=2, gpus=0, node_cpus=2, node_gpus=0)
+    one_each = res.plan(smoke_run(), two, trial=True)
+    assert one_each.bundles(1) == [{"CPU": 0.1}, {"CPU": 0.9}, {"CPU": 1.0}]  # one trial at a time
+    r = res.plan(smoke_run(), two, trial=True, concurrent=2)
+    assert r.bundles(1) == [{"CPU": 0.1}, {"CPU": 0.45}, {"CPU": 0.45}]
+    assert 2 * sum(b["CPU"] for b in r.bundles(1)) <= 2
+    big = res.Cluster(cpus=64, gpus=0, node_cpus=32, node_gpus=0)
+    assert res.plan(smoke_run(), big, trial=True, concurrent=4) == res.plan(smoke_run(), big, trial=True)
+    with pytest.raises(res.ResourceError, match="--max-concurrent 40: the cluster's 2 CPUs cannot hold 40 trials"):
+        res.plan(smoke_run(), two, trial=True, concurrent=40)
+
+
+def test_a_file_store_is_refused_on_several_nodes_only():
+    one = res.Cluster(cpus=2, gpus=0, node_cpus=2, node_gpus=0, nodes=1)
+    three = res.Cluster(cpus=6, gpus=0, node_cpus=2, node_gpus=0, nodes=3)
+    runner.check_store("sqlite:////x/mlflow.db", one)
+    runner.check_store("http://mlflow:5000", three)
+    runner.check_store("postgresql://u:p@db/mlflow", three)
+    for uri in ("sqlite:////x/mlflow.db", "file:///x/mlruns"):
+        with pytest.raises(TrackingError, match="this Ray cluster has 3 nodes"):
+            runner.check_store(uri, three)
+
+
+def test_tune_sees_the_swept_keys_and_the_seed():
+    space = runner.param_space(SWEEPS["ablate-heads"], ["pendulum"], 2)
+    assert space["env"] == {"grid_search": ["pendulum"]} and space["seed"] == {"grid_search": [0, 1]}
+    assert space["variant"]["grid_search"][1] == {"method": "tmcl", "model.num_heads": 3}
+    trials = runner.plan_trials(SWEEPS["ablate-heads"], ["pendulum"], "smoke", 2, [])
+    keys = {runner.trial_key(e, v, s) for e in ["pendulum"] for v in space["variant"]["grid_search"] for s in (0, 1)}
+    assert keys == {t["key"] for t in trials}  # the grid's product is exactly the plan
+    assert sorted(t["name"] for t in trials)[:2] == ["tmcl-H2-pendulum-s0", "tmcl-H2-pendulum-s1"]
+    compare = runner.plan_trials(SWEEPS["compare"], ["pendulum"], "smoke", 1, [])
+    assert "pets-pendulum-s0" in {t["name"] for t in compare}
+
+
+def test_provenance_reads_the_commit_without_git(tmp_path):
+    repo = tmp_path / "repo"
+    (repo / ".git" / "refs" / "heads").mkdir(parents=True)
+    sha = "a" * 40
+    (repo / ".git" / "HEAD").write_text("ref: refs/heads/main\n")
+    (repo / ".git" / "refs" / "heads" / "main").write_text(sha + "\n")
+    assert provenance.read_commit(repo) == sha
+    (repo / ".git" / "refs" / "heads" / "main").unlink()
+    (repo / ".git" / "packed-refs").write_text(f"# pack-refs with: peeled\n{'b' * 40} refs/heads/main\n")
+    assert provenance.read_commit(repo) == "b" * 40
+    (repo / ".git" / "HEAD").write_text("c" * 40)  # detached
+    assert provenance.read_commit(repo) == "c" * 40
+    assert provenance.read_commit(tmp_path) is None
+
+
+def test_every_run_records_its_code():
+    tags = provenance.tags()
+    head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True)
+    if head.returncode == 0:  # a checkout (CI's clean clone is one)
+        assert tags[provenance.COMMIT_TAG] == head.stdout.strip()
+    assert tags["tmcl.package_dir"] == str(ROOT / "platform" / "tmcl")
+    for lib in ("tmcl", "torch", "ray", "mlflow", "gymnasium", "mujoco"):
+        assert tags[f"versions.{lib}"] not in ("", "not installed"), lib
+
+
+def test_runtime_env_uploads_the_packages_and_names_the_commit():
+    out = subprocess.run([sys.executable, "-m", "workers.runtime_env"], cwd=ROOT, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    env = json.loads(out.stdout)
+    assert env["working_dir"] == str(ROOT)
+    assert [Path(m).relative_to(ROOT).as_posix() for m in env["py_modules"]] == [
+        "platform/tmcl", "workers", "sweeps", "dashboards"]
+    assert {".git", ".venv", ".env", "docker/.env", "mlflow.db", "results"} <= set(env["excludes"])
+    head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True)
+    if head.returncode == 0:
+        assert env["env_vars"]["TMCL_GIT_COMMIT"] == head.stdout.strip()
+        assert env["env_vars"]["TMCL_GIT_DIRTY"] in ("true", "false")
+
+
+@pytest.fixture
+def strict_server(tmp_path):
+    """An mlflow server on 127.0.0.1 that accepts only the Host header ``mlflow.invalid``."""
+    from sweeps.tracking_server import api_answers, free_port
+
+    port = free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "mlflow", "server", "--host", "127.0.0.1", "--port", str(port), "--workers", "1",
+         "--backend-store-uri", f"sqlite:///{tmp_path / 'srv.db'}", "--allowed-hosts", "mlflow.invalid"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+    )
+    url = f"http://127.0.0.1:{port}"
+    import time
+    import urllib.request
+
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline:  # up once /health answers (it is exempt from the host check)
+        try:
+            with urllib.request.urlopen(f"{url}/health", timeout=2):
+                break
+        except OSError:
+            time.sleep(0.3)
+    try:
+        assert not api_answers(url)
+        yield url
+    finally:
+        import os
+        import signal
+
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+
+
+def test_a_server_refusing_our_host_header_is_refused_before_ray_starts(strict_server, tmp_path):
+    with pytest.raises(TrackingError, match="refused this client \\(403"):
+        check_reachable(strict_server)
+    out = tmcl("train", "--env", "pendulum", "--preset", "smoke", "--tracking-uri", strict_server, "--run-dir", "run",
+               cwd=tmp_path, timeout=60)
+    assert out.returncode == 2, out.stderr[-3000:]
+    assert "--allowed-hosts naming the host in this URI (127.0.0.1:" in out.stderr
+    assert "Ray" not in out.stdout + out.stderr and not (tmp_path / "run").exists()
+
+
+# ----- a real database: PostgreSQL behind an mlflow server, the layout of docker/compose.yaml ------------
+def _pg_bin(name: str) -> str:
+    import glob
+    import shutil
+
+    found = shutil.which(name) or next(iter(sorted(glob.glob(f"/usr/lib/postgresql/*/bin/{name}"))[-1:]), None)
+    assert found, f"{name} not found: `make test-slow` installs Debian's postgresql package where it is missing"
+    return found
+
+
+@pytest.fixture
+def postgres_mlflow():
+    """PostgreSQL on 127.0.0.1 (a private cluster in a temp dir, password auth) and an mlflow server on it
+    with 2 workers and an artifact directory; everything stopped and removed after."""
+    import os
+    import secrets
+    import shutil
+    import signal
+    import tempfile
+    import time
+    import urllib.request
+
+    from sweeps.tracking_server import free_port
+
+    root = Path(tempfile.mkdtemp(prefix="tmclpg-", dir="/tmp"))
+    password = secrets.token_hex(16)
+    run_as: list[str] = []
+    if os.geteuid() == 0:  # PostgreSQL refuses to run as root: as its own user (Debian's package makes it)
+        import pwd
+
+        user = pwd.getpwnam("postgres")
+        os.chown(root, user.pw_uid, user.pw_gid)
+        run_as = ["runuser", "-u", "postgres", "--"]
+    (root / "pw").write_text(password)
+    if run_as:
+        os.chown(root / "pw", pwd.getpwnam("postgres").pw_uid, -1)
+    port, mlflow_port = free_port(), free_port()
+    data = root / "data"
+    server = None
+    try:
+        subprocess.run([*run_as, _pg_bin("initdb"), "-D", str(data), "-U", "mlflow", f"--pwfile={root / 'pw'}",
+                        "--auth=scram-sha-256"], check=True, capture_output=True, timeout=120)
+        subprocess.run([*run_as, _pg_bin("pg_ctl"), "-D", str(data), "-l", str(root / "pg.log"), "-w", "-o",
+                        f"-p {port} -h 127.0.0.1 -k {root}", "start"], check=True, capture_output=True, timeout=120)
+        env = {**os.environ, "PGPASSWORD": password}
+        subprocess.run([_pg_bin("createdb"), "-h", "127.0.0.1", "-p", str(port), "-U", "mlflow", "mlflow"],
+                       env=env, check=True, capture_output=True, timeout=60)
+        server = subprocess.Popen(
+            [sys.executable, "-m", "mlflow", "server", "--host", "127.0.0.1", "--port", str(mlflow_port),
+             "--workers", "2", "--backend-store-uri", f"postgresql://mlflow:{password}@127.0.0.1:{port}/mlflow",
+             "--artifacts-destination", str(root / "artifacts")],
+            stdout=open(root / "mlflow.log", "wb"), stderr=subprocess.STDOUT, start_new_session=True,  # noqa: SIM115
+        )
+        url = f"http://127.0.0.1:{mlflow_port}"
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and server.poll() is None:  # until the server is up
+            try:
+                with urllib.request.urlopen(f"{url}/health", timeout=2):
+                    break
+            except OSError:
+                time.sleep(0.5)
+        assert server.poll() is None, (root / "mlflow.log").read_text()[-3000:]
+        yield url
+    finally:
+        if server is not None and server.poll() is None:
+            os.killpg(server.pid, signal.SIGKILL)
+            server.wait()
+        if data.exists():
+            subprocess.run([*run_as, _pg_bin("pg_ctl"), "-D", str(data), "-m", "immediate", "stop"],
+                           capture_output=True, timeout=60)
+        shutil.rmtree(root, ignore_errors=True)
+
+
+@pytest.mark.slow
+def test_concurrent_sweep_on_postgresql(postgres_mlflow, tmp_path):
+    import mlflow
+
+    out = tmcl("sweep", "ablate-heads", "--env", "pendulum", "--preset", "smoke", "--seeds", "1",
+               "--max-concurrent", "2", "--tracking-uri", postgres_mlflow, "--storage-path", "results", cwd=tmp_path,
+               timeout=900)
+    assert out.returncode == 0, (out.stdout + out.stderr)[-4000:]
+    assert "trials log through an mlflow server" not in out.stdout  # a server already: used as it is
+    c = mlflow.MlflowClient(postgres_mlflow)
+    runs = c.search_runs([c.get_experiment_by_name("sweep-ablate-heads").experiment_id])
+    children = [r for r in runs if "mlflow.parentRunId" in r.data.tags]
+    assert len(runs) == 6 and len(children) == 5
+    assert all(r.info.status == "FINISHED" for r in runs)
+    spans = sorted((r.info.start_time, r.info.end_time) for r in children)
+    assert any(b[0] < a[1] for a, b in zip(spans, spans[1:], strict=False)), "no two trials ran at once"
+    for r in children:
+        for key in ("train/return", "test/return", "test/group0/return", "test/group1/return", "model/loss",
+                    "model/assignment_nmi", "plan/ms_per_action", "time/iteration_s", "iteration"):
+            assert sorted(m.step for m in c.get_metric_history(r.info.run_id, key)) == [40, 80], key
+        arts = {a.path for a in c.list_artifacts(r.info.run_id)}
+        assert {"config.yaml", "returns.csv", "assignment", "checkpoints", "model", "video"} <= arts
+        assert {a.path for a in c.list_artifacts(r.info.run_id, "assignment")} >= {
+            "assignment/iter_000.csv", "assignment/iter_001.csv", "assignment/iter_001.png"}
+    parent = next(r for r in runs if "mlflow.parentRunId" not in r.data.tags)
+    assert {a.path for a in c.list_artifacts(parent.info.run_id)} >= {"summary.csv", "trials.csv"}

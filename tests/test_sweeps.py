@@ -149,6 +149,9 @@ def test_interrupted_sweep_resumes_without_rerunning_finished_trials(tmp_path):
     out, _ = proc.communicate(timeout=900)
     end_session(proc.pid)
     assert proc.returncode == -signal.SIGKILL and "fault point sweep_after_trial:1: kill" in out, out[-4000:]
+    # the sweep's mlflow server (in a session of its own) follows the killed sweep
+    _, alive = psutil.wait_procs(with_marker(str(tmp_path / "mlflow.db")), timeout=30)
+    assert not alive, [p.cmdline() for p in alive]
     c, runs = runs_of(tmp_path, "sweep-ablate-heads")
     finished_before = {r.info.run_id for r in runs
                        if "mlflow.parentRunId" in r.data.tags and r.info.status == "FINISHED"}

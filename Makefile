@@ -1,23 +1,28 @@
-# The two commands of the README: `make run` and `make test`. Both set up .venv when needed
-# (torch 2.13.0 CPU first, so pip never pulls a CUDA build), and skip set-up when nothing changed.
+# The two commands of the README: `make run` and `make test`. Both set up .venv when needed and skip
+# set-up when nothing changed. torch 2.13.0 comes from pip's default index unless TORCH_INDEX names
+# another: on Linux x86-64 PyPI's wheel is the CUDA build (GPU machines), so on a CPU-only machine use
+#   make setup TORCH_INDEX=https://download.pytorch.org/whl/cpu
+# (where pip is configured with a local CPU wheel, as on this project's CI machines, the default is it).
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+TORCH_INDEX ?=
 # glibc's default malloc thresholds page-fault every fresh activation tensor (docs/performance.md,
 # "The allocator matters"); these keep freed blocks for reuse.
 export MALLOC_MMAP_THRESHOLD_ ?= 33554432
 export MALLOC_TRIM_THRESHOLD_ ?= 4294967296
 export MALLOC_TOP_PAD_ ?= 268435456
 
-.PHONY: setup run test test-slow test-browser gpu-check lint bench clean
+.PHONY: setup run test test-slow test-browser gpu-check lint bench clean clean-runs
 
 setup: $(STAMP)
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q torch==2.13.0 $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
+	@$(PY) -c "import torch; print('torch', torch.__version__, '(CUDA build)' if torch.version.cuda else '(CPU build)')"
 	$(PY) -m pip install -q -e '.[dev]'
 	@touch $(STAMP)
 
@@ -46,5 +51,13 @@ gpu-check: $(STAMP)
 lint: $(STAMP)
 	$(VENV)/bin/ruff check platform workers sweeps dashboards tests bench
 
+# the environment and caches; tracked runs (mlflow.db, mlruns/) and results stay
 clean:
-	rm -rf $(VENV) mlflow.db mlruns MUJOCO_LOG.TXT results
+	rm -rf $(VENV) MUJOCO_LOG.TXT .pytest_cache .ruff_cache
+	find . -name __pycache__ -type d -prune -exec rm -rf {} +
+	@echo "kept tracked runs and results (mlflow.db, mlruns/, runs/, results/, reports/): 'make clean-runs' deletes them"
+
+# deletes every tracked run and result in this directory
+clean-runs:
+	@echo "deleting mlflow.db, mlruns/, mlartifacts/, runs/, results/, reports/"
+	rm -rf mlflow.db mlruns mlartifacts runs results reports

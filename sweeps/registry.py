@@ -32,9 +32,13 @@ class Variant:
         """The variant as Tune's ``param_space`` shows it: the method and each swept key."""
         return {"method": self.method, **dict(self.overrides)}
 
+    @property
+    def short(self) -> str:
+        """``tmcl-H5``: the method and each swept value, by the paper's symbol."""
+        return "-".join([self.method, *(f"{SYMBOLS.get(k, k.rsplit('.', 1)[-1])}{v}" for k, v in self.overrides)])
+
     def run_name(self, env: str, seed: int) -> str:
-        parts = [f"{SYMBOLS.get(k, k.rsplit('.', 1)[-1])}{v}" for k, v in self.overrides]
-        return "-".join([self.method, *parts, env, f"s{seed}"])
+        return f"{self.short}-{env}-s{seed}"
 
 
 @dataclass(frozen=True)
@@ -56,13 +60,24 @@ def _ablation(key: str) -> tuple[Variant, ...]:
 
 
 _compare = tuple(Variant(m) for m in COMPARE_METHODS)
+
+
+def _is_a_compared_method(v: Variant) -> bool:
+    """T-MCL with these overrides is one of the compared methods (MCL is T-MCL with M = 1)."""
+    from tmcl.methods import METHODS
+
+    return v.method == "tmcl" and any(dict(METHODS[m].overrides) == dict(v.overrides) for m in COMPARE_METHODS)
+
+
 # every figure's runs: Fig. 3 and 6 (the methods), 4-5 (assignment tables of T-MCL and MCL, in those
-# runs), 7 (the three ablations); the T-MCL default (H=3, M=10, N=10) is run once, not four times
+# runs), 7 (the three ablations; the report's M panel takes MCL's runs as M = 1); each configuration once:
+# the T-MCL default (H=3, M=10, N=10) is the compared `tmcl`, M = 1 is `mcl`
 _paper = _compare + tuple(
     v
     for key in ABLATION_VALUES
     for v in _ablation(key)
     if dict(v.overrides)[key] != {"model.num_heads": 3, "train.segment_len": 10, "plan.selection_len": 10}[key]
+    and not _is_a_compared_method(v)
 )
 
 SWEEPS: dict[str, Sweep] = {

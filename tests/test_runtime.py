@@ -14,8 +14,8 @@ from tmcl.models import DynamicsEnsemble
 SMOKE = ["--env", "pendulum", "--method", "tmcl", "--preset", "smoke", "--no-progress"]
 
 
-def test_smoke_run_end_to_end(tmp_path):
-    out = tmcl("train", *SMOKE, "--run-dir", "run", cwd=tmp_path)
+def test_smoke_run_end_to_end(tmp_path, monkeypatch):
+    out = tmcl("train", *SMOKE, "--run-dir", "run", "--register-model", "tmcl-pendulum", cwd=tmp_path)
     assert out.returncode == 0, out.stderr[-3000:]
     assert "random actions:" in out.stdout and "mlflow ui --backend-store-uri sqlite:///" in out.stdout
     c, run = only_run(tmp_path)
@@ -46,6 +46,22 @@ def test_smoke_run_end_to_end(tmp_path):
     for k, v in model.state_dict().items():
         assert torch.equal(v, learner.model.state_dict()[k]), k
     ExperimentConfig.model_validate(state["config"])
+    # the MLflow model: loads with mlflow.pytorch and predicts what the saved model predicts
+    import mlflow.pytorch
+
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlflow.db'}")  # not exported for good
+    for uri in (f"runs:/{run.info.run_id}/model", "models:/tmcl-pendulum/1"):
+        loaded = mlflow.pytorch.load_model(uri)
+        assert isinstance(loaded, DynamicsEnsemble)
+        n, k = 4, loaded.context_len
+        obs, act = torch.randn(loaded.ensemble_size, n, loaded.obs_dim), torch.rand(loaded.ensemble_size, n, 1) * 2 - 1
+        hist = (torch.randn(n, k, loaded.obs_dim) * 0.1, torch.rand(n, k, 1) * 2 - 1, torch.ones(n, k))
+        with torch.no_grad():
+            got = loaded(obs, act, loaded.encode_context(*hist))
+            want = model.predict(obs, act, model.encode_context(*hist))
+        assert all(torch.equal(g, w) for g, w in zip(got, want, strict=True))
+        assert got[0].shape == (loaded.ensemble_size, 3, n, loaded.obs_dim)  # every head
+    assert "its model:  mlflow.pytorch.load_model('runs:/" in out.stdout
 
 
 @pytest.mark.parametrize(

@@ -26,7 +26,10 @@ def test_registered_sweeps_are_the_papers():
     assert {v.method for v in SWEEPS["compare"].variants} == {
         "tmcl", "pets", "mh_pets", "mcl", "cadm", "tmcl_no_context", "tmcl_non_adaptive"}
     labels = [v.label for v in SWEEPS["paper"].variants]
-    assert len(labels) == len(set(labels)) == 7 + 3 * 4
+    assert len(labels) == len(set(labels)) == 7 + 3 * 4 - 1  # M = 1 is MCL, run once
+    configs = [tuple(sorted(plan_trials(SWEEPS["paper"], ["pendulum"], "smoke", 1, [])[i]["cfg"].items(),
+                            key=lambda kv: kv[0])) for i in range(len(labels))]
+    assert len({repr(c) for c in configs}) == len(labels)  # no two variants are the same configuration
     trials = plan_trials(SWEEPS["ablate-heads"], ["pendulum", "cartpole_swingup"], "smoke", 3, [])
     assert len(trials) == 2 * 5 * 3
     assert sorted({t["cfg"]["model"]["num_heads"] for t in trials}) == [2, 3, 4, 5, 8]

@@ -67,11 +67,21 @@ def init_ray(num_cpus: int | None = None) -> None:
     address = os.environ.get("RAY_ADDRESS")
     if address:
         check_ray_address(address)
-        ray.init(log_to_driver=True)
+        ray.init(log_to_driver=True, logging_level=_ray_log_level())
     else:
-        ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, log_to_driver=True)
+        ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, log_to_driver=True,
+                 logging_level=_ray_log_level())
     if threading_is_main():  # Ray installs its own SIGTERM handler on init
         signal.signal(signal.SIGTERM, _terminate)
+
+
+def _ray_log_level() -> int:
+    """Ray's start-up INFO lines only with ``tmcl --verbose`` (workers/tracking.quiet)."""
+    import logging
+
+    from .tracking import quiet
+
+    return logging.WARNING if quiet() else logging.INFO
 
 
 class ClusterError(RuntimeError):
@@ -153,6 +163,7 @@ class Experiment:
             for i in range(cfg.run.num_workers)
         ]
         self._logged: dict[str, set[int]] = {}
+        self.register_model: str | None = None  # a model-registry name for the final model (tmcl train)
         try:
             self.devices = self._started()
         except BaseException:
@@ -413,8 +424,10 @@ class Experiment:
         model_path = self.run_dir / "model.pt"
         from tmcl.models import DynamicsEnsemble
 
-        DynamicsEnsemble.from_state(self.ray.get(self.learner.model_state.remote())).save(model_path)
-        self.tracker.artifact(model_path, "model")
+        model = DynamicsEnsemble.from_state(self.ray.get(self.learner.model_state.remote()))
+        model.save(model_path)
+        self.tracker.artifact(model_path, "model")  # the state file (DynamicsEnsemble.load), beside:
+        self.tracker.pytorch_model(model.eval(), "model", self.register_model)  # mlflow.pytorch.load_model
         ckpt.atomic_write_text(self.run_dir / "returns.csv", returns_frame(history).to_csv(index=False))
         self._video()
 
@@ -477,8 +490,10 @@ def train(
     progress: bool = True,
     parent_run_id: str | None = None,
     extra_tags: dict[str, str] | None = None,
+    register_model: str | None = None,
 ) -> Summary:
-    """Run one experiment from scratch in a new run directory, tracked in a new MLflow run."""
+    """Run one experiment from scratch in a new run directory, tracked in a new MLflow run;
+    ``register_model``: register the final model in MLflow's model registry under this name."""
     import json
 
     from .tracking import check_reachable, resolve_uri
@@ -502,8 +517,10 @@ def train(
     ckpt.atomic_write_text(run_dir / "config.yaml", cfg.to_yaml())
     tracker.start(cfg.run_name, tags, cfg.flat(), cfg.to_yaml(), parent_run_id=parent_run_id)
     meta = {"tracking_uri": uri, "experiment": experiment, "run_id": tracker.run_id}
+    if register_model:
+        meta["register_model"] = register_model
     ckpt.atomic_write_text(run_dir / "run.json", json.dumps(meta, indent=2))
-    return _drive(cfg, run_dir, tracker, None, progress, resources)
+    return _drive(cfg, run_dir, tracker, None, progress, resources, register_model=register_model)
 
 
 def _check_writable(run_dir: Path) -> None:
@@ -555,13 +572,16 @@ def resume(run_dir: str | os.PathLike, progress: bool = True) -> Summary:
     init_ray()
     resources = res.plan(cfg.run, res.cluster_info())
     tracker.start(cfg.run_name, {}, {}, "", run_id=meta["run_id"])
-    return _drive(cfg, run_dir, tracker, state, progress, resources, reopened=True)
+    return _drive(cfg, run_dir, tracker, state, progress, resources, reopened=True,
+                  register_model=meta.get("register_model"))
 
 
-def _drive(cfg, run_dir, tracker, state, progress, resources, reopened: bool = False) -> Summary:
+def _drive(cfg, run_dir, tracker, state, progress, resources, reopened: bool = False,
+           register_model: str | None = None) -> Summary:
     exp = None
     try:
         exp = Experiment(cfg, run_dir, tracker, resources, progress)
+        exp.register_model = register_model
         summary = exp.run(state, reopened=reopened)
     except (KeyboardInterrupt, SystemExit):
         tracker.end("KILLED")

@@ -16,6 +16,19 @@ from pathlib import Path
 from typing import Any
 
 DEFAULT_URI = "sqlite:///mlflow.db"
+QUIET_ENV = "TMCL_QUIET"  # set by the CLI unless --verbose; inherited by the processes Ray starts here
+
+
+def quiet() -> bool:
+    return os.environ.get(QUIET_ENV) == "1"
+
+
+def quiet_mlflow() -> None:
+    """MLflow's INFO lines (system metrics monitor, run URLs) only with ``tmcl --verbose``."""
+    if quiet():
+        import logging
+
+        logging.getLogger("mlflow").setLevel(logging.WARNING)
 
 
 class TrackingError(RuntimeError):
@@ -77,6 +90,7 @@ class Tracker:
     def __init__(self, uri: str, experiment: str):
         import mlflow
 
+        quiet_mlflow()
         self.mlflow = mlflow
         self.uri, self.experiment = uri, experiment
         mlflow.set_tracking_uri(uri)
@@ -169,6 +183,20 @@ class Tracker:
 
     def artifact(self, local: str | os.PathLike, folder: str | None = None) -> None:
         self.mlflow.log_artifact(str(local), folder)
+
+    def pytorch_model(self, model, name: str = "model", registered_name: str | None = None) -> str:
+        """``model`` as an MLflow PyTorch model of this run (``runs:/<run id>/<name>``), with the ``tmcl``
+        package bundled so that it loads where tmcl is not installed; registered in the model registry
+        as ``registered_name`` when given. Returns the model URI."""
+        import mlflow.pytorch
+
+        from . import provenance
+
+        info = mlflow.pytorch.log_model(
+            model, name=name, serialization_format="pickle", code_paths=[str(provenance.package_dir())],
+            registered_model_name=registered_name,
+        )
+        return info.model_uri
 
     def csv(self, frame, path: str) -> None:
         buf = io.StringIO()

@@ -6,26 +6,51 @@ import argparse
 import sys
 from collections.abc import Sequence
 
+WIDTH = 100  # tables fit a 100-column terminal
+NBSP = "\u00a0"  # a space that a table never breaks a cell at (e.g. inside "{0.25, 0.375}")
 
-def format_table(headers: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
-    """A plain aligned text table (no dependency; readable in logs and in CI output)."""
+
+def format_table(headers: Sequence[str], rows: Sequence[Sequence[object]], width: int = WIDTH) -> str:
+    """A plain aligned text table (no dependency; readable in logs and in CI output), at most ``width``
+    columns wide: the widest columns are narrowed and their cells wrapped onto continuation lines."""
+    import textwrap
+
     cells = [[str(h) for h in headers]] + [[str(c) for c in r] for r in rows]
     widths = [max(len(row[i]) for row in cells) for i in range(len(headers))]
-    line = lambda row: "  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)).rstrip()  # noqa: E731
-    return "\n".join([line(cells[0]), "  ".join("-" * w for w in widths)] + [line(r) for r in cells[1:]])
+    # a column is never narrower than its longest word (cells wrap at spaces only)
+    floor = [max(len(w) for row in cells for w in row[i].split(" ")) for i in range(len(headers))]
+    while sum(widths) + 2 * (len(widths) - 1) > width:
+        shrinkable = [j for j in range(len(widths)) if widths[j] > floor[j]]
+        if not shrinkable:
+            break
+        widths[max(shrinkable, key=lambda j: widths[j])] -= 1
+
+    def lines(row: list[str]) -> list[str]:
+        wrapped = [textwrap.wrap(c, w, break_on_hyphens=False, break_long_words=False) or [""]
+                   for c, w in zip(row, widths, strict=True)]
+        out = []
+        for k in range(max(len(w) for w in wrapped)):
+            parts = [(w[k] if k < len(w) else "").replace(NBSP, " ").ljust(n) for w, n in zip(wrapped, widths,
+                                                                                         strict=True)]
+            out.append("  ".join(parts).rstrip())
+        return out
+
+    body = [line for r in cells[1:] for line in lines(r)]
+    return "\n".join(lines(cells[0]) + ["  ".join("-" * w for w in widths)] + body)
 
 
 def _fmt_set(values: Sequence[float]) -> str:
-    return "{" + ", ".join(f"{v:g}" for v in values) + "}"
+    return "{" + f",{NBSP}".join(f"{v:g}" for v in values) + "}"
 
 
 def cmd_envs(args: argparse.Namespace) -> int:
+    import textwrap
+
     from tmcl.envs import SPECS
 
     rows = [
         (
             s.slug,
-            s.gym_id,
             s.obs_dim,
             s.act_dim,
             s.episode_len,
@@ -35,8 +60,10 @@ def cmd_envs(args: argparse.Namespace) -> int:
         )
         for s in SPECS.values()
     ]
-    headers = ("env", "gym id", "obs", "act", "steps", "randomized", "train", "test groups")
+    headers = ("env", "obs", "act", "steps", "randomized", "train", "test groups")
     print(format_table(headers, rows))
+    ids = ", ".join(s.gym_id for s in SPECS.values())
+    print("\n" + textwrap.fill(f"gymnasium ids (registered by `import tmcl`): {ids}", WIDTH))
     return 0
 
 
@@ -73,6 +100,7 @@ def _summary(summary) -> None:
     print(f"\nunseen-env return: {final:.1f} (final iteration)   random actions: {summary.random_return:.1f}")
     print(f"run dir: {summary.run_dir}   MLflow run: {summary.run_id}")
     print(f"browse it:  mlflow ui --backend-store-uri {summary.tracking_uri}")
+    print(f"its model:  mlflow.pytorch.load_model('runs:/{summary.run_id}/model')  (called as model(obs, act, context))")
     print(f"report: tmcl report --runs {summary.run_id} --tracking-uri {summary.tracking_uri} --out reports/{summary.run_id}")
 
 
@@ -93,7 +121,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     cfg = config.resolve(args.env, args.method, args.preset, args.seed, overrides)
     from workers import driver  # Ray and MLflow are imported only once the config is valid
 
-    summary = driver.train(cfg, args.run_dir, args.tracking_uri, args.experiment, progress=not args.no_progress)
+    summary = driver.train(cfg, args.run_dir, args.tracking_uri, args.experiment, progress=not args.no_progress,
+                           register_model=args.register_model)
     _summary(summary)
     return 0
 
@@ -112,8 +141,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if args.list:
         from sweeps.registry import SWEEPS
 
-        rows = [(s.name, len(s.variants), ", ".join(v.label for v in s.variants), s.summary) for s in SWEEPS.values()]
+        rows = [(s.name, len(s.variants), ", ".join(v.short for v in s.variants), s.summary) for s in SWEEPS.values()]
         print(format_table(("sweep", "variants", "runs (x envs x seeds)", "what"), rows))
+        print("\nH, M, N: model.num_heads, train.segment_len, plan.selection_len (the paper's symbols)")
         return 0
     from sweeps import runner
 
@@ -155,16 +185,28 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="tmcl", description="T-MCL: dynamics generalization experiments.")
+    from tmcl import __version__
+    from tmcl.envs import SPECS
+    from tmcl.methods import METHODS
+    from tmcl.presets import PRESETS
+
+    envs, methods, presets = ", ".join(SPECS), ", ".join(METHODS), ", ".join(PRESETS)
+    p = argparse.ArgumentParser(prog="tmcl", description="T-MCL: dynamics generalization experiments "
+                                "(Seo et al., NeurIPS 2020) on Ray, tracked in MLflow.")
+    p.add_argument("--version", action="version", version=f"tmcl {__version__}")
+    verbose = argparse.ArgumentParser(add_help=False)
+    verbose.add_argument("--verbose", action="store_true", help="show Ray's and MLflow's INFO logs")
     sub = p.add_subparsers(dest="command", required=True)
     sub.add_parser("envs", help="list the randomized environments").set_defaults(func=cmd_envs)
     sub.add_parser("methods", help="list the methods").set_defaults(func=cmd_methods)
     sub.add_parser("presets", help="list the presets").set_defaults(func=cmd_presets)
 
-    t = sub.add_parser("train", help="run one experiment on Ray, tracked in MLflow")
-    t.add_argument("--env", required=True, help="env slug (see `tmcl envs`)")
-    t.add_argument("--method", default="tmcl", help="method (see `tmcl methods`; default tmcl)")
-    t.add_argument("--preset", default="quick", help="preset (see `tmcl presets`; default quick)")
+    t = sub.add_parser("train", help="run one experiment on Ray, tracked in MLflow", parents=[verbose])
+    t.add_argument("--env", required=True, metavar="ENV", help=f"one of {envs} (see `tmcl envs`)")
+    t.add_argument("--method", default="tmcl", metavar="METHOD",
+                   help=f"one of {methods} (see `tmcl methods`; default tmcl)")
+    t.add_argument("--preset", default="quick", metavar="PRESET",
+                   help=f"one of {presets} (see `tmcl presets`; default quick)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key, e.g. model.num_heads=5")
     t.add_argument("--tracking-uri", default=None, help="MLflow URI (default $MLFLOW_TRACKING_URI or sqlite:///mlflow.db)")
@@ -172,14 +214,18 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--run-dir", default=None, help="where checkpoints go (default runs/<method>-<env>-s<seed>-<time>)")
     t.add_argument("--num-workers", type=int, default=None, help="rollout worker actors (run.num_workers)")
     t.add_argument("--no-progress", action="store_true", help="no progress bars")
+    t.add_argument("--register-model", metavar="NAME", default=None,
+                   help="register the final model in MLflow's model registry under NAME")
     t.set_defaults(func=cmd_train)
 
-    w = sub.add_parser("sweep", help="run a registered sweep on Ray Tune (see --list)")
-    w.add_argument("name", nargs="?", help="sweep name (see `tmcl sweep --list`)")
+    from sweeps.registry import SWEEPS
+
+    w = sub.add_parser("sweep", help="run a registered sweep on Ray Tune (see --list)", parents=[verbose])
+    w.add_argument("name", nargs="?", metavar="NAME", help=f"one of {', '.join(SWEEPS)} (see `tmcl sweep --list`)")
     w.add_argument("--list", action="store_true", help="list the sweeps")
     w.add_argument("--resume", metavar="PATH", help="continue an interrupted sweep from its directory")
-    w.add_argument("--env", help="env slug(s), comma separated")
-    w.add_argument("--preset", default="quick")
+    w.add_argument("--env", metavar="ENV[,ENV...]", help=f"env(s), comma separated: {envs}")
+    w.add_argument("--preset", default="quick", metavar="PRESET", help=f"one of {presets} (default quick)")
     w.add_argument("--seeds", type=int, default=3, help="seeds per configuration (default 3)")
     w.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key in every trial")
     w.add_argument("--tracking-uri", default=None)
@@ -188,7 +234,7 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--storage-path", default=None, help="Tune storage (default results/sweeps; shared on clusters)")
     w.set_defaults(func=cmd_sweep)
 
-    rp = sub.add_parser("report", help="figures, tables and an HTML report of tracked runs")
+    rp = sub.add_parser("report", help="figures, tables and an HTML report of tracked runs", parents=[verbose])
     which = rp.add_mutually_exclusive_group(required=True)
     which.add_argument("--experiment", help="every finished run of this MLflow experiment")
     which.add_argument("--sweep", metavar="RUN_ID", help="the runs of a sweep, by its parent run id")
@@ -197,7 +243,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", required=True, metavar="DIR", help="where report.html and its figures and tables go")
     rp.set_defaults(func=cmd_report)
 
-    r = sub.add_parser("resume", help="continue an interrupted run from its last completed iteration")
+    r = sub.add_parser("resume", help="continue an interrupted run from its last completed iteration",
+                       parents=[verbose])
     r.add_argument("run_dir")
     r.add_argument("--no-progress", action="store_true")
     r.set_defaults(func=cmd_resume)
@@ -212,7 +259,11 @@ USER_ERRORS = (
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    import os
+
     args = build_parser().parse_args(argv)
+    if not getattr(args, "verbose", False):
+        os.environ.setdefault("TMCL_QUIET", "1")  # workers.tracking.quiet: Ray's and MLflow's INFO lines
     try:
         return args.func(args)
     except Exception as e:

@@ -247,6 +247,16 @@ class DynamicsEnsemble(nn.Module):
             return next_mean.permute(0, 2, 1, 3), var.permute(0, 2, 1, 3)
         return next_mean, var
 
+    def forward(
+        self,
+        obs: torch.Tensor,
+        act: torch.Tensor,
+        context: torch.Tensor | None = None,
+        heads: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``predict``: so a model loaded with ``mlflow.pytorch.load_model`` predicts when called."""
+        return self.predict(obs, act, context, heads)
+
     # ----- fitting helpers ---------------------------------------------------------------------------
     @torch.no_grad()
     def fit_normalizer(self, obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor) -> None:

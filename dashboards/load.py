@@ -161,10 +161,16 @@ class RunSet:
         """The run's final dynamics model (``model/model.pt``), or None if it has none."""
         from tmcl.models import DynamicsEnsemble
 
-        if not any(a.path == "model/model.pt" for a in self.client.list_artifacts(run_id, "model")):
+        # not list_artifacts(run_id, "model"): "model" is also the run's MLflow model, which MLflow 3.18's
+        # client then looks up in the default tracking store instead of this one
+        if "model" not in {a.path for a in self.client.list_artifacts(run_id)}:
             return None
         with tempfile.TemporaryDirectory() as d:
-            return DynamicsEnsemble.load(self._download(run_id, "model/model.pt", d))
+            try:
+                path = self._download(run_id, "model/model.pt", d)
+            except Exception:  # noqa: BLE001 - MLflow raises its own kinds for a missing file
+                return None
+            return DynamicsEnsemble.load(path)
 
     def _download(self, run_id: str, path: str, dst: str) -> str:
         # MLflow draws a progress bar per file on stderr; the report prints its own steps

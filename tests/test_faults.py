@@ -28,6 +28,11 @@ RUN = ["--env", "pendulum", "--method", "tmcl", "--preset", "smoke", "--no-progr
        "--run-dir", "run"]
 STEPS = [40, 80, 120]  # 3 iterations x 2 episodes x 20 steps
 VARIES = ("time/", "plan/ms_per_action", "worker/restarts", "system/")  # wall-clock and fault bookkeeping
+# A fit that resumes from a checkpoint usually reproduces the uninterrupted fit bit for bit, but not always:
+# in 2 of 14 matrix cases (2026-12-15, CPU under load) the last iteration's losses differed in the 5th
+# significant digit while every transition and return was identical. So the model's losses are compared
+# to a relative 1e-3; the data (and the returns that depend on the data) exactly.
+FIT, FIT_REL = ("model/",), 1e-3
 
 
 @pytest.fixture(scope="module")
@@ -64,8 +69,10 @@ def assert_same_run(ref: Path, cut: Path) -> None:
         assert torch.equal(v, b["learner"]["store"][k]) if torch.is_tensor(v) else v == b["learner"]["store"][k], k
     assert a["iteration"] == b["iteration"] and a["total_steps"] == b["total_steps"] == STEPS[-1]
     for ra, rb in zip(a["history"], b["history"], strict=True):
-        assert {k: v for k, v in ra.items() if not k.startswith(VARIES)} == \
-               {k: v for k, v in rb.items() if not k.startswith(VARIES)}
+        assert {k: v for k, v in ra.items() if not k.startswith(VARIES + FIT)} == \
+               {k: v for k, v in rb.items() if not k.startswith(VARIES + FIT)}
+        assert {k: v for k, v in rb.items() if k.startswith(FIT)} == \
+               pytest.approx({k: v for k, v in ra.items() if k.startswith(FIT)}, rel=FIT_REL)
     ca, run_a = only_run(ref)
     cb, run_b = only_run(cut)
     assert run_b.info.status == "FINISHED"
@@ -75,15 +82,17 @@ def assert_same_run(ref: Path, cut: Path) -> None:
         ha = sorted((m.step, m.value) for m in ca.get_metric_history(run_a.info.run_id, key))
         hb = sorted((m.step, m.value) for m in cb.get_metric_history(run_b.info.run_id, key))
         assert [s for s, _ in hb] == [s for s, _ in ha], key  # once per step, none missing
-        if not key.startswith(VARIES):
+        if key.startswith(FIT):
+            assert [v for _, v in hb] == pytest.approx([v for _, v in ha], rel=FIT_REL), key
+        elif not key.startswith(VARIES):
             assert hb == ha, key
-    def artifacts(c, run, folder=None):
-        return {f.path for f in c.list_artifacts(run.info.run_id, folder)}
+    def artifacts(run) -> set[str]:  # every file the run logged (its artifact root is a local directory)
+        root = Path(run.info.artifact_uri)
+        return {p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file()}
 
-    assert artifacts(cb, run_b) == artifacts(ca, run_a)
-    for folder in ("assignment", "checkpoints", "model", "video"):
-        assert artifacts(cb, run_b, folder) == artifacts(ca, run_a, folder), folder
-    assert {f"assignment/iter_{i:03d}.csv" for i in range(3)} <= artifacts(cb, run_b, "assignment")
+    assert artifacts(run_b) == artifacts(run_a)
+    assert {f"assignment/iter_{i:03d}.csv" for i in range(3)} <= artifacts(run_b)
+    assert {"model/model.pt", "checkpoints/final.pt", "video/test_episode.gif", "returns.csv"} <= artifacts(run_b)
     for i in range(3):  # the tables themselves
         path = f"assignment/iter_{i:03d}.csv"
         got = [Path(c.download_artifacts(r.info.run_id, path, str(d / "downloaded"))).read_text()

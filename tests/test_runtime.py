@@ -49,9 +49,17 @@ def test_smoke_run_end_to_end(tmp_path, monkeypatch):
     # the MLflow model: loads with mlflow.pytorch and predicts what the saved model predicts
     import mlflow.pytorch
 
-    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlflow.db'}")  # not exported for good
-    for uri in (f"runs:/{run.info.run_id}/model", "models:/tmcl-pendulum/1"):
-        loaded = mlflow.pytorch.load_model(uri)
+    # runs:/ and models:/ resolve against the current tracking URI: this store's, then back (set_tracking_uri
+    # exports MLFLOW_TRACKING_URI, which monkeypatch takes back after the test)
+    before = mlflow.get_tracking_uri()
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlflow.db'}")
+    mlflow.set_tracking_uri(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    try:
+        loaded_models = [mlflow.pytorch.load_model(u) for u in (f"runs:/{run.info.run_id}/model",
+                                                                  "models:/tmcl-pendulum/1")]
+    finally:
+        mlflow.set_tracking_uri(before)
+    for loaded in loaded_models:
         assert isinstance(loaded, DynamicsEnsemble)
         n, k = 4, loaded.context_len
         obs, act = torch.randn(loaded.ensemble_size, n, loaded.obs_dim), torch.rand(loaded.ensemble_size, n, 1) * 2 - 1

@@ -11,7 +11,6 @@ from __future__ import annotations
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -22,6 +21,7 @@ import torch
 from procs import with_marker
 
 from runs import client, end_session, only_run, session_processes, start, steps, tmcl
+from sweeps.tracking_server import free_port
 from workers import faults
 
 RUN = ["--env", "pendulum", "--method", "tmcl", "--preset", "smoke", "--no-progress", "--set", "run.iterations=3",
@@ -211,11 +211,6 @@ def test_sigterm_ends_a_run_promptly_and_it_resumes(tmp_path, reference):
     resumed(tmp_path)
     assert_same_run(reference, tmp_path)
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_unreachable_ray_address_is_refused(tmp_path):

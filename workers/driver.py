@@ -22,6 +22,7 @@ import pandas as pd
 from tmcl import envs as tenvs
 from tmcl.config import ExperimentConfig
 from tmcl.experiment import chunk_seed, episode_seeds
+from tmcl.planning.model_error import ErrorSums, delta_scale, scaled_error
 
 from . import checkpoint as ckpt
 from . import faults, figures
@@ -215,11 +216,12 @@ class Experiment:
     # ----- collection ------------------------------------------------------------------------------
     def collect(
         self, phase: str, split: str, group: int | None, n: int, iteration: int, random_actions: bool,
-        weights_version: int, weights_ref,
-    ) -> tuple[list[dict], dict[str, float]]:
+        weights_version: int, weights_ref, model_error: bool = False,
+    ) -> tuple[list[dict], dict[str, Any]]:
         """``n`` episodes of one phase, dealt to the workers in chunks. A dead worker's chunk is redone on
         the worker Ray restarts; so is the chunk of a worker that has not answered in
-        ``run.chunk_timeout_s`` (it is killed first)."""
+        ``run.chunk_timeout_s`` (it is killed first). ``model_error``: the stats' ``model_error`` holds the
+        model's k-step errors on the episodes (``run.model_error_steps``, an ErrorSums)."""
         from ray.exceptions import ActorUnavailableError, RayActorError
 
         ray, b = self.ray, self.cfg.run.envs_per_worker
@@ -236,6 +238,7 @@ class Experiment:
                     split, group, chunks[c], chunk_seed(self.cfg.seed, iteration, phase, group or 0, c),
                     random_actions, weights_version, None if random_actions else weights_ref,
                     phase=phase, iteration=iteration,
+                    model_error_steps=tuple(self.cfg.run.model_error_steps) if model_error else (),
                 )
                 pending[ref] = (c, w, time.monotonic())
             wait = None
@@ -264,7 +267,11 @@ class Experiment:
             "steps": sum(r["steps"] for r in results),
             "plan_seconds": sum(r["plan_seconds"] for r in results),
             "planned_actions": sum(r["planned_actions"] for r in results),
+            "model_error": ErrorSums(),
         }
+        for r in results:
+            if "model_error" in r:
+                stats["model_error"].add(ErrorSums.from_dict(r["model_error"]))
         return episodes, stats
 
     def _retry(self, w: int, what: str, cause: BaseException | None = None) -> None:
@@ -289,14 +296,57 @@ class Experiment:
                 time.sleep(0.5)
 
     # ----- the protocol ----------------------------------------------------------------------------
-    def random_baseline(self) -> float:
-        """Mean return of uniformly random actions on the test groups (the floor the summary shows)."""
+    def references(self) -> dict[str, Any]:
+        """What a run's results are measured against, per test group: the mean return of uniformly random
+        actions, of MPC with the true dynamics (this run's planner on the env's exact physics; None for envs
+        without a torch model of it), and the scale of the model errors (the std of each dimension's
+        one-step change in the random episodes; also on the training parameters). None of it depends on
+        the method: the episodes' seeds come from the run's seed alone."""
         n = max(self.cfg.run.eval_episodes, 1)
-        rets = []
+        out: dict[str, Any] = {"random": [], "true_dynamics": None, "scale": {"test": [], "train": None}}
         for g in range(len(self.spec.test_groups)):
             eps, _ = self.collect("random", "test", g, n, 0, True, -1, None)
-            rets.append(np.mean([float(np.sum(e["reward"])) for e in eps]))
-        return float(np.mean(rets))
+            out["random"].append(float(np.mean([float(np.sum(e["reward"])) for e in eps])))
+            out["scale"]["test"].append(delta_scale([e["obs"] for e in eps]).tolist())
+        eps, _ = self.collect("reference", "train", None, n, 0, True, -1, None)
+        out["scale"]["train"] = delta_scale([e["obs"] for e in eps]).tolist()
+        if self.spec.true_dynamics is not None:
+            out["true_dynamics"] = [self._true_dynamics_return(g, n) for g in range(len(self.spec.test_groups))]
+        return out
+
+    def _true_dynamics_return(self, g: int, n: int) -> float:
+        """MPC with the true dynamics on test group ``g``: max(n, |group|) episodes, the group's parameters
+        in turn (a stratified draw), cached (``workers.references``)."""
+        from ray.exceptions import ActorUnavailableError, RayActorError
+
+        from . import references
+
+        group = self.spec.test_groups[g]
+        params = [float(group[i % len(group)]) for i in range(max(n, len(group)))]
+        seeds = episode_seeds(self.cfg.seed, 1, "reference", g, len(params))
+        noise_seed = chunk_seed(self.cfg.seed, 1, "reference", g, 0)
+        plan = self.cfg.plan.model_copy(update={"particles_per_member": 1}).model_dump(mode="json")
+        entry = {"env": self.cfg.env, "plan": plan, "episode_len": self.cfg.run.episode_len, "params": params,
+                 "seeds": seeds, "noise_seed": noise_seed}
+        k = references.key(entry)
+        returns = references.load(k)
+        while returns is None:
+            try:
+                returns = self.ray.get(self.workers[0].true_dynamics_returns.remote(params, seeds, noise_seed))
+            except (RayActorError, ActorUnavailableError) as e:
+                self._retry(0, f"died ({type(e).__name__})", e)
+                self._wait_restarted(0)
+                continue
+            references.store(k, entry, returns)
+        return float(np.mean(returns))
+
+    def _reference_metrics(self, refs: dict[str, Any]) -> dict[str, float]:
+        out = {"test/random_return": float(np.mean(refs["random"]))}
+        for g, r in enumerate(refs["random"]):
+            out[f"ref/group{g}/random_return"] = r
+            if refs["true_dynamics"] is not None:
+                out[f"ref/group{g}/true_dynamics_return"] = refs["true_dynamics"][g]
+        return out
 
     def run(self, start: dict[str, Any] | None, on_iteration=None, reopened: bool = False) -> Summary:
         """Iterations from ``start`` (a checkpoint's state; None: from scratch) to the end.
@@ -311,9 +361,9 @@ class Experiment:
         history: list[dict[str, Any]] = list(start["history"]) if start else []
         first = start["iteration"] + 1 if start else 0
         total_steps = start["total_steps"] if start else 0
-        random_return = start["random_return"] if start else self.random_baseline()
-        if not start:
-            self._metrics({"test/random_return": random_return}, step=0)
+        refs = (start or {}).get("references") or self.references()  # older checkpoints lack them
+        random_return = float(np.mean(refs["random"]))
+        self._metrics(self._reference_metrics(refs), step=0)  # once: a resumed run has them already
         if start:
             ray.get(self.learner.set_state.remote(start["learner"]))
             self._log_iteration(start["history"][-1], start["history"], saved=True)  # a kill may have cut it short
@@ -343,16 +393,26 @@ class Experiment:
             for g in range(len(self.spec.test_groups)):
                 if cfg.run.eval_episodes == 0:
                     break
-                teps, tst = self.collect("test", "test", g, cfg.run.eval_episodes, it, False, it + 1, weights_ref)
+                teps, tst = self.collect("test", "test", g, cfg.run.eval_episodes, it, False, it + 1, weights_ref,
+                                         model_error=True)
                 plan_s, planned = plan_s + tst["plan_seconds"], planned + tst["planned_actions"]
                 group_returns.append(float(np.mean([np.sum(e["reward"]) for e in teps])))
                 row[f"test/group{g}/return"] = group_returns[-1]
+                row.update(_errors(tst["model_error"], refs["scale"]["test"][g], f"test/group{g}/"))
+                if refs["true_dynamics"] is not None:
+                    row[f"test/group{g}/normalized_return"] = normalized_return(
+                        group_returns[-1], refs["random"][g], refs["true_dynamics"][g])
             if group_returns:
                 row["test/return"] = float(np.mean(group_returns))
+                for key in ["normalized_return"] + [f"model_error_{k}" for k in cfg.run.model_error_steps]:
+                    values = [row.get(f"test/group{g}/{key}") for g in range(len(group_returns))]
+                    if all(v is not None for v in values):
+                        row[f"test/{key}"] = float(np.mean(values))
             if cfg.run.eval_train_episodes:
-                eteps, _ = self.collect("eval_train", "train", None, cfg.run.eval_train_episodes, it, False,
-                                        it + 1, weights_ref)
+                eteps, etst = self.collect("eval_train", "train", None, cfg.run.eval_train_episodes, it, False,
+                                           it + 1, weights_ref, model_error=True)
                 row["eval_train/return"] = float(np.mean([np.sum(e["reward"]) for e in eteps]))
+                row.update(_errors(etst["model_error"], refs["scale"]["train"], "train/"))
             row.update({f"model/{k}": v for k, v in fit["losses"].items()})
             row["model/assignment_nmi"] = fit["nmi"]
             row["model/assignment_purity"] = fit["purity"]
@@ -370,6 +430,7 @@ class Experiment:
                     "total_steps": total_steps,
                     "history": history,
                     "random_return": random_return,
+                    "references": refs,
                     "mlflow_run_id": tracker.run_id,
                     "config": cfg.model_dump(mode="json"),
                     "learner": ray.get(self.learner.get_state.remote()),
@@ -453,6 +514,18 @@ class Experiment:
     def shutdown(self) -> None:
         for a in [*self.workers, self.learner]:
             self.ray.kill(a, no_restart=True)
+
+
+def normalized_return(ret: float, random: float, true_dynamics: float) -> float:
+    """(R - random) / (true dynamics - random): 0 at random actions, 1 at MPC with the exact model; NaN
+    where the reference does not beat random actions."""
+    span = true_dynamics - random
+    return float((ret - random) / span) if span > 0 else float("nan")
+
+
+def _errors(sums: ErrorSums, scale: list[float], prefix: str) -> dict[str, float]:
+    return {f"{prefix}model_error_{k}": scaled_error(sums.sq[k], sums.count[k], np.asarray(scale))
+            for k in sorted(sums.sq)}
 
 
 def returns_frame(history: list[dict[str, Any]]) -> pd.DataFrame:

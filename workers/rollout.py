@@ -10,11 +10,15 @@ from __future__ import annotations
 import os
 
 import numpy as np
+import torch
 
 from tmcl import envs as tenvs
 from tmcl.collect import collect
 from tmcl.config import ExperimentConfig
 from tmcl.experiment import make_agent, make_envs, make_model, resolve_device, set_threads
+from tmcl.models import TrueDynamics
+from tmcl.planning import MPCAgent, Noise
+from tmcl.planning.model_error import kstep_errors
 
 from . import faults
 from .resources import device_info, given_gpu
@@ -57,6 +61,7 @@ class RolloutWorker:
         weights: dict | None,
         phase: str = "",
         iteration: int = -1,
+        model_error_steps: tuple[int, ...] = (),
     ) -> dict:
         """Run one episode per seed (in rounds of B envs) and return them as plain arrays.
 
@@ -64,6 +69,9 @@ class RolloutWorker:
         per version). ``random_actions``: uniform actions in [-1, 1] (the protocol's iteration 0).
         ``phase``, ``iteration``: which part of the protocol this is (for the fault point
         ``worker_mid_chunk``, which fires in the training chunks of its iteration).
+        ``model_error_steps``: also return the model's k-step prediction errors on these episodes
+        (``tmcl.planning.model_error``; sums, added up by the driver), from a generator seeded by
+        ``noise_seed`` after the episodes.
         """
         key = (split, test_group)
         if key not in self._envs:
@@ -83,13 +91,34 @@ class RolloutWorker:
                 on_episode = lambda _ep: faults.hit("worker_mid_chunk", iteration)  # noqa: E731
         episodes, stats = collect(self._envs[key], seeds, agent, episode_len=self.cfg.run.episode_len,
                                   on_episode=on_episode)
-        return {
+        out = {
             "episodes": [ep.to_dict() for ep in episodes],
             "steps": stats.steps,
             "plan_seconds": stats.plan_seconds,
             "planned_actions": stats.planned_actions,
             "worker_index": self.worker_index,
         }
+        if model_error_steps and not random_actions:
+            self.agent.noise.generator.manual_seed(noise_seed)
+            errors = kstep_errors(self.model, self.cfg.plan, [(ep.obs, ep.act) for ep in episodes],
+                                  model_error_steps, self.agent.noise, self.device)
+            out["model_error"] = errors.to_dict()
+        return out
+
+    def true_dynamics_returns(self, params: list[float], seeds: list[int], noise_seed: int) -> list[float]:
+        """Returns of MPC with the env's exact physics (``TrueDynamics``) and this run's planner: episode
+        i on parameter ``params[i]`` from reset seed ``seeds[i]``, all planned in one batch. One particle
+        per member: with an exact model every particle is the same."""
+        spec = tenvs.spec(self.cfg.env)
+        envs = [tenvs.make(self.cfg.env, params=(p,)) for p in params]
+        model = TrueDynamics(spec, params, self.device)
+        plan = self.cfg.plan.model_copy(update={"particles_per_member": 1})
+        gen = torch.Generator(device=self.device).manual_seed(noise_seed)
+        agent = MPCAgent(model, spec, plan, num_envs=len(envs), device=self.device, noise=Noise(gen))
+        episodes, _ = collect(envs, seeds, agent, episode_len=self.cfg.run.episode_len)
+        for env in envs:
+            env.close()
+        return [ep.ret for ep in episodes]
 
     def record(
         self, test_group: int, seed: int, noise_seed: int, weights_version: int, weights: dict, every: int = 2,

@@ -35,6 +35,9 @@ class RunConfig(BaseModel):
     eval_episodes: int = Field(10, ge=0, description="episodes per test group after every iteration")
     eval_train_episodes: int = Field(0, ge=0, description="episodes on training envs after every iteration")
     episode_len: int | None = Field(None, ge=1, description="cut episodes to this length; None = the env's")
+    # the model's k-step open-loop prediction error on every evaluation episode (test groups, and the
+    # training parameters' eval_train episodes), heads chosen as the planner chooses them
+    model_error_steps: tuple[int, ...] = Field((1, 10), description="k of the logged k-step model errors; () = none")
     num_workers: int = Field(1, ge=1, description="rollout worker actors")
     envs_per_worker: int = Field(10, ge=1, description="environments a worker plans for in one call")
     # "auto": CUDA in every process Ray gave a GPU share, else CPU; "cuda" refuses to start without GPUs
@@ -53,6 +56,9 @@ class RunConfig(BaseModel):
 
     @model_validator(mode="after")
     def _resources(self) -> RunConfig:
+        bad = [k for k in self.model_error_steps if k < 1]
+        if bad:
+            raise ValueError(f"run.model_error_steps={list(self.model_error_steps)}: every k must be >= 1")
         for key in ("learner_gpus", "worker_gpus", "learner_cpus", "worker_cpus"):
             v = getattr(self, key)
             if v is not None and v > 1 and v != int(v):

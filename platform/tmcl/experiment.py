@@ -17,7 +17,7 @@ from tmcl.models import DynamicsEnsemble
 from tmcl.planning import MPCAgent
 from tmcl.training.trainer import Trainer
 
-PHASES = {"train": 0, "test": 1, "eval_train": 2, "random": 3}
+PHASES = {"train": 0, "test": 1, "eval_train": 2, "random": 3, "reference": 4}
 
 
 def derive_seed(*keys: int) -> int:

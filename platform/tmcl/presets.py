@@ -92,6 +92,7 @@ PRESETS: dict[str, Preset] = {
                 "run.iterations": 2,
                 "run.train_episodes": 2,
                 "run.eval_episodes": 1,
+                "run.eval_train_episodes": 1,
                 "run.episode_len": 20,
                 "run.envs_per_worker": 2,
             },

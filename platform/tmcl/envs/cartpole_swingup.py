@@ -24,6 +24,25 @@ def termination(obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor) ->
     return next_obs[..., 0].abs() > X_LIMIT
 
 
+def dynamics(obs: torch.Tensor, act: torch.Tensor, mass: torch.Tensor) -> torch.Tensor:
+    """The true next observation (``CartPoleSwingUpEnv.step`` in torch, batched): obs [..., 5], act [..., 1],
+    cart and pole mass [...] -> [..., 5]."""
+    x, x_dot, c, s, th_dot = obs.unbind(-1)
+    th = torch.atan2(s, c)
+    m_p = m_c = mass
+    total, length, force = m_c + m_p, POLE_LEN, FORCE_MAG * act[..., 0].clamp(-1.0, 1.0)
+    x_acc = (-2 * m_p * length * th_dot**2 * s + 3 * m_p * G * s * c + 4 * force - 4 * FRICTION * x_dot) / (
+        4 * total - 3 * m_p * c**2
+    )
+    th_acc = (
+        -3 * m_p * length * th_dot**2 * s * c + 6 * total * G * s + 6 * (force - FRICTION * x_dot) * c
+    ) / (4 * length * total - 3 * m_p * length * c**2)
+    th_new = th + DT * th_dot
+    return torch.stack(
+        [x + DT * x_dot, x_dot + DT * x_acc, torch.cos(th_new), torch.sin(th_new), th_dot + DT * th_acc], -1
+    )
+
+
 SPEC = EnvSpec(
     slug="cartpole_swingup",
     gym_id="tmcl/CartPoleSwingUp-v0",
@@ -37,6 +56,7 @@ SPEC = EnvSpec(
     reward=reward,
     termination=termination,
     transforms=ModelTransforms(obs_dim=5),
+    true_dynamics=dynamics,
 )
 
 

@@ -21,6 +21,16 @@ def reward(obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor) -> torc
     return -(theta**2 + 0.1 * obs[..., 2] ** 2 + 0.001 * u**2)
 
 
+def dynamics(obs: torch.Tensor, act: torch.Tensor, length: torch.Tensor) -> torch.Tensor:
+    """The true next observation (``PendulumEnv.step`` in torch, batched): obs [..., 3], act [..., 1],
+    pole length [...] -> [..., 3]."""
+    th = torch.atan2(obs[..., 1], obs[..., 0])
+    u = MAX_TORQUE * act[..., 0].clamp(-1.0, 1.0)
+    thdot_new = obs[..., 2] + (3 * G / (2 * length) * torch.sin(th) + 3.0 / (MASS * length**2) * u) * DT
+    th_new = th + thdot_new * DT
+    return torch.stack([torch.cos(th_new), torch.sin(th_new), thdot_new.clamp(-MAX_SPEED, MAX_SPEED)], -1)
+
+
 SPEC = EnvSpec(
     slug="pendulum",
     gym_id="tmcl/Pendulum-v0",
@@ -34,6 +44,7 @@ SPEC = EnvSpec(
     reward=reward,
     termination=None,
     transforms=ModelTransforms(obs_dim=3),
+    true_dynamics=dynamics,
 )
 
 

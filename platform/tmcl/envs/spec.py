@@ -14,6 +14,8 @@ from dataclasses import dataclass, field
 import torch
 
 RewardFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+# (obs [..., obs_dim], act [..., act_dim], param [...]) -> the true next obs [..., obs_dim]
+DynamicsFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 
 
 @dataclass(frozen=True)
@@ -97,6 +99,9 @@ class EnvSpec:
     reward: RewardFn
     termination: RewardFn | None
     transforms: ModelTransforms = field(repr=False)
+    # the env's physics as a pure, batched torch function of the parameter (the reference planner's exact
+    # model); None where the env has none (the MuJoCo envs)
+    true_dynamics: DynamicsFn | None = field(default=None, repr=False)
 
     @property
     def test_params(self) -> tuple[float, ...]:

@@ -5,6 +5,7 @@ from .dynamics import ContextEncoder, DynamicsEnsemble, MultiHeadedEnsemble
 from .ensemble import EnsembleLinear, EnsembleMLP
 from .interface import DynamicsModel
 from .normalizer import Normalizer
+from .true_dynamics import TrueDynamics
 
 __all__ = [
     "ContextEncoder",
@@ -15,4 +16,5 @@ __all__ = [
     "ModelConfig",
     "MultiHeadedEnsemble",
     "Normalizer",
+    "TrueDynamics",
 ]

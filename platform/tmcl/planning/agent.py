@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -13,6 +14,71 @@ from .config import PlanConfig
 from .noise import Noise
 from .rollout import Planner, model_device
 from .selection import select_heads
+
+
+class History(NamedTuple):
+    """The last h real transitions of B environments, oldest first: obs, next_obs [B, h, obs_dim], act
+    [B, h, act_dim], mask [B, h] (True where a transition exists; an episode's start is zero-filled)."""
+
+    obs: torch.Tensor
+    act: torch.Tensor
+    next_obs: torch.Tensor
+    mask: torch.Tensor
+
+
+class Adaptation:
+    """What planning reads from the real history: each member's context g(tau) from the last K
+    transitions, and each member's head (eq. 3) from the N - 1 before the newest. The agent applies it to
+    its own history; the model-error diagnostics (:mod:`tmcl.planning.model_error`) to any history, so
+    both choose heads exactly alike."""
+
+    def __init__(self, model: DynamicsModel, cfg: PlanConfig, noise: Noise):
+        self.model, self.cfg, self.noise = model, cfg, noise
+        k, n = model.context_len, cfg.selection_len
+        self.adaptive = model.num_heads > 1 and cfg.head_selection == "adaptive"
+        self.per_step = self.adaptive and cfg.selection_context == "per_step" and k > 0
+        # selection reads N transitions (the newest is left out); with per-step contexts, each of those
+        # needs the K transitions before it as well
+        self.history_len = max(k + n if self.per_step else max(k, n if self.adaptive else 0), 1)
+
+    def context(self, hist: History) -> torch.Tensor | None:
+        """g(tau) of every member from the last K real transitions: [E, B, C], or None."""
+        k = self.model.context_len
+        if k == 0:
+            return None
+        return self._encode(hist.obs[:, -k:], hist.act[:, -k:], hist.next_obs[:, -k:], hist.mask[:, -k:])
+
+    def _encode(self, obs, act, next_obs, mask):
+        m = mask.to(torch.float32)
+        return self.model.encode_context((next_obs - obs) * m[..., None], act * m[..., None], m)
+
+    def heads(self, hist: History, context: torch.Tensor | None) -> torch.Tensor | None:
+        """The head of every (member, env) [E, B] (eq. 3); None for the averaged ablation."""
+        model, b = self.model, hist.obs.shape[0]
+        if not self.adaptive:
+            if model.num_heads == 1:
+                return torch.zeros(model.ensemble_size, b, dtype=torch.long, device=hist.obs.device)
+            return None
+        h, n, k = hist.obs.shape[1], self.cfg.selection_len, model.context_len
+        sel = slice(h - n, h - 1)  # the N - 1 transitions before the newest
+        if self.per_step:
+            s = n - 1
+            # the window of transition j is [j - K, j): windows starting at h - n - K .. h - K - 2
+            first = h - n - k
+            win = [
+                x[:, first:].unfold(1, k, 1)[:, :s].movedim(-1, 2).reshape(b * s, k, -1)
+                for x in (hist.obs, hist.act, hist.next_obs)
+            ]
+            m = hist.mask[:, first:].unfold(1, k, 1)[:, :s].reshape(b * s, k)
+            ctx = self._encode(*win, m)
+            if ctx is not None:
+                ctx = ctx.view(ctx.shape[0], b, s, ctx.shape[-1])
+        else:
+            ctx = context
+        return select_heads(
+            model, hist.obs[:, sel], hist.act[:, sel], hist.next_obs[:, sel], hist.mask[:, sel], ctx, self.noise,
+            samples=self.cfg.selection_samples,
+        )
 
 
 class MPCAgent:
@@ -54,12 +120,8 @@ class MPCAgent:
         self.noise = noise
         self.planner = Planner(model, spec, cfg, num_envs, noise=noise, device=self.device)
 
-        k, n = model.context_len, cfg.selection_len
-        self.adaptive = model.num_heads > 1 and cfg.head_selection == "adaptive"
-        self.per_step = self.adaptive and cfg.selection_context == "per_step" and k > 0
-        # selection reads N transitions (the newest is left out); with per-step contexts, each of those
-        # needs the K transitions before it as well
-        self.history_len = max(k + n if self.per_step else max(k, n if self.adaptive else 0), 1)
+        self.adaptation = Adaptation(model, cfg, noise)
+        self.history_len = self.adaptation.history_len
         b, h, d, a = num_envs, self.history_len, spec.obs_dim, spec.act_dim
         kw = dict(dtype=torch.float32, device=self.device)
         self.hist_obs = torch.zeros(b, h, d, **kw)
@@ -89,51 +151,17 @@ class MPCAgent:
         t = x if isinstance(x, torch.Tensor) else torch.from_numpy(np.asarray(x, dtype=np.float32))
         return t.to(device=self.device, dtype=torch.float32).reshape(self.num_envs, dim)
 
+    @property
+    def history(self) -> History:
+        return History(self.hist_obs, self.hist_act, self.hist_next, self.hist_mask)
+
     def context(self) -> torch.Tensor | None:
         """g(tau) of every member from the last K real transitions: [E, B, C], or None."""
-        k = self.model.context_len
-        if k == 0:
-            return None
-        return self._encode(
-            self.hist_obs[:, -k:], self.hist_act[:, -k:], self.hist_next[:, -k:], self.hist_mask[:, -k:]
-        )
-
-    def _encode(self, obs, act, next_obs, mask):
-        m = mask.to(torch.float32)
-        return self.model.encode_context((next_obs - obs) * m[..., None], act * m[..., None], m)
+        return self.adaptation.context(self.history)
 
     def heads(self, context: torch.Tensor | None) -> torch.Tensor | None:
         """The head of every (member, env) [E, B] (eq. 3); None for the averaged ablation."""
-        if not self.adaptive:
-            if self.model.num_heads == 1:
-                return torch.zeros(
-                    self.model.ensemble_size, self.num_envs, dtype=torch.long, device=self.device
-                )
-            return None
-        h, n, k = self.history_len, self.cfg.selection_len, self.model.context_len
-        sel = slice(h - n, h - 1)  # the N - 1 transitions before the newest
-        if self.per_step:
-            s = n - 1
-            # the window of transition j is [j - K, j): windows starting at 0 .. N - 2
-            win = [
-                x.unfold(1, k, 1)[:, :s].movedim(-1, 2).reshape(self.num_envs * s, k, -1)
-                for x in (self.hist_obs, self.hist_act, self.hist_next)
-            ]
-            m = self.hist_mask.unfold(1, k, 1)[:, :s].reshape(self.num_envs * s, k)
-            ctx = self._encode(*win, m)
-            if ctx is not None:
-                ctx = ctx.view(ctx.shape[0], self.num_envs, s, ctx.shape[-1])
-        else:
-            ctx = context
-        return select_heads(
-            self.model,
-            self.hist_obs[:, sel],
-            self.hist_act[:, sel],
-            self.hist_next[:, sel],
-            self.hist_mask[:, sel],
-            ctx,
-            self.noise,
-        )
+        return self.adaptation.heads(self.history, context)
 
     @torch.no_grad()
     def act(self, obs):

@@ -25,6 +25,14 @@ class PlanConfig(BaseModel):
     init_var: float = Field(0.25, gt=0.0, description="sampler variance at the start of every plan")
     selection_len: int = Field(10, ge=1, description="N: real observations head selection looks back on")
     head_selection: Literal["adaptive", "average"] = "adaptive"
+    # [C] scores each head by the squared error averaged over n_particles = 20 sampled predictions per
+    # member; 0 scores the expected squared error of a sample (squared error of the mean + the variance)
+    selection_samples: int = Field(20, ge=0, description="sampled predictions per member scoring a head; 0 = expected error")
+    # the averaged ablation: [C] samples every head and averages the samples, i.e. a Gaussian with the
+    # heads' mean and variance sum(var_h) / H^2; "moments" samples the heads' mean and mean variance
+    average_heads: Literal["samples", "moments"] = Field(
+        "samples", description="head_selection=average: average sampled predictions [C] or the moments"
+    )
     selection_context: Literal["current", "per_step"] = Field(
         "current", description="[C] current context for every history step, or [P] each step's own"
     )

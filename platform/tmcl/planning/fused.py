@@ -41,7 +41,7 @@ def _padded(cols: int) -> int:
     return -(-cols // 16) * 16
 
 
-def fused_step(model, spec: EnvSpec, dtype: torch.dtype) -> FusedStep | None:
+def fused_step(model, spec: EnvSpec, dtype: torch.dtype, average: str = "samples") -> FusedStep | None:
     """A :class:`FusedStep` when ``model`` is a DynamicsEnsemble this path handles, else None."""
     if not isinstance(model, DynamicsEnsemble):
         return None
@@ -49,14 +49,18 @@ def fused_step(model, spec: EnvSpec, dtype: torch.dtype) -> FusedStep | None:
         return None
     if model.net.backbone.activation is not F.silu:
         return None
-    return FusedStep(model, spec, dtype)
+    return FusedStep(model, spec, dtype, average)
 
 
 class FusedStep:
     """A :class:`~tmcl.planning.rollout.StepModel` for a DynamicsEnsemble (see the module docstring)."""
 
-    def __init__(self, model: DynamicsEnsemble, spec: EnvSpec, dtype: torch.dtype = torch.float32):
+    def __init__(
+        self, model: DynamicsEnsemble, spec: EnvSpec, dtype: torch.dtype = torch.float32, average: str = "samples"
+    ):
         self.model, self.dtype = model, dtype
+        # the averaged ablation's variance (ProtocolStep): sum(var_h) / H^2 ("samples", [C]) or the mean
+        self.var_div = model.num_heads if average == "samples" else 1
         net = model.net
         t = model.transforms
         self.E, self.H, self.D, self.A = model.ensemble_size, model.num_heads, model.obs_dim, model.act_dim
@@ -208,7 +212,7 @@ class FusedStep:
         lv = F.softplus(lv.sub_(self.min_lv)).add_(self.min_lv_s2)  # + 2 log s_t: raw log-variance
         if self.adaptive:
             std = lv.mul_(0.5).exp_()
-        else:  # the heads' average variance
-            std = lv.exp_().mean(2).sqrt_()
+        else:  # the heads' average variance (over H again for the average of samples)
+            std = lv.exp_().mean(2).div_(self.var_div).sqrt_()
         torch.addcmul(out_mu.transpose(2, 3), obs.view(self.mean.shape), self.keep, out=self.mean)
         return self.mean, std.transpose(2, 3)

@@ -40,12 +40,14 @@ class StepModel(Protocol):
 
 
 class ProtocolStep:
-    """Any :class:`DynamicsModel` through its ``predict``; ``heads=None`` averages the heads' means and
-    variances (the non-adaptive ablation)."""
+    """Any :class:`DynamicsModel` through its ``predict``. ``heads=None`` averages the heads (the
+    non-adaptive ablation): ``average="samples"`` [C] as the mean of one independent sample per head, i.e.
+    the heads' mean with variance sum(var_h) / H^2; ``"moments"`` the heads' mean and mean variance."""
 
-    def __init__(self, model: DynamicsModel, dtype: torch.dtype = torch.float32):
+    def __init__(self, model: DynamicsModel, dtype: torch.dtype = torch.float32, average: str = "samples"):
         self.model = model
         self.dtype = dtype
+        self.average = average
         self.context: torch.Tensor | None = None
         self.heads: torch.Tensor | None = None
 
@@ -70,8 +72,9 @@ class ProtocolStep:
         )
         with autocast:
             mean, var = self.model.predict(obs, act, self.context, self.heads)
-        if self.heads is None:
-            mean, var = mean.mean(1), var.mean(1)  # [E, H, N, d] -> [E, N, d]
+        if self.heads is None:  # [E, H, N, d] -> [E, N, d]
+            h = mean.shape[1]
+            mean, var = mean.mean(1), var.mean(1) / (h if self.average == "samples" else 1)
         return mean.float(), var.float().sqrt()
 
 
@@ -193,10 +196,11 @@ class Planner:
         self.num_envs = num_envs
         self.noise = noise if noise is not None else Noise()
         dtype = torch.bfloat16 if cfg.dtype == "bfloat16" else torch.float32
-        step = fused_step(model, spec, dtype)  # the fast path for the project's ensemble, if it applies
+        # the fast path for the project's ensemble, if it applies
+        step = fused_step(model, spec, dtype, cfg.average_heads)
         self.fused = step is not None
         self.rollout = Rollout(
-            step if step is not None else ProtocolStep(model, dtype),
+            step if step is not None else ProtocolStep(model, dtype, cfg.average_heads),
             spec,
             cfg,
             num_envs,

@@ -17,6 +17,7 @@ def select_heads(
     mask: torch.Tensor,
     context: torch.Tensor | None,
     noise: Noise,
+    samples: int = 20,
 ) -> torch.Tensor:
     """The head of every (member, environment): [E, B] long.
 
@@ -24,9 +25,11 @@ def select_heads(
     newest one; mask [B, S] (True where a transition exists). context None, [E, B, C] (the current
     context for every step, [C]) or [E, B, S, C] (each step's own context, [P]).
 
-    Each member scores every head by the mean squared error, in raw units, of a sampled prediction
-    (mean + sqrt(var) * eps) against the true next observation, averaged over the existing transitions,
-    and takes its argmin. An environment with no transition gets a random head per member.
+    Each member scores every head by the squared error, in raw units, of ``samples`` sampled predictions
+    (mean + sqrt(var) * eps; [C] draws its 20 particles per member) against the true next observation,
+    averaged over the samples, the dimensions and the existing transitions, and takes its argmin;
+    ``samples=0`` scores the expected squared error of one sample, |mean - y|^2 + var, exactly. An
+    environment with no transition gets a random head per member.
     """
     e, h = model.ensemble_size, model.num_heads
     b, s, d = obs.shape
@@ -42,9 +45,15 @@ def select_heads(
             context = context[:, :, None, :].expand(e, b, s, context.shape[-1])
         context = context.reshape(e, rows, context.shape[-1])
     mean, var = model.predict(obs_e, act_e, context, heads=None)  # [E, H, rows, d]
-    eps = noise.normal_(torch.empty(e, h, b, s, d, dtype=mean.dtype, device=mean.device), env_dim=2)
-    pred = torch.addcmul(mean, var.clamp(min=0).sqrt(), eps.view(e, h, rows, d))
-    err = (pred - next_obs.reshape(1, 1, rows, d)).square().mean(-1).view(e, h, b, s)
+    target = next_obs.reshape(1, 1, rows, d)
+    var = var.clamp(min=0)
+    if samples == 0:
+        err = ((mean - target).square() + var).mean(-1)
+    else:
+        eps = noise.normal_(torch.empty(samples, e, h, b, s, d, dtype=mean.dtype, device=mean.device), env_dim=3)
+        pred = torch.addcmul(mean, var.sqrt(), eps.view(samples, e, h, rows, d))
+        err = (pred - target).square().mean((0, -1))
+    err = err.view(e, h, b, s)
     valid = mask.to(torch.bool)[None, None]
     count = valid.sum(-1)  # [1, 1, B]
     score = torch.where(valid, err, 0.0).sum(-1) / count.clamp(min=1)  # [E, H, B]

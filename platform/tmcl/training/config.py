@@ -35,7 +35,8 @@ class TrainConfig(BaseModel):
     cadm_losses: bool = True
     cadm_future_len: int = Field(5, ge=1, description="F, transitions predicted from one context")
     backward_weight: float = Field(0.5, ge=0.0, description="weight of the backward model's loss; 0 = none")
-    # [C] decays every head at every step; False decays only the heads that have samples in the batch,
-    # so that a head which won no segment gets no gradient at all
-    decay_idle_heads: bool = False
+    # [C] decays every head at every step (its decay is a function of the weights alone), so a head that
+    # won no sample in a batch still gets the decay's gradient, which Adam scales up to a full-size step;
+    # False decays only the heads that have samples in the batch (a head that won nothing is left alone)
+    decay_idle_heads: bool = True
     score_chunk: int = Field(8192, ge=1, description="rows per no-grad pass when scoring windows")

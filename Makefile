@@ -14,7 +14,7 @@ export MALLOC_MMAP_THRESHOLD_ ?= 33554432
 export MALLOC_TRIM_THRESHOLD_ ?= 4294967296
 export MALLOC_TOP_PAD_ ?= 268435456
 
-.PHONY: setup run test test-slow test-browser gpu-check lint bench clean clean-runs
+.PHONY: setup run test test-slow test-browser gpu-check lint bench clean clean-runs study
 
 setup: $(STAMP)
 
@@ -32,6 +32,16 @@ run: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest
+
+# the three-seed CPU study (README, "Where T-MCL generalizes"): 30 runs in a store of its own, then its
+# report into docs/results/cpu-study (under 90 minutes on 2 cores)
+STUDY := results/cpu-study
+study: $(STAMP)
+	mkdir -p $(STUDY)
+	$(VENV)/bin/tmcl sweep study --env pendulum,cartpole_swingup --preset study --seeds 3 --experiment cpu-study \
+		--tracking-uri sqlite:///$(CURDIR)/$(STUDY)/mlflow.db --storage-path $(CURDIR)/$(STUDY)/tune
+	$(VENV)/bin/tmcl report --experiment cpu-study --tracking-uri sqlite:///$(CURDIR)/$(STUDY)/mlflow.db \
+		--out docs/results/cpu-study
 
 # the slow tests; PostgreSQL (Debian's package, installed when missing) for the MLflow-on-PostgreSQL test
 test-slow: $(STAMP)

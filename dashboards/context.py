@@ -1,4 +1,5 @@
-"""Context vectors of test-environment steps (paper Fig. 6d), embedded in 2-D by PCA.
+"""Context vectors of test-environment steps (paper Fig. 6d), embedded in 2-D by t-SNE as the paper
+does (scikit-learn's ``TSNE``, fixed seed), or by PCA.
 
 The checkpoint's trajectory store holds training data only, so test-group episodes are rolled here
 with uniformly random actions; each step's context is what the planner would compute there: the
@@ -66,9 +67,30 @@ def pca(x: np.ndarray, dims: int = 2) -> tuple[np.ndarray, np.ndarray]:
     return out, frac[:dims]
 
 
-def embed(features: pd.DataFrame) -> tuple[pd.DataFrame, np.ndarray]:
-    """``features`` (from :func:`context_features`) with columns pc1, pc2 added, and the explained
-    variance fractions."""
+EMBEDDINGS = ("tsne", "pca")
+
+
+def tsne(x: np.ndarray, seed: int = 0) -> np.ndarray:
+    """t-SNE of the rows of ``x`` [N, D] in 2-D (scikit-learn, PCA initialization, perplexity 30 or
+    less for few points): [N, 2]. Deterministic for a given ``seed``."""
+    from sklearn.manifold import TSNE
+
+    n = len(x)
+    if n < 3:
+        return np.zeros((n, 2))
+    perplexity = float(min(30.0, (n - 1) / 3.0))
+    return TSNE(2, perplexity=perplexity, init="pca", random_state=seed).fit_transform(x.astype(np.float64))
+
+
+def embed(features: pd.DataFrame, method: str = "tsne", seed: int = 0) -> tuple[pd.DataFrame, tuple[str, str]]:
+    """``features`` (from :func:`context_features`) with the 2-D embedding as columns x1, x2, and the two
+    axes' labels (PCA's say the fraction of the variance each explains)."""
     g = features[[c for c in features.columns if c.startswith("g") and c[1:].isdigit()]].to_numpy()
-    pts, frac = pca(g, 2)
-    return features.assign(pc1=pts[:, 0], pc2=pts[:, 1]), frac
+    if method == "tsne":
+        pts, labels = tsne(g, seed), ("t-SNE 1", "t-SNE 2")
+    elif method == "pca":
+        pts, frac = pca(g, 2)
+        labels = (f"PC 1 ({100 * frac[0]:.0f}% of variance)", f"PC 2 ({100 * frac[1]:.0f}% of variance)")
+    else:
+        raise ValueError(f"embedding {method!r}: use one of {', '.join(EMBEDDINGS)}")
+    return features.assign(x1=pts[:, 0], x2=pts[:, 1]), labels

@@ -36,7 +36,7 @@ STYLE = {
 METHOD_COLORS = dict(zip(COMPARE_METHODS, plt.get_cmap("tab10").colors, strict=False))
 HEATMAP = "Blues"
 PANEL = (3.6, 2.8)  # inches per panel
-ASSIGNMENT_COLUMNS = 3
+ASSIGNMENT_COLUMNS = 5  # one row per variant at the paper's 5 members
 
 
 def colors(labels: Sequence[str]) -> dict[str, tuple]:
@@ -67,12 +67,30 @@ def _titles(runs_or_history: pd.DataFrame) -> dict[str, str]:
     return {v: tables.variant_title(v, m) for v, m in first.items()}
 
 
+# the reference returns' lines (``tables.references``)
+REFERENCE_STYLE = {"random actions": dict(color="0.45", ls="--", lw=1.1),
+                   "MPC with the true dynamics": dict(color="k", ls="-.", lw=1.1)}
+
+
+def _curve(ax, h: pd.DataFrame, metric: str, color, label: str, final: bool = True, **line) -> None:
+    """Mean and std over seeds of ``metric`` per iteration (x: the seeds' mean env steps)."""
+    g = h.groupby("iteration")
+    x, m, s = g["env_steps"].mean(), g[metric].mean(), g[metric].std(ddof=0)
+    ax.plot(x, m, color=color, lw=line.pop("lw", 1.6), label=label, **line)
+    ax.fill_between(x, m - s, m + s, color=color, alpha=0.18 if final else 0.08, lw=0)
+    if final:
+        ax.axhline(m.iloc[-1], color=color, ls=":", lw=1.0)
+        ax.plot(x.iloc[-1], m.iloc[-1], "o", color=color, ms=4)
+
+
 @styled
-def learning_curves(history: pd.DataFrame, metric: str, ylabel: str, title: str) -> Figure:
+def learning_curves(history: pd.DataFrame, metric: str, ylabel: str, title: str,
+                    references: Mapping[str, Mapping[str, float]] | None = None) -> Figure:
     """``metric`` vs training env steps, mean and std over seeds per method (variant), one panel per env;
     the final mean is marked and drawn dotted across the panel (paper Fig. 3: "performance at
     convergence"). Seeds are aligned by iteration (episodes that terminate early give seeds different
-    env-step counts; the x position is their mean)."""
+    env-step counts; the x position is their mean). ``references``: env -> {label: value} drawn as
+    horizontal lines (REFERENCE_STYLE)."""
     envs = tables.env_order(history["env"].unique())
     labels = tables.label_order(history.drop_duplicates("run_id"))
     col, names = colors(labels), _titles(history)
@@ -80,19 +98,46 @@ def learning_curves(history: pd.DataFrame, metric: str, ylabel: str, title: str)
     for ax, env in zip(axes[0], envs, strict=True):
         for lab in labels:
             h = history[(history["env"] == env) & (history["variant"] == lab)].dropna(subset=[metric])
-            if h.empty:
-                continue
-            g = h.groupby("iteration")
-            x, m, s, n = g["env_steps"].mean(), g[metric].mean(), g[metric].std(ddof=0), h["run_id"].nunique()
-            ax.plot(x, m, color=col[lab], lw=1.6, label=f"{names[lab]} (n={n})")
-            ax.fill_between(x, m - s, m + s, color=col[lab], alpha=0.18, lw=0)
-            ax.axhline(m.iloc[-1], color=col[lab], ls=":", lw=1.0)
-            ax.plot(x.iloc[-1], m.iloc[-1], "o", color=col[lab], ms=4)
+            if not h.empty:
+                _curve(ax, h, metric, col[lab], f"{names[lab]} (n={h['run_id'].nunique()})")
+        for ref, value in (references or {}).get(env, {}).items():
+            if np.isfinite(value):
+                ax.axhline(value, **REFERENCE_STYLE.get(ref, {}))
+                ax.annotate(f"{ref}: {value:.0f}", xy=(0.99, value), xycoords=("axes fraction", "data"),
+                            ha="right", va="bottom", fontsize=7, color=REFERENCE_STYLE.get(ref, {}).get("color"))
         ax.set_title(env)
         ax.set_xlabel("training env steps")
         ax.set_ylabel(ylabel)
     axes[0, -1].legend(loc="center left", bbox_to_anchor=(1.02, 0.5))
     fig.suptitle(title)
+    return fig
+
+
+@styled
+def model_errors(history: pd.DataFrame, steps: Sequence[int]) -> Figure:
+    """The k-step model errors vs training env steps (log scale), one row per k and one column per env:
+    on the test groups (solid: mean over groups, band: std over seeds) and on the training parameters
+    (dashed) where runs logged them."""
+    envs = tables.env_order(history["env"].unique())
+    labels = tables.label_order(history.drop_duplicates("run_id"))
+    col, names = colors(labels), _titles(history)
+    fig, axes = _panels(len(steps), len(envs))
+    for r, k in enumerate(steps):
+        for c, env in enumerate(envs):
+            ax = axes[r, c]
+            for lab in labels:
+                h = history[(history["env"] == env) & (history["variant"] == lab)]
+                for metric, where, line in ((f"test/model_error_{k}", "unseen", {}),
+                                            (f"train/model_error_{k}", "training", {"ls": "--", "lw": 1.0})):
+                    if metric in h and h[metric].notna().any():
+                        _curve(ax, h.dropna(subset=[metric]), metric, col[lab], f"{names[lab]}: {where}",
+                               final=False, **line)
+            ax.set_yscale("log")
+            ax.set_title(f"{env}: {k}-step")
+            ax.set_xlabel("training env steps")
+            ax.set_ylabel(f"{k}-step model error")
+        axes[r, -1].legend(loc="center left", bbox_to_anchor=(1.02, 0.5), fontsize=7)
+    fig.suptitle("Open-loop model error")
     return fig
 
 
@@ -198,18 +243,18 @@ def hyperparameter_ablations(ablations: Mapping[str, pd.DataFrame], metric: str 
 
 
 @styled
-def context_embedding(points: pd.DataFrame, param_name: str, title: str, explained: Sequence[float]) -> Figure:
-    """Context vectors of test-env steps in 2-D (columns pc1, pc2, param), coloured by the true
-    parameter (paper Fig. 6d, with PCA in place of t-SNE)."""
+def context_embedding(points: pd.DataFrame, param_name: str, title: str, axes_labels: Sequence[str]) -> Figure:
+    """Context vectors of test-env steps in 2-D (columns x1, x2, param; ``context.embed``), coloured by
+    the true parameter (paper Fig. 6d)."""
     params = sorted(points["param"].unique())
     cmap = plt.get_cmap("viridis")
     fig, axes = _panels(1, 1, (4.6, 3.6))
     ax = axes[0, 0]
     for i, p in enumerate(params):
         q = points[points["param"] == p]
-        ax.scatter(q["pc1"], q["pc2"], s=6, alpha=0.6, color=cmap(i / max(len(params) - 1, 1)), label=f"{p:g}")
-    ax.set_xlabel(f"PC 1 ({100 * explained[0]:.0f}% of variance)")
-    ax.set_ylabel(f"PC 2 ({100 * explained[1]:.0f}% of variance)")
+        ax.scatter(q["x1"], q["x2"], s=6, alpha=0.6, color=cmap(i / max(len(params) - 1, 1)), label=f"{p:g}")
+    ax.set_xlabel(axes_labels[0])
+    ax.set_ylabel(axes_labels[1])
     ax.legend(title=param_name, loc="center left", bbox_to_anchor=(1.02, 0.5), markerscale=2)
     ax.set_title(title)
     return fig

@@ -4,7 +4,8 @@ A run (``workers/driver.py``, ``sweeps/runner.py``) is named ``<method>-<env>-s<
 ``env``, ``method``, ``seed``, ``preset`` (in sweeps also ``sweep``, ``variant`` and
 ``mlflow.parentRunId``); its params are the flat config (``model.num_heads`` ...), plus ``swept.<key>``
 in sweeps. Every iteration logs its metrics at step = training env steps so far, ``test/random_return``
-is logged once at step 0, and MLflow's system metrics (``system/*``) have steps of their own. Artifacts:
+and the reference returns ``ref/group<i>/random_return``, ``ref/group<i>/true_dynamics_return`` are
+logged once at step 0, and MLflow's system metrics (``system/*``) have steps of their own. Artifacts:
 ``assignment/iter_XXX.csv`` (member, <param name>, head0..), ``model/model.pt``, ``config.yaml``.
 A sweep's parent run has the tags ``sweep``, ``env``, ``preset``, ``seeds`` and no ``method``.
 """
@@ -34,8 +35,13 @@ PARAMS_OF_INTEREST = (
 # identify a run, not the experiment it runs: left out when configs are compared
 RUN_KEYS = ("env", "method", "seed")
 SWEPT_PREFIX = "swept."
-# logged once, not per iteration
+# logged once at step 0, not per iteration: renamed ones, and the reference returns (ref/group<i>/...)
 ONCE = {"test/random_return": "random_return"}
+ONCE_PREFIX = "ref/"
+
+
+def logged_once(key: str) -> bool:
+    return key in ONCE or key.startswith(ONCE_PREFIX)
 _ASSIGNMENT = re.compile(r"^assignment/iter_(\d+)\.csv$")
 
 
@@ -99,7 +105,7 @@ class RunSet:
 
     def _run_history(self, r) -> pd.DataFrame:
         info, tags = r.info, r.data.tags
-        keys = sorted(k for k in r.data.metrics if not k.startswith("system/") and k not in ONCE)
+        keys = sorted(k for k in r.data.metrics if not k.startswith("system/") and not logged_once(k))
         series = {}
         for key in keys:
             by_step: dict[int, tuple[int, float]] = {}
@@ -144,6 +150,7 @@ class RunSet:
             row["env_steps"] = int(last.at[info.run_id, "env_steps"]) if n else 0
             row.update({m: (last.at[info.run_id, m] if n else float("nan")) for m in metrics})
             row.update({name: r.data.metrics.get(key, float("nan")) for key, name in ONCE.items()})
+            row.update({k: v for k, v in r.data.metrics.items() if k.startswith(ONCE_PREFIX)})
             rows.append(row)
         return pd.DataFrame(rows)
 

@@ -22,21 +22,30 @@ from .load import PARAMS_OF_INTEREST, RunSet, select
 FIGURES = {
     "unseen_returns": ("Returns on unseen environments (paper Fig. 3)",
                        "Mean (line) and std (band) over seeds of the average return on the test groups; "
-                       "the dotted line and dot mark the final value."),
+                       "the dotted line and dot mark the final value. Grey dashed: uniformly random actions; "
+                       "black dash-dotted: MPC with the true dynamics and the same planner (Pendulum and "
+                       "CartPoleSwingUp), the ceiling of a perfect model."),
+    "model_error": ("Model error on unseen and training dynamics",
+                    "k-step open-loop prediction error of each iteration's model on its evaluation episodes, heads "
+                    "chosen as the planner chooses them: squared error per dimension over the variance of the "
+                    "dimension's one-step change in random episodes on the same parameters (1 = a typical step's "
+                    "change), mean over dimensions and test groups (solid) or on the training parameters (dashed); "
+                    "mean and std over seeds."),
     "train_returns": ("Returns on training environments",
                       "Average return of the training episodes collected in each iteration, mean and std over seeds."),
     "assignment": ("Assignment of training trajectories to heads (paper Figs. 4-5)",
-                   "Member 0's fraction of each training parameter's windows assigned to each head in the final "
-                   "iteration; over several seeds, each seed's heads are aligned to the first seed's (best "
-                   "permutation) and the cells show mean ± std."),
+                   "Each member's fraction of each training parameter's windows assigned to each head in the "
+                   "final iteration (heads carry no identity across members); over several seeds, each seed's "
+                   "heads are aligned to the first seed's same member by an optimal matching "
+                   "(linear_sum_assignment) and the cells show mean ± std."),
     "method_ablations": ("Method ablations (paper Fig. 6 a-c)",
                          "Final unseen-env return: mean and std over seeds (squares and error bars), single seeds (dots)."),
     "hyperparameter_ablations": ("Hyperparameter ablations (paper Fig. 7)",
                                  "Final unseen-env return vs the number of heads H, the T-MCL horizon M and the "
                                  "selection horizon N, over runs whose configs differ only in that key."),
     "context": ("Context vectors on unseen environments (paper Fig. 6d)",
-                "Member 0's context vector at each step of random-action test-group episodes, projected on "
-                "its two principal axes (PCA; the paper uses t-SNE), coloured by the true parameter."),
+                "Member 0's context vector at each step of random-action test-group episodes, embedded in 2-D "
+                "by t-SNE (scikit-learn, seed 0) as in the paper, coloured by the true parameter."),
 }
 
 
@@ -95,6 +104,12 @@ def build(rs: RunSet, out_dir: str | Path, context_episodes: int = 4,
     wide = tables.results_wide(long)
     long.to_csv(out / "results.csv", index=False)
     table_md = tables.markdown(wide)
+    normalized = None
+    if "test/normalized_return" in runs and runs["test/normalized_return"].notna().any():
+        norm_long = tables.results(runs, "test/normalized_return")
+        norm_long.to_csv(out / "results_normalized.csv", index=False)
+        normalized = tables.results_wide(norm_long, digits=2)
+        table_md += "\nNormalized: (R - random) / (true dynamics - random)\n\n" + tables.markdown(normalized)
     (out / "results.md").write_text(table_md)
     params = {r: rs.params(r) for r in rs.run_ids}
     names = dict(zip(runs["run_id"], runs["run_name"], strict=True))
@@ -109,15 +124,33 @@ def build(rs: RunSet, out_dir: str | Path, context_episodes: int = 4,
         figures.save(fig, path)
         made.append((kind, path))
 
-    echo("[report] 3/6 learning curves")
+    echo("[report] 3/6 learning curves and model errors")
+    refs = tables.references(runs)
     for kind, metric, ylabel, title in (
         ("unseen_returns", "test/return", "unseen-env return", "Unseen environments (test groups)"),
         ("train_returns", "train/return", "training return", "Training environments"),
     ):
         if metric in history and history[metric].notna().any():
-            save(kind, figures.learning_curves(history, metric, ylabel, title))
+            save(kind, figures.learning_curves(history, metric, ylabel, title,
+                                               refs if kind == "unseen_returns" else None))
         else:
             notes.append(f"{FIGURES[kind][0]}: no run logged {metric} (run.eval_episodes = 0?)")
+    steps = model_error_steps(history)
+    if steps:
+        save("model_error", figures.model_errors(history, steps))
+    else:
+        notes.append(f"{FIGURES['model_error'][0]}: no run logged test/model_error_<k> (run.model_error_steps = []?)")
+    groups = tables.group_results(runs)
+    groups.to_csv(out / "groups.csv", index=False)
+    group_md = {env: tables.group_table(groups, env, ["return", "normalized_return",
+                                                       *[f"model_error_{k}" for k in steps]],
+                                        {"return": 1, "normalized_return": 2})
+                for env in tables.env_order(runs["env"].unique())}
+    (out / "groups.md").write_text("".join(f"### {env}\n\n" + tables.markdown(t) + "\n"
+                                           for env, t in group_md.items() if not t.empty))
+    scores = tables.assignment_scores(runs)
+    if not scores.empty:
+        scores.to_csv(out / "assignment_scores.csv")
 
     echo("[report] 4/6 assignment tables")
     for env in tables.env_order(runs["env"].unique()):
@@ -154,34 +187,42 @@ def build(rs: RunSet, out_dir: str | Path, context_episodes: int = 4,
             notes.append(f"context vectors of {env}: run {pick['run_name']} has no model/model.pt")
             continue
         feats = context.context_features(model, env, context_episodes, seed=0)
-        points, frac = context.embed(feats)
+        points, labels = context.embed(feats, "tsne")
         points.to_csv(out / f"context_{env}.csv", index=False)
         save("context", figures.context_embedding(points, tenvs.spec(env).param_name,
-                                                  f"{pick['run_name']}: member 0", frac), f"context_{env}")
+                                                  f"{pick['run_name']}: member 0", labels), f"context_{env}")
 
     path = out / "report.html"
-    path.write_text(_html(rs, runs, wide, diff, common, made, notes))
+    path.write_text(_html(rs, runs, wide, diff, common, made, notes, normalized, group_md, scores))
     echo(f"[report] wrote {path} ({len(made)} figures)")
     return Report(out, path, [p for _, p in made], long, table_md, notes)
 
 
 def _assignment_panels(rs: RunSet, runs: pd.DataFrame):
     """T-MCL next to MCL where both ran, else every variant with several heads trained by the oracle
-    loss; a panel per variant, averaged over its seeds."""
+    loss; a panel per variant and member, averaged over its seeds."""
     multi = runs[(runs["model.num_heads"] > 1) & (runs["train.oracle"] == True)]  # noqa: E712
     variants = [v for v in tables.label_order(multi) if v in ("tmcl", "mcl")] or tables.label_order(multi)
     titles = {v: tables.variant_title(v, m) for v, m in zip(runs["variant"], runs["method"], strict=True)}
     panels = []
     for v in variants:
         found = [t for t in (rs.assignment(r) for r in multi.loc[multi["variant"] == v, "run_id"]) if t is not None]
-        if not found:
-            continue
-        if len(found) == 1:
-            panels.append((f"{titles[v]}, 1 seed", tables.member_table(found[0]), None))
-        else:
-            mean, std = tables.average_assignments(found)
-            panels.append((f"{titles[v]}, mean of {len(found)} seeds", mean, std))
+        for member in sorted(found[0]["member"].unique()) if found else []:
+            name = f"{titles[v]}, member {member}"
+            if len(found) == 1:
+                panels.append((f"{name}, 1 seed", tables.member_table(found[0], member), None))
+            else:
+                mean, std = tables.average_assignments(found, member)
+                panels.append((f"{name}, {len(found)} seeds", mean, std))
     return panels
+
+
+def model_error_steps(history: pd.DataFrame) -> list[int]:
+    """The k of every test/model_error_<k> the runs logged."""
+    import re
+
+    found = (re.match(r"^test/model_error_(\d+)$", c) for c in history.columns)
+    return sorted(int(m.group(1)) for m in found if m and history[m.group(0)].notna().any())
 
 
 def _context_run(runs: pd.DataFrame):
@@ -217,7 +258,8 @@ def _img(path: Path) -> str:
 
 
 def _html(rs: RunSet, runs: pd.DataFrame, wide: pd.DataFrame, diff: pd.DataFrame, common: dict[str, str],
-          made: list[tuple[str, Path]], notes: list[str]) -> str:
+          made: list[tuple[str, Path]], notes: list[str], normalized: pd.DataFrame | None = None,
+          groups: dict[str, pd.DataFrame] | None = None, scores: pd.DataFrame | None = None) -> str:
     e = html.escape
     what = {"experiment": f"experiment <code>{e(rs.label)}</code>",
             "sweep": f"sweep <code>{e(rs.label)}</code> (parent run <code>{e(rs.parent.info.run_id) if rs.parent else ''}</code>)",
@@ -235,6 +277,22 @@ def _html(rs: RunSet, runs: pd.DataFrame, wide: pd.DataFrame, diff: pd.DataFrame
               "<p>Final unseen-env return (mean over the test groups, last iteration): mean ± std over seeds "
               "(ddof 0), n = seeds. Also in <code>results.md</code> and <code>results.csv</code>.</p>",
               _table(wide)]
+    if normalized is not None:
+        parts += ["<p>Normalized return, (R - random) / (true dynamics - random) per test group, then the mean "
+                  "over groups: 0 is uniformly random actions, 1 MPC with the env's exact physics and the same "
+                  "planner (<code>results_normalized.csv</code>).</p>", _table(normalized)]
+    for env, table in (groups or {}).items():
+        if not table.empty:
+            parts += [f"<h3>{e(env)} per test group</h3>",
+                      "<p class=\"note\">Final return, normalized return and k-step model error per test "
+                      "group (g0, g1 ...; mean ± std over seeds), with the group's reference returns "
+                      "(<code>groups.csv</code>, <code>groups.md</code>).</p>", _table(table)]
+    if scores is not None and not scores.empty:
+        parts += ["<h3>Assignment scores</h3>",
+                  "<p class=\"note\">Final NMI and purity of the assignment tables (mean over members), next "
+                  "to the most any assignment of those windows to the heads could reach (with fewer heads "
+                  "than training parameters 1 is impossible) (<code>assignment_scores.csv</code>).</p>",
+                  _table(scores)]
     shown = set()
     for kind, path in made:
         if kind not in shown:

@@ -3,7 +3,7 @@ and which runs form an ablation. Plain pandas and numpy; nothing here reads MLfl
 
 from __future__ import annotations
 
-import itertools
+import re
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -23,7 +23,6 @@ METHOD_ABLATIONS = {
     "(b) adaptive planning": ("tmcl", "tmcl_non_adaptive"),
     "(c) context learning": ("pets", "tmcl_no_context", "tmcl"),
 }
-MAX_EXHAUSTIVE_HEADS = 6  # 6! = 720 permutations; above, a greedy match
 
 
 def method_title(method: str) -> str:
@@ -108,18 +107,12 @@ def member_table(table: pd.DataFrame, member: int = 0) -> pd.DataFrame:
 
 def best_permutation(table: np.ndarray, reference: np.ndarray) -> tuple[int, ...]:
     """The order of ``table``'s heads that best matches ``reference``'s (max sum of products), both
-    [P, H]. Exhaustive up to MAX_EXHAUSTIVE_HEADS heads, else greedy on the largest overlaps."""
-    h = table.shape[1]
+    [P, H]: an optimal matching of heads (``scipy.optimize.linear_sum_assignment``), for any H."""
+    from scipy.optimize import linear_sum_assignment
+
     score = reference.T @ table  # [H_ref, H]: overlap of reference head i with head j
-    if h <= MAX_EXHAUSTIVE_HEADS:
-        return max(itertools.permutations(range(h)), key=lambda p: sum(score[i, p[i]] for i in range(h)))
-    perm, free_ref, free = [-1] * h, set(range(h)), set(range(h))
-    for i, j in sorted(itertools.product(range(h), range(h)), key=lambda ij: -score[ij]):
-        if i in free_ref and j in free:
-            perm[i] = j
-            free_ref.discard(i)
-            free.discard(j)
-    return tuple(perm)
+    rows, cols = linear_sum_assignment(score, maximize=True)
+    return tuple(int(c) for _, c in sorted(zip(rows, cols, strict=True)))
 
 
 def average_assignments(tables: Sequence[pd.DataFrame], member: int = 0) -> tuple[pd.DataFrame, pd.DataFrame]:
@@ -170,3 +163,92 @@ def ablation_runs(runs: pd.DataFrame, params: Mapping[str, Mapping[str, str]], k
         if sel.loc[best, key].nunique() >= 2:
             found.append(env_runs[env_runs["run_id"].isin(best)])
     return pd.concat(found, ignore_index=True) if found else runs.iloc[0:0]
+
+
+# ----- references, groups, model errors ------------------------------------------------------------
+def references(runs: pd.DataFrame) -> dict[str, dict[str, float]]:
+    """Per env, the reference returns (mean over the test groups, then over runs): uniformly random
+    actions and MPC with the true dynamics (where the env has them)."""
+    out: dict[str, dict[str, float]] = {}
+    true_cols = [c for c in runs.columns if c.startswith("ref/group") and c.endswith("/true_dynamics_return")]
+    for env, r in runs.groupby("env", sort=False):
+        refs = {}
+        if "random_return" in r and r["random_return"].notna().any():
+            refs["random actions"] = float(r["random_return"].mean())
+        if true_cols and r[true_cols].notna().any().any():
+            refs["MPC with the true dynamics"] = float(r[true_cols].mean(axis=1).mean())
+        out[env] = refs
+    return out
+
+
+GROUP_METRICS = ("return", "normalized_return")
+
+
+def group_results(runs: pd.DataFrame) -> pd.DataFrame:
+    """Per variant, env and test group: the final return, normalized return and k-step model errors
+    (mean and std over seeds), and the group's references (mean over seeds). Long: variant, method, env,
+    group, metric, mean, std, seeds."""
+    rows = []
+    pattern = re.compile(r"^test/group(\d+)/(.+)$")
+    for col in runs.columns:
+        m = pattern.match(col)
+        if not m:
+            continue
+        g, metric = int(m.group(1)), m.group(2)
+        part = results(runs, col).assign(group=g, metric=metric)
+        rows.append(part)
+    for col in runs.columns:
+        m = re.match(r"^ref/group(\d+)/(.+)$", col)
+        if m:
+            rows.append(results(runs, col).assign(group=int(m.group(1)), metric=f"ref/{m.group(2)}"))
+    if not rows:
+        return pd.DataFrame(columns=["variant", "method", "env", "group", "metric", "mean", "std", "seeds"])
+    out = pd.concat(rows, ignore_index=True).dropna(subset=["mean"])
+    return out[["variant", "method", "env", "group", "metric", "mean", "std", "seeds"]]
+
+
+def group_table(long: pd.DataFrame, env: str, metrics: Sequence[str], digits: Mapping[str, int]) -> pd.DataFrame:
+    """One env's group results (``group_results``) as rows methods, columns (metric, group), cells
+    "mean ± std"; the references as extra rows."""
+    e = long[long["env"] == env]
+    cells, order = {}, []
+    for _, r in e.iterrows():
+        if r["metric"] not in metrics:
+            continue
+        d = digits.get(r["metric"], 2)
+        text = f"{r['mean']:.{d}f}" + (f" ± {r['std']:.{d}f}" if r["seeds"] > 1 else "")
+        row = variant_title(r["variant"], r["method"])
+        if row not in order:
+            order.append(row)
+        cells.setdefault(row, {})[f"{r['metric']} g{int(r['group'])}"] = text
+    refs = e[e["metric"].str.startswith("ref/")]
+    for name, key in (("random actions", "ref/random_return"), ("true dynamics", "ref/true_dynamics_return")):
+        part = refs[refs["metric"] == key].groupby("group")["mean"].mean()
+        if len(part) and "return" in metrics:
+            order.append(name)
+            cells[name] = {f"return g{g}": f"{v:.1f}" for g, v in part.items()}
+    cols = [f"{m} g{g}" for m in metrics for g in sorted(e["group"].unique())]
+    frame = pd.DataFrame([cells[r] for r in order], index=order).reindex(columns=cols)
+    frame.index.name = "method"
+    return frame.dropna(axis=1, how="all").fillna("–")
+
+
+ASSIGNMENT_SCORES = ("model/assignment_nmi", "model/assignment_nmi_max", "model/assignment_purity",
+                     "model/assignment_purity_max")
+
+
+def assignment_scores(runs: pd.DataFrame) -> pd.DataFrame:
+    """Final NMI and purity of the assignment tables next to the most any assignment could reach with
+    these heads and training parameters: rows variants with several heads, columns (env, score), cells
+    mean ± std over seeds."""
+    multi = runs[runs["model.num_heads"] > 1] if "model.num_heads" in runs else runs.iloc[0:0]
+    present = [m for m in ASSIGNMENT_SCORES if m in multi]
+    if multi.empty or not present:
+        return pd.DataFrame()
+    parts = []
+    for m in present:
+        w = results_wide(results(multi, m), digits=3)
+        w.columns = [f"{env}: {m.split('/')[-1].replace('assignment_', '')}" for env in w.columns]
+        parts.append(w)
+    frame = pd.concat(parts, axis=1)
+    return frame[sorted(frame.columns, key=lambda c: (c.split(":")[0], [p for p in frame.columns].index(c)))]

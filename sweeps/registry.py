@@ -7,6 +7,8 @@ from dataclasses import dataclass
 from typing import Any
 
 COMPARE_METHODS = ("tmcl", "pets", "mh_pets", "mcl", "cadm", "tmcl_no_context", "tmcl_non_adaptive")
+# the three-seed CPU study (docs/results/cpu-study): T-MCL, the baselines its paper ablates it against
+STUDY_METHODS = ("tmcl", "pets", "mh_pets", "tmcl_non_adaptive", "tmcl_no_context")
 ABLATION_VALUES = {
     "model.num_heads": (2, 3, 4, 5, 8),  # paper Fig. 7a
     "train.segment_len": (1, 5, 10, 20, 30),  # Fig. 7b
@@ -89,6 +91,8 @@ SWEEPS: dict[str, Sweep] = {
         Sweep("ablate-selection", "T-MCL with selection length N in {1, 5, 10, 20, 30} (Fig. 7c)",
               _ablation("plan.selection_len")),
         Sweep("compare", "the methods under one protocol (Figs. 3, 6)", _compare),
+        Sweep("study", "the three-seed CPU study: T-MCL, PETS, MH-PETS, T-MCL non-adaptive and without "
+              "context (with --preset study --env pendulum,cartpole_swingup)", tuple(Variant(m) for m in STUDY_METHODS)),
         Sweep("paper", "every figure's runs: the methods and the three ablations", _paper),
     ]
 }

@@ -176,7 +176,7 @@ def test_cli_report_writes_html_and_logs_to_the_sweep_parent(store, cli_report):
 
 def test_every_figure_is_a_real_png(cli_report):
     _, out = cli_report
-    expected = ["unseen_returns", "train_returns", "assignment_pendulum", "method_ablations",
+    expected = ["unseen_returns", "model_error", "train_returns", "assignment_pendulum", "method_ablations",
                 "hyperparameter_ablations", "context_pendulum"]
     html = (out / "report.html").read_text()
     for name in expected:
@@ -271,13 +271,17 @@ def test_seed_average_aligns_heads_by_the_best_permutation(store, children):
     assert list(mean.index) == list(ref.index) and mean.index.name == "pole length"
 
 
-def test_best_permutation_exhaustive_and_greedy():
+def test_best_permutation_is_an_optimal_matching_for_any_number_of_heads():
     rng = np.random.default_rng(0)
-    for h in (3, 8):  # 8 heads: the greedy match
+    for h in (3, 8, 12):
         ref = rng.dirichlet(np.full(h, 0.2), size=h + 2)
         perm = rng.permutation(h)
         table = ref[:, np.argsort(perm)]  # table[:, perm[i]] == ref[:, i]
         assert tables.best_permutation(table, ref) == tuple(perm)
+    # where a greedy match on the largest overlap goes wrong: it would pair reference head 0 with head 1
+    # (1.0) and leave 1 with 0 (0.1); the optimum keeps the order (0.9 + 0.9)
+    score_table = np.array([[0.9, 1.0], [0.1, 0.9]])  # reference = identity: score = table
+    assert tables.best_permutation(score_table, np.eye(2)) == (0, 1)
 
 
 def test_context_features_of_test_episodes(store, children):
@@ -290,10 +294,15 @@ def test_context_features_of_test_episodes(store, children):
     assert set(feats["group"]) == {0, 1} and set(feats["param"]) <= set(spec.test_params)
     g = feats[[f"g{i}" for i in range(model.context_dim)]].to_numpy()
     assert np.isfinite(g).all() and g.std(0).max() > 0
-    points, frac = context.embed(feats)
-    assert np.allclose(points[["pc1", "pc2"]].mean(), 0.0, atol=1e-5)
+    points, labels = context.embed(feats, "pca")
+    assert np.allclose(points[["x1", "x2"]].mean(), 0.0, atol=1e-5)
+    _, frac = context.pca(g, 2)
     total = ((g - g.mean(0)) ** 2).sum()
-    assert frac[0] >= frac[1] and np.isclose((points["pc1"] ** 2).sum() / total, frac[0], rtol=1e-3)
+    assert frac[0] >= frac[1] and np.isclose((points["x1"] ** 2).sum() / total, frac[0], rtol=1e-3)
+    assert labels[0].startswith("PC 1 (")
+    tsne, labels = context.embed(feats, "tsne", seed=0)
+    assert labels == ("t-SNE 1", "t-SNE 2") and np.isfinite(tsne[["x1", "x2"]].to_numpy()).all()
+    assert np.allclose(context.embed(feats, "tsne", seed=0)[0][["x1", "x2"]], tsne[["x1", "x2"]])  # seeded
     pets = next(r for r in children if r.data.tags["method"] == "pets")
     with pytest.raises(ValueError, match="takes no context"):
         context.context_features(rs.model(pets.info.run_id), "pendulum")

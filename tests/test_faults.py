@@ -30,9 +30,14 @@ STEPS = [40, 80, 120]  # 3 iterations x 2 episodes x 20 steps
 VARIES = ("time/", "plan/ms_per_action", "worker/restarts", "system/")  # wall-clock and fault bookkeeping
 # A fit that resumes from a checkpoint usually reproduces the uninterrupted fit bit for bit, but not always:
 # in 2 of 14 matrix cases (2026-12-15, CPU under load) the last iteration's losses differed in the 5th
-# significant digit while every transition and return was identical. So the model's losses are compared
-# to a relative 1e-3; the data (and the returns that depend on the data) exactly.
-FIT, FIT_REL = ("model/",), 1e-3
+# significant digit while every transition and return was identical. So what the fitted model alone
+# determines (its losses, its k-step errors) is compared to a relative 1e-3; the data (and the returns that
+# depend on the data) exactly.
+FIT_REL = 1e-3
+
+
+def of_fit(key: str) -> bool:
+    return key.startswith("model/") or "/model_error_" in key
 
 
 @pytest.fixture(scope="module")
@@ -69,10 +74,10 @@ def assert_same_run(ref: Path, cut: Path) -> None:
         assert torch.equal(v, b["learner"]["store"][k]) if torch.is_tensor(v) else v == b["learner"]["store"][k], k
     assert a["iteration"] == b["iteration"] and a["total_steps"] == b["total_steps"] == STEPS[-1]
     for ra, rb in zip(a["history"], b["history"], strict=True):
-        assert {k: v for k, v in ra.items() if not k.startswith(VARIES + FIT)} == \
-               {k: v for k, v in rb.items() if not k.startswith(VARIES + FIT)}
-        assert {k: v for k, v in rb.items() if k.startswith(FIT)} == \
-               pytest.approx({k: v for k, v in ra.items() if k.startswith(FIT)}, rel=FIT_REL)
+        assert {k: v for k, v in ra.items() if not (k.startswith(VARIES) or of_fit(k))} == \
+               {k: v for k, v in rb.items() if not (k.startswith(VARIES) or of_fit(k))}
+        assert {k: v for k, v in rb.items() if of_fit(k)} == \
+               pytest.approx({k: v for k, v in ra.items() if of_fit(k)}, rel=FIT_REL)
     ca, run_a = only_run(ref)
     cb, run_b = only_run(cut)
     assert run_b.info.status == "FINISHED"
@@ -82,7 +87,7 @@ def assert_same_run(ref: Path, cut: Path) -> None:
         ha = sorted((m.step, m.value) for m in ca.get_metric_history(run_a.info.run_id, key))
         hb = sorted((m.step, m.value) for m in cb.get_metric_history(run_b.info.run_id, key))
         assert [s for s, _ in hb] == [s for s, _ in ha], key  # once per step, none missing
-        if key.startswith(FIT):
+        if of_fit(key):
             assert [v for _, v in hb] == pytest.approx([v for _, v in ha], rel=FIT_REL), key
         elif not key.startswith(VARIES):
             assert hb == ha, key

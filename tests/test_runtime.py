@@ -26,8 +26,23 @@ def test_smoke_run_end_to_end(tmp_path, monkeypatch):
     # smoke: 2 iterations x 2 episodes x 20 steps; step = training env steps so far
     expected = [40, 80]
     for key in ["train/return", "test/return", "test/group0/return", "test/group1/return", "model/loss",
-                "model/assignment_nmi", "model/assignment_purity", "plan/ms_per_action", "time/iteration_s"]:
+                "model/assignment_nmi", "model/assignment_purity", "plan/ms_per_action", "time/iteration_s",
+                "model/assignment_nmi_max", "model/assignment_purity_max", "model/assignment_nmi_ratio",
+                "test/normalized_return", "test/model_error_1", "test/model_error_10", "train/model_error_1",
+                "train/model_error_10"] + [f"test/group{g}/{m}" for g in (0, 1)
+                                           for m in ("model_error_1", "model_error_10", "normalized_return")]:
         assert steps(c, run.info.run_id, key) == expected, key
+    m = run.data.metrics
+    # 4 training lengths on 3 heads: NMI at most 0.857, purity 0.75 (tmcl.training.metrics.best_nmi)
+    assert m["model/assignment_nmi_max"] == pytest.approx(0.857, abs=1e-3)
+    assert m["model/assignment_purity_max"] == pytest.approx(0.75)
+    for g in (0, 1):  # the references, once: the ceiling of an exact model is above random actions
+        assert steps(c, run.info.run_id, f"ref/group{g}/true_dynamics_return") == [0]
+        assert m[f"ref/group{g}/true_dynamics_return"] > m[f"ref/group{g}/random_return"]
+        assert m[f"test/group{g}/normalized_return"] == pytest.approx(
+            (m[f"test/group{g}/return"] - m[f"ref/group{g}/random_return"])
+            / (m[f"ref/group{g}/true_dynamics_return"] - m[f"ref/group{g}/random_return"]))
+        assert 0 < m[f"test/group{g}/model_error_1"] < m[f"test/group{g}/model_error_10"]
     arts = {a.path for a in c.list_artifacts(run.info.run_id)}
     assert {"config.yaml", "returns.csv", "assignment", "checkpoints", "model", "video"} <= arts
     assert run.data.tags["video"].startswith("video/test_episode.gif")

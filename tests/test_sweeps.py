@@ -25,6 +25,8 @@ def test_registered_sweeps_are_the_papers():
     assert [v.overrides[0][1] for v in SWEEPS["ablate-selection"].variants] == [1, 5, 10, 20, 30]
     assert {v.method for v in SWEEPS["compare"].variants} == {
         "tmcl", "pets", "mh_pets", "mcl", "cadm", "tmcl_no_context", "tmcl_non_adaptive"}
+    assert [v.method for v in SWEEPS["study"].variants] == ["tmcl", "pets", "mh_pets", "tmcl_non_adaptive",
+                                                            "tmcl_no_context"]
     labels = [v.label for v in SWEEPS["paper"].variants]
     assert len(labels) == len(set(labels)) == 7 + 3 * 4 - 1  # M = 1 is MCL, run once
     configs = [tuple(sorted(plan_trials(SWEEPS["paper"], ["pendulum"], "smoke", 1, [])[i]["cfg"].items(),

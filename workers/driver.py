@@ -414,8 +414,7 @@ class Experiment:
                 row["eval_train/return"] = float(np.mean([np.sum(e["reward"]) for e in eteps]))
                 row.update(_errors(etst["model_error"], refs["scale"]["train"], "train/"))
             row.update({f"model/{k}": v for k, v in fit["losses"].items()})
-            row["model/assignment_nmi"] = fit["nmi"]
-            row["model/assignment_purity"] = fit["purity"]
+            row.update(assignment_scores(fit))
             if planned:
                 row["plan/ms_per_action"] = 1000.0 * plan_s / planned
             row["worker/restarts"] = self.restarts
@@ -514,6 +513,25 @@ class Experiment:
     def shutdown(self) -> None:
         for a in [*self.workers, self.learner]:
             self.ray.kill(a, no_restart=True)
+
+
+def assignment_scores(fit: dict[str, Any]) -> dict[str, float]:
+    """NMI and purity of the assignment table (mean over members), the most any assignment of these
+    windows to the heads could reach (``best_nmi``, ``best_purity``: with fewer heads than training
+    parameters a perfect 1 is impossible), and the ratio of the two."""
+    import torch
+
+    from tmcl.training.metrics import best_nmi, best_purity
+
+    counts = torch.as_tensor(fit["counts"], dtype=torch.float64)  # [E, P, H]
+    out = {"model/assignment_nmi": fit["nmi"], "model/assignment_purity": fit["purity"]}
+    if counts.numel() and float(counts.sum()) > 0:
+        out["model/assignment_nmi_max"] = float(np.mean([best_nmi(c) for c in counts]))
+        out["model/assignment_purity_max"] = float(np.mean([best_purity(c) for c in counts]))
+        for key in ("nmi", "purity"):
+            top = out[f"model/assignment_{key}_max"]
+            out[f"model/assignment_{key}_ratio"] = out[f"model/assignment_{key}"] / top if top > 0 else float("nan")
+    return out
 
 
 def normalized_return(ret: float, random: float, true_dynamics: float) -> float:

@@ -37,6 +37,8 @@ class RolloutWorker:
         self.model.eval()
         self.num_envs = self.cfg.run.envs_per_worker
         self.agent = make_agent(self.cfg, self.model, self.num_envs, self.device)
+        # a chunk of fewer episodes than envs (e.g. one eval_train episode) plans only its own rows
+        self._agents = {self.num_envs: self.agent}
         self._envs: dict[tuple[str, int | None], list] = {}
         self._weights_version: int | None = None
 
@@ -76,11 +78,15 @@ class RolloutWorker:
         key = (split, test_group)
         if key not in self._envs:
             self._envs[key] = make_envs(self.cfg, split, test_group, self.num_envs)
+        n = min(len(seeds), self.num_envs)
+        envs = self._envs[key][:n]
         agent = None
         if not random_actions:
             self._set_weights(weights_version, weights)
-            self.agent.noise.generator.manual_seed(noise_seed)
-            agent = self.agent
+            if n not in self._agents:
+                self._agents[n] = make_agent(self.cfg, self.model, n, self.device)
+            agent = self._agents[n]
+            agent.noise.generator.manual_seed(noise_seed)
         on_episode = None
         if phase == "train" and faults.active() is not None:
             # halfway through the chunk's steps when planning; after its episodes when acting at random
@@ -89,8 +95,7 @@ class RolloutWorker:
                 agent = _FaultAfter(agent, max(1, steps // 2), iteration)
             else:
                 on_episode = lambda _ep: faults.hit("worker_mid_chunk", iteration)  # noqa: E731
-        episodes, stats = collect(self._envs[key], seeds, agent, episode_len=self.cfg.run.episode_len,
-                                  on_episode=on_episode)
+        episodes, stats = collect(envs, seeds, agent, episode_len=self.cfg.run.episode_len, on_episode=on_episode)
         out = {
             "episodes": [ep.to_dict() for ep in episodes],
             "steps": stats.steps,
@@ -99,9 +104,9 @@ class RolloutWorker:
             "worker_index": self.worker_index,
         }
         if model_error_steps and not random_actions:
-            self.agent.noise.generator.manual_seed(noise_seed)
+            noise = Noise(torch.Generator(device=self.device).manual_seed(noise_seed))
             errors = kstep_errors(self.model, self.cfg.plan, [(ep.obs, ep.act) for ep in episodes],
-                                  model_error_steps, self.agent.noise, self.device)
+                                  model_error_steps, noise, self.device)
             out["model_error"] = errors.to_dict()
         return out
 

@@ -3,6 +3,7 @@
 - ``paper``: the exact configuration of the paper (docs/paper-and-code.md), for GPU clusters.
 - ``cpu``: reduced so that one Pendulum or CartPoleSwingUp run fits in about an hour on 2 cores.
 - ``quick``: the main job (``make run``), minutes on 2 cores, and still learns.
+- ``study``: the three-seed CPU study (``tmcl sweep study``), sized to run whole in under 90 minutes.
 - ``smoke``: seconds, for tests.
 
 A preset changes sizes and budgets, never what a method is; methods are applied after presets.
@@ -96,6 +97,32 @@ PRESETS: dict[str, Preset] = {
                 "run.episode_len": 20,
                 "run.envs_per_worker": 2,
             },
+        ),
+        _preset(
+            "study",
+            "the three-seed CPU study (sweep `study`): 30 runs of Pendulum and CartPoleSwingUp in < 90 min on 2 cores",
+            {
+                "model.hidden_sizes": [64, 64, 64],
+                "model.hidden_decays": [2.5e-5, 5e-5, 7.5e-5],
+                "plan.candidates": 64,
+                "plan.elites": 12,
+                "plan.iterations": 3,
+                "plan.horizon": 15,
+                "plan.particles_per_member": 1,
+                "train.epochs": 20,
+                "train.warmup_iterations": 1,
+                "run.iterations": 5,
+                "run.train_episodes": 4,
+                "run.eval_episodes": 4,
+                "run.eval_train_episodes": 1,
+                "run.envs_per_worker": 4,
+            },
+            # with the env's physics (dt 0.01 s) even MPC with the exact model needs ~50 steps of horizon to
+            # swing the pole up: horizon 15 scores 29 / 2 on the test groups, 50 scores 395 / 83 (random
+            # actions 81 / 2; docs/results/cpu-study)
+            # (Pendulum keeps the common 20 epochs: 4 episodes per iteration, not the paper's 10, make an epoch short)
+            # CartPoleSwingUp's 500-step episodes at that horizon cost ~5x Pendulum's: 2 test episodes per group
+            {"cartpole_swingup": {"plan.horizon": 50, "run.eval_episodes": 2}},
         ),
     ]
 }

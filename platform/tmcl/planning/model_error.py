@@ -83,7 +83,7 @@ def _starts(obs: np.ndarray, act: np.ndarray, h: int, kmax: int):
     kmax actions and observations (zero past the end; ``valid`` marks t + j + 1 <= T)."""
     obs = torch.as_tensor(np.asarray(obs, dtype=np.float32))
     act = torch.as_tensor(np.asarray(act, dtype=np.float32)).reshape(obs.shape[0] - 1, -1)
-    t, d, a = act.shape[0], obs.shape[1], act.shape[1]
+    t = act.shape[0]
 
     def windows(x: torch.Tensor, before: int, after: int, length: int) -> torch.Tensor:
         pad = [x.new_zeros(before, *x.shape[1:]), x, x.new_zeros(after, *x.shape[1:])]

@@ -51,3 +51,48 @@ def purity(counts: torch.Tensor) -> float:
     if n <= 0:
         raise ValueError("purity needs a table with at least one count")
     return float(c.max(0).values.sum()) / n
+
+
+def best_purity(counts: torch.Tensor) -> float:
+    """The largest purity any assignment of a table's windows [P, H] to its H heads reaches: the H
+    largest parameters' share (each in a head of its own, the rest merged in). 1 when H >= P."""
+    rows = counts.to(torch.float64).sum(1)
+    n = float(rows.sum())
+    if n <= 0:
+        raise ValueError("best_purity needs a table with at least one count")
+    return float(rows.sort(descending=True).values[: counts.shape[1]].sum()) / n
+
+
+def _partitions(items: list[int], max_blocks: int):
+    """Every partition of ``items`` into at most ``max_blocks`` non-empty blocks."""
+    if not items:
+        yield []
+        return
+    first, rest = items[0], items[1:]
+    for part in _partitions(rest, max_blocks):
+        for i in range(len(part)):
+            yield part[:i] + [[first, *part[i]]] + part[i + 1 :]
+        if len(part) < max_blocks:
+            yield [[first], *part]
+
+
+MAX_PARTITIONED_PARAMS = 10  # Bell(10) = 115975 partitions
+
+
+def best_nmi(counts: torch.Tensor) -> float:
+    """The largest NMI (:func:`normalized_mutual_info`) of any assignment that gives each parameter's
+    windows to one head, for a table [P, H]: the best grouping of the P parameters into at most H heads
+    (1 when H >= P; e.g. 4 equally frequent parameters on 3 heads: 0.857). Splitting a parameter over
+    heads only adds to the heads' entropy, never to the mutual information. NaN above
+    MAX_PARTITIONED_PARAMS parameters."""
+    rows = counts.to(torch.float64).sum(1)
+    p, h = counts.shape
+    if p > MAX_PARTITIONED_PARAMS:
+        return float("nan")
+    best = 0.0
+    for part in _partitions(list(range(p)), h):
+        table = torch.zeros(p, len(part), dtype=torch.float64)
+        for j, block in enumerate(part):
+            table[block, j] = rows[block]
+        best = max(best, normalized_mutual_info(table))
+    return best

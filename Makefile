@@ -34,11 +34,15 @@ test: $(STAMP)
 	$(PY) -m pytest
 
 # the three-seed CPU study (README, "Where T-MCL generalizes"): 30 runs in a store of its own, then its
-# report into docs/results/cpu-study (under 90 minutes on 2 cores)
+# report into docs/results/cpu-study (under 90 minutes on 2 cores). Two trials at a time, each on one
+# core: on 2 cores that runs the study ~2x faster than one trial on both (its small matmuls and per-step
+# Python do not spread over two threads); more cores: STUDY_CONCURRENT=<trials>
 STUDY := results/cpu-study
+STUDY_CONCURRENT ?= 2
 study: $(STAMP)
-	mkdir -p $(STUDY)
+	rm -rf $(STUDY) && mkdir -p $(STUDY)
 	$(VENV)/bin/tmcl sweep study --env pendulum,cartpole_swingup --preset study --seeds 3 --experiment cpu-study \
+		--max-concurrent $(STUDY_CONCURRENT) \
 		--tracking-uri sqlite:///$(CURDIR)/$(STUDY)/mlflow.db --storage-path $(CURDIR)/$(STUDY)/tune
 	$(VENV)/bin/tmcl report --experiment cpu-study --tracking-uri sqlite:///$(CURDIR)/$(STUDY)/mlflow.db \
 		--out docs/results/cpu-study

@@ -109,7 +109,7 @@ def build(rs: RunSet, out_dir: str | Path, context_episodes: int = 4,
         norm_long = tables.results(runs, "test/normalized_return")
         norm_long.to_csv(out / "results_normalized.csv", index=False)
         normalized = tables.results_wide(norm_long, digits=2)
-        table_md += "\nNormalized: (R - random) / (true dynamics - random)\n\n" + tables.markdown(normalized)
+        table_md = tables.markdown(tables.side_by_side(wide, normalized, "normalized"))
     (out / "results.md").write_text(table_md)
     params = {r: rs.params(r) for r in rs.run_ids}
     names = dict(zip(runs["run_id"], runs["run_name"], strict=True))
@@ -276,11 +276,11 @@ def _html(rs: RunSet, runs: pd.DataFrame, wide: pd.DataFrame, diff: pd.DataFrame
     parts += ["<h2>Results</h2>",
               "<p>Final unseen-env return (mean over the test groups, last iteration): mean ± std over seeds "
               "(ddof 0), n = seeds. Also in <code>results.md</code> and <code>results.csv</code>.</p>",
-              _table(wide)]
+              _table(wide if normalized is None else tables.side_by_side(wide, normalized, "normalized"))]
     if normalized is not None:
-        parts += ["<p>Normalized return, (R - random) / (true dynamics - random) per test group, then the mean "
-                  "over groups: 0 is uniformly random actions, 1 MPC with the env's exact physics and the same "
-                  "planner (<code>results_normalized.csv</code>).</p>", _table(normalized)]
+        parts += ["<p>Next to each env's return, its normalized return: (R - random) / (true dynamics - random) "
+                  "per test group, then the mean over groups; 0 is uniformly random actions, 1 MPC with the env's "
+                  "exact physics and the same planner (<code>results_normalized.csv</code>).</p>"]
     for env, table in (groups or {}).items():
         if not table.empty:
             parts += [f"<h3>{e(env)} per test group</h3>",

@@ -83,6 +83,17 @@ def results_wide(long: pd.DataFrame, digits: int = 1) -> pd.DataFrame:
     return wide.fillna("–")
 
 
+def side_by_side(wide: pd.DataFrame, other: pd.DataFrame, name: str) -> pd.DataFrame:
+    """Two wide tables of the same rows, each env's column of ``other`` (as "<env> <name>") right after
+    the env's column of ``wide``; rows ``other`` lacks show "–"."""
+    cols = {}
+    for env in wide.columns:
+        cols[env] = wide[env]
+        if env in other.columns:
+            cols[f"{env} {name}"] = other[env].reindex(wide.index).fillna("–")
+    return pd.DataFrame(cols, index=wide.index)
+
+
 def markdown(frame: pd.DataFrame) -> str:
     """A GitHub markdown table of ``frame`` (its index as the first column)."""
     frame = frame.reset_index()

@@ -199,11 +199,14 @@ def test_results_table_equals_mean_and_std_over_seeds(store, children, cli_repor
     table = pd.read_csv(out / "results.csv")
     assert list(table["method"]) == list(COMPARE_METHODS)  # the paper's row order
     md = (out / "results.md").read_text().splitlines()
-    assert md[0] == "| method | pendulum |"
+    assert md[0] == "| method | pendulum | pendulum normalized |"  # raw and normalized side by side
+    normalized = pd.read_csv(out / "results_normalized.csv").set_index("method")
     for i, (method, row) in enumerate(zip(table["method"], table.itertuples(), strict=True)):
         v = np.array(finals[method])
         assert row.mean == pytest.approx(v.mean()) and row.std == pytest.approx(v.std()) and row.seeds == SEEDS
-        assert md[2 + i] == f"| {tables.method_title(method)} | {v.mean():.1f} ± {v.std():.1f} (n={SEEDS}) |"
+        n = normalized.loc[method]
+        assert md[2 + i] == (f"| {tables.method_title(method)} | {v.mean():.1f} ± {v.std():.1f} (n={SEEDS}) | "
+                             f"{n['mean']:.2f} ± {n['std']:.2f} (n={SEEDS}) |")
 
 
 def test_one_seed_cell_shows_no_spread():

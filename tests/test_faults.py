@@ -131,6 +131,7 @@ def test_run_killed_before_its_first_checkpoint_resumes_from_scratch_in_the_same
     assert_same_run(reference, tmp_path)
 
 
+@pytest.mark.slow  # kept out of the default suite's 20 minutes; the slow resume matrix has this point too
 def test_kill_in_the_middle_of_a_checkpoint_write(tmp_path, reference):
     killed_run(tmp_path, "mid_checkpoint:1")
     ckpts = tmp_path / "run" / "checkpoints"
@@ -141,6 +142,7 @@ def test_kill_in_the_middle_of_a_checkpoint_write(tmp_path, reference):
     assert_same_run(reference, tmp_path)
 
 
+@pytest.mark.slow  # kept out of the default suite's 20 minutes; the slow resume matrix has this point too
 def test_kill_between_the_checkpoint_and_the_log(tmp_path, reference):
     killed_run(tmp_path, "after_checkpoint:1")
     c, run = only_run(tmp_path)

@@ -21,7 +21,8 @@ from tmcl.planning.fused import FusedStep
 class PendulumDynamics:
     """The true Pendulum physics as a DynamicsModel: head h of member e has pole length lengths[e, h].
 
-    Exact (zero variance) unless ``var`` > 0; no context. Same equations as ``PendulumEnv.step``.
+    Exact (zero variance) unless ``var`` > 0; no context: ``pendulum.dynamics``, tested against
+    ``PendulumEnv.step`` in tests/test_diagnostics.py.
     """
 
     context_len = 0
@@ -37,16 +38,7 @@ class PendulumDynamics:
     def predict(self, obs, act, context, heads=None):
         e = obs.shape[0]
         lengths = self.lengths.expand(e, -1)[:, :, None]  # [E, H, 1]
-        th = torch.atan2(obs[..., 1], obs[..., 0])[:, None]
-        thdot = obs[..., 2][:, None]
-        u = pendulum.MAX_TORQUE * act[..., 0].clamp(-1.0, 1.0)[:, None]
-        g, dt = pendulum.G, pendulum.DT
-        thdot_new = (
-            thdot + (3 * g / (2 * lengths) * torch.sin(th) + 3.0 / (pendulum.MASS * lengths**2) * u) * dt
-        )
-        th_new = th + thdot_new * dt
-        thdot_new = thdot_new.clamp(-pendulum.MAX_SPEED, pendulum.MAX_SPEED)
-        mean = torch.stack([torch.cos(th_new), torch.sin(th_new), thdot_new], -1)  # [E, H, N, 3]
+        mean = pendulum.dynamics(obs[:, None], act[:, None], lengths)  # [E, H, N, 3]
         if heads is not None:
             mean = mean.gather(1, heads[:, None, :, None].expand(-1, 1, -1, 3))[:, 0]
         return mean, torch.full_like(mean, self.var)

@@ -97,7 +97,14 @@ def _summary(summary) -> None:
     print()
     print(format_table(keys, rows))
     final = summary.final.get("test/return", float("nan"))
-    print(f"\nunseen-env return: {final:.1f} (final iteration)   random actions: {summary.random_return:.1f}")
+    line = f"\nunseen-env return: {final:.1f} (final iteration)   random actions: {summary.random_return:.1f}"
+    if "test/normalized_return" in summary.final:  # where the env has a true-dynamics reference
+        line += f"   normalized: {summary.final['test/normalized_return']:.2f} (1 = MPC with the true dynamics)"
+    errors = [k for k in summary.final if k.startswith("test/model_error_")]
+    if errors:
+        line += "\nmodel error on unseen dynamics: " + ", ".join(
+            f"{k.rsplit('_', 1)[-1]}-step {summary.final[k]:.3g}" for k in sorted(errors, key=lambda k: int(k.rsplit('_', 1)[-1])))
+    print(line)
     print(f"run dir: {summary.run_dir}   MLflow run: {summary.run_id}")
     print(f"browse it:  mlflow ui --backend-store-uri {summary.tracking_uri}")
     print(f"its model:  mlflow.pytorch.load_model('runs:/{summary.run_id}/model')  (called as model(obs, act, context))")

@@ -111,18 +111,18 @@ PRESETS: dict[str, Preset] = {
                 "plan.particles_per_member": 1,
                 "train.epochs": 20,
                 "train.warmup_iterations": 1,
-                "run.iterations": 5,
+                "run.iterations": 4,
                 "run.train_episodes": 4,
                 "run.eval_episodes": 4,
                 "run.eval_train_episodes": 1,
                 "run.envs_per_worker": 4,
             },
-            # with the env's physics (dt 0.01 s) even MPC with the exact model needs ~50 steps of horizon to
-            # swing the pole up: horizon 15 scores 29 / 2 on the test groups, 50 scores 395 / 83 (random
-            # actions 81 / 2; docs/results/cpu-study)
+            # with the env's physics (dt 0.01 s) even MPC with the exact model needs ~40 steps of horizon to
+            # swing the pole up (64 candidates, 3 iterations, 4 episodes per test group): horizon 15 scores
+            # 29 / 2 on the test groups, 30: 32 / 30, 40: 366 / 60, 50: 395 / 83 (random actions 81 / 2).
+            # Its 500-step episodes then cost ~4x Pendulum's: 2 test episodes per group.
             # (Pendulum keeps the common 20 epochs: 4 episodes per iteration, not the paper's 10, make an epoch short)
-            # CartPoleSwingUp's 500-step episodes at that horizon cost ~5x Pendulum's: 2 test episodes per group
-            {"cartpole_swingup": {"plan.horizon": 50, "run.eval_episodes": 2}},
+            {"cartpole_swingup": {"plan.horizon": 40, "run.eval_episodes": 2}},
         ),
     ]
 }

@@ -30,6 +30,10 @@ from . import resources as res
 from .tracking import Tracker
 
 MAX_WORKER_RESTARTS = 5
+# episodes per test group of the reference returns (at least; more where run.eval_episodes asks for more):
+# they are cheap (random actions; an exact model planned in one batch), computed once per run (cached for
+# the true dynamics), and a ratio to a noisy reference is noisier still
+REFERENCE_EPISODES = 10
 # how long the actors may wait to be scheduled (an autoscaling cluster starts nodes on demand)
 ACTOR_START_TIMEOUT_S = float(os.environ.get("TMCL_ACTOR_START_TIMEOUT", 900))
 
@@ -302,7 +306,7 @@ class Experiment:
         without a torch model of it), and the scale of the model errors (the std of each dimension's
         one-step change in the random episodes; also on the training parameters). None of it depends on
         the method: the episodes' seeds come from the run's seed alone."""
-        n = max(self.cfg.run.eval_episodes, 1)
+        n = max(self.cfg.run.eval_episodes, REFERENCE_EPISODES)
         out: dict[str, Any] = {"random": [], "true_dynamics": None, "scale": {"test": [], "train": None}}
         for g in range(len(self.spec.test_groups)):
             eps, _ = self.collect("random", "test", g, n, 0, True, -1, None)
@@ -388,31 +392,9 @@ class Experiment:
                 "transitions": n_total,
                 "train/return": float(np.mean([np.sum(e["reward"]) for e in eps])),
             }
-            plan_s, planned = st["plan_seconds"], st["planned_actions"]
-            group_returns = []
-            for g in range(len(self.spec.test_groups)):
-                if cfg.run.eval_episodes == 0:
-                    break
-                teps, tst = self.collect("test", "test", g, cfg.run.eval_episodes, it, False, it + 1, weights_ref,
-                                         model_error=True)
-                plan_s, planned = plan_s + tst["plan_seconds"], planned + tst["planned_actions"]
-                group_returns.append(float(np.mean([np.sum(e["reward"]) for e in teps])))
-                row[f"test/group{g}/return"] = group_returns[-1]
-                row.update(_errors(tst["model_error"], refs["scale"]["test"][g], f"test/group{g}/"))
-                if refs["true_dynamics"] is not None:
-                    row[f"test/group{g}/normalized_return"] = normalized_return(
-                        group_returns[-1], refs["random"][g], refs["true_dynamics"][g])
-            if group_returns:
-                row["test/return"] = float(np.mean(group_returns))
-                for key in ["normalized_return"] + [f"model_error_{k}" for k in cfg.run.model_error_steps]:
-                    values = [row.get(f"test/group{g}/{key}") for g in range(len(group_returns))]
-                    if all(v is not None for v in values):
-                        row[f"test/{key}"] = float(np.mean(values))
-            if cfg.run.eval_train_episodes:
-                eteps, etst = self.collect("eval_train", "train", None, cfg.run.eval_train_episodes, it, False,
-                                           it + 1, weights_ref, model_error=True)
-                row["eval_train/return"] = float(np.mean([np.sum(e["reward"]) for e in eteps]))
-                row.update(_errors(etst["model_error"], refs["scale"]["train"], "train/"))
+            evaluation, plan_s, planned = self.evaluate(it, refs, weights_ref)
+            plan_s, planned = plan_s + st["plan_seconds"], planned + st["planned_actions"]
+            row.update(evaluation)
             row.update({f"model/{k}": v for k, v in fit["losses"].items()})
             row.update(assignment_scores(fit))
             if planned:
@@ -445,6 +427,35 @@ class Experiment:
         bar.close()
         self._finish(history)
         return Summary(tracker.run_id, self.run_dir, tracker.uri, history, random_return, self.restarts)
+
+    def evaluate(self, it: int, refs: dict[str, Any], weights_ref) -> tuple[dict[str, float], float, int]:
+        """The model of iteration ``it`` on each test group (returns, normalized returns, k-step model
+        errors; their means over groups) and, with ``run.eval_train_episodes``, on training parameters.
+        Returns (metrics, planning seconds, planned actions)."""
+        cfg, row = self.cfg, {}
+        plan_s, planned, group_returns = 0.0, 0, []
+        for g in range(len(self.spec.test_groups) if cfg.run.eval_episodes else 0):
+            teps, tst = self.collect("test", "test", g, cfg.run.eval_episodes, it, False, it + 1, weights_ref,
+                                     model_error=True)
+            plan_s, planned = plan_s + tst["plan_seconds"], planned + tst["planned_actions"]
+            group_returns.append(float(np.mean([np.sum(e["reward"]) for e in teps])))
+            row[f"test/group{g}/return"] = group_returns[-1]
+            row.update(_errors(tst["model_error"], refs["scale"]["test"][g], f"test/group{g}/"))
+            if refs["true_dynamics"] is not None:
+                row[f"test/group{g}/normalized_return"] = normalized_return(
+                    group_returns[-1], refs["random"][g], refs["true_dynamics"][g])
+        if group_returns:
+            row["test/return"] = float(np.mean(group_returns))
+            for key in ["normalized_return"] + [f"model_error_{k}" for k in cfg.run.model_error_steps]:
+                values = [row.get(f"test/group{g}/{key}") for g in range(len(group_returns))]
+                if all(v is not None for v in values):
+                    row[f"test/{key}"] = float(np.mean(values))
+        if cfg.run.eval_train_episodes:
+            eteps, etst = self.collect("eval_train", "train", None, cfg.run.eval_train_episodes, it, False,
+                                       it + 1, weights_ref, model_error=True)
+            row["eval_train/return"] = float(np.mean([np.sum(e["reward"]) for e in eteps]))
+            row.update(_errors(etst["model_error"], refs["scale"]["train"], "train/"))
+        return row, plan_s, planned
 
     # ----- logging ---------------------------------------------------------------------------------
     def _metrics(self, values: dict[str, float], step: int) -> None:

@@ -34,9 +34,9 @@ test: $(STAMP)
 	$(PY) -m pytest
 
 # the three-seed CPU study (README, "Where T-MCL generalizes"): 30 runs in a store of its own, then its
-# report into docs/results/cpu-study (under 90 minutes on 2 cores). Two trials at a time, each on one
-# core: on 2 cores that runs the study ~2x faster than one trial on both (its small matmuls and per-step
-# Python do not spread over two threads); more cores: STUDY_CONCURRENT=<trials>
+# report into docs/results/cpu-study (59 min measured on 2 cores). Two trials at a time, each on one
+# core (a trial's small matmuls and per-step Python use a second thread poorly); more cores:
+# STUDY_CONCURRENT=<trials>. It replaces an earlier study's store.
 STUDY := results/cpu-study
 STUDY_CONCURRENT ?= 2
 study: $(STAMP)

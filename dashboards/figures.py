@@ -72,12 +72,15 @@ REFERENCE_STYLE = {"random actions": dict(color="0.45", ls="--", lw=1.1),
                    "MPC with the true dynamics": dict(color="k", ls="-.", lw=1.1)}
 
 
-def _curve(ax, h: pd.DataFrame, metric: str, color, label: str, final: bool = True, **line) -> None:
-    """Mean and std over seeds of ``metric`` per iteration (x: the seeds' mean env steps)."""
+def _curve(ax, h: pd.DataFrame, metric: str, color, label: str, final: bool = True, band: str = "std",
+           **line) -> None:
+    """Mean over seeds of ``metric`` per iteration (x: the seeds' mean env steps), with a band of +- the
+    std over seeds (``band="std"``) or the seeds' range (``"range"``, for a log scale)."""
     g = h.groupby("iteration")
-    x, m, s = g["env_steps"].mean(), g[metric].mean(), g[metric].std(ddof=0)
+    x, m = g["env_steps"].mean(), g[metric].mean()
+    lo, hi = (m - g[metric].std(ddof=0), m + g[metric].std(ddof=0)) if band == "std" else (g[metric].min(), g[metric].max())
     ax.plot(x, m, color=color, lw=line.pop("lw", 1.6), label=label, **line)
-    ax.fill_between(x, m - s, m + s, color=color, alpha=0.18 if final else 0.08, lw=0)
+    ax.fill_between(x, lo, hi, color=color, alpha=0.18 if final else 0.08, lw=0)
     if final:
         ax.axhline(m.iloc[-1], color=color, ls=":", lw=1.0)
         ax.plot(x.iloc[-1], m.iloc[-1], "o", color=color, ms=4)
@@ -116,8 +119,8 @@ def learning_curves(history: pd.DataFrame, metric: str, ylabel: str, title: str,
 @styled
 def model_errors(history: pd.DataFrame, steps: Sequence[int]) -> Figure:
     """The k-step model errors vs training env steps (log scale), one row per k and one column per env:
-    on the test groups (solid: mean over groups, band: std over seeds) and on the training parameters
-    (dashed) where runs logged them."""
+    on the test groups (solid: mean over groups and seeds, band: the seeds' range) and on the training
+    parameters (dashed) where runs logged them."""
     envs = tables.env_order(history["env"].unique())
     labels = tables.label_order(history.drop_duplicates("run_id"))
     col, names = colors(labels), _titles(history)
@@ -131,7 +134,7 @@ def model_errors(history: pd.DataFrame, steps: Sequence[int]) -> Figure:
                                             (f"train/model_error_{k}", "training", {"ls": "--", "lw": 1.0})):
                     if metric in h and h[metric].notna().any():
                         _curve(ax, h.dropna(subset=[metric]), metric, col[lab], f"{names[lab]}: {where}",
-                               final=False, **line)
+                               final=False, band="range", **line)
             ax.set_yscale("log")
             ax.set_title(f"{env}: {k}-step")
             ax.set_xlabel("training env steps")

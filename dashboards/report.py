@@ -30,7 +30,8 @@ FIGURES = {
                     "chosen as the planner chooses them: squared error per dimension over the variance of the "
                     "dimension's one-step change in random episodes on the same parameters (1 = a typical step's "
                     "change), mean over dimensions and test groups (solid) or on the training parameters (dashed); "
-                    "mean and std over seeds."),
+                    "mean over seeds, band: the seeds' range. Each method is measured on its own evaluation "
+                    "episodes (a better controller visits harder states)."),
     "train_returns": ("Returns on training environments",
                       "Average return of the training episodes collected in each iteration, mean and std over seeds."),
     "assignment": ("Assignment of training trajectories to heads (paper Figs. 4-5)",

@@ -121,6 +121,7 @@ def test_malformed_fault_refused_before_anything_starts(tmp_path):
     assert not (tmp_path / "run").exists() and not (tmp_path / "mlflow.db").exists()
 
 
+@pytest.mark.slow  # kept out of the default suite's 20 minutes; the slow resume matrix has this point too
 def test_run_killed_before_its_first_checkpoint_resumes_from_scratch_in_the_same_run(tmp_path, reference):
     killed_run(tmp_path, "after_fit:0")
     assert not (tmp_path / "run" / "checkpoints" / "latest.pt").exists()

@@ -33,9 +33,11 @@ def test_smoke_run_end_to_end(tmp_path, monkeypatch):
                                            for m in ("model_error_1", "model_error_10", "normalized_return")]:
         assert steps(c, run.info.run_id, key) == expected, key
     m = run.data.metrics
-    # 4 training lengths on 3 heads: NMI at most 0.857, purity 0.75 (tmcl.training.metrics.best_nmi)
-    assert m["model/assignment_nmi_max"] == pytest.approx(0.857, abs=1e-3)
-    assert m["model/assignment_purity_max"] == pytest.approx(0.75)
+    # the scores and the most these heads and parameters allow (values: tests/test_diagnostics.py)
+    for key in ("nmi", "purity"):
+        assert 0 <= m[f"model/assignment_{key}"] <= m[f"model/assignment_{key}_max"] <= 1
+        assert m[f"model/assignment_{key}_ratio"] == pytest.approx(
+            m[f"model/assignment_{key}"] / m[f"model/assignment_{key}_max"])
     for g in (0, 1):  # the references, once: the ceiling of an exact model is above random actions
         assert steps(c, run.info.run_id, f"ref/group{g}/true_dynamics_return") == [0]
         assert m[f"ref/group{g}/true_dynamics_return"] > m[f"ref/group{g}/random_return"]

@@ -262,4 +262,5 @@ def assignment_scores(runs: pd.DataFrame) -> pd.DataFrame:
         w.columns = [f"{env}: {m.split('/')[-1].replace('assignment_', '')}" for env in w.columns]
         parts.append(w)
     frame = pd.concat(parts, axis=1)
-    return frame[sorted(frame.columns, key=lambda c: (c.split(":")[0], [p for p in frame.columns].index(c)))]
+    order = list(frame.columns)  # per score, every env; shown per env, every score (a stable sort by env)
+    return frame[sorted(order, key=lambda c: c.split(":")[0])]

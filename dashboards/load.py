@@ -32,6 +32,7 @@ PARAMS_OF_INTEREST = (
     "model.context_at",
     "train.oracle",
 )
+NUMERIC_PARAMS = ("model.num_heads", "train.segment_len", "plan.selection_len")
 # identify a run, not the experiment it runs: left out when configs are compared
 RUN_KEYS = ("env", "method", "seed")
 SWEPT_PREFIX = "swept."
@@ -152,7 +153,11 @@ class RunSet:
             row.update({name: r.data.metrics.get(key, float("nan")) for key, name in ONCE.items()})
             row.update({k: v for k, v in r.data.metrics.items() if k.startswith(ONCE_PREFIX)})
             rows.append(row)
-        return pd.DataFrame(rows)
+        frame = pd.DataFrame(rows)
+        for k in NUMERIC_PARAMS:  # a family without the key (GrBAL has no heads) gets NaN, never None
+            if k in frame:
+                frame[k] = pd.to_numeric(frame[k], errors="coerce")
+        return frame
 
     # ----- artifacts ---------------------------------------------------------------------------------
     def assignment(self, run_id: str) -> pd.DataFrame | None:
@@ -165,8 +170,8 @@ class RunSet:
             return pd.read_csv(self._download(run_id, max(found)[1], d))
 
     def model(self, run_id: str):
-        """The run's final dynamics model (``model/model.pt``), or None if it has none."""
-        from tmcl.models import DynamicsEnsemble
+        """The run's final dynamics model (``model/model.pt``, any family's), or None if it has none."""
+        from tmcl.experiment import load_model
 
         # not list_artifacts(run_id, "model"): "model" is also the run's MLflow model, which MLflow 3.18's
         # client then looks up in the default tracking store instead of this one
@@ -177,7 +182,7 @@ class RunSet:
                 path = self._download(run_id, "model/model.pt", d)
             except Exception:  # noqa: BLE001 - MLflow raises its own kinds for a missing file
                 return None
-            return DynamicsEnsemble.load(path)
+            return load_model(path)
 
     def _download(self, run_id: str, path: str, dst: str) -> str:
         # MLflow draws a progress bar per file on stderr; the report prints its own steps

@@ -228,7 +228,7 @@ def model_error_steps(history: pd.DataFrame) -> list[int]:
 
 def _context_run(runs: pd.DataFrame):
     """The run whose context vectors are shown: T-MCL's first seed, else any run with a context."""
-    with_ctx = runs[runs["model.context_at"] != "none"].sort_values("seed")
+    with_ctx = runs[runs["model.context_at"].isin(["input", "heads"])].sort_values("seed")
     if with_ctx.empty:
         return None
     tmcl = with_ctx[with_ctx["variant"] == "tmcl"]

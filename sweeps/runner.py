@@ -58,11 +58,20 @@ def plan_trials(
     clash = set(user) & set(sweep.swept_keys)
     if clash:
         raise ConfigError(f"--set {', '.join(sorted(clash))}: sweep {sweep.name!r} sweeps that key itself")
+    # a --set applies to the variants whose algorithm family reads its section (--set train.epochs=5 on
+    # `compare` changes the ensemble methods, not GrBAL); one that no variant reads is refused
+    from tmcl.methods import get as get_method
+
+    read = {s for v in sweep.variants for s in tconfig.ALGO_SECTIONS[get_method(v.method).algo]}
+    unread = sorted(k for k in user if k.partition(".")[0] not in read and k not in tconfig.TOP_KEYS)
+    if unread:
+        raise ConfigError(f"--set {', '.join(unread)}: no method of sweep {sweep.name!r} reads that section")
     trials = []
     for env in envs:
         for variant in sweep.variants:
             for seed in range(seeds):
-                cfg = tconfig.resolve(env, variant.method, preset, seed, {**user, **dict(variant.overrides)})
+                cfg = tconfig.resolve(env, variant.method, preset, seed, {**user, **dict(variant.overrides)},
+                                      unread="drop")
                 trials.append({"cfg": cfg.model_dump(mode="json"), "variant": variant.label,
                                "swept": {k: v for k, v in variant.overrides}, "name": variant.run_name(env, seed),
                                "key": trial_key(env, variant.param, seed)})

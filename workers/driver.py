@@ -493,11 +493,11 @@ class Experiment:
         ckpt.atomic_copy(d / ckpt.LATEST, d / ckpt.FINAL)
         self.tracker.artifact(d / ckpt.FINAL, "checkpoints")
         model_path = self.run_dir / "model.pt"
-        from tmcl.models import DynamicsEnsemble
+        from tmcl.experiment import model_from_state
 
-        model = DynamicsEnsemble.from_state(self.ray.get(self.learner.model_state.remote()))
+        model = model_from_state(self.ray.get(self.learner.model_state.remote()))
         model.save(model_path)
-        self.tracker.artifact(model_path, "model")  # the state file (DynamicsEnsemble.load), beside:
+        self.tracker.artifact(model_path, "model")  # the state file (the model class's load), beside:
         self.tracker.pytorch_model(model.eval(), "model", self.register_model)  # mlflow.pytorch.load_model
         ckpt.atomic_write_text(self.run_dir / "returns.csv", returns_frame(history).to_csv(index=False))
         self._video()

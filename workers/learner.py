@@ -80,7 +80,7 @@ class Learner:
         return to_cpu({"trainer": self.trainer.state_dict(), "store": self.store.state_dict()})
 
     def model_state(self) -> dict:
-        """The model alone, as ``DynamicsEnsemble.load`` reads it."""
+        """The model alone, as its class's ``from_state`` (``tmcl.experiment.model_from_state``) reads it."""
         return to_cpu(self.model.get_state())
 
     def set_state(self, state: dict) -> int:

@@ -15,10 +15,9 @@ import torch
 from tmcl import envs as tenvs
 from tmcl.collect import collect
 from tmcl.config import ExperimentConfig
-from tmcl.experiment import make_agent, make_envs, make_model, resolve_device, set_threads
+from tmcl.experiment import make_agent, make_envs, make_model, model_errors, resolve_device, set_threads
 from tmcl.models import TrueDynamics
 from tmcl.planning import MPCAgent, Noise
-from tmcl.planning.model_error import kstep_errors
 
 from . import faults
 from .resources import device_info, given_gpu
@@ -105,7 +104,7 @@ class RolloutWorker:
         }
         if model_error_steps and not random_actions:
             noise = Noise(torch.Generator(device=self.device).manual_seed(noise_seed))
-            errors = kstep_errors(self.model, self.cfg.plan, [(ep.obs, ep.act) for ep in episodes],
+            errors = model_errors(self.cfg, self.model, [(ep.obs, ep.act) for ep in episodes],
                                   model_error_steps, noise, self.device)
             out["model_error"] = errors.to_dict()
         return out

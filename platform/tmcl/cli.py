@@ -71,7 +71,9 @@ def cmd_methods(args: argparse.Namespace) -> int:
     from tmcl.methods import METHODS
 
     rows = [
-        (m.name, m.title, ", ".join(f"{k}={v}" for k, v in m.overrides.items()) or "(defaults)", m.summary)
+        (m.name, m.title,
+         ", ".join([f"algo={m.algo}"] * (m.algo != "ensemble") + [f"{k}={v}" for k, v in m.overrides.items()])
+         or "(defaults)", m.summary)
         for m in METHODS.values()
     ]
     print(format_table(("method", "title", "config", "what"), rows))

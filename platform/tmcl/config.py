@@ -15,6 +15,7 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from tmcl.baselines.config import GrBALConfig, ReBALConfig
 from tmcl.models.config import ModelConfig
 from tmcl.planning.config import PlanConfig
 from tmcl.training.config import TrainConfig
@@ -78,9 +79,14 @@ class ExperimentConfig(BaseModel):
     method: str
     preset: str
     seed: int = Field(0, ge=0)
+    # the algorithm family: which model, trainer and agent the factories of tmcl.experiment build; the
+    # method fixes it (ALGO_SECTIONS: the sections each family reads)
+    algo: Literal["ensemble", "grbal", "rebal"] = "ensemble"
     model: ModelConfig = ModelConfig()
     train: TrainConfig = TrainConfig()
     plan: PlanConfig = PlanConfig()
+    grbal: GrBALConfig = GrBALConfig()
+    rebal: ReBALConfig = ReBALConfig()
     run: RunConfig = RunConfig()
 
     @property
@@ -88,8 +94,10 @@ class ExperimentConfig(BaseModel):
         return f"{self.method}-{self.env}-s{self.seed}"
 
     def flat(self) -> dict[str, Any]:
-        """Every leaf as ``section.key -> value`` (the MLflow params)."""
-        return dict(_flatten(self.model_dump(mode="json")))
+        """Every leaf the run reads as ``section.key -> value`` (the MLflow params): the top keys and the
+        sections of its algorithm family (``ALGO_SECTIONS``)."""
+        reads = ALGO_SECTIONS[self.algo]
+        return {k: v for k, v in _flatten(self.model_dump(mode="json")) if "." not in k or k.partition(".")[0] in reads}
 
     def to_yaml(self) -> str:
         return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
@@ -99,9 +107,17 @@ SECTIONS: dict[str, type[BaseModel]] = {
     "model": ModelConfig,
     "train": TrainConfig,
     "plan": PlanConfig,
+    "grbal": GrBALConfig,
+    "rebal": ReBALConfig,
     "run": RunConfig,
 }
-TOP_KEYS = ("env", "method", "preset", "seed")
+TOP_KEYS = ("env", "method", "preset", "seed", "algo")
+# the sections each algorithm family reads; a --set into another is refused (it would change nothing)
+ALGO_SECTIONS: dict[str, tuple[str, ...]] = {
+    "ensemble": ("model", "train", "plan", "run"),
+    "grbal": ("grbal", "plan", "run"),
+    "rebal": ("rebal", "plan", "run"),
+}
 
 
 def _flatten(d: Mapping[str, Any], prefix: str = "") -> Iterable[tuple[str, Any]]:
@@ -188,8 +204,13 @@ def resolve(
     preset: str,
     seed: int = 0,
     overrides: Mapping[str, Any] | Iterable[str] = (),
+    unread: Literal["refuse", "drop"] = "refuse",
 ) -> ExperimentConfig:
-    """The configuration of one experiment: defaults < preset < method < overrides."""
+    """The configuration of one experiment: defaults < preset < method < overrides.
+
+    ``unread``: what to do with an override of a section the method's algorithm family does not read
+    (``ALGO_SECTIONS``): "refuse" (one run) or "drop" (a sweep's common ``--set``, which the sweep runner
+    checks some variant reads)."""
     from tmcl import envs, methods, presets
 
     try:
@@ -202,12 +223,22 @@ def resolve(
     for key in TOP_KEYS:
         # a method or preset is more than its tag: setting the tag alone would mislabel the run
         if key in user:
-            raise ConfigError(f"--set {key}={user[key]}: {key} is not a config override; use --{key} {user[key]}")
+            how = "pick a method of that family (see `tmcl methods`)" if key == "algo" else f"use --{key} {user[key]}"
+            raise ConfigError(f"--set {key}={user[key]}: {key} is not a config override; {how}")
+    reads = ALGO_SECTIONS[m.algo]
+    unread_keys = [k for k in user if k.partition(".")[0] not in reads]
+    if unread_keys and unread == "refuse":
+        raise ConfigError(
+            f"--set {', '.join(unread_keys)}: method {method!r} ({m.algo} family) does not read the "
+            f"section{'s' if len(unread_keys) > 1 else ''} {', '.join(sorted({k.partition('.')[0] for k in unread_keys}))}; "
+            f"it reads {', '.join(reads)}"
+        )
+    user = {k: v for k, v in user.items() if k not in unread_keys}
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ConfigError(f"seed={seed!r} must be an integer >= 0")
     cfg = build(
         [
-            {"env": env, "method": method, "preset": preset, "seed": seed},
+            {"env": env, "method": method, "preset": preset, "seed": seed, "algo": m.algo},
             p.layer(env),
             dict(m.overrides),
             user,

@@ -15,6 +15,7 @@ from tmcl import envs as tenvs
 from tmcl.config import ExperimentConfig
 from tmcl.models import DynamicsEnsemble
 from tmcl.planning import MPCAgent
+from tmcl.planning.model_error import kstep_errors
 from tmcl.training.trainer import Trainer
 
 PHASES = {"train": 0, "test": 1, "eval_train": 2, "random": 3, "reference": 4}
@@ -35,23 +36,79 @@ def chunk_seed(seed: int, iteration: int, phase: str, group: int, chunk: int) ->
     return derive_seed(seed, iteration, PHASES[phase], group, 1_000_000 + chunk)
 
 
-def make_model(cfg: ExperimentConfig) -> DynamicsEnsemble:
+# ----- the algorithm families (``cfg.algo``): every factory below dispatches on it -----------------------
+# Each family gives a model (an nn.Module with ``state_dict`` / ``get_state``; its class has ``from_state``
+# and ``load``), a trainer (``fit(store, iteration) -> FitResult``, ``optimizer``, ``state_dict`` /
+# ``load_state_dict``), an agent (``reset`` / ``act`` / ``observe``, ``noise.generator``) and its model
+# error on real episodes. The runtime (workers, learner, driver) calls only these factories.
+
+
+def _baseline(algo: str):
+    from tmcl.baselines import grbal, rebal
+
+    return {"grbal": grbal, "rebal": rebal}[algo]
+
+
+def _model_classes() -> dict[str, type]:
+    from tmcl.baselines.grbal import GrBALModel
+    from tmcl.baselines.rebal import ReBALModel
+
+    return {c.STATE_FORMAT: c for c in (GrBALModel, ReBALModel)} | {
+        "tmcl.models.DynamicsEnsemble/1": DynamicsEnsemble
+    }
+
+
+def make_model(cfg: ExperimentConfig):
     spec = tenvs.spec(cfg.env)
-    return DynamicsEnsemble(spec.transforms, spec.act_dim, cfg.model, seed=derive_seed(cfg.seed, 7))
+    seed = derive_seed(cfg.seed, 7)
+    if cfg.algo == "grbal":
+        return _baseline("grbal").GrBALModel(spec.transforms, spec.act_dim, cfg.grbal, seed=seed)
+    if cfg.algo == "rebal":
+        return _baseline("rebal").ReBALModel(spec.transforms, spec.act_dim, cfg.rebal, seed=seed)
+    return DynamicsEnsemble(spec.transforms, spec.act_dim, cfg.model, seed=seed)
 
 
-def make_trainer(cfg: ExperimentConfig, model: DynamicsEnsemble, device: torch.device | str = "cpu") -> Trainer:
-    return Trainer(model, cfg.train, seed=derive_seed(cfg.seed, 11), device=device)
+def make_trainer(cfg: ExperimentConfig, model, device: torch.device | str = "cpu"):
+    seed = derive_seed(cfg.seed, 11)
+    if cfg.algo == "grbal":
+        return _baseline("grbal").GrBALTrainer(model, cfg.grbal, seed=seed, device=device)
+    if cfg.algo == "rebal":
+        return _baseline("rebal").ReBALTrainer(model, cfg.rebal, seed=seed, device=device)
+    return Trainer(model, cfg.train, seed=seed, device=device)
+
+
+def model_errors(cfg: ExperimentConfig, model, episodes, steps, noise, device: torch.device | str = "cpu"):
+    """The k-step model errors (``tmcl.planning.model_error``) of the family's model on real episodes,
+    adapted at every start as its agent adapts."""
+    if cfg.algo in ("grbal", "rebal"):
+        return _baseline(cfg.algo).model_errors(model, cfg.plan, episodes, steps, noise, device)
+    return kstep_errors(model, cfg.plan, episodes, steps, noise, device)
+
+
+def model_from_state(state: dict):
+    """Rebuild any family's model from its ``get_state()`` (the learner's ``model_state``)."""
+    classes = _model_classes()
+    fmt = state.get("format") if isinstance(state, dict) else None
+    if fmt not in classes:
+        raise ValueError(f"not a model state (format {fmt!r}; known: {', '.join(classes)})")
+    return classes[fmt].from_state(state)
+
+
+def load_model(path):
+    """A model file written by any family's ``save`` (``model/model.pt`` of a run)."""
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    return model_from_state(state)
 
 
 def make_envs(cfg: ExperimentConfig, split: str, test_group: int | None, n: int) -> list[gym.Env]:
     return [tenvs.make(cfg.env, split=split, test_group=test_group) for _ in range(n)]
 
 
-def make_agent(
-    cfg: ExperimentConfig, model: DynamicsEnsemble, num_envs: int, device: torch.device | str = "cpu"
-) -> MPCAgent:
-    return MPCAgent(model, tenvs.spec(cfg.env), cfg.plan, num_envs=num_envs, device=device, seed=0)
+def make_agent(cfg: ExperimentConfig, model, num_envs: int, device: torch.device | str = "cpu") -> MPCAgent:
+    spec = tenvs.spec(cfg.env)
+    if cfg.algo in ("grbal", "rebal"):
+        return _baseline(cfg.algo).make_agent(model, spec, cfg.plan, num_envs, device)
+    return MPCAgent(model, spec, cfg.plan, num_envs=num_envs, device=device, seed=0)
 
 
 class DeviceError(RuntimeError):

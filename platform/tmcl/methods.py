@@ -1,7 +1,8 @@
-"""The methods of docs/paper-and-code.md §6 as registered data: each is a set of config overrides on T-MCL's defaults.
+"""The methods of docs/paper-and-code.md §6 as registered data: an algorithm family and config overrides.
 
-A method is not a code path: the trainer and the planner read only the configuration, so a method
-here is exactly the keys it changes. ``check`` refuses an override that would turn a method into
+Within the ``ensemble`` family a method is not a code path: the trainer and the planner read only the
+configuration, so a method there is exactly the keys it changes. GrBAL and ReBAL are families of their
+own (``algo``, docs/baselines.md), with their own model, trainer and agent. ``check`` refuses an override that would turn a method into
 something else (e.g. ``model.num_heads=3`` on PETS), so a run's method tag can be trusted.
 """
 
@@ -24,11 +25,15 @@ class Method:
     overrides: Mapping[str, Any] = field(default_factory=dict)
     # keys whose value defines the method: an explicit --set may not change them
     fixed: tuple[str, ...] = ()
+    # the algorithm family (ExperimentConfig.algo): the model, trainer and agent tmcl.experiment builds
+    algo: str = "ensemble"
 
     def check(self, cfg: ExperimentConfig) -> None:
         from tmcl.config import ConfigError
 
         flat = cfg.flat()
+        if cfg.algo != self.algo:
+            raise ConfigError(f"algo={cfg.algo!r} contradicts method {self.name!r}, which is of the {self.algo!r} family")
         for key in self.fixed:
             if flat[key] != self.overrides[key]:
                 raise ConfigError(
@@ -37,8 +42,8 @@ class Method:
                 )
 
 
-def _method(name, title, summary, overrides, fixed=None) -> Method:
-    return Method(name, title, summary, MappingProxyType(dict(overrides)), tuple(fixed or overrides))
+def _method(name, title, summary, overrides, fixed=None, algo="ensemble") -> Method:
+    return Method(name, title, summary, MappingProxyType(dict(overrides)), tuple(fixed or overrides), algo)
 
 
 METHODS: dict[str, Method] = {
@@ -95,6 +100,20 @@ METHODS: dict[str, Method] = {
                 "train.oracle": False,
                 "train.cadm_losses": True,
             },
+        ),
+        _method(
+            "grbal",
+            "GrBAL",
+            "MLP meta-trained (MAML) to adapt by one gradient step on the last M transitions; CEM planning",
+            {},
+            algo="grbal",
+        ),
+        _method(
+            "rebal",
+            "ReBAL",
+            "LSTM dynamics model whose state, carried along the episode, adapts it; CEM planning",
+            {},
+            algo="rebal",
         ),
     ]
 }

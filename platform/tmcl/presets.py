@@ -6,7 +6,9 @@
 - ``study``: the three-seed CPU study (``tmcl sweep study``), sized to run whole in under 90 minutes.
 - ``smoke``: seconds, for tests.
 
-A preset changes sizes and budgets, never what a method is; methods are applied after presets.
+A preset changes sizes and budgets, never what a method is; methods are applied after presets. Every
+preset sizes every family (``model``/``train`` for the ensemble, ``grbal``, ``rebal``); a run reads only
+its own family's sections.
 """
 
 from __future__ import annotations
@@ -51,6 +53,8 @@ PRESETS: dict[str, Preset] = {
                 "plan.horizon": 15,
                 "plan.particles_per_member": 1,
                 "train.epochs": 20,
+                "grbal.epochs": 50,
+                "rebal.epochs": 25,
                 "run.envs_per_worker": 10,
             },
             _PENDULUM_EPOCHS,
@@ -68,6 +72,9 @@ PRESETS: dict[str, Preset] = {
                 "plan.particles_per_member": 1,
                 "train.epochs": 25,
                 "train.warmup_iterations": 1,
+                "grbal.hidden_sizes": [128, 128, 128],
+                "grbal.epochs": 50,
+                "rebal.hidden": 128,
                 "run.iterations": 5,
                 "run.train_episodes": 4,
                 "run.eval_episodes": 4,
@@ -90,6 +97,13 @@ PRESETS: dict[str, Preset] = {
                 "plan.particles_per_member": 1,
                 "train.epochs": 1,
                 "train.warmup_iterations": 1,
+                "grbal.hidden_sizes": [32, 32],
+                "grbal.past_len": 4,
+                "grbal.future_len": 4,
+                "grbal.epochs": 2,
+                "rebal.hidden": 16,
+                "rebal.epochs": 2,
+                "rebal.bptt_len": 8,
                 "run.iterations": 2,
                 "run.train_episodes": 2,
                 "run.eval_episodes": 1,

@@ -80,6 +80,12 @@ class Adaptation:
             samples=self.cfg.selection_samples,
         )
 
+    def reset(self, idx) -> None:
+        """Nothing: the ensemble's adaptation is a function of the history alone."""
+
+    def observe(self, obs, act, next_obs) -> None:
+        """Nothing (see ``reset``); a stateful adaptation (ReBAL's) advances here."""
+
 
 class MPCAgent:
     """Plans the next action of B environments in one call.
@@ -105,7 +111,13 @@ class MPCAgent:
         device: torch.device | str | None = None,
         seed: int | None = None,
         noise: Noise | None = None,
+        adaptation=None,
+        step=None,
     ):
+        """``adaptation`` (default: :class:`Adaptation`) turns the real history into what the planner's
+        step binds (context and heads); it may keep state of its own (``reset``, ``observe``). ``step``
+        (default: the fastest for ``model``) is the planner's :class:`~tmcl.planning.rollout.StepModel`.
+        The meta-learning baselines (``tmcl.baselines``) plan through these two."""
         self.model, self.spec = model, spec
         self.cfg = cfg = cfg if cfg is not None else PlanConfig()
         self.num_envs = num_envs
@@ -118,9 +130,9 @@ class MPCAgent:
                 gen.seed()
             noise = Noise(gen)
         self.noise = noise
-        self.planner = Planner(model, spec, cfg, num_envs, noise=noise, device=self.device)
+        self.planner = Planner(model, spec, cfg, num_envs, noise=noise, device=self.device, step=step)
 
-        self.adaptation = Adaptation(model, cfg, noise)
+        self.adaptation = adaptation if adaptation is not None else Adaptation(model, cfg, noise)
         self.history_len = self.adaptation.history_len
         b, h, d, a = num_envs, self.history_len, spec.obs_dim, spec.act_dim
         kw = dict(dtype=torch.float32, device=self.device)
@@ -138,6 +150,7 @@ class MPCAgent:
         )
         for buf in (self.hist_obs, self.hist_act, self.hist_next, self.hist_mask, self.prev_plan):
             buf[idx] = 0
+        self.adaptation.reset(idx)
 
     def observe(self, obs, action, next_obs) -> None:
         """Append the real transition of every env: obs, next_obs [B, obs_dim], action [B, act_dim]."""
@@ -146,6 +159,7 @@ class MPCAgent:
         for buf, x in zip((self.hist_obs, self.hist_act, self.hist_next), new, strict=True):
             buf.copy_(torch.cat([buf[:, 1:], x[:, None]], 1))
         self.hist_mask.copy_(torch.cat([self.hist_mask[:, 1:], self.hist_mask.new_ones(self.num_envs, 1)], 1))
+        self.adaptation.observe(*new)
 
     def _tensor(self, x, dim: int) -> torch.Tensor:
         t = x if isinstance(x, torch.Tensor) else torch.from_numpy(np.asarray(x, dtype=np.float32))

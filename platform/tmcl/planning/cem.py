@@ -54,3 +54,23 @@ def cem(
         mean = torch.where(ok, cfg.alpha * mean + (1.0 - cfg.alpha) * e_mean, mean)
         var = torch.where(ok, cfg.alpha * var + (1.0 - cfg.alpha) * e_var, var)
     return mean
+
+
+def random_shooting(
+    score: Score,
+    init_mean: torch.Tensor,
+    cfg: PlanConfig,
+    noise: Noise,
+    lower: float = -1.0,
+    upper: float = 1.0,
+) -> torch.Tensor:
+    """The best of ``cfg.candidates`` sequences drawn uniformly in [lower, upper] ([L]'s default planner;
+    ``plan.optimizer=random_shooting``): [B, T, A]. ``init_mean`` gives only the shape (no warm start)."""
+    b, t, a = init_mean.shape
+    cand = noise.uniform_(torch.empty(b, cfg.candidates, t, a, dtype=init_mean.dtype, device=init_mean.device),
+                          env_dim=0)
+    cand.mul_(upper - lower).add_(lower)
+    returns = score(cand)
+    returns = torch.where(torch.isfinite(returns), returns, float("-inf"))
+    best = returns.argmax(1)
+    return cand[torch.arange(b, device=cand.device), best]

@@ -16,6 +16,9 @@ class PlanConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
+    # "cem": the paper's (and every method's) optimizer; "random_shooting": the best of `candidates`
+    # uniform sequences, no iterations or warm start ([L]'s GrBAL/ReBAL planner: 500 candidates, horizon 10)
+    optimizer: Literal["cem", "random_shooting"] = Field("cem", description="cem, or random_shooting ([L])")
     candidates: int = Field(200, ge=2, description="action sequences sampled per CEM iteration")
     elites: int = Field(50, ge=1, description="best candidates whose statistics update the sampler")
     iterations: int = Field(5, ge=1, description="CEM iterations per planned action")

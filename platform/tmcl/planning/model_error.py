@@ -110,34 +110,52 @@ def kstep_errors(
     noise: Noise,
     device: torch.device | str = "cpu",
     batch: int = 256,
+    adaptation=None,
+    step=None,
 ) -> ErrorSums:
     """The k-step errors of ``model`` on ``episodes`` ((obs [T + 1, obs_dim], act [T, act_dim]) each) for
     every k in ``steps``, with the heads, contexts and particles of planning under ``cfg``; starts are
-    processed ``batch`` at a time."""
+    processed ``batch`` at a time.
+
+    ``adaptation`` and ``step`` are what the family's agent plans with (default: the ensemble's
+    :class:`Adaptation` and :class:`ProtocolStep`): ``adaptation.context(history)`` gives what ``step.bind``
+    takes. An adaptation that is not a function of a bounded history (ReBAL's recurrent state) has
+    ``prefix_context(obs, act, device)``: the context before every step of one episode, leading dim T.
+    """
     steps = sorted({int(k) for k in steps})
     out = ErrorSums()
     if not steps or not episodes:
         return out
     kmax = steps[-1]
-    adaptation = Adaptation(model, cfg, noise)
-    h = adaptation.history_len
-    parts = [_starts(o, a, h, kmax) for o, a in episodes if len(a) > 0]
+    adaptation = adaptation if adaptation is not None else Adaptation(model, cfg, noise)
+    step = step if step is not None else ProtocolStep(model, average=cfg.average_heads)
+    prefix = getattr(adaptation, "prefix_context", None)
+    h = 1 if prefix is not None else adaptation.history_len
+    kept = [(o, a) for o, a in episodes if len(a) > 0]
+    parts = [_starts(o, a, h, kmax) for o, a in kept]
     if not parts:
         return out
     start, f_act, f_obs, valid = (torch.cat([p[i] for p in parts]) for i in (0, 2, 3, 4))
     hist = History(*(torch.cat(x) for x in zip(*(p[1] for p in parts), strict=True)))
+    contexts = None
+    if prefix is not None:
+        per_episode = [prefix(o, a, device) for o, a in kept]
+        contexts = tuple(torch.cat(x) for x in zip(*per_episode, strict=True))
     e, q = model.ensemble_size, cfg.particles_per_member
     d = start.shape[-1]
     sums = {k: torch.zeros(d, dtype=torch.float64) for k in steps}
     counts = dict.fromkeys(steps, 0)
-    step = ProtocolStep(model, average=cfg.average_heads)
     for lo in range(0, start.shape[0], batch):
         sl = slice(lo, lo + batch)
         b = start[sl].shape[0]
-        hb = History(*(x[sl].to(device) for x in hist))
-        context = adaptation.context(hb)
-        heads = adaptation.heads(hb, context)
-        step.bind(context, heads, b, q)
+        if contexts is not None:
+            step.bind(tuple(c[sl] for c in contexts), None, b, q)
+        else:
+            hb = History(*(x[sl].to(device) for x in hist))
+            context = adaptation.context(hb)
+            step.bind(context, adaptation.heads(hb, context), b, q)
+        if hasattr(step, "begin"):
+            step.begin()
         x = start[sl].to(device)[None, :, None, :].expand(e, b, q, d).reshape(e, b * q, d)
         acts, targets, ok = f_act[sl].to(device), f_obs[sl].to(device), valid[sl].to(device)
         for j in range(kmax):

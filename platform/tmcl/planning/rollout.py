@@ -15,7 +15,7 @@ import torch
 
 from ..envs.spec import EnvSpec
 from ..models.interface import DynamicsModel
-from .cem import cem
+from .cem import cem, random_shooting
 from .config import PlanConfig
 from .fused import fused_step
 from .noise import Noise
@@ -24,7 +24,8 @@ NOISE_BYTES = 16 * 2**20
 
 
 class StepModel(Protocol):
-    """One batched model step with the plan's context and heads bound in advance."""
+    """One batched model step with the plan's context and heads bound in advance. A step with state of
+    its own (ReBAL's LSTM) also has ``begin()``, called at t = 0 of every rollout."""
 
     def bind(
         self, context: torch.Tensor | None, heads: torch.Tensor | None, num_envs: int, rows_per_env: int
@@ -117,6 +118,7 @@ class Rollout:
         self._eps_steps = list(self.eps)
         self._obs_pairs = [(self.obs[t % 2], self.obs[(t + 1) % 2]) for t in range(2)]
         self._step_fn = torch.compile(self._transition, dynamic=False) if cfg.compile else self._transition
+        self._begin = getattr(step, "begin", None)  # a stateful step (ReBAL's) rewinds at t = 0
 
     def prepare(self, obs: torch.Tensor, context: torch.Tensor | None, heads: torch.Tensor | None) -> None:
         """Bind the plan's start observations [B, obs_dim], context [E, B, C] and heads [E, B]."""
@@ -141,6 +143,8 @@ class Rollout:
         self.obs[0].view(e, b, m * q, -1).copy_(self.start[None, :, None, :].expand(e, b, m * q, -1))
         self.ret.zero_()
         self.alive.fill_(True)
+        if self._begin is not None:
+            self._begin()
         # [T, E, B, M, Q, A] broadcast view of the candidates' actions
         per_step = cand.permute(2, 0, 1, 3)[:, None, :, :, None, :].expand(-1, e, b, m, q, -1)
         for t in range(cand.shape[2]):
@@ -190,6 +194,7 @@ class Planner:
         num_envs: int = 1,
         noise: Noise | None = None,
         device: torch.device | str | None = None,
+        step: StepModel | None = None,
     ):
         device = model_device(model) if device is None else device
         self.model, self.spec, self.cfg = model, spec, cfg
@@ -197,8 +202,10 @@ class Planner:
         self.noise = noise if noise is not None else Noise()
         dtype = torch.bfloat16 if cfg.dtype == "bfloat16" else torch.float32
         # the fast path for the project's ensemble, if it applies
-        step = fused_step(model, spec, dtype, cfg.average_heads)
-        self.fused = step is not None
+        self.fused = False
+        if step is None:
+            step = fused_step(model, spec, dtype, cfg.average_heads)
+            self.fused = step is not None
         self.rollout = Rollout(
             step if step is not None else ProtocolStep(model, dtype, cfg.average_heads),
             spec,
@@ -219,4 +226,6 @@ class Planner:
     ) -> torch.Tensor:
         with matmul_precision(obs.device, self.cfg.tf32):
             self.rollout.prepare(obs, context, heads)
+            if self.cfg.optimizer == "random_shooting":
+                return random_shooting(self.rollout.returns, init_mean, self.cfg, self.noise)
             return cem(self.rollout.returns, init_mean, self.cfg, self.noise)

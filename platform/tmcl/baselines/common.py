@@ -1,0 +1,165 @@
+"""What the two meta-learning baselines share: saving their models, their trainers' checkpoints, the
+trivial one-head assignment table, the optional early stop, and the normalized data of a fit."""
+
+from __future__ import annotations
+
+import math
+import os
+import zlib
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from ..data import TrajectoryStore
+from ..durable import atomic_save
+from ..envs.spec import ModelTransforms
+from ..training.metrics import assignment_counts, normalized_mutual_info, purity
+from ..training.trainer import FitResult, to_cpu
+
+
+def transforms_state(t: ModelTransforms) -> dict[str, Any]:
+    return {"obs_dim": t.obs_dim, "not_input": list(t.not_input), "absolute": list(t.absolute),
+            "angles": list(t.angles)}
+
+
+def transforms_from_state(d: dict[str, Any]) -> ModelTransforms:
+    return ModelTransforms(obs_dim=int(d["obs_dim"]), not_input=tuple(d["not_input"]),
+                           absolute=tuple(d["absolute"]), angles=tuple(d["angles"]))
+
+
+class SavedModel(nn.Module):
+    """A single-network baseline model with the project's save / load contract (``get_state``,
+    ``from_state``, ``save``, ``load``; the state is plain data and CPU tensors). Subclasses set
+    ``STATE_FORMAT`` and ``CONFIG`` (the config class) and take ``(transforms, act_dim, config, seed)``."""
+
+    STATE_FORMAT: str = ""
+    CONFIG: type = object
+
+    def get_state(self) -> dict[str, Any]:
+        return {
+            "format": self.STATE_FORMAT,
+            "config": self.config.model_dump(mode="json"),
+            "transforms": transforms_state(self.transforms),
+            "act_dim": self.act_dim,
+            "state_dict": {k: v.detach().to("cpu", copy=True) for k, v in self.state_dict().items()},
+        }
+
+    @classmethod
+    def from_state(cls, state: dict[str, Any]):
+        if not isinstance(state, dict) or state.get("format") != cls.STATE_FORMAT:
+            found = state.get("format") if isinstance(state, dict) else type(state).__name__
+            raise ValueError(f"not a {cls.__name__} state (format {found!r}, expected {cls.STATE_FORMAT!r})")
+        model = cls(transforms_from_state(state["transforms"]), int(state["act_dim"]),
+                    cls.CONFIG.model_validate(state["config"]))
+        model.load_state_dict(state["state_dict"], strict=True)
+        return model
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write the model atomically and durably (``tmcl.durable``)."""
+        atomic_save(self.get_state(), path)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike):
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"no model file at {path}")
+        try:
+            return cls.from_state(torch.load(path, map_location="cpu", weights_only=True))
+        except Exception as e:  # torch raises several types for a corrupt file
+            raise ValueError(f"cannot load a {cls.__name__} from {path}: {e}") from e
+
+    def fit_normalizer(self, obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor) -> None:
+        """Refit the input, action and target statistics on all transitions [N, ...] (every fit)."""
+        with torch.no_grad():
+            self.norm_input.fit(self.transforms.obs_to_input(obs))
+            self.norm_act.fit(act)
+            self.norm_target.fit(self.transforms.target(obs, next_obs))
+
+    def features(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """Normalized network input [..., input_dim + act_dim] of raw obs [..., obs_dim] and actions."""
+        return torch.cat([self.norm_input(self.transforms.obs_to_input(obs)), self.norm_act(act)], -1)
+
+    def target(self, obs: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
+        """The normalized regression target (deltas; absolute entries as they are)."""
+        return self.norm_target(self.transforms.target(obs, next_obs))
+
+    def to_next_obs(self, obs: torch.Tensor, normalized: torch.Tensor) -> torch.Tensor:
+        """Raw next observation from obs and a normalized prediction of the target."""
+        return obs * (1.0 - self.absolute_mask) + self.norm_target.denormalize(normalized)
+
+    def encode_context(self, hist_delta, hist_act, hist_mask):
+        return None  # the adaptation is not a context vector (see the family's agent)
+
+
+def glorot_(w: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+    """Glorot (Xavier) uniform for a weight stored [in, out]."""
+    bound = math.sqrt(6.0 / (w.shape[0] + w.shape[1]))
+    return w.uniform_(-bound, bound, generator=generator)
+
+
+def trivial_fit(store: TrajectoryStore, iteration: int, losses: dict[str, float],
+                epoch_losses: list[float]) -> FitResult:
+    """A FitResult for a model without heads: every transition in the one head, as PETS reports it."""
+    param = store.flat["param"].cpu()
+    counts, params = assignment_counts(param, torch.zeros(1, len(param), dtype=torch.long), 1)
+    return FitResult(
+        iteration=iteration, oracle=False, losses=losses, epoch_losses=tuple(epoch_losses), params=params,
+        counts=counts, assignment=counts / counts.sum(-1, keepdim=True).clamp_min(1.0),
+        nmi_per_member=(normalized_mutual_info(counts[0]),), purity_per_member=(purity(counts[0]),),
+    )
+
+
+def split_episodes(store: TrajectoryStore, eligible: torch.Tensor, early_stop: bool,
+                   generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Training and (with ``early_stop``, 10 % of the eligible episodes, at least one, where two or more
+    are eligible) validation masks over the store's episodes."""
+    train = eligible.clone()
+    if not early_stop or int(eligible.sum()) < 2:
+        return train, None
+    ids = torch.nonzero(eligible).flatten()
+    n_val = max(1, int(round(0.1 * len(ids))))
+    perm = ids[torch.randperm(len(ids), generator=generator, device=ids.device)]
+    valid = torch.zeros_like(eligible)
+    valid[perm[:n_val]] = True
+    train[perm[:n_val]] = False
+    return train, valid
+
+
+class EarlyStop:
+    """The [L] lineage's rule: a rolling average (persistence 0.99) of the validation loss; stop when it rises."""
+
+    def __init__(self, persistence: float = 0.99):
+        self.persistence, self.avg = persistence, None
+
+    def should_stop(self, loss: float) -> bool:
+        if self.avg is None:
+            self.avg = 1.5 * loss  # above the first loss so it can fall, as the [L] lineage's model code does
+            return False
+        prev, self.avg = self.avg, self.persistence * self.avg + (1.0 - self.persistence) * loss
+        return self.avg > prev
+
+
+class BaselineTrainer:
+    """Adam on one model plus a sampling generator; ``state_dict`` / ``load_state_dict`` as the
+    ensemble's trainer (a generator state of another device type is reseeded from, deterministically)."""
+
+    def __init__(self, model: SavedModel, lr: float, seed: int, device: torch.device | str | None):
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self.model = model.to(self.device)
+        self.generator = torch.Generator(device=self.device).manual_seed(seed)
+        self.optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=lr)
+
+    def state_dict(self) -> dict[str, Any]:
+        return to_cpu({"model": self.model.get_state(), "optimizer": self.optimizer.state_dict(),
+                       "generator": self.generator.get_state(), "generator_device": self.device.type})
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.model.load_state_dict(state["model"]["state_dict"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        gen = state["generator"]
+        if state.get("generator_device", "cpu") == self.device.type:
+            self.generator.set_state(gen)
+        else:
+            self.generator.manual_seed(zlib.crc32(gen.numpy().tobytes()))

@@ -1,0 +1,58 @@
+"""The ``grbal`` and ``rebal`` sections of an experiment: the two model-based meta-learning baselines of
+Nagabandi, Clavera et al. (ICLR 2019), "Learning to adapt in dynamic, real-world environments through
+meta-reinforcement learning". Defaults are their released code's (``iclavera/learning_to_adapt``, [L]);
+where the paper ([G]) reads differently, the other reading is an option (docs/baselines.md).
+"""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class GrBALConfig(BaseModel):
+    """GrBAL: a deterministic MLP meta-trained so that one gradient step on the last M real transitions
+    adapts it to the environment at hand (MAML on the dynamics model)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    hidden_sizes: tuple[int, ...] = Field((512, 512, 512), min_length=1, description="ReLU layers of the MLP [L]")
+    past_len: int = Field(16, ge=1, description="M: real transitions the inner step adapts on [L]")
+    future_len: int = Field(16, ge=1, description="K: transitions the adapted model is scored on in meta-training [L]")
+    meta_batch: int = Field(10, ge=1, description="segments (tasks) per outer step [L]")
+    inner_lr: float = Field(1e-3, gt=0.0, description="alpha, the inner step size (its initial value when learned)")
+    # [G]'s Algorithm 1 also meta-trains the update rule's parameters (the step size); [L] keeps it fixed
+    learn_inner_lr: bool = Field(False, description="meta-train log(alpha) with the weights ([G]); False: fixed ([L])")
+    inner_steps: int = Field(1, ge=1, description="gradient steps of the adaptation ([G], [L]: 1)")
+    # False: the full second-order meta-gradient through the inner step ([L] differentiates through it)
+    first_order: bool = Field(False, description="drop the inner gradient's own gradient (first-order MAML)")
+    lr: float = Field(1e-3, gt=0.0, description="Adam's step size of the outer (meta) update [L]")
+    epochs: int = Field(100, ge=1, description="passes per fit; one is ceil(N / (meta_batch (M + K))) outer steps [L]")
+    # [L] stops on a 10 % validation split when the rolling average of the pre-adaptation loss rises; the
+    # protocol has no validation split, so this is off by default
+    early_stop: bool = Field(False, description="hold out 10 % of the episodes and stop when their loss rises [L]")
+    # [L] adapts on the window that ends one transition before the newest (and so starts once M + 2
+    # observations exist); False adapts on the newest M transitions
+    skip_newest: bool = Field(True, description="leave the newest real transition out of the adaptation window [L]")
+
+    @property
+    def adapt_after(self) -> int:
+        """Real transitions an episode needs before the agent adapts (until then it plans with theta)."""
+        return self.past_len + int(self.skip_newest)
+
+
+class ReBALConfig(BaseModel):
+    """ReBAL: an LSTM dynamics model whose hidden state, carried along the episode, is the adaptation."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    hidden: int = Field(256, ge=1, description="LSTM units [L]")
+    lr: float = Field(1e-2, gt=0.0, description="Adam's step size [L]")
+    epochs: int = Field(50, ge=1, description="passes over the shuffled episodes per fit [L]")
+    batch_episodes: int = Field(10, ge=1, description="whole episodes per gradient step [L]")
+    bptt_len: int = Field(100, ge=1, description="truncated backpropagation: chunk length in steps [L]")
+    early_stop: bool = Field(False, description="hold out 10 % of the episodes and stop when their loss rises [L]")
+    # [L] carries the state along the whole episode; [G] phrases it as "consume the past M, predict the
+    # future": window = M re-runs the LSTM from a zero state over the last M real transitions at every step
+    window: int = Field(0, ge=0, description="0: the state of the whole episode so far [L]; M > 0: of its last M transitions [G]")
+    # [L] clips nothing; a cap on the gradient norm helps lr 1e-2 on long episodes (0 = off, as [L])
+    grad_clip: float = Field(0.0, ge=0.0, description="clip the gradient norm at this value; 0 = off [L]")

@@ -49,6 +49,19 @@ def test_planner_benchmark_json(tmp_path):
     assert r["malloc"] and r["command"].startswith("python -m bench.planner")
 
 
+def test_baselines_benchmark_reports_each_method_at_the_paper_configuration():
+    p = run_bench("bench.baselines", "--env", "pendulum", "--calls", "0", "1")
+    assert p.returncode == 0, p.stderr
+    r = json.loads(p.stdout[p.stdout.index("{") :])
+    assert set(r["methods"]) == {"tmcl", "grbal", "rebal"} and r["methods"]["tmcl"]["vs_tmcl"] == 1.0
+    for m in r["methods"].values():
+        assert m["seconds_per_action"] > 0 and m["gflop_per_action"] > 0
+        assert math.isclose(m["gflops"], m["gflop_per_action"] / m["seconds_per_action"], rel_tol=1e-9)
+    # FLOPs counted from the paper configuration: T-MCL's ensemble is several times GrBAL's MLP and ReBAL's LSTM
+    g = {k: v["gflop_per_action"] for k, v in r["methods"].items()}
+    assert g["tmcl"] > 3 * g["grbal"] > 3 * g["rebal"] / 2
+
+
 def test_train_step_benchmark_reports_both_variants():
     p = run_bench("bench.train_step", "--steps", "2", "--blocks", "1", "--no-trainer", "--threads", "1")
     assert p.returncode == 0, p.stderr

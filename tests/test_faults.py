@@ -77,7 +77,7 @@ def assert_same_run(ref: Path, cut: Path) -> None:
         assert {k: v for k, v in ra.items() if not (k.startswith(VARIES) or of_fit(k))} == \
                {k: v for k, v in rb.items() if not (k.startswith(VARIES) or of_fit(k))}
         assert {k: v for k, v in rb.items() if of_fit(k)} == \
-               pytest.approx({k: v for k, v in ra.items() if of_fit(k)}, rel=FIT_REL)
+               pytest.approx({k: v for k, v in ra.items() if of_fit(k)}, rel=FIT_REL, nan_ok=True)
     ca, run_a = only_run(ref)
     cb, run_b = only_run(cut)
     assert run_b.info.status == "FINISHED"
@@ -161,6 +161,43 @@ def test_checkpoint_every_two_iterations_resumes_without_logging_twice(tmp_path,
     assert steps(c, run.info.run_id, "test/return") == STEPS[:1]
     resumed(tmp_path)
     assert_same_run(reference, tmp_path)  # the same run as one checkpointed every iteration
+
+
+# the standard metrics every family logs at every iteration (GrBAL and ReBAL add their own model/ losses)
+STANDARD = ["train/return", "test/return", "test/group0/return", "test/group1/return", "model/loss",
+            "model/assignment_nmi", "model/assignment_purity", "plan/ms_per_action", "time/iteration_s",
+            "test/normalized_return", "test/model_error_1", "test/model_error_10", "train/model_error_1",
+            "train/model_error_10", "worker/restarts"]
+
+
+@pytest.mark.parametrize("method, fault, own", [("grbal", "after_fit:1", ["model/pre_adaptation", "model/inner_lr"]),
+                                                ("rebal", "after_metrics:1", ["model/epochs_run"])])
+def test_baseline_family_runs_every_standard_metric_and_resumes_as_uninterrupted(tmp_path, method, fault, own):
+    """GrBAL and ReBAL through the same driver, workers, checkpoints and MLflow as every method: the smoke
+    run logs every standard metric at every iteration (and its family's losses), its files load, and a run
+    killed at a fault point and resumed is the uninterrupted one."""
+    ref, cut = tmp_path / "ref", tmp_path / "cut"
+    ref.mkdir(), cut.mkdir()
+    out = tmcl("train", *RUN, "--method", method, cwd=ref)
+    assert out.returncode == 0, out.stderr[-3000:]
+    c, run = only_run(ref)
+    assert run.info.run_name == f"{method}-pendulum-s0" and run.data.params["algo"] == method
+    assert not [k for k in run.data.params if k.startswith(("model.", "train."))]  # it reads no such section
+    for key in STANDARD + own:
+        assert steps(c, run.info.run_id, key) == STEPS, key
+    m = run.data.metrics
+    assert m["model/assignment_nmi"] == 0.0 and 0 < m["test/model_error_1"] < m["test/model_error_10"]
+    from tmcl.experiment import load_model, model_from_state
+
+    state = torch.load(ref / "run" / "checkpoints" / "final.pt", weights_only=True)
+    saved = load_model(ref / "run" / "model.pt")
+    trained = model_from_state(state["learner"]["trainer"]["model"])
+    assert type(saved).__name__ == {"grbal": "GrBALModel", "rebal": "ReBALModel"}[method]
+    for k, v in saved.state_dict().items():
+        assert torch.equal(v, trained.state_dict()[k]), k
+    killed_run(cut, fault, "--method", method)
+    resumed(cut)
+    assert_same_run(ref, cut)
 
 
 def test_killed_rollout_worker_is_survived_with_the_same_transitions(tmp_path, reference):

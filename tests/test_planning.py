@@ -496,3 +496,43 @@ def test_planner_on_cuda_matches_cpu():
             out.append(planner.rollout.returns(cand.to(device)).cpu())
     model.to("cpu")
     assert torch.allclose(out[0], out[1], atol=1e-3, rtol=1e-3)
+
+
+def test_random_shooting_returns_the_best_uniform_candidate():
+    from tmcl.planning.cem import random_shooting
+
+    cfg = PlanConfig(optimizer="random_shooting", candidates=500, elites=1, horizon=2)
+    seen = {}
+
+    def score(cand):  # best at a = 0.3 in every step and dimension
+        seen["cand"] = cand.clone()
+        return -(cand - 0.3).square().sum((2, 3))
+
+    best = random_shooting(score, torch.zeros(3, 2, 1), cfg, Noise(torch.Generator().manual_seed(0)))
+    cand = seen["cand"]
+    assert cand.shape == (3, 500, 2, 1) and cand.min() >= -1 and cand.max() <= 1
+    assert cand.std() > 0.5  # uniform over [-1, 1] (std 0.577), not around the warm start
+    for b in range(3):
+        assert torch.equal(best[b], cand[b, score(cand)[b].argmax()])
+    assert (best - 0.3).abs().max() < 0.15
+
+
+def test_the_planner_takes_random_shooting_from_its_config():
+    model = PendulumDynamics([[1.0]])
+    cfg = PlanConfig(optimizer="random_shooting", candidates=300, elites=1, horizon=10, particles_per_member=1)
+    agent = MPCAgent(model, pendulum.SPEC, cfg, seed=0)
+    env = gym.make("tmcl/Pendulum-v0", params=(1.0,))
+    obs, _ = env.reset(seed=0)
+    agent.reset()
+    total = 0.0
+    for _ in range(60):
+        a = agent.act(obs.astype(np.float32))
+        nxt, r, *_ = env.step(a)
+        agent.observe(obs[None], a[None], nxt[None])
+        obs, total = nxt, total + r
+    # against uniformly random actions on the same start (Pendulum rewards are <= 0)
+    env2 = gym.make("tmcl/Pendulum-v0", params=(1.0,))
+    env2.reset(seed=0)
+    rng = np.random.default_rng(0)
+    rand = sum(env2.step(rng.uniform(-1, 1, 1).astype(np.float32))[1] for _ in range(60))
+    assert total > rand + 20, (total, rand)

@@ -10,7 +10,9 @@ Counts, not timings. Per run, from the resolved ``paper`` configuration of each 
 - **fitting**: one fit per iteration on everything collected so far (the data grows by
   ``run.train_episodes`` episodes per iteration), ``train.epochs`` epochs each; an epoch is
   ceil(samples / batch) gradient steps, a sample being an (anchor, target) pair of CaDM's F-step loss
-  (``train.segments=window``) or M transitions of a segment (``random``).
+  (``train.segments=window``) or M transitions of a segment (``random``). GrBAL counts its outer steps,
+  ReBAL its steps on batches of whole episodes (``bench.baselines`` counts their planning FLOPs); their
+  hours use the same steps/s as the ensemble's, although each of their steps is smaller.
 
 Hours divide the counts by a throughput per device: ``--planner-gflops`` (sustained planner GFLOP/s, as
 ``bench.planner`` measures at B = 10) and ``--fit-steps-per-s`` (``Trainer.fit`` gradient steps per
@@ -27,7 +29,7 @@ import re
 from dataclasses import dataclass
 
 from bench.common import RESULTS
-from bench.planner import flop_count
+from bench.baselines import flops_per_call
 from sweeps.registry import SWEEPS
 from tmcl import config
 from tmcl.envs import SPECS
@@ -38,6 +40,13 @@ def gradient_steps(cfg) -> int:
     """Gradient steps of all the fits of one run (see the module docstring)."""
     r, t = cfg.run, cfg.train
     T = r.episode_len or SPECS[cfg.env].episode_len
+    if cfg.algo == "grbal":  # outer steps: ceil(N / (meta_batch (M + K))) per epoch
+        g = cfg.grbal
+        return sum(g.epochs * math.ceil((it + 1) * r.train_episodes * T / (g.meta_batch * (g.past_len + g.future_len)))
+                   for it in range(r.iterations))
+    if cfg.algo == "rebal":  # one step per batch of whole episodes
+        b = cfg.rebal
+        return sum(b.epochs * math.ceil((it + 1) * r.train_episodes / b.batch_episodes) for it in range(r.iterations))
     F = t.cadm_future_len if t.cadm_losses else 1
     pairs_per_episode = sum(min(F, T - s) for s in range(T))
     total = 0
@@ -55,7 +64,7 @@ def per_run(env: str, method: str, overrides: dict) -> dict[str, float]:
     cfg = config.resolve(env, method, "paper", 0, overrides)
     spec, r = SPECS[env], cfg.run
     T = r.episode_len or spec.episode_len
-    flop = flop_count(make_model(cfg), cfg.plan, 1)["total"]
+    flop = flops_per_call(cfg, make_model(cfg), 1)
     train_steps = r.iterations * r.train_episodes * T
     planned_train = (r.iterations - r.random_iterations) * r.train_episodes * T
     planned_eval = r.iterations * r.eval_episodes * len(spec.test_groups) * T

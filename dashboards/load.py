@@ -154,9 +154,9 @@ class RunSet:
             row.update({k: v for k, v in r.data.metrics.items() if k.startswith(ONCE_PREFIX)})
             rows.append(row)
         frame = pd.DataFrame(rows)
-        for k in NUMERIC_PARAMS:  # a family without the key (GrBAL has no heads) gets NaN, never None
+        for k in NUMERIC_PARAMS:  # a family without the key (GrBAL has no heads) gets <NA>, never None
             if k in frame:
-                frame[k] = pd.to_numeric(frame[k], errors="coerce")
+                frame[k] = pd.to_numeric(frame[k], errors="coerce").astype("Int64")
         return frame
 
     # ----- artifacts ---------------------------------------------------------------------------------

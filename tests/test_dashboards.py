@@ -90,9 +90,10 @@ def test_runs_frame_has_final_values_and_params(store, children):
         assert row["random_return"] == pytest.approx(r.data.metrics["test/random_return"])
         assert row["iterations"] == 2 and row["env_steps"] == 80 and row["status"] == "FINISHED"
         assert row["parent_run_id"] == store["parent"]
-        for key in PARAMS_OF_INTEREST:
-            assert str(row[key]) == params[key]
-        assert isinstance(row["model.num_heads"], int | np.integer)
+        for key in PARAMS_OF_INTEREST:  # GrBAL and ReBAL read no model or train section: not logged, <NA>
+            assert str(row[key]) == params[key] if key in params else pd.isna(row[key]), key
+        if "model.num_heads" in params:
+            assert isinstance(row["model.num_heads"], int | np.integer)
     assert set(runs.loc[runs["method"] == "pets", "model.num_heads"]) == {1}
     assert set(runs.loc[runs["method"] == "mcl", "train.segment_len"]) == {1}
 
@@ -220,10 +221,11 @@ def test_configs_compared_are_the_keys_that_differ(children, cli_report):
     _, out = cli_report
     diff = pd.read_csv(out / "configs.csv", index_col="run")
     params = [r.data.params for r in children]
-    differ = {k for k in params[0] if len({p.get(k) for p in params}) > 1}
+    keys = set().union(*params)  # GrBAL and ReBAL log their own sections, not model or train
+    differ = {k for k in keys if len({p.get(k) for p in params}) > 1}
     assert set(diff.columns) == differ
     assert {"method", "seed", "model.num_heads", "model.context_at", "train.segment_len",
-            "plan.head_selection"} <= differ and "plan.horizon" not in differ
+            "plan.head_selection", "algo", "grbal.past_len", "rebal.hidden"} <= differ and "plan.horizon" not in differ
 
 
 def test_train_summary_points_to_a_working_report(store, children, capsys):

@@ -81,6 +81,19 @@ def test_history_has_one_row_per_run_and_iteration_with_mlflows_values(store, ch
         assert list(rows["iteration"]) == [0, 1] and list(rows["env_steps"]) == [40, 80]
 
 
+def test_every_method_of_the_sweep_logs_every_standard_metric_at_every_iteration(store, children):
+    """The ensemble methods, GrBAL and ReBAL alike: one driver, one set of metrics (plus each family's own)."""
+    from test_faults import STANDARD
+
+    c = store["client"]
+    own = {"grbal": ["model/pre_adaptation", "model/inner_lr", "model/epochs_run"], "rebal": ["model/epochs_run"]}
+    for r in children:
+        method = r.data.tags["method"]
+        for key in STANDARD + own.get(method, []):
+            assert sorted(m.step for m in c.get_metric_history(r.info.run_id, key)) == [40, 80], (method, key)
+        assert r.data.params.get("algo") == {"grbal": "grbal", "rebal": "rebal"}.get(method, "ensemble")
+
+
 def test_runs_frame_has_final_values_and_params(store, children):
     runs = select(store["uri"], sweep=store["parent"]).runs.set_index("run_id")
     c = store["client"]

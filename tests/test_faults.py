@@ -170,8 +170,11 @@ STANDARD = ["train/return", "test/return", "test/group0/return", "test/group1/re
             "train/model_error_10", "worker/restarts"]
 
 
-@pytest.mark.parametrize("method, fault, own", [("grbal", "after_fit:1", ["model/pre_adaptation", "model/inner_lr"]),
-                                                ("rebal", "after_metrics:1", ["model/epochs_run"])])
+@pytest.mark.parametrize("method, fault, own", [
+    ("grbal", "after_fit:1", ["model/pre_adaptation", "model/inner_lr"]),
+    # slow: kept out of the default suite's 20 minutes (its smoke run is in test_dashboards' compare sweep)
+    pytest.param("rebal", "after_metrics:1", ["model/epochs_run"], marks=pytest.mark.slow),
+])
 def test_baseline_family_runs_every_standard_metric_and_resumes_as_uninterrupted(tmp_path, method, fault, own):
     """GrBAL and ReBAL through the same driver, workers, checkpoints and MLflow as every method: the smoke
     run logs every standard metric at every iteration (and its family's losses), its files load, and a run

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from tmcl.baselines.pearl import (
@@ -97,3 +98,129 @@ def test_networks_are_reproducible_from_their_seed():
     assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values(), strict=True))
     c = PEARLNetworks(3, 1, SMALL, seed=5)
     assert not torch.equal(a.state_dict()["q1.0.weight"], c.state_dict()["q1.0.weight"])
+
+
+# ----- PEARL under the protocol ----------------------------------------------------------------------
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+
+from tmcl import config  # noqa: E402
+from tmcl.baselines.pearl import PEARLAgent, PEARLModel, PEARLTrainer, is_prior  # noqa: E402
+from tmcl.collect import collect, collect_explored  # noqa: E402
+from tmcl.data import TrajectoryStore  # noqa: E402
+from tmcl.envs import pendulum  # noqa: E402
+from tmcl.experiment import load_model, make_agent, make_model, make_trainer  # noqa: E402
+
+PCFG = PEARLConfig(latent_dim=3, encoder_hidden=(16,), hidden=(16, 16), meta_batch=3, batch_size=8,
+                   context_batch=5, explore_episodes=2)
+
+
+def test_the_prior_episodes_are_a_fraction_of_the_seeds():
+    frac = np.mean([is_prior(s, 0.4) for s in range(2000)])
+    assert 0.37 < frac < 0.43 and not any(is_prior(s, 0.0) for s in range(50)) and all(is_prior(s, 1.0) for s in range(50))
+
+
+def _store(seeds_params, steps=12, seed=0):
+    rng = np.random.default_rng(seed)
+    store = TrajectoryStore(3, 1)
+    for s, p in seeds_params:
+        store.add(rng.normal(size=(steps + 1, 3)), rng.uniform(-1, 1, (steps, 1)), rng.normal(size=steps), p,
+                  terminated=False, seed=s)
+    return store
+
+
+def test_fits_take_updates_per_new_step_and_bank_each_tasks_newest_context():
+    model = PEARLModel(3, 1, PCFG, seed=0)
+    trainer = PEARLTrainer(model, PCFG, seed=0, random_iterations=1)
+    store = _store([(s, p) for s, p in zip(range(6), [1.0, 2.0] * 3, strict=True)])
+    r = trainer.fit(store, 0)  # iteration 0 (random): every episode is context
+    assert r.losses["updates"] == round(PCFG.updates_per_step * 72) and all(np.isfinite(list(r.losses.values())))
+    assert model.bank_params.tolist() == [1.0, 2.0] and model.bank_count.tolist() == [24, 24]  # 2 newest each
+    ctx = model.task_context(2.0)
+    f = store.flat
+    rows = [*range(36, 48), *range(60, 72)]  # episodes 3 and 5 (param 2.0), in store order
+    want = torch.cat([f["obs"][rows], f["act"][rows], f["reward"][rows, None], f["next_obs"][rows]], -1)
+    torch.testing.assert_close(ctx, want)
+    # iteration 1: new episodes count as context only where their seed says prior
+    new = [s for s in range(100, 140) if not is_prior(s, PCFG.prior_frac)][:2]
+    for s in new:
+        store.add(np.zeros((13, 3)), np.zeros((12, 1)), np.zeros(12), 1.0, seed=s)
+    r = trainer.fit(store, 1)
+    assert r.losses["updates"] == round(PCFG.updates_per_step * 24)
+    assert model.bank_count.tolist() == [24, 24]  # the posterior episodes are not context
+    torch.testing.assert_close(model.task_context(1.0)[:, :3], f["obs"][[*range(24, 36), *range(48, 60)]])
+
+
+def test_model_with_its_bank_saves_loads_and_reaches_the_workers(tmp_path):
+    cfg = config.resolve("pendulum", "pearl", "smoke")
+    model = make_model(cfg)
+    trainer = make_trainer(cfg, model)
+    trainer.fit(_store([(1, 1.0), (2, 1.5)]), 0)
+    model.save(tmp_path / "m.pt")
+    again = load_model(tmp_path / "m.pt")
+    assert isinstance(again, PEARLModel) and torch.equal(again.bank_context, model.bank_context)
+    worker_side = make_model(cfg)  # a worker's fresh model loads the learner's weights, bank and all
+    worker_side.load_state_dict(model.state_dict())
+    assert torch.equal(worker_side.bank_count, model.bank_count)
+    state = trainer.state_dict()
+    other = make_trainer(cfg, make_model(cfg))
+    other.load_state_dict(state)
+    assert (other.seen, other.context_upto) == (trainer.seen, trainer.context_upto)
+
+
+class Recorder(PEARLAgent):
+    """A PEARL agent that records the parameter and first observation of every episode it starts."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.log = []
+
+    def begin_episodes(self, seeds, infos):
+        self.log.append((self.mode, [float(i["param"]) for i in infos]))
+        super().begin_episodes(seeds, infos)
+
+
+def test_evaluation_explores_on_the_scored_episodes_parameter_then_scores_the_same_episode():
+    model = PEARLModel(3, 1, PCFG, seed=0)
+    agent = Recorder(model, pendulum.SPEC.reward, 2)
+    envs = [gym.make("tmcl/Pendulum-v0", split="test", test_group=1) for _ in range(2)]
+    seeds = [11, 12, 13]
+    eps, stats, explored = collect_explored(envs, seeds, agent, 2, lambda p: gym.make("tmcl/Pendulum-v0", params=(p,)),
+                                            lambda s, j: 1000 * s + j, episode_len=15)
+    plain, _ = collect([gym.make("tmcl/Pendulum-v0", split="test", test_group=1) for _ in range(2)], seeds, None,
+                       episode_len=15)
+    assert [e.param for e in eps] == [e.param for e in plain] and [e.seed for e in eps] == seeds
+    for a, b in zip(eps, plain, strict=True):  # the same initial state as any method's test episode
+        np.testing.assert_array_equal(a.obs[0], b.obs[0])
+    modes = [m for m, _ in agent.log]
+    assert modes == ["explore", "explore", "exploit", "explore", "explore", "exploit"]
+    for i in range(0, 6, 3):  # exploration on the scored episodes' parameters
+        assert agent.log[i][1] == agent.log[i + 1][1] == agent.log[i + 2][1]
+    assert explored == 2 * 15 * 3 and stats.steps == 15 * 3  # exploration steps are counted apart
+    assert agent.mode == "train"
+
+
+def test_the_posterior_uses_the_exploration_and_the_scored_episode_is_deterministic():
+    model = PEARLModel(3, 1, PCFG, seed=0)
+    agent = PEARLAgent(model, pendulum.SPEC.reward, 1)
+    agent.start_exploration()
+    env = gym.make("tmcl/Pendulum-v0", params=(1.0,))
+    collect([env], [5], agent, episode_len=10)
+    assert sum(len(r) for r in agent.kept[0]) == 10
+    kept = torch.cat(agent.kept[0])
+    agent.exploit()
+    torch.testing.assert_close(agent.z[0], model.nets.encoder.posterior(kept[None])[0][0])
+    obs = np.zeros((1, 3), np.float32)
+    assert np.array_equal(agent.act(obs), agent.act(obs))  # deterministic when scored
+
+
+def test_pearl_reads_no_planner_and_lists_as_a_method():
+    from tmcl.methods import METHODS
+
+    cfg = config.resolve("pendulum", "pearl", "smoke")
+    assert METHODS["pearl"].algo == "pearl" and cfg.algo == "pearl"
+    assert not [k for k in cfg.flat() if k.startswith(("plan.", "model.", "train."))]
+    with pytest.raises(config.ConfigError, match="does not read the section plan"):
+        config.resolve("pendulum", "pearl", "smoke", overrides=["plan.horizon=5"])
+    agent = make_agent(cfg, make_model(cfg), 2)
+    assert agent.explore_episodes == cfg.pearl.explore_episodes == 1

@@ -271,6 +271,7 @@ class Experiment:
             "steps": sum(r["steps"] for r in results),
             "plan_seconds": sum(r["plan_seconds"] for r in results),
             "planned_actions": sum(r["planned_actions"] for r in results),
+            "explore_steps": sum(r.get("explore_steps", 0) for r in results),
             "model_error": ErrorSums(),
         }
         for r in results:
@@ -433,17 +434,20 @@ class Experiment:
         errors; their means over groups) and, with ``run.eval_train_episodes``, on training parameters.
         Returns (metrics, planning seconds, planned actions)."""
         cfg, row = self.cfg, {}
-        plan_s, planned, group_returns = 0.0, 0, []
+        plan_s, planned, group_returns, explored = 0.0, 0, [], 0
         for g in range(len(self.spec.test_groups) if cfg.run.eval_episodes else 0):
             teps, tst = self.collect("test", "test", g, cfg.run.eval_episodes, it, False, it + 1, weights_ref,
                                      model_error=True)
             plan_s, planned = plan_s + tst["plan_seconds"], planned + tst["planned_actions"]
+            explored += tst["explore_steps"]
             group_returns.append(float(np.mean([np.sum(e["reward"]) for e in teps])))
             row[f"test/group{g}/return"] = group_returns[-1]
             row.update(_errors(tst["model_error"], refs["scale"]["test"][g], f"test/group{g}/"))
             if refs["true_dynamics"] is not None:
                 row[f"test/group{g}/normalized_return"] = normalized_return(
                     group_returns[-1], refs["random"][g], refs["true_dynamics"][g])
+        if explored:  # an agent that explores before it is scored (PEARL): not training steps
+            row["test/explore_steps"] = explored
         if group_returns:
             row["test/return"] = float(np.mean(group_returns))
             for key in ["normalized_return"] + [f"model_error_{k}" for k in cfg.run.model_error_steps]:
@@ -454,6 +458,8 @@ class Experiment:
             eteps, etst = self.collect("eval_train", "train", None, cfg.run.eval_train_episodes, it, False,
                                        it + 1, weights_ref, model_error=True)
             row["eval_train/return"] = float(np.mean([np.sum(e["reward"]) for e in eteps]))
+            if etst["explore_steps"]:
+                row["eval_train/explore_steps"] = etst["explore_steps"]
             row.update(_errors(etst["model_error"], refs["scale"]["train"], "train/"))
         return row, plan_s, planned
 

@@ -44,7 +44,8 @@ class Learner:
     def add(self, episodes: list[dict]) -> int:
         """Append episodes (dicts of ``tmcl.collect.Episode``); returns the store's transition count."""
         for ep in episodes:
-            self.store.add(np.array(ep["obs"]), np.array(ep["act"]), np.array(ep["reward"]), ep["param"])
+            self.store.add(np.array(ep["obs"]), np.array(ep["act"]), np.array(ep["reward"]), ep["param"],
+                           bool(ep.get("terminated", False)), int(ep.get("seed", -1)))
         return len(self.store)
 
     def fit(self, iteration: int) -> dict:

@@ -13,9 +13,17 @@ import numpy as np
 import torch
 
 from tmcl import envs as tenvs
-from tmcl.collect import collect
+from tmcl.collect import collect, collect_explored
 from tmcl.config import ExperimentConfig
-from tmcl.experiment import make_agent, make_envs, make_model, model_errors, resolve_device, set_threads
+from tmcl.experiment import (
+    derive_seed,
+    make_agent,
+    make_envs,
+    make_model,
+    model_errors,
+    resolve_device,
+    set_threads,
+)
 from tmcl.models import TrueDynamics
 from tmcl.planning import MPCAgent, Noise
 
@@ -94,13 +102,21 @@ class RolloutWorker:
                 agent = _FaultAfter(agent, max(1, steps // 2), iteration)
             else:
                 on_episode = lambda _ep: faults.hit("worker_mid_chunk", iteration)  # noqa: E731
-        episodes, stats = collect(envs, seeds, agent, episode_len=self.cfg.run.episode_len, on_episode=on_episode)
+        explored = 0
+        if agent is not None and getattr(agent, "explore_episodes", 0) and phase in ("test", "eval_train"):
+            # an agent that explores before it is scored (PEARL): episodes on the same parameter first
+            episodes, stats, explored = collect_explored(
+                envs, seeds, agent, agent.explore_episodes, lambda p: tenvs.make(self.cfg.env, params=(p,)),
+                lambda s, j: derive_seed(s, 977, j), episode_len=self.cfg.run.episode_len)
+        else:
+            episodes, stats = collect(envs, seeds, agent, episode_len=self.cfg.run.episode_len, on_episode=on_episode)
         out = {
             "episodes": [ep.to_dict() for ep in episodes],
             "steps": stats.steps,
             "plan_seconds": stats.plan_seconds,
             "planned_actions": stats.planned_actions,
             "worker_index": self.worker_index,
+            "explore_steps": explored,
         }
         if model_error_steps and not random_actions:
             noise = Noise(torch.Generator(device=self.device).manual_seed(noise_seed))

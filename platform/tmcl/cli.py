@@ -109,7 +109,7 @@ def _summary(summary) -> None:
     print(line)
     print(f"run dir: {summary.run_dir}   MLflow run: {summary.run_id}")
     print(f"browse it:  mlflow ui --backend-store-uri {summary.tracking_uri}")
-    print(f"its model:  mlflow.pytorch.load_model('runs:/{summary.run_id}/model')  (called as model(obs, act, context))")
+    print(f"its model:  mlflow.pytorch.load_model('runs:/{summary.run_id}/model')  (the ensemble's: model(obs, act, context); GrBAL's, ReBAL's, PEARL's: docs/baselines.md)")
     print(f"report: tmcl report --runs {summary.run_id} --tracking-uri {summary.tracking_uri} --out reports/{summary.run_id}")
 
 

@@ -114,6 +114,8 @@ def _round(envs, seeds, agent, episode_len, stats: CollectStats) -> list[Episode
     terminated = np.zeros(n, dtype=bool)
     if agent is not None:
         agent.reset()
+        if hasattr(agent, "begin_episodes"):  # an agent that reads each episode's seed and reset info (PEARL)
+            agent.begin_episodes(list(seeds), [info for _, info in first])
         padded = np.zeros((agent.num_envs, obs.shape[1]), dtype=np.float32)
     t = 0
     while active.any() and (episode_len is None or t < episode_len):
@@ -127,6 +129,7 @@ def _round(envs, seeds, agent, episode_len, stats: CollectStats) -> list[Episode
             stats.plan_calls += 1
             stats.planned_actions += int(active.sum())
         next_obs = obs.copy()
+        was_active = active.copy()
         for i in np.flatnonzero(active):
             o, r, term, trunc, _ = envs[i].step(actions[i])
             next_obs[i] = o
@@ -138,6 +141,10 @@ def _round(envs, seeds, agent, episode_len, stats: CollectStats) -> list[Episode
                 active[i] = False
                 terminated[i] = term
         if agent is not None:
+            if hasattr(agent, "set_active"):  # which rows of the coming observe are real transitions
+                stepped = np.zeros(agent.num_envs, dtype=bool)
+                stepped[:n] = was_active
+                agent.set_active(stepped)
             padded_next = padded.copy()
             padded_next[:n] = next_obs
             act_full = np.zeros((agent.num_envs, act_dim), dtype=np.float32)
@@ -156,3 +163,38 @@ def _round(envs, seeds, agent, episode_len, stats: CollectStats) -> list[Episode
         )
         for i in range(n)
     ]
+
+
+def collect_explored(
+    envs: Sequence[gym.Env],
+    seeds: Sequence[int],
+    agent,
+    explore_episodes: int,
+    pinned_env: Callable[[float], gym.Env],
+    explore_seed: Callable[[int, int], int],
+    episode_len: int | None = None,
+) -> tuple[list[Episode], CollectStats, int]:
+    """Evaluation episodes of an agent that explores first (PEARL): for each seed, the parameter p it
+    draws on its env, then ``explore_episodes`` episodes on ``pinned_env(p)`` from seeds
+    ``explore_seed(seed, j)`` (``agent.start_exploration``: their transitions are its context), then the
+    scored episode on the env itself from ``seed`` (``agent.exploit``), so its parameter and initial state
+    are those of every other method's episode of that seed. Returns the scored episodes, their stats, and
+    the exploration's env steps (not training steps)."""
+    episodes: list[Episode] = []
+    stats = CollectStats()
+    explored = 0
+    b = len(envs)
+    for lo in range(0, len(seeds), b):
+        chunk = list(seeds[lo : lo + b])
+        params = [float(envs[i].reset(seed=int(s))[1]["param"]) for i, s in enumerate(chunk)]
+        pinned = [pinned_env(p) for p in params]
+        agent.start_exploration()
+        for j in range(explore_episodes):
+            eps = _round(pinned, [explore_seed(s, j) for s in chunk], agent, episode_len, CollectStats())
+            explored += sum(e.length for e in eps)
+        agent.exploit()
+        episodes += _round(envs, chunk, agent, episode_len, stats)
+        agent.end_evaluation()
+        for env in pinned:
+            env.close()
+    return episodes, stats, explored

@@ -15,7 +15,7 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from tmcl.baselines.config import GrBALConfig, ReBALConfig
+from tmcl.baselines.config import GrBALConfig, PEARLConfig, ReBALConfig
 from tmcl.models.config import ModelConfig
 from tmcl.planning.config import PlanConfig
 from tmcl.training.config import TrainConfig
@@ -81,12 +81,13 @@ class ExperimentConfig(BaseModel):
     seed: int = Field(0, ge=0)
     # the algorithm family: which model, trainer and agent the factories of tmcl.experiment build; the
     # method fixes it (ALGO_SECTIONS: the sections each family reads)
-    algo: Literal["ensemble", "grbal", "rebal"] = "ensemble"
+    algo: Literal["ensemble", "grbal", "rebal", "pearl"] = "ensemble"
     model: ModelConfig = ModelConfig()
     train: TrainConfig = TrainConfig()
     plan: PlanConfig = PlanConfig()
     grbal: GrBALConfig = GrBALConfig()
     rebal: ReBALConfig = ReBALConfig()
+    pearl: PEARLConfig = PEARLConfig()
     run: RunConfig = RunConfig()
 
     @property
@@ -109,6 +110,7 @@ SECTIONS: dict[str, type[BaseModel]] = {
     "plan": PlanConfig,
     "grbal": GrBALConfig,
     "rebal": ReBALConfig,
+    "pearl": PEARLConfig,
     "run": RunConfig,
 }
 TOP_KEYS = ("env", "method", "preset", "seed", "algo")
@@ -117,6 +119,7 @@ ALGO_SECTIONS: dict[str, tuple[str, ...]] = {
     "ensemble": ("model", "train", "plan", "run"),
     "grbal": ("grbal", "plan", "run"),
     "rebal": ("rebal", "plan", "run"),
+    "pearl": ("pearl", "run"),  # model-free: no planner
 }
 
 

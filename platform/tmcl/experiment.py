@@ -44,16 +44,18 @@ def chunk_seed(seed: int, iteration: int, phase: str, group: int, chunk: int) ->
 
 
 def _baseline(algo: str):
-    from tmcl.baselines import grbal, rebal
+    from tmcl.baselines import grbal, pearl, rebal
 
-    return {"grbal": grbal, "rebal": rebal}[algo]
+    return {"grbal": grbal, "rebal": rebal, "pearl": pearl}[algo]
 
 
 def _model_classes() -> dict[str, type]:
     from tmcl.baselines.grbal import GrBALModel
+    from tmcl.baselines.pearl import STATE_FORMAT as PEARL_FORMAT
+    from tmcl.baselines.pearl import PEARLModel
     from tmcl.baselines.rebal import ReBALModel
 
-    return {c.STATE_FORMAT: c for c in (GrBALModel, ReBALModel)} | {
+    return {c.STATE_FORMAT: c for c in (GrBALModel, ReBALModel)} | {PEARL_FORMAT: PEARLModel} | {
         "tmcl.models.DynamicsEnsemble/1": DynamicsEnsemble
     }
 
@@ -65,6 +67,8 @@ def make_model(cfg: ExperimentConfig):
         return _baseline("grbal").GrBALModel(spec.transforms, spec.act_dim, cfg.grbal, seed=seed)
     if cfg.algo == "rebal":
         return _baseline("rebal").ReBALModel(spec.transforms, spec.act_dim, cfg.rebal, seed=seed)
+    if cfg.algo == "pearl":
+        return _baseline("pearl").PEARLModel(spec.obs_dim, spec.act_dim, cfg.pearl, seed=seed)
     return DynamicsEnsemble(spec.transforms, spec.act_dim, cfg.model, seed=seed)
 
 
@@ -74,12 +78,19 @@ def make_trainer(cfg: ExperimentConfig, model, device: torch.device | str = "cpu
         return _baseline("grbal").GrBALTrainer(model, cfg.grbal, seed=seed, device=device)
     if cfg.algo == "rebal":
         return _baseline("rebal").ReBALTrainer(model, cfg.rebal, seed=seed, device=device)
+    if cfg.algo == "pearl":
+        return _baseline("pearl").PEARLTrainer(model, cfg.pearl, seed=seed, device=device,
+                                               random_iterations=cfg.run.random_iterations)
     return Trainer(model, cfg.train, seed=seed, device=device)
 
 
 def model_errors(cfg: ExperimentConfig, model, episodes, steps, noise, device: torch.device | str = "cpu"):
     """The k-step model errors (``tmcl.planning.model_error``) of the family's model on real episodes,
-    adapted at every start as its agent adapts."""
+    adapted at every start as its agent adapts. PEARL has no dynamics model: none."""
+    if cfg.algo == "pearl":
+        from tmcl.planning.model_error import ErrorSums
+
+        return ErrorSums()
     if cfg.algo in ("grbal", "rebal"):
         return _baseline(cfg.algo).model_errors(model, cfg.plan, episodes, steps, noise, device)
     return kstep_errors(model, cfg.plan, episodes, steps, noise, device)
@@ -104,10 +115,12 @@ def make_envs(cfg: ExperimentConfig, split: str, test_group: int | None, n: int)
     return [tenvs.make(cfg.env, split=split, test_group=test_group) for _ in range(n)]
 
 
-def make_agent(cfg: ExperimentConfig, model, num_envs: int, device: torch.device | str = "cpu") -> MPCAgent:
+def make_agent(cfg: ExperimentConfig, model, num_envs: int, device: torch.device | str = "cpu"):
     spec = tenvs.spec(cfg.env)
     if cfg.algo in ("grbal", "rebal"):
         return _baseline(cfg.algo).make_agent(model, spec, cfg.plan, num_envs, device)
+    if cfg.algo == "pearl":
+        return _baseline("pearl").PEARLAgent(model, spec.reward, num_envs, device)
     return MPCAgent(model, spec, cfg.plan, num_envs=num_envs, device=device, seed=0)
 
 

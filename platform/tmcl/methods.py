@@ -1,7 +1,7 @@
 """The methods of docs/paper-and-code.md §6 as registered data: an algorithm family and config overrides.
 
 Within the ``ensemble`` family a method is not a code path: the trainer and the planner read only the
-configuration, so a method there is exactly the keys it changes. GrBAL and ReBAL are families of their
+configuration, so a method there is exactly the keys it changes. GrBAL, ReBAL and PEARL are families of their
 own (``algo``, docs/baselines.md), with their own model, trainer and agent. ``check`` refuses an override that would turn a method into
 something else (e.g. ``model.num_heads=3`` on PETS), so a run's method tag can be trusted.
 """
@@ -114,6 +114,13 @@ METHODS: dict[str, Method] = {
             "LSTM dynamics model whose state, carried along the episode, adapts it; CEM planning",
             {},
             algo="rebal",
+        ),
+        _method(
+            "pearl",
+            "PEARL",
+            "model-free meta-RL: a probabilistic context encoder infers z, SAC conditioned on z acts",
+            {},
+            algo="pearl",
         ),
     ]
 }

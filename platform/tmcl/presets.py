@@ -1,6 +1,7 @@
 """Presets: registered data that scale an experiment to the hardware at hand.
 
 - ``paper``: the exact configuration of the paper (docs/paper-and-code.md), for GPU clusters.
+- ``converge``: ``paper`` for 100 iterations, the paper's "performance at convergence" (GPU clusters).
 - ``cpu``: reduced so that one Pendulum or CartPoleSwingUp run fits in about an hour on 2 cores.
 - ``quick``: the main job (``make run``), minutes on 2 cores, and still learns.
 - ``study``: the three-seed CPU study (``tmcl sweep study``), sized to run whole in under 90 minutes.
@@ -43,6 +44,10 @@ PRESETS: dict[str, Preset] = {
     p.name: p
     for p in [
         _preset("paper", "the paper's exact configuration (GPU clusters)", {}, _PENDULUM_EPOCHS),
+        # the paper's Fig. 3 dotted lines ("performance at convergence") give no length: 10x the protocol's
+        # 10 iterations, the paper's configuration otherwise (GPU clusters)
+        _preset("converge", "the paper's configuration run 10x longer (100 iterations): performance at convergence",
+                {"run.iterations": 100}, _PENDULUM_EPOCHS),
         _preset(
             "cpu",
             "reduced planner and budgets: a Pendulum/CartPoleSwingUp run in about an hour on 2 cores",
@@ -55,6 +60,10 @@ PRESETS: dict[str, Preset] = {
                 "train.epochs": 20,
                 "grbal.epochs": 50,
                 "rebal.epochs": 25,
+                # [O]'s 0.8 updates per env step of 3 x 300 networks on 10 tasks is GPU work: half the tasks,
+                # a quarter of the updates
+                "pearl.meta_batch": 5,
+                "pearl.updates_per_step": 0.2,
                 "run.envs_per_worker": 10,
             },
             _PENDULUM_EPOCHS,
@@ -75,6 +84,11 @@ PRESETS: dict[str, Preset] = {
                 "grbal.hidden_sizes": [128, 128, 128],
                 "grbal.epochs": 50,
                 "rebal.hidden": 128,
+                "pearl.hidden": [128, 128, 128],
+                "pearl.encoder_hidden": [128, 128, 128],
+                "pearl.meta_batch": 4,
+                "pearl.batch_size": 128,
+                "pearl.updates_per_step": 0.25,
                 "run.iterations": 5,
                 "run.train_episodes": 4,
                 "run.eval_episodes": 4,
@@ -104,6 +118,13 @@ PRESETS: dict[str, Preset] = {
                 "rebal.hidden": 16,
                 "rebal.epochs": 2,
                 "rebal.bptt_len": 8,
+                "pearl.hidden": [32, 32],
+                "pearl.encoder_hidden": [32],
+                "pearl.meta_batch": 2,
+                "pearl.batch_size": 16,
+                "pearl.context_batch": 8,
+                "pearl.updates_per_step": 0.25,
+                "pearl.explore_episodes": 1,
                 "run.iterations": 2,
                 "run.train_episodes": 2,
                 "run.eval_episodes": 1,

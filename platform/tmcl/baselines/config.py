@@ -1,10 +1,12 @@
-"""The ``grbal`` and ``rebal`` sections of an experiment: the two model-based meta-learning baselines of
+"""The ``grbal``, ``rebal`` and ``pearl`` sections of an experiment: the two model-based meta-learning baselines of
 Nagabandi, Clavera et al. (ICLR 2019), "Learning to adapt in dynamic, real-world environments through
 meta-reinforcement learning". Defaults are their released code's (``iclavera/learning_to_adapt``, [L]);
 where the paper ([G]) reads differently, the other reading is an option (docs/baselines.md).
 """
 
 from __future__ import annotations
+
+from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -56,3 +58,32 @@ class ReBALConfig(BaseModel):
     window: int = Field(0, ge=0, description="0: the state of the whole episode so far [L]; M > 0: of its last M transitions [G]")
     # [L] clips nothing; a cap on the gradient norm helps lr 1e-2 on long episodes (0 = off, as [L])
     grad_clip: float = Field(0.0, ge=0.0, description="clip the gradient norm at this value; 0 = off [L]")
+
+
+class PEARLConfig(BaseModel):
+    """[O]'s defaults (``configs/default.py``, the rand-params configs)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    latent_dim: int = Field(5, ge=1, description="z's dimension [O]")
+    encoder_hidden: tuple[int, ...] = Field((200, 200, 200), min_length=1, description="encoder MLP [O]")
+    hidden: tuple[int, ...] = Field((300, 300, 300), min_length=1, description="Q, V and policy MLPs [O]")
+    reward_scale: float = Field(5.0, gt=0.0, description="rewards times this in the Q target: SAC's temperature [O]")
+    discount: float = Field(0.99, gt=0.0, le=1.0)
+    tau: float = Field(0.005, gt=0.0, le=1.0, description="Polyak rate of the target V")
+    lr: float = Field(3e-4, gt=0.0, description="Adam, every network [O]")
+    kl_weight: float = Field(0.1, ge=0.0, description="lambda of the KL term (oyster#24: it matters) [O]")
+    meta_batch: int = Field(10, ge=1, description="tasks per gradient step ([O] rand-params: 10)")
+    batch_size: int = Field(256, ge=1, description="RL transitions per task per step [O]")
+    context_batch: int = Field(100, ge=1, description="context transitions per task per step [O]")
+    policy_mean_reg: float = Field(1e-3, ge=0.0)
+    policy_std_reg: float = Field(1e-3, ge=0.0)
+    # the protocol's side (docs/baselines.md, PEARL): which training episodes act with z ~ prior (and feed
+    # the encoder's context) - a fraction, drawn by the episode's seed - the others with z ~ the posterior
+    # of their task's newest context; the fit's gradient steps per env step collected this iteration
+    prior_frac: float = Field(0.4, ge=0.0, le=1.0, description="training episodes acting with z ~ prior [O]: 400 of 1000 steps")
+    updates_per_step: float = Field(0.8, gt=0.0, description="gradient steps per env step collected [O]: 4000 per 5000")
+    context_episodes: int = Field(2, ge=1, description="a task's context: its newest prior episodes [O]: 400 steps")
+    explore_episodes: int = Field(2, ge=0, description="evaluation: episodes with z ~ prior before the scored one [O]")
+    # "all": the posterior of every exploration transition [O]; "sampled": of context_batch of them, as in training
+    eval_context: Literal["all", "sampled"] = Field("all", description="the scored episode's context [O]: all")

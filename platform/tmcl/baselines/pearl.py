@@ -10,45 +10,38 @@ SAC in its value-function version, as [O]: twin Q(s, a, z), V(s, z) and a Polyak
 tanh-Gaussian policy pi(a | s, z); the temperature is set by the reward scale. z is reparameterized and
 reaches the encoder only through the Q loss and the KL term; V and the policy see it detached.
 
-This module is the algorithm (networks, losses, one gradient step). The protocol's collection and
-evaluation around it (per-task context, exploration episodes) are not wired into the runtime yet:
-``tmcl methods`` does not list PEARL.
+Under the protocol (docs/baselines.md, PEARL): the training parameter is the task id; a task's context
+is its newest ``context_episodes`` prior episodes (all episodes of the random iterations count as prior),
+shipped to the workers with the weights (:class:`PEARLModel`'s context bank); a training episode acts with
+z ~ prior (a ``prior_frac`` of them, drawn by the episode's seed) or z ~ the posterior of its task's
+context; an evaluation episode follows ``explore_episodes`` episodes on the same parameter with z ~ prior
+whose transitions are its context (``tmcl.collect.collect_explored``), and acts deterministically.
 """
 
 from __future__ import annotations
 
 import copy
 import math
+import os
 from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
-from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
+
+from ..data import TrajectoryStore
+from ..durable import atomic_save
+from ..planning.noise import Noise
+from ..training.trainer import FitResult, to_cpu
+from .common import trivial_fit
+from .config import PEARLConfig
 
 VAR_FLOOR = 1e-7  # [O]'s clamp of each factor's sigma^2
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # [O]'s clip of the policy's log-std
 TANH_EPS = 1e-6  # [O]'s epsilon in log(1 - tanh(u)^2 + eps)
-
-
-class PEARLConfig(BaseModel):
-    """[O]'s defaults (``configs/default.py``, the rand-params configs)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    latent_dim: int = Field(5, ge=1, description="z's dimension [O]")
-    encoder_hidden: tuple[int, ...] = Field((200, 200, 200), min_length=1, description="encoder MLP [O]")
-    hidden: tuple[int, ...] = Field((300, 300, 300), min_length=1, description="Q, V and policy MLPs [O]")
-    reward_scale: float = Field(5.0, gt=0.0, description="rewards times this in the Q target: SAC's temperature [O]")
-    discount: float = Field(0.99, gt=0.0, le=1.0)
-    tau: float = Field(0.005, gt=0.0, le=1.0, description="Polyak rate of the target V")
-    lr: float = Field(3e-4, gt=0.0, description="Adam, every network [O]")
-    kl_weight: float = Field(0.1, ge=0.0, description="lambda of the KL term (oyster#24: it matters) [O]")
-    meta_batch: int = Field(10, ge=1, description="tasks per gradient step ([O] rand-params: 10)")
-    batch_size: int = Field(256, ge=1, description="RL transitions per task per step [O]")
-    context_batch: int = Field(100, ge=1, description="context transitions per task per step [O]")
-    policy_mean_reg: float = Field(1e-3, ge=0.0)
-    policy_std_reg: float = Field(1e-3, ge=0.0)
 
 
 def mlp(sizes: Sequence[int]) -> nn.Sequential:
@@ -198,10 +191,11 @@ class PEARLUpdate:
             "policy": torch.optim.Adam(nets.policy.parameters(), lr=lr),
         }
 
-    def step(self, context, obs, act, reward, next_obs, done) -> dict[str, float]:
-        """One step as [O]'s ``_take_step``: one z per task for every loss."""
+    def step(self, context, obs, act, reward, next_obs, done, mask=None) -> dict[str, torch.Tensor]:
+        """One step as [O]'s ``_take_step``: one z per task for every loss (``mask`` [T, C]: the context
+        rows that exist). Returns the losses, detached (no host sync)."""
         nets = self.nets
-        mu, var = nets.encoder.posterior(context)  # [T, L]
+        mu, var = nets.encoder.posterior(context, mask)  # [T, L]
         z = sample_z(mu, var, self.generator)[:, None].expand(-1, obs.shape[1], -1)
         losses = {"q": q_loss(nets, obs, act, reward, next_obs, done, z), "kl": kl_loss(nets, mu, var)}
         for opt in self.opt.values():
@@ -219,4 +213,271 @@ class PEARLUpdate:
             tau = nets.cfg.tau
             for t, src in zip(nets.v_target.parameters(), nets.v.parameters(), strict=True):
                 t.mul_(1.0 - tau).add_(src, alpha=tau)
-        return {k: float(v.detach()) for k, v in losses.items()}
+        return {k: v.detach() for k, v in losses.items()}
+
+
+# ----- the model the workers act with: the networks and every task's context -------------------------
+STATE_FORMAT = "tmcl.baselines.PEARLModel/1"
+
+
+def context_rows(f: dict[str, torch.Tensor], idx: torch.Tensor) -> torch.Tensor:
+    """The encoder's input (s, a, r, s') of the store's transitions ``idx``: [..., 2 obs + act + 1]."""
+    return torch.cat([f["obs"][idx], f["act"][idx], f["reward"][idx, None], f["next_obs"][idx]], -1)
+
+
+def is_prior(seed: int, frac: float) -> bool:
+    """Whether the training episode of reset seed ``seed`` acts with z ~ prior: a ``frac`` of the seeds,
+    label-free and the same wherever it is asked (the worker acting, the learner choosing context)."""
+    from ..experiment import derive_seed
+
+    return derive_seed(int(seed), 4_2_4_2) < frac * 2**31
+
+
+class PEARLModel(nn.Module):
+    """:class:`PEARLNetworks` plus the context bank: each training task's (parameter's) context rows,
+    padded ([P, C, D], ``bank_count`` [P] rows each). The bank changes size from fit to fit, so loading a
+    state dict resizes it."""
+
+    def __init__(self, obs_dim: int, act_dim: int, config: PEARLConfig | None = None, seed: int = 0):
+        super().__init__()
+        self.config = config or PEARLConfig()
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.nets = PEARLNetworks(obs_dim, act_dim, self.config, seed)
+        d = 2 * obs_dim + act_dim + 1
+        self.register_buffer("bank_params", torch.zeros(0, dtype=torch.float64))
+        self.register_buffer("bank_context", torch.zeros(0, 0, d))
+        self.register_buffer("bank_count", torch.zeros(0, dtype=torch.long))
+
+    def set_bank(self, params: torch.Tensor, context: torch.Tensor, count: torch.Tensor) -> None:
+        self.bank_params, self.bank_context, self.bank_count = params, context, count
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        for name in ("bank_params", "bank_context", "bank_count"):
+            if prefix + name in state_dict:  # any size: the bank's
+                setattr(self, name, torch.empty_like(state_dict[prefix + name], device=getattr(self, name).device))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def task_context(self, param: float) -> torch.Tensor:
+        """The context rows [n, D] of the training task ``param`` (none for a task never seen)."""
+        hit = torch.nonzero(self.bank_params == float(param)).flatten()
+        if len(hit) == 0:
+            return self.bank_context.new_zeros(0, self.bank_context.shape[-1])
+        i = int(hit[0])
+        return self.bank_context[i, : int(self.bank_count[i])]
+
+    def forward(self, obs, z):
+        """The deterministic action for obs [..., obs_dim] and z [..., L] (what ``mlflow`` calls)."""
+        return self.nets.policy(torch.cat([obs, z], -1), deterministic=True)[0]
+
+    def get_state(self) -> dict[str, Any]:
+        return {"format": STATE_FORMAT, "config": self.config.model_dump(mode="json"), "obs_dim": self.obs_dim,
+                "act_dim": self.act_dim,
+                "state_dict": {k: v.detach().to("cpu", copy=True) for k, v in self.state_dict().items()}}
+
+    @classmethod
+    def from_state(cls, state: dict[str, Any]) -> PEARLModel:
+        if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
+            found = state.get("format") if isinstance(state, dict) else type(state).__name__
+            raise ValueError(f"not a PEARLModel state (format {found!r}, expected {STATE_FORMAT!r})")
+        model = cls(int(state["obs_dim"]), int(state["act_dim"]), PEARLConfig.model_validate(state["config"]))
+        model.load_state_dict(state["state_dict"], strict=True)
+        return model
+
+    def save(self, path: str | os.PathLike) -> None:
+        atomic_save(self.get_state(), path)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> PEARLModel:
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"no model file at {path}")
+        try:
+            return cls.from_state(torch.load(path, map_location="cpu", weights_only=True))
+        except Exception as e:  # torch raises several types for a corrupt file
+            raise ValueError(f"cannot load a PEARLModel from {path}: {e}") from e
+
+
+class _Groups:
+    """The four optimizers' parameter groups as one list (the learner's divergence fault sets their lr)."""
+
+    def __init__(self, opts):
+        self.param_groups = [g for o in opts for g in o.param_groups]
+
+
+class PEARLTrainer:
+    """PEARL's fits: ``updates_per_step`` gradient steps per env step collected since the last fit, each
+    on ``meta_batch`` tasks (training parameters) drawn uniformly, ``batch_size`` RL transitions of each
+    task and ``context_batch`` rows of its context, drawn uniformly (not as sequences) [O]."""
+
+    def __init__(self, model: PEARLModel, config: PEARLConfig, seed: int = 0, device=None, random_iterations: int = 1):
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self.model, self.config = model.to(self.device), config
+        self.random_iterations = random_iterations
+        self.generator = torch.Generator(device=self.device).manual_seed(seed)
+        self.update = PEARLUpdate(model.nets, self.generator)
+        self.optimizer = _Groups(self.update.opt.values())
+        self.seen = 0  # transitions in the store at the last fit
+        self.context_upto = 0  # episodes [0, context_upto) were collected at random: all are context
+
+    def context_episodes(self, store: TrajectoryStore) -> list[bool]:
+        seeds = store.flat["ep_seed"].tolist()
+        return [e < self.context_upto or is_prior(s, self.config.prior_frac) for e, s in enumerate(seeds)]
+
+    def build_bank(self, store: TrajectoryStore) -> None:
+        """Each task's newest ``context_episodes`` context episodes, as rows, into the model's bank."""
+        f, cfg = store.flat, self.config
+        ctx = self.context_episodes(store)
+        params = f["ep_param"].tolist()
+        tasks = sorted(set(params))
+        rows = []
+        for p in tasks:
+            eps = [e for e in range(len(params)) if params[e] == p and ctx[e]][-cfg.context_episodes :]
+            idx = [torch.arange(int(f["ep_start"][e]), int(f["ep_start"][e] + f["ep_len"][e]), device=self.device)
+                   for e in eps]
+            rows.append(torch.cat(idx) if idx else torch.zeros(0, dtype=torch.long, device=self.device))
+        width = max([len(r) for r in rows] + [1])
+        d = 2 * store.obs_dim + store.act_dim + 1
+        bank = torch.zeros(len(tasks), width, d, device=self.device)
+        for i, r in enumerate(rows):
+            if len(r):
+                bank[i, : len(r)] = context_rows(f, r)
+        count = torch.tensor([len(r) for r in rows], dtype=torch.long, device=self.device)
+        self.model.set_bank(torch.tensor(tasks, dtype=torch.float64, device=self.device), bank, count)
+
+    def fit(self, store: TrajectoryStore, iteration: int) -> FitResult:
+        cfg, g = self.config, self.generator
+        store = store.to(self.device)
+        f = store.flat
+        if iteration < self.random_iterations:
+            self.context_upto = store.num_episodes
+        new, self.seen = len(store) - self.seen, len(store)
+        steps = max(1, round(cfg.updates_per_step * new))
+        self.build_bank(store)
+        model = self.model
+        # every task's transitions, contiguous: task j's are order[start[j] : start[j] + count[j]]
+        tasks, task_of = torch.unique(f["param"], sorted=True, return_inverse=True)
+        order = torch.argsort(task_of, stable=True)
+        count = torch.bincount(task_of, minlength=len(tasks))
+        start = torch.cumsum(count, 0) - count
+        sums: dict[str, torch.Tensor] = {}
+        for _ in range(steps):
+            tb = torch.randint(len(tasks), (cfg.meta_batch,), generator=g, device=self.device)
+            pick = (torch.rand(cfg.meta_batch, cfg.batch_size, generator=g, device=self.device) * count[tb, None]).long()
+            idx = order[start[tb, None] + pick]
+            n_ctx = model.bank_count[tb]
+            cpick = (torch.rand(cfg.meta_batch, cfg.context_batch, generator=g, device=self.device)
+                     * n_ctx[:, None].clamp_min(1)).long()
+            context = model.bank_context[tb[:, None], cpick]
+            mask = (n_ctx > 0)[:, None].expand(-1, cfg.context_batch)
+            out = self.update.step(context, f["obs"][idx], f["act"][idx], f["reward"][idx], f["next_obs"][idx],
+                                   f["done"][idx].to(torch.float32), mask)
+            for k, v in out.items():
+                sums[k] = sums.get(k, 0.0) + v
+        losses = {k: float(v) / steps for k, v in sums.items()}  # one host sync per fit
+        losses["loss"] = losses["q"] + losses["v"] + losses["policy"] + losses["kl"]
+        losses["updates"] = float(steps)
+        return trivial_fit(store, iteration, losses, [losses["loss"]])
+
+    def state_dict(self) -> dict[str, Any]:
+        return to_cpu({"model": self.model.get_state(), "optimizers": {k: o.state_dict() for k, o in self.update.opt.items()},
+                       "generator": self.generator.get_state(), "generator_device": self.device.type,
+                       "seen": self.seen, "context_upto": self.context_upto})
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        import zlib
+
+        self.model.load_state_dict(state["model"]["state_dict"])
+        for k, o in self.update.opt.items():
+            o.load_state_dict(state["optimizers"][k])
+        if state.get("generator_device", "cpu") == self.device.type:
+            self.generator.set_state(state["generator"])
+        else:
+            self.generator.manual_seed(zlib.crc32(state["generator"].numpy().tobytes()))
+        self.seen, self.context_upto = int(state["seen"]), int(state["context_upto"])
+
+
+# ----- acting --------------------------------------------------------------------------------------
+class PEARLAgent:
+    """The policy pi(a | s, z) for B envs, z per env. Modes: "train" (z ~ prior or the posterior of the
+    task's context, by the episode's seed; sampled actions), "explore" (z ~ prior, every transition kept
+    as the env's context; sampled actions), "exploit" (z ~ the posterior of the kept context, then the
+    deterministic policy). ``begin_episodes`` (called by ``tmcl.collect`` after the resets) sets z."""
+
+    def __init__(self, model: PEARLModel, reward_fn, num_envs: int, device="cpu"):
+        self.model, self.cfg, self.reward_fn = model, model.config, reward_fn
+        self.num_envs, self.device = num_envs, torch.device(device)
+        self.noise = Noise(torch.Generator(device=self.device).manual_seed(0))
+        self.explore_episodes = self.cfg.explore_episodes
+        self.mode = "train"
+        self.z = torch.zeros(num_envs, self.cfg.latent_dim, device=self.device)
+        self.kept: list[list[torch.Tensor]] = [[] for _ in range(num_envs)]
+        self.active = np.ones(num_envs, dtype=bool)
+
+    def set_active(self, active: np.ndarray) -> None:
+        """Which envs' next ``observe`` rows are real transitions (the collector's hook)."""
+        self.active = np.asarray(active, dtype=bool)
+
+    # the evaluation protocol (tmcl.collect.collect_explored)
+    def start_exploration(self) -> None:
+        self.mode, self.kept = "explore", [[] for _ in range(self.num_envs)]
+
+    def exploit(self) -> int:
+        """Posterior z from the kept context of every env; returns the number of kept transitions."""
+        self.mode = "exploit"
+        for i, rows in enumerate(self.kept):
+            ctx = torch.cat(rows) if rows else self.z.new_zeros(0, 2 * self.model.obs_dim + self.model.act_dim + 1)
+            if self.cfg.eval_context == "sampled" and len(ctx) > self.cfg.context_batch:
+                pick = torch.randint(len(ctx), (self.cfg.context_batch,), generator=self.noise.generator,
+                                     device=self.device)
+                ctx = ctx[pick]
+            self.z[i] = self._posterior_mean(ctx)
+        return sum(len(r) for rows in self.kept for r in rows)
+
+    def end_evaluation(self) -> None:
+        self.mode, self.kept = "train", [[] for _ in range(self.num_envs)]
+
+    @torch.no_grad()
+    def _posterior_mean(self, ctx: torch.Tensor) -> torch.Tensor:
+        if len(ctx) == 0:
+            return torch.zeros(self.cfg.latent_dim, device=self.device)
+        mu, _ = self.model.nets.encoder.posterior(ctx[None])
+        return mu[0]
+
+    @torch.no_grad()
+    def _sample(self, ctx: torch.Tensor | None) -> torch.Tensor:
+        if ctx is None or len(ctx) == 0:
+            mu, var = self.z.new_zeros(self.cfg.latent_dim), self.z.new_ones(self.cfg.latent_dim)
+        else:
+            if len(ctx) > self.cfg.context_batch:
+                ctx = ctx[torch.randint(len(ctx), (self.cfg.context_batch,), generator=self.noise.generator,
+                                        device=self.device)]
+            mu, var = (x[0] for x in self.model.nets.encoder.posterior(ctx[None]))
+        return sample_z(mu, var, self.noise.generator)
+
+    def begin_episodes(self, seeds: Sequence[int], infos: Sequence[dict]) -> None:
+        if self.mode == "exploit":
+            return  # z is the posterior of the exploration
+        for i, (seed, info) in enumerate(zip(seeds, infos, strict=False)):
+            prior = self.mode == "explore" or is_prior(seed, self.cfg.prior_frac)
+            self.z[i] = self._sample(None if prior else self.model.task_context(float(info["param"])).to(self.device))
+
+    def reset(self, env_ids=None) -> None:
+        pass  # z is set per episode by begin_episodes
+
+    @torch.no_grad()
+    def act(self, obs):
+        x = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device).reshape(self.num_envs, -1)
+        action = self.model.nets.policy(torch.cat([x, self.z], -1), deterministic=self.mode == "exploit",
+                                        generator=self.noise.generator)[0]
+        return action.cpu().numpy()
+
+    @torch.no_grad()
+    def observe(self, obs, action, next_obs) -> None:
+        if self.mode != "explore":
+            return
+        o, a, n = (torch.as_tensor(np.asarray(x, dtype=np.float32), device=self.device).reshape(self.num_envs, -1)
+                   for x in (obs, action, next_obs))
+        r = self.reward_fn(o, a, n)
+        rows = torch.cat([o, a, r[:, None], n], -1)
+        for i in np.flatnonzero(self.active):
+            self.kept[i].append(rows[i : i + 1])

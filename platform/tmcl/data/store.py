@@ -59,14 +59,19 @@ class TrajectoryStore:
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self._episodes: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
         self._params: list[float] = []
+        # whether each episode ended by a true termination (not the time limit), and its reset seed (-1:
+        # unknown); methods that learn values (PEARL's critic) read them, the dynamics models do not
+        self._terminated: list[bool] = []
+        self._seeds: list[int] = []
         self.device = CPU
         self._flat: dict[str, torch.Tensor] | None = None
         self._windows: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
         self.max_len = 0  # the longest episode's steps
 
     # ----- adding ------------------------------------------------------------------------------------
-    def add(self, obs: Any, act: Any, reward: Any, param: float) -> None:
-        """Append one episode: obs [T+1, obs_dim], act [T, act_dim], reward [T], its true parameter."""
+    def add(self, obs: Any, act: Any, reward: Any, param: float, terminated: bool = False, seed: int = -1) -> None:
+        """Append one episode: obs [T+1, obs_dim], act [T, act_dim], reward [T], its true parameter,
+        whether it ended by a true termination, and its reset seed."""
         obs, act, reward = _as_tensor(obs, "obs"), _as_tensor(act, "act"), _as_tensor(reward, "reward")
         T = act.shape[0] if act.ndim == 2 else -1
         if T < 1 or act.shape != (T, self.act_dim):
@@ -77,6 +82,8 @@ class TrajectoryStore:
             raise ValueError(f"reward must be [T = {T}], got {list(reward.shape)}")
         self._episodes.append((obs, act, reward))
         self._params.append(float(param))
+        self._terminated.append(bool(terminated))
+        self._seeds.append(int(seed))
         self.max_len = max(self.max_len, T)
         self._flat = None
         self._windows = {}
@@ -97,6 +104,7 @@ class TrajectoryStore:
             return self
         view = TrajectoryStore(self.obs_dim, self.act_dim)
         view._episodes, view._params, view.max_len = list(self._episodes), list(self._params), self.max_len
+        view._terminated, view._seeds = list(self._terminated), list(self._seeds)
         view.device = device
         if self._episodes:
             view._flat = {k: v.to(device, non_blocking=True) for k, v in self.flat.items()}
@@ -119,6 +127,8 @@ class TrajectoryStore:
             j = torch.arange(len(episode), device=CPU) + episode  # row of s_t: one extra row per episode
             obs, next_obs = all_obs[j], all_obs[j + 1]
             ep_param = torch.tensor(self._params, dtype=torch.float64, device=CPU)
+            ep_terminated = torch.tensor(self._terminated, dtype=torch.bool, device=CPU)
+            last = step == (lengths[episode] - 1)
             flat = {
                 "obs": obs,
                 "act": torch.cat([a for _, a, _ in self._episodes]),
@@ -131,6 +141,9 @@ class TrajectoryStore:
                 "ep_start": ep_start,
                 "ep_len": lengths,
                 "ep_param": ep_param,
+                "ep_terminated": ep_terminated,
+                "ep_seed": torch.tensor(self._seeds, dtype=torch.long, device=CPU),
+                "done": last & ep_terminated[episode],  # the transition that ended its episode by termination
             }
             self._flat = {k: v.to(self.device) for k, v in flat.items()}
         return self._flat
@@ -259,6 +272,8 @@ class TrajectoryStore:
             "reward": reward,
             "length": length,
             "param": torch.tensor(self._params, dtype=torch.float64, device=CPU),
+            "terminated": torch.tensor(self._terminated, dtype=torch.bool, device=CPU),
+            "seed": torch.tensor(self._seeds, dtype=torch.long, device=CPU),
         }
 
     @classmethod
@@ -270,8 +285,12 @@ class TrajectoryStore:
         obs = torch.split(state["obs"], [T + 1 for T in lengths])
         act = torch.split(state["act"], lengths)
         reward = torch.split(state["reward"], lengths)
-        for o, a, r, p in zip(obs, act, reward, state["param"].tolist(), strict=True):
-            store.add(o, a, r, p)
+        n = len(lengths)
+        # stores saved before the termination flags and seeds were kept: unknown (False, -1)
+        terminated = state["terminated"].tolist() if "terminated" in state else [False] * n
+        seeds = state["seed"].tolist() if "seed" in state else [-1] * n
+        for o, a, r, p, d, s in zip(obs, act, reward, state["param"].tolist(), terminated, seeds, strict=True):
+            store.add(o, a, r, p, d, s)
         return store
 
     def save(self, path: str | os.PathLike) -> None:

@@ -31,6 +31,9 @@ def flops_per_call(cfg, model, b: int) -> float:
     p = cfg.plan
     if cfg.algo == "ensemble":
         return flop_count(model, p, b)["total"]
+    if cfg.algo == "pearl":  # no planning: one policy forward per action (and the encoder's, per episode)
+        sizes = (model.obs_dim + cfg.pearl.latent_dim, *cfg.pearl.hidden, 2 * model.act_dim)
+        return b * sum(2 * a * c for a, c in zip(sizes[:-1], sizes[1:], strict=True))
     spec_in = model.transforms.input_dim + model.act_dim
     d = model.obs_dim
     rows = p.iterations * p.horizon * b * p.candidates  # one particle: the model is deterministic

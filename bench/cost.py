@@ -11,8 +11,9 @@ Counts, not timings. Per run, from the resolved ``paper`` configuration of each 
   ``run.train_episodes`` episodes per iteration), ``train.epochs`` epochs each; an epoch is
   ceil(samples / batch) gradient steps, a sample being an (anchor, target) pair of CaDM's F-step loss
   (``train.segments=window``) or M transitions of a segment (``random``). GrBAL counts its outer steps,
-  ReBAL its steps on batches of whole episodes (``bench.baselines`` counts their planning FLOPs); their
-  hours use the same steps/s as the ensemble's, although each of their steps is smaller.
+  ReBAL its steps on batches of whole episodes, PEARL its SAC updates (``bench.baselines`` counts their
+  planning FLOPs; PEARL's "planning" is one policy forward per action); their hours use the same steps/s
+  as the ensemble's, although each of their steps differs in size.
 
 Hours divide the counts by a throughput per device: ``--planner-gflops`` (sustained planner GFLOP/s, as
 ``bench.planner`` measures at B = 10) and ``--fit-steps-per-s`` (``Trainer.fit`` gradient steps per
@@ -44,6 +45,8 @@ def gradient_steps(cfg) -> int:
         g = cfg.grbal
         return sum(g.epochs * math.ceil((it + 1) * r.train_episodes * T / (g.meta_batch * (g.past_len + g.future_len)))
                    for it in range(r.iterations))
+    if cfg.algo == "pearl":  # updates_per_step per env step collected, every iteration
+        return round(cfg.pearl.updates_per_step * r.train_episodes * T) * r.iterations
     if cfg.algo == "rebal":  # one step per batch of whole episodes
         b = cfg.rebal
         return sum(b.epochs * math.ceil((it + 1) * r.train_episodes / b.batch_episodes) for it in range(r.iterations))

@@ -6,7 +6,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-COMPARE_METHODS = ("tmcl", "pets", "mh_pets", "mcl", "cadm", "tmcl_no_context", "tmcl_non_adaptive", "grbal", "rebal")
+COMPARE_METHODS = ("tmcl", "pets", "mh_pets", "mcl", "cadm", "tmcl_no_context", "tmcl_non_adaptive", "grbal", "rebal",
+                   "pearl")
 # the three-seed CPU study (docs/results/cpu-study): T-MCL, the baselines its paper ablates it against
 STUDY_METHODS = ("tmcl", "pets", "mh_pets", "tmcl_non_adaptive", "tmcl_no_context")
 ABLATION_VALUES = {

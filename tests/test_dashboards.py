@@ -86,12 +86,14 @@ def test_every_method_of_the_sweep_logs_every_standard_metric_at_every_iteration
     from test_faults import STANDARD
 
     c = store["client"]
-    own = {"grbal": ["model/pre_adaptation", "model/inner_lr", "model/epochs_run"], "rebal": ["model/epochs_run"]}
+    own = {"grbal": ["model/pre_adaptation", "model/inner_lr", "model/epochs_run"], "rebal": ["model/epochs_run"],
+           "pearl": ["model/q", "model/v", "model/policy", "model/kl", "test/explore_steps"]}
     for r in children:
         method = r.data.tags["method"]
-        for key in STANDARD + own.get(method, []):
+        standard = [k for k in STANDARD if method != "pearl" or "model_error" not in k]  # PEARL: no dynamics model
+        for key in standard + own.get(method, []):
             assert sorted(m.step for m in c.get_metric_history(r.info.run_id, key)) == [40, 80], (method, key)
-        assert r.data.params.get("algo") == {"grbal": "grbal", "rebal": "rebal"}.get(method, "ensemble")
+        assert r.data.params.get("algo") == {"grbal": "grbal", "rebal": "rebal", "pearl": "pearl"}.get(method, "ensemble")
 
 
 def test_runs_frame_has_final_values_and_params(store, children):
@@ -238,7 +240,7 @@ def test_configs_compared_are_the_keys_that_differ(children, cli_report):
     differ = {k for k in keys if len({p.get(k) for p in params}) > 1}
     assert set(diff.columns) == differ
     assert {"method", "seed", "model.num_heads", "model.context_at", "train.segment_len",
-            "plan.head_selection", "algo", "grbal.past_len", "rebal.hidden"} <= differ and "plan.horizon" not in differ
+            "plan.head_selection", "algo", "grbal.past_len", "rebal.hidden"} <= differ and "run.iterations" not in differ  # PEARL reads no plan section: plan.* differ
 
 
 def test_train_summary_points_to_a_working_report(store, children, capsys):

@@ -174,6 +174,8 @@ STANDARD = ["train/return", "test/return", "test/group0/return", "test/group1/re
     ("grbal", "after_fit:1", ["model/pre_adaptation", "model/inner_lr"]),
     # slow: kept out of the default suite's 20 minutes (its smoke run is in test_dashboards' compare sweep)
     pytest.param("rebal", "after_metrics:1", ["model/epochs_run"], marks=pytest.mark.slow),
+    pytest.param("pearl", "after_collect:1", ["model/q", "model/v", "model/policy", "model/kl", "test/explore_steps"],
+                 marks=pytest.mark.slow),
 ])
 def test_baseline_family_runs_every_standard_metric_and_resumes_as_uninterrupted(tmp_path, method, fault, own):
     """GrBAL and ReBAL through the same driver, workers, checkpoints and MLflow as every method: the smoke
@@ -186,16 +188,18 @@ def test_baseline_family_runs_every_standard_metric_and_resumes_as_uninterrupted
     c, run = only_run(ref)
     assert run.info.run_name == f"{method}-pendulum-s0" and run.data.params["algo"] == method
     assert not [k for k in run.data.params if k.startswith(("model.", "train."))]  # it reads no such section
-    for key in STANDARD + own:
+    for key in [k for k in STANDARD if method != "pearl" or "model_error" not in k] + own:  # PEARL: no dynamics model
         assert steps(c, run.info.run_id, key) == STEPS, key
     m = run.data.metrics
-    assert m["model/assignment_nmi"] == 0.0 and 0 < m["test/model_error_1"] < m["test/model_error_10"]
+    assert m["model/assignment_nmi"] == 0.0
+    if method != "pearl":
+        assert 0 < m["test/model_error_1"] < m["test/model_error_10"]
     from tmcl.experiment import load_model, model_from_state
 
     state = torch.load(ref / "run" / "checkpoints" / "final.pt", weights_only=True)
     saved = load_model(ref / "run" / "model.pt")
     trained = model_from_state(state["learner"]["trainer"]["model"])
-    assert type(saved).__name__ == {"grbal": "GrBALModel", "rebal": "ReBALModel"}[method]
+    assert type(saved).__name__ == {"grbal": "GrBALModel", "rebal": "ReBALModel", "pearl": "PEARLModel"}[method]
     for k, v in saved.state_dict().items():
         assert torch.equal(v, trained.state_dict()[k]), k
     killed_run(cut, fault, "--method", method)

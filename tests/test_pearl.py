@@ -224,3 +224,62 @@ def test_pearl_reads_no_planner_and_lists_as_a_method():
         config.resolve("pendulum", "pearl", "smoke", overrides=["plan.horizon=5"])
     agent = make_agent(cfg, make_model(cfg), 2)
     assert agent.explore_episodes == cfg.pearl.explore_episodes == 1
+
+
+def _sac_on(lengths, iterations, episodes_per_iter, cfg, seed=0):
+    """PEARL's trainer and agent alone (no Ray): collect episodes on Pendulums of ``lengths`` (one drawn
+    per episode), fit after every round; returns the model and the per-round training returns."""
+    from tmcl.baselines.pearl import PEARLAgent, PEARLModel, PEARLTrainer
+
+    model = PEARLModel(3, 1, cfg, seed=seed)
+    trainer = PEARLTrainer(model, cfg, seed=seed, random_iterations=1)
+    store = TrajectoryStore(3, 1)
+    envs = [gym.make("tmcl/Pendulum-v0", params=tuple(lengths)) for _ in range(episodes_per_iter)]
+    agent = PEARLAgent(model, pendulum.SPEC.reward, episodes_per_iter)
+    curve = []
+    for it in range(iterations):
+        seeds = [seed * 100_000 + it * 100 + i for i in range(episodes_per_iter)]
+        eps, _ = collect(envs, seeds, None if it == 0 else agent)
+        for e in eps:
+            store.add(e.obs, e.act, e.reward, e.param, e.terminated, e.seed)
+        trainer.fit(store, it)
+        curve.append(float(np.mean([e.ret for e in eps])))
+    return model, trainer, agent, curve
+
+
+@pytest.mark.slow
+def test_sac_alone_solves_pendulum_with_one_length():
+    """Spec: with one task, SAC solves Pendulum (return above -400 within 20k steps)."""
+    cfg = PEARLConfig(meta_batch=1, updates_per_step=1.0)
+    _, _, agent, curve = _sac_on([1.0], iterations=25, episodes_per_iter=4, cfg=cfg)  # 25 x 4 x 200 = 20k steps
+    print("SAC on one Pendulum, mean return per round:", [round(c) for c in curve])
+    assert max(curve[-5:]) > -400, curve
+
+
+@pytest.mark.slow
+def test_the_posterior_separates_two_pole_lengths_and_helps_on_held_out_episodes():
+    """Spec: on pendulum lengths {0.5, 1.25}, posterior means separate by task (a linear probe above
+    90 %), and the posterior-z return beats the prior-z return on held-out episodes."""
+    from sklearn.linear_model import LogisticRegression
+
+    cfg = PEARLConfig(meta_batch=2, updates_per_step=1.0)
+    model, trainer, agent, curve = _sac_on([0.5, 1.25], iterations=25, episodes_per_iter=4, cfg=cfg)
+    print("PEARL on two Pendulums, mean return per round:", [round(c) for c in curve])
+    feats, labels, post, prior = [], [], [], []
+    for i in range(20):  # held-out episodes: seeds never collected
+        length = (0.5, 1.25)[i % 2]
+        env = gym.make("tmcl/Pendulum-v0", params=(length,))
+        agent.start_exploration()
+        collect([env], [900_000 + i], agent)  # one exploration episode: its context
+        agent.exploit()
+        feats.append(agent.z[0].cpu().numpy().copy())
+        labels.append(i % 2)
+        post.append(collect([env], [950_000 + i], agent)[0][0].ret)
+        agent.end_evaluation()
+        agent.fix_z(sample_z(torch.zeros(1, cfg.latent_dim), torch.ones(1, cfg.latent_dim),
+                             torch.Generator().manual_seed(i)))  # z ~ prior, scored alike
+        prior.append(collect([env], [950_000 + i], agent)[0][0].ret)
+        agent.end_evaluation()
+    probe = LogisticRegression().fit(feats[:10], labels[:10])
+    assert probe.score(feats[10:], labels[10:]) > 0.9
+    assert np.mean(post) > np.mean(prior), (np.mean(post), np.mean(prior))

@@ -24,11 +24,11 @@ def test_registered_sweeps_are_the_papers():
     assert [v.overrides[0][1] for v in SWEEPS["ablate-segment"].variants] == [1, 5, 10, 20, 30]
     assert [v.overrides[0][1] for v in SWEEPS["ablate-selection"].variants] == [1, 5, 10, 20, 30]
     assert {v.method for v in SWEEPS["compare"].variants} == {
-        "tmcl", "pets", "mh_pets", "mcl", "cadm", "tmcl_no_context", "tmcl_non_adaptive", "grbal", "rebal"}
+        "tmcl", "pets", "mh_pets", "mcl", "cadm", "tmcl_no_context", "tmcl_non_adaptive", "grbal", "rebal", "pearl"}
     assert [v.method for v in SWEEPS["study"].variants] == ["tmcl", "pets", "mh_pets", "tmcl_non_adaptive",
                                                             "tmcl_no_context"]
     labels = [v.label for v in SWEEPS["paper"].variants]
-    assert len(labels) == len(set(labels)) == 9 + 3 * 4 - 1  # M = 1 is MCL, run once
+    assert len(labels) == len(set(labels)) == 10 + 3 * 4 - 1  # M = 1 is MCL, run once
     configs = [tuple(sorted(plan_trials(SWEEPS["paper"], ["pendulum"], "smoke", 1, [])[i]["cfg"].items(),
                             key=lambda kv: kv[0])) for i in range(len(labels))]
     assert len({repr(c) for c in configs}) == len(labels)  # no two variants are the same configuration

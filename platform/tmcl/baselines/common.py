@@ -29,7 +29,25 @@ def transforms_from_state(d: dict[str, Any]) -> ModelTransforms:
                            absolute=tuple(d["absolute"]), angles=tuple(d["angles"]))
 
 
-class SavedModel(nn.Module):
+class StateFile:
+    """``save`` / ``load`` of a model through its ``get_state`` / ``from_state`` (plain data and CPU
+    tensors, written atomically and durably by ``tmcl.durable``)."""
+
+    def save(self, path: str | os.PathLike) -> None:
+        atomic_save(self.get_state(), path)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike):
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"no model file at {path}")
+        try:
+            return cls.from_state(torch.load(path, map_location="cpu", weights_only=True))
+        except Exception as e:  # torch raises several types for a corrupt file
+            raise ValueError(f"cannot load a {cls.__name__} from {path}: {e}") from e
+
+
+class SavedModel(StateFile, nn.Module):
     """A single-network baseline model with the project's save / load contract (``get_state``,
     ``from_state``, ``save``, ``load``; the state is plain data and CPU tensors). Subclasses set
     ``STATE_FORMAT`` and ``CONFIG`` (the config class) and take ``(transforms, act_dim, config, seed)``."""
@@ -55,20 +73,6 @@ class SavedModel(nn.Module):
                     cls.CONFIG.model_validate(state["config"]))
         model.load_state_dict(state["state_dict"], strict=True)
         return model
-
-    def save(self, path: str | os.PathLike) -> None:
-        """Write the model atomically and durably (``tmcl.durable``)."""
-        atomic_save(self.get_state(), path)
-
-    @classmethod
-    def load(cls, path: str | os.PathLike):
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"no model file at {path}")
-        try:
-            return cls.from_state(torch.load(path, map_location="cpu", weights_only=True))
-        except Exception as e:  # torch raises several types for a corrupt file
-            raise ValueError(f"cannot load a {cls.__name__} from {path}: {e}") from e
 
     def fit_normalizer(self, obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor) -> None:
         """Refit the input, action and target statistics on all transitions [N, ...] (every fit)."""

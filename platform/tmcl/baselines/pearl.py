@@ -22,9 +22,7 @@ from __future__ import annotations
 
 import copy
 import math
-import os
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -33,10 +31,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..data import TrajectoryStore
-from ..durable import atomic_save
 from ..planning.noise import Noise
 from ..training.trainer import FitResult, to_cpu
-from .common import trivial_fit
+from .common import StateFile, trivial_fit
 from .config import PEARLConfig
 
 VAR_FLOOR = 1e-7  # [O]'s clamp of each factor's sigma^2
@@ -233,7 +230,7 @@ def is_prior(seed: int, frac: float) -> bool:
     return derive_seed(int(seed), 4_2_4_2) < frac * 2**31
 
 
-class PEARLModel(nn.Module):
+class PEARLModel(StateFile, nn.Module):
     """:class:`PEARLNetworks` plus the context bank: each training task's (parameter's) context rows,
     padded ([P, C, D], ``bank_count`` [P] rows each). The bank changes size from fit to fit, so loading a
     state dict resizes it."""
@@ -282,19 +279,6 @@ class PEARLModel(nn.Module):
         model = cls(int(state["obs_dim"]), int(state["act_dim"]), PEARLConfig.model_validate(state["config"]))
         model.load_state_dict(state["state_dict"], strict=True)
         return model
-
-    def save(self, path: str | os.PathLike) -> None:
-        atomic_save(self.get_state(), path)
-
-    @classmethod
-    def load(cls, path: str | os.PathLike) -> PEARLModel:
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"no model file at {path}")
-        try:
-            return cls.from_state(torch.load(path, map_location="cpu", weights_only=True))
-        except Exception as e:  # torch raises several types for a corrupt file
-            raise ValueError(f"cannot load a PEARLModel from {path}: {e}") from e
 
 
 class _Groups:
@@ -432,6 +416,11 @@ class PEARLAgent:
                 ctx = ctx[pick]
             self.z[i] = self._posterior_mean(ctx)
         return sum(len(r) for rows in self.kept for r in rows)
+
+    def fix_z(self, z: torch.Tensor) -> None:
+        """Act deterministically with the given z [B, L] (e.g. a prior sample, to compare with the posterior)."""
+        self.mode = "exploit"
+        self.z = z.to(self.device).reshape(self.num_envs, -1).clone()
 
     def end_evaluation(self) -> None:
         self.mode, self.kept = "train", [[] for _ in range(self.num_envs)]

@@ -170,9 +170,11 @@ STANDARD = ["train/return", "test/return", "test/group0/return", "test/group1/re
             "train/model_error_10", "worker/restarts"]
 
 
+# slow: kept out of the default suite's 20 minutes; every family's smoke run and standard metrics are checked
+# in the default suite on test_dashboards' compare sweep
+@pytest.mark.slow
 @pytest.mark.parametrize("method, fault, own", [
     ("grbal", "after_fit:1", ["model/pre_adaptation", "model/inner_lr"]),
-    # slow: kept out of the default suite's 20 minutes (its smoke run is in test_dashboards' compare sweep)
     pytest.param("rebal", "after_metrics:1", ["model/epochs_run"], marks=pytest.mark.slow),
     pytest.param("pearl", "after_collect:1", ["model/q", "model/v", "model/policy", "model/kl", "test/explore_steps"],
                  marks=pytest.mark.slow),

@@ -94,7 +94,7 @@ def test_smoke_run_end_to_end(tmp_path, monkeypatch):
     [
         (["--env", "pendulm"], "unknown env 'pendulm': use one of cartpole_swingup, pendulum"),
         (["--env", "pendulum", "--method", "tmlc"], "unknown method 'tmlc': use one of tmcl, pets"),
-        (["--env", "pendulum", "--preset", "huge"], "unknown preset 'huge': use one of paper, cpu, quick, smoke"),
+        (["--env", "pendulum", "--preset", "huge"], "unknown preset 'huge': use one of paper, converge, cpu, quick, smoke"),
         (["--env", "pendulum", "--set", "model.num_head=2"], "unknown config key 'model.num_head'. Did you mean model.num_heads"),
         (["--env", "pendulum", "--set", "model.num_heads=0"], "model.num_heads: Input should be greater than or equal to 1"),
         (["--env", "pendulum", "--set", "train.segment_len=ten"], "train.segment_len: Input should be a valid integer"),

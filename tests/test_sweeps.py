@@ -60,6 +60,8 @@ def test_plan_refuses_bad_values():
         plan_trials(SWEEPS["compare"], ["pendulum"], "smoke", 1, ["plan.horizon=0"])
 
 
+@pytest.mark.slow  # 85 s; kept out of the default suite's 20 minutes (the compare sweep of test_dashboards and the
+# job-submitted ablate-heads sweep of test_job_submit stay in it)
 def test_smoke_ablate_heads_sweep_nests_five_children(tmp_path):
     # two trials at a time on the default SQLite store: through the sweep's own mlflow server
     out = tmcl("sweep", "ablate-heads", *SMOKE, "--storage-path", "results", "--max-concurrent", "2", cwd=tmp_path)

@@ -29,8 +29,8 @@ import math
 import re
 from dataclasses import dataclass
 
-from bench.common import RESULTS
 from bench.baselines import flops_per_call
+from bench.common import RESULTS
 from sweeps.registry import SWEEPS
 from tmcl import config
 from tmcl.envs import SPECS

@@ -62,6 +62,15 @@ def test_baselines_benchmark_reports_each_method_at_the_paper_configuration():
     assert g["tmcl"] > 3 * g["grbal"] > 3 * g["rebal"] / 2
 
 
+@pytest.mark.slow  # minutes on 2 busy cores: out of the default suite's 20 minutes
+def test_pearl_learning_checks_report_their_verdicts():
+    p = run_bench("bench.pearl_learning", "--rounds", "2", "--episodes", "1")
+    assert p.returncode == 0, p.stderr
+    r = json.loads(p.stdout[p.stdout.index("{") :])
+    assert len(r["sac"]["curve"]) == 2 and r["sac"]["passes"] == (max(r["sac"]["curve"][-5:]) > -400)
+    assert 0 <= r["posterior"]["probe_accuracy"] <= 1 and isinstance(r["posterior"]["passes"], bool)
+
+
 def test_train_step_benchmark_reports_both_variants():
     p = run_bench("bench.train_step", "--steps", "2", "--blocks", "1", "--no-trainer", "--threads", "1")
     assert p.returncode == 0, p.stderr

@@ -1,0 +1,123 @@
+"""Does PEARL's SAC learn? The spec's two learning checks, as measurements (they do not pass yet, so they
+are not tests; docs/baselines.md, PEARL).
+
+    python -m bench.pearl_learning [--check sac|posterior|both] [--rounds 25] [--episodes 4]
+
+- ``sac``: PEARL's trainer and agent alone (no Ray) on one Pendulum (length 1.0): rounds of ``--episodes``
+  episodes (200 steps each), one fit after each at 1 update per env step, [O]'s settings otherwise (20k
+  steps at the defaults). The spec asks for a return above -400 within 20k steps.
+- ``posterior``: the same on two lengths {0.5, 1.25} (2 tasks per step); then on 20 held-out episodes, a
+  logistic probe of the posterior means (from one exploration episode) on the length (trained on 10, scored
+  on 10; the spec asks > 90 %), and the return with the posterior z against a prior z (the spec: higher).
+
+Prints the per-round training returns and the verdicts; appends a dated entry to bench/RESULTS.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from bench import common
+from tmcl.baselines.config import PEARLConfig
+from tmcl.baselines.pearl import PEARLAgent, PEARLModel, PEARLTrainer, sample_z
+from tmcl.collect import collect
+from tmcl.data import TrajectoryStore
+from tmcl.envs import pendulum
+
+
+def train(lengths, rounds: int, episodes: int, cfg: PEARLConfig, seed: int = 0):
+    """Collect ``episodes`` episodes per round on Pendulums of ``lengths`` (one drawn per episode; round 0
+    at random, as the protocol's iteration 0), fit after every round; the agent and the mean returns."""
+    model = PEARLModel(3, 1, cfg, seed=seed)
+    trainer = PEARLTrainer(model, cfg, seed=seed, random_iterations=1)
+    store = TrajectoryStore(3, 1)
+    envs = [gym.make("tmcl/Pendulum-v0", params=tuple(lengths)) for _ in range(episodes)]
+    agent = PEARLAgent(model, pendulum.SPEC.reward, episodes)
+    curve = []
+    for it in range(rounds):
+        seeds = [seed * 100_000 + it * 100 + i for i in range(episodes)]
+        eps, _ = collect(envs, seeds, None if it == 0 else agent)
+        for e in eps:
+            store.add(e.obs, e.act, e.reward, e.param, e.terminated, e.seed)
+        trainer.fit(store, it)
+        curve.append(float(np.mean([e.ret for e in eps])))
+    return agent, curve
+
+
+def posterior_checks(agent: PEARLAgent, cfg: PEARLConfig, lengths=(0.5, 1.25), n: int = 20) -> dict:
+    from sklearn.linear_model import LogisticRegression
+
+    feats, labels, post, prior = [], [], [], []
+    for i in range(n):
+        env = gym.make("tmcl/Pendulum-v0", params=(lengths[i % 2],))
+        agent.start_exploration()
+        collect([env], [900_000 + i], agent)
+        agent.exploit()
+        feats.append(agent.z[0].cpu().numpy().copy())
+        labels.append(i % 2)
+        post.append(collect([env], [950_000 + i], agent)[0][0].ret)
+        agent.fix_z(sample_z(torch.zeros(1, cfg.latent_dim), torch.ones(1, cfg.latent_dim),
+                             torch.Generator().manual_seed(i)))
+        prior.append(collect([env], [950_000 + i], agent)[0][0].ret)
+        agent.end_evaluation()
+    half = n // 2
+    probe = LogisticRegression().fit(feats[:half], labels[:half]).score(feats[half:], labels[half:])
+    return {"probe_accuracy": float(probe), "posterior_return": float(np.mean(post)),
+            "prior_return": float(np.mean(prior))}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m bench.pearl_learning", description=__doc__.split("\n\n")[0])
+    p.add_argument("--check", choices=("sac", "posterior", "both"), default="both")
+    p.add_argument("--rounds", type=int, default=25)
+    p.add_argument("--episodes", type=int, default=4)
+    p.add_argument("--reward-scale", type=float, default=5.0, help="[O]: 5")
+    p.add_argument("--no-results", action="store_true", help="do not append to bench/RESULTS.md")
+    p.add_argument("--malloc", choices=("tuned", "default", "inherit"), default="inherit",
+                   help="glibc's malloc thresholds (bench.planner's setting; this check is not a timing)")
+    args = p.parse_args(argv)
+    common.ensure_malloc(args.malloc, "bench.pearl_learning")
+    load_before = os.getloadavg()[0]
+    out = {}
+    if args.check in ("sac", "both"):
+        tic = time.perf_counter()
+        cfg = PEARLConfig(meta_batch=1, updates_per_step=1.0, reward_scale=args.reward_scale)
+        _, curve = train([1.0], args.rounds, args.episodes, cfg)
+        out["sac"] = {"curve": curve, "best_of_last_5": max(curve[-5:]), "passes": max(curve[-5:]) > -400,
+                      "seconds": time.perf_counter() - tic}
+    if args.check in ("posterior", "both"):
+        tic = time.perf_counter()
+        cfg = PEARLConfig(meta_batch=2, updates_per_step=1.0, reward_scale=args.reward_scale)
+        agent, curve = train([0.5, 1.25], args.rounds, args.episodes, cfg)
+        checks = posterior_checks(agent, cfg)
+        out["posterior"] = {"curve": curve, **checks, "seconds": time.perf_counter() - tic,
+                            "passes": checks["probe_accuracy"] > 0.9 and checks["posterior_return"] > checks["prior_return"]}
+    result = {**common.run_info("bench.pearl_learning", load_before), "rounds": args.rounds,
+              "episodes": args.episodes, "reward_scale": args.reward_scale, **out}
+    print(json.dumps(result, indent=2))
+    if not args.no_results:
+        lines = [f"\n## PEARL learning checks, {result['date']}", "", f"- command: `{result['command']}`",
+                 common.run_line(result)]
+        if "sac" in out:
+            s = out["sac"]
+            lines.append(f"- SAC alone, one Pendulum, {args.rounds * args.episodes * 200} steps: returns per round "
+                         f"{[round(c) for c in s['curve']]}; best of the last 5 {s['best_of_last_5']:.0f} "
+                         f"({'passes' if s['passes'] else 'does not pass'} the spec's > -400), {s['seconds']:.0f} s")
+        if "posterior" in out:
+            s = out["posterior"]
+            lines.append(f"- posterior on lengths 0.5 / 1.25: probe accuracy {s['probe_accuracy']:.2f}, return with "
+                         f"the posterior z {s['posterior_return']:.0f} vs a prior z {s['prior_return']:.0f} "
+                         f"({'passes' if s['passes'] else 'does not pass'}), {s['seconds']:.0f} s")
+        common.append_results(lines)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -51,13 +51,11 @@ def _baseline(algo: str):
 
 def _model_classes() -> dict[str, type]:
     from tmcl.baselines.grbal import GrBALModel
-    from tmcl.baselines.pearl import STATE_FORMAT as PEARL_FORMAT
     from tmcl.baselines.pearl import PEARLModel
     from tmcl.baselines.rebal import ReBALModel
+    from tmcl.models.dynamics import STATE_FORMAT as ENSEMBLE_FORMAT
 
-    return {c.STATE_FORMAT: c for c in (GrBALModel, ReBALModel)} | {PEARL_FORMAT: PEARLModel} | {
-        "tmcl.models.DynamicsEnsemble/1": DynamicsEnsemble
-    }
+    return {c.STATE_FORMAT: c for c in (GrBALModel, ReBALModel, PEARLModel)} | {ENSEMBLE_FORMAT: DynamicsEnsemble}
 
 
 def make_model(cfg: ExperimentConfig):

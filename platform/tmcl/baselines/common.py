@@ -167,3 +167,11 @@ class BaselineTrainer:
             self.generator.set_state(gen)
         else:
             self.generator.manual_seed(zlib.crc32(gen.numpy().tobytes()))
+
+
+def zero_std(step, mean: torch.Tensor) -> torch.Tensor:
+    """A deterministic step's std: one zero tensor per shape, kept on the step (no allocation per step)."""
+    z = getattr(step, "_zeros", None)
+    if z is None or z.shape != mean.shape or z.device != mean.device:
+        z = step._zeros = torch.zeros_like(mean)
+    return z

@@ -33,7 +33,7 @@ from ..planning.config import PlanConfig
 from ..planning.model_error import ErrorSums, kstep_errors
 from ..planning.noise import Noise
 from ..training.trainer import FitResult
-from .common import BaselineTrainer, EarlyStop, SavedModel, glorot_, split_episodes, trivial_fit
+from .common import BaselineTrainer, EarlyStop, SavedModel, glorot_, split_episodes, trivial_fit, zero_std
 from .config import GrBALConfig
 
 Params = list[torch.Tensor]  # [W_0, b_0, W_1, b_1, ...]; replicated: W [S, in, out], b [S, 1, out]
@@ -229,7 +229,7 @@ class GrBALStep:
         shape = obs.shape  # [1, B * rows, obs_dim]
         o, a = obs.reshape(self.b, self.rows, -1), act.reshape(self.b, self.rows, -1)
         mean = self.model.predict_with(self.params, o, a).reshape(shape)
-        return mean, torch.zeros_like(mean)
+        return mean, zero_std(self, mean)
 
 
 def single_particle(plan: PlanConfig) -> PlanConfig:

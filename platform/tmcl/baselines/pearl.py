@@ -235,6 +235,8 @@ class PEARLModel(StateFile, nn.Module):
     padded ([P, C, D], ``bank_count`` [P] rows each). The bank changes size from fit to fit, so loading a
     state dict resizes it."""
 
+    STATE_FORMAT = STATE_FORMAT
+
     def __init__(self, obs_dim: int, act_dim: int, config: PEARLConfig | None = None, seed: int = 0):
         super().__init__()
         self.config = config or PEARLConfig()

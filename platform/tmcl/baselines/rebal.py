@@ -28,7 +28,7 @@ from ..planning.config import PlanConfig
 from ..planning.model_error import ErrorSums, kstep_errors
 from ..planning.noise import Noise
 from ..training.trainer import FitResult
-from .common import BaselineTrainer, EarlyStop, SavedModel, glorot_, split_episodes, trivial_fit
+from .common import BaselineTrainer, EarlyStop, SavedModel, glorot_, split_episodes, trivial_fit, zero_std
 from .config import ReBALConfig
 from .grbal import single_particle
 
@@ -248,7 +248,7 @@ class ReBALStep:
         shape = obs.shape  # [1, N, obs_dim]
         mean, self.state = self.model.step(obs.reshape(shape[1], -1), act.reshape(shape[1], -1), self.state)
         mean = mean.reshape(shape)
-        return mean, torch.zeros_like(mean)
+        return mean, zero_std(self, mean)
 
 
 def make_agent(model: ReBALModel, spec: EnvSpec, plan: PlanConfig, num_envs: int, device) -> MPCAgent:

@@ -32,15 +32,31 @@ from tmcl.data import TrajectoryStore
 from tmcl.envs import pendulum
 
 
-def train(lengths, rounds: int, episodes: int, cfg: PEARLConfig, seed: int = 0):
+def evaluate(agent: PEARLAgent, lengths, episodes: int, seed: int) -> float:
+    """The mean return of the deterministic policy, z = the posterior mean of each length's banked
+    context, ``episodes`` episodes per length (held-out seeds)."""
+    rets = []
+    for j, length in enumerate(lengths):
+        ctx = agent.model.task_context(float(length))
+        z = agent._posterior_mean(ctx)
+        eval_agent = PEARLAgent(agent.model, pendulum.SPEC.reward, 1)
+        eval_agent.fix_z(z[None])
+        for i in range(episodes):
+            env = gym.make("tmcl/Pendulum-v0", params=(length,))
+            rets.append(collect([env], [seed + 1000 * j + i], eval_agent)[0][0].ret)
+    return float(np.mean(rets))
+
+
+def train(lengths, rounds: int, episodes: int, cfg: PEARLConfig, seed: int = 0, eval_episodes: int = 0):
     """Collect ``episodes`` episodes per round on Pendulums of ``lengths`` (one drawn per episode; round 0
-    at random, as the protocol's iteration 0), fit after every round; the agent and the mean returns."""
+    at random, as the protocol's iteration 0), fit after every round; the agent, the mean training
+    returns and (``eval_episodes`` > 0) the deterministic policy's mean return after each fit."""
     model = PEARLModel(3, 1, cfg, seed=seed)
     trainer = PEARLTrainer(model, cfg, seed=seed, random_iterations=1)
     store = TrajectoryStore(3, 1)
     envs = [gym.make("tmcl/Pendulum-v0", params=tuple(lengths)) for _ in range(episodes)]
     agent = PEARLAgent(model, pendulum.SPEC.reward, episodes)
-    curve = []
+    curve, evals = [], []
     for it in range(rounds):
         seeds = [seed * 100_000 + it * 100 + i for i in range(episodes)]
         eps, _ = collect(envs, seeds, None if it == 0 else agent)
@@ -48,7 +64,10 @@ def train(lengths, rounds: int, episodes: int, cfg: PEARLConfig, seed: int = 0):
             store.add(e.obs, e.act, e.reward, e.param, e.terminated, e.seed)
         trainer.fit(store, it)
         curve.append(float(np.mean([e.ret for e in eps])))
-    return agent, curve
+        if eval_episodes:
+            evals.append(evaluate(agent, lengths, eval_episodes, 800_000 + 10_000 * it))
+            print(f"round {it}: train {curve[-1]:.0f}, deterministic {evals[-1]:.0f}", flush=True)
+    return agent, curve, evals
 
 
 def posterior_checks(agent: PEARLAgent, cfg: PEARLConfig, lengths=(0.5, 1.25), n: int = 20) -> dict:
@@ -78,7 +97,9 @@ def main(argv=None) -> int:
     p.add_argument("--check", choices=("sac", "posterior", "both"), default="both")
     p.add_argument("--rounds", type=int, default=25)
     p.add_argument("--episodes", type=int, default=4)
+    p.add_argument("--eval-episodes", type=int, default=4, help="deterministic episodes per length after each fit")
     p.add_argument("--reward-scale", type=float, default=5.0, help="[O]: 5")
+    p.add_argument("--init", choices=("oyster", "torch"), default="oyster", help="pearl.init ([O]'s or torch's)")
     p.add_argument("--no-results", action="store_true", help="do not append to bench/RESULTS.md")
     p.add_argument("--malloc", choices=("tuned", "default", "inherit"), default="inherit",
                    help="glibc's malloc thresholds (bench.planner's setting; this check is not a timing)")
@@ -88,31 +109,35 @@ def main(argv=None) -> int:
     out = {}
     if args.check in ("sac", "both"):
         tic = time.perf_counter()
-        cfg = PEARLConfig(meta_batch=1, updates_per_step=1.0, reward_scale=args.reward_scale)
-        _, curve = train([1.0], args.rounds, args.episodes, cfg)
-        out["sac"] = {"curve": curve, "best_of_last_5": max(curve[-5:]), "passes": max(curve[-5:]) > -400,
+        cfg = PEARLConfig(meta_batch=1, updates_per_step=1.0, reward_scale=args.reward_scale, init=args.init)
+        _, curve, evals = train([1.0], args.rounds, args.episodes, cfg, eval_episodes=args.eval_episodes)
+        final = float(np.mean(evals[-3:]))
+        out["sac"] = {"curve": curve, "eval_curve": evals, "final_eval": final, "passes": final > -400,
                       "seconds": time.perf_counter() - tic}
     if args.check in ("posterior", "both"):
         tic = time.perf_counter()
-        cfg = PEARLConfig(meta_batch=2, updates_per_step=1.0, reward_scale=args.reward_scale)
-        agent, curve = train([0.5, 1.25], args.rounds, args.episodes, cfg)
+        cfg = PEARLConfig(meta_batch=2, updates_per_step=1.0, reward_scale=args.reward_scale, init=args.init)
+        agent, curve, evals = train([0.5, 1.25], args.rounds, args.episodes, cfg, eval_episodes=args.eval_episodes)
         checks = posterior_checks(agent, cfg)
-        out["posterior"] = {"curve": curve, **checks, "seconds": time.perf_counter() - tic,
+        out["posterior"] = {"curve": curve, "eval_curve": evals, **checks, "seconds": time.perf_counter() - tic,
                             "passes": checks["probe_accuracy"] > 0.9 and checks["posterior_return"] > checks["prior_return"]}
     result = {**common.run_info("bench.pearl_learning", load_before), "rounds": args.rounds,
-              "episodes": args.episodes, "reward_scale": args.reward_scale, **out}
+              "episodes": args.episodes, "reward_scale": args.reward_scale, "init": args.init, **out}
     print(json.dumps(result, indent=2))
     if not args.no_results:
         lines = [f"\n## PEARL learning checks, {result['date']}", "", f"- command: `{result['command']}`",
                  common.run_line(result)]
         if "sac" in out:
             s = out["sac"]
-            lines.append(f"- SAC alone, one Pendulum, {args.rounds * args.episodes * 200} steps: returns per round "
-                         f"{[round(c) for c in s['curve']]}; best of the last 5 {s['best_of_last_5']:.0f} "
-                         f"({'passes' if s['passes'] else 'does not pass'} the spec's > -400), {s['seconds']:.0f} s")
+            lines.append(f"- SAC alone, one Pendulum, {args.rounds * args.episodes * 200} steps, init {args.init}, reward "
+                         f"scale {args.reward_scale:g}: training returns per round {[round(c) for c in s['curve']]}; "
+                         f"deterministic policy after each fit {[round(c) for c in s['eval_curve']]}; mean of the last "
+                         f"3 {s['final_eval']:.0f} ({'passes' if s['passes'] else 'does not pass'} the check's > -400), "
+                         f"{s['seconds']:.0f} s")
         if "posterior" in out:
             s = out["posterior"]
-            lines.append(f"- posterior on lengths 0.5 / 1.25: probe accuracy {s['probe_accuracy']:.2f}, return with "
+            lines.append(f"- posterior on lengths 0.5 / 1.25 ({args.rounds * args.episodes * 200} steps, 2 tasks per "
+                         f"step): deterministic returns after each fit {[round(c) for c in s['eval_curve']]}; probe accuracy {s['probe_accuracy']:.2f}, return with "
                          f"the posterior z {s['posterior_return']:.0f} vs a prior z {s['prior_return']:.0f} "
                          f"({'passes' if s['passes'] else 'does not pass'}), {s['seconds']:.0f} s")
         common.append_results(lines)

@@ -100,6 +100,23 @@ def test_networks_are_reproducible_from_their_seed():
     assert not torch.equal(a.state_dict()["q1.0.weight"], c.state_dict()["q1.0.weight"])
 
 
+
+def test_the_default_initialization_is_oysters():
+    nets = PEARLNetworks(3, 1, PEARLConfig(latent_dim=3, encoder_hidden=(16, 8), hidden=(32, 24)), seed=0)
+    for mlp_ in (nets.q1, nets.q2, nets.v, nets.encoder.net):
+        lin = [m for m in mlp_ if isinstance(m, torch.nn.Linear)]
+        for layer in lin[:-1]:  # rlkit's fanin_init: U(+-1/sqrt(weight.size(0))), bias 0.1
+            assert torch.equal(layer.bias, torch.full_like(layer.bias, 0.1))
+            bound = layer.weight.shape[0] ** -0.5
+            assert layer.weight.abs().max() <= bound and layer.weight.abs().max() > 0.8 * bound
+        assert lin[-1].weight.abs().max() <= 3e-3 and lin[-1].bias.abs().max() <= 3e-3
+    for head in (nets.policy.mean, nets.policy.log_std):
+        assert head.weight.abs().max() <= 1e-3 and head.bias.abs().max() <= 1e-3
+    torch_init = PEARLNetworks(3, 1, PEARLConfig(latent_dim=3, encoder_hidden=(16,), hidden=(32,), init="torch"))
+    assert torch_init.q1[-1].weight.abs().max() > 3e-3  # nn.Linear's own U(+-1/sqrt(in features))
+    assert all(torch.equal(a, b) for a, b in zip(nets.v.state_dict().values(), nets.v_target.state_dict().values(),
+                                                 strict=True))
+
 # ----- PEARL under the protocol ----------------------------------------------------------------------
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
@@ -214,6 +231,37 @@ def test_the_posterior_uses_the_exploration_and_the_scored_episode_is_determinis
     assert np.array_equal(agent.act(obs), agent.act(obs))  # deterministic when scored
 
 
+class ZLog(PEARLAgent):
+    """Records the z every action is taken with."""
+
+    def act(self, obs):
+        self.zs = getattr(self, "zs", []) + [self.z.clone()]
+        return super().act(obs)
+
+
+def test_online_evaluation_updates_the_posterior_every_step_from_the_episode_alone():
+    cfg = PCFG.model_copy(update={"eval_mode": "online"})
+    model = PEARLModel(3, 1, cfg, seed=0)
+    agent = ZLog(model, pendulum.SPEC.reward, 2)
+    assert agent.explore_episodes == 0  # the worker explores nothing before the scored episode
+    envs = [gym.make("tmcl/Pendulum-v0", split="test", test_group=0) for _ in range(2)]
+    eps, stats, explored = collect_explored(envs, [3, 4], agent, agent.explore_episodes,
+                                            lambda p: gym.make("tmcl/Pendulum-v0", params=(p,)),
+                                            lambda s, j: s + j, episode_len=6)
+    assert explored == 0 and stats.steps == 12 and agent.mode == "train"
+    assert torch.equal(agent.zs[0], torch.zeros(2, 3))  # the prior's mean before any transition
+    for i, ep in enumerate(eps):  # z at step t: the posterior mean of the episode's transitions before t
+        o = torch.as_tensor(ep.obs, dtype=torch.float32)
+        a = torch.as_tensor(ep.act, dtype=torch.float32)
+        rows = torch.cat([o[:-1], a, pendulum.SPEC.reward(o[:-1], a, o[1:])[:, None], o[1:]], -1)
+        for t in range(1, 6):
+            want = model.nets.encoder.posterior(rows[None, :t])[0][0]
+            torch.testing.assert_close(agent.zs[t][i], want, rtol=1e-4, atol=1e-6)
+    # the scored actions are the deterministic policy's
+    first = torch.as_tensor(eps[0].obs[0], dtype=torch.float32)[None]
+    np.testing.assert_allclose(eps[0].act[0], model(first, torch.zeros(1, 3))[0].detach().numpy(), rtol=1e-6)
+
+
 def test_pearl_reads_no_planner_and_lists_as_a_method():
     from tmcl.methods import METHODS
 
@@ -225,3 +273,25 @@ def test_pearl_reads_no_planner_and_lists_as_a_method():
     agent = make_agent(cfg, make_model(cfg), 2)
     assert agent.explore_episodes == cfg.pearl.explore_episodes == 1
 
+
+
+# ----- the spec's learning checks (bench/pearl_learning.py measures them at full length) ---------------
+@pytest.mark.slow  # about 6 minutes on 2 cores
+def test_sac_alone_solves_one_pendulum_within_20k_steps():
+    from bench.pearl_learning import train
+
+    cfg = PEARLConfig(meta_batch=1, updates_per_step=1.0)  # [O]'s settings, one task, one update per step
+    _, curve, evals = train([1.0], rounds=15, episodes=4, cfg=cfg, eval_episodes=4)  # 12k env steps
+    assert np.mean(evals[-3:]) > -400, (curve, evals)  # the deterministic policy swings up and balances
+    assert np.mean(evals[:2]) < -1000  # from a policy that does not
+
+
+@pytest.mark.slow  # about 10 minutes on 2 cores
+def test_the_posterior_separates_two_pole_lengths_and_beats_the_prior():
+    from bench.pearl_learning import posterior_checks, train
+
+    cfg = PEARLConfig(meta_batch=2, updates_per_step=1.0)
+    agent, curve, evals = train([0.5, 1.25], rounds=25, episodes=4, cfg=cfg, eval_episodes=2)
+    checks = posterior_checks(agent, cfg)
+    assert checks["probe_accuracy"] > 0.9, (checks, evals)
+    assert checks["posterior_return"] > checks["prior_return"], (checks, evals)

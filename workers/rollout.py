@@ -103,7 +103,7 @@ class RolloutWorker:
             else:
                 on_episode = lambda _ep: faults.hit("worker_mid_chunk", iteration)  # noqa: E731
         explored = 0
-        if agent is not None and getattr(agent, "explore_episodes", 0) and phase in ("test", "eval_train"):
+        if agent is not None and hasattr(agent, "explore_episodes") and phase in ("test", "eval_train"):
             # an agent that explores before it is scored (PEARL): episodes on the same parameter first
             episodes, stats, explored = collect_explored(
                 envs, seeds, agent, agent.explore_episodes, lambda p: tenvs.make(self.cfg.env, params=(p,)),

@@ -78,6 +78,10 @@ class PEARLConfig(BaseModel):
     context_batch: int = Field(100, ge=1, description="context transitions per task per step [O]")
     policy_mean_reg: float = Field(1e-3, ge=0.0)
     policy_std_reg: float = Field(1e-3, ge=0.0)
+    # [O] (rlkit's Mlp): hidden weights U(+-1/sqrt(out features)), hidden biases 0.1, output layers
+    # U(+-3e-3), the policy's mean and log-std layers U(+-1e-3); "torch": nn.Linear's own initialization.
+    # Measured on one Pendulum (bench.pearl_learning --check sac): "torch" does not learn in 20k steps
+    init: Literal["oyster", "torch"] = Field("oyster", description="weight initialization: [O]'s (rlkit) or torch's default")
     # the protocol's side (docs/baselines.md, PEARL): which training episodes act with z ~ prior (and feed
     # the encoder's context) - a fraction, drawn by the episode's seed - the others with z ~ the posterior
     # of their task's newest context; the fit's gradient steps per env step collected this iteration
@@ -87,3 +91,7 @@ class PEARLConfig(BaseModel):
     explore_episodes: int = Field(2, ge=0, description="evaluation: episodes with z ~ prior before the scored one [O]")
     # "all": the posterior of every exploration transition [O]; "sampled": of context_batch of them, as in training
     eval_context: Literal["all", "sampled"] = Field("all", description="the scored episode's context [O]: all")
+    # "explore": explore_episodes with z ~ prior, then the scored episode with their posterior [O];
+    # "online": no exploration, the scored episode's own transitions so far, the posterior updated after
+    # every step (not [O]'s protocol; the closest to how the model-based methods adapt)
+    eval_mode: Literal["explore", "online"] = Field("explore", description="evaluation: explore first [O], or the posterior online within the scored episode")

@@ -89,6 +89,20 @@ class ContextEncoder(nn.Module):
 
 
 # ----- SAC ---------------------------------------------------------------------------------------
+def oyster_init(net: nn.Module, out_bound: float) -> None:
+    """[O]'s (rlkit's ``Mlp``) initialization of an MLP: every hidden layer's weight U(+-1 / sqrt(n)) with
+    n its *output* features (rlkit's ``fanin_init`` reads ``weight.size(0)``), its bias 0.1; the last
+    layer's weight and bias U(+-out_bound). Draws from the global generator (seeded by the caller)."""
+    linears = [m for m in net.modules() if isinstance(m, nn.Linear)]
+    with torch.no_grad():
+        for lin in linears[:-1]:
+            bound = 1.0 / math.sqrt(lin.weight.shape[0])
+            lin.weight.uniform_(-bound, bound)
+            lin.bias.fill_(0.1)
+        linears[-1].weight.uniform_(-out_bound, out_bound)
+        linears[-1].bias.uniform_(-out_bound, out_bound)
+
+
 class TanhGaussianPolicy(nn.Module):
     def __init__(self, in_dim: int, act_dim: int, hidden: Sequence[int]):
         super().__init__()
@@ -127,6 +141,11 @@ class PEARLNetworks(nn.Module):
             self.q2 = mlp([obs_dim + act_dim + z, *cfg.hidden, 1])
             self.v = mlp([obs_dim + z, *cfg.hidden, 1])
             self.policy = TanhGaussianPolicy(obs_dim + z, act_dim, cfg.hidden)
+            if cfg.init == "oyster":  # Q, V, encoder: rlkit's Mlp (init_w 3e-3); the policy's heads 1e-3
+                for net in (self.encoder.net, self.q1, self.q2, self.v):
+                    oyster_init(net, 3e-3)
+                oyster_init(nn.Sequential(self.policy.body, self.policy.mean), 1e-3)
+                oyster_init(self.policy.log_std, 1e-3)
         finally:
             torch.random.set_rng_state(gen_state)
         self.v_target = copy.deepcopy(self.v).requires_grad_(False)
@@ -387,13 +406,16 @@ class PEARLAgent:
     """The policy pi(a | s, z) for B envs, z per env. Modes: "train" (z ~ prior or the posterior of the
     task's context, by the episode's seed; sampled actions), "explore" (z ~ prior, every transition kept
     as the env's context; sampled actions), "exploit" (z ~ the posterior of the kept context, then the
-    deterministic policy). ``begin_episodes`` (called by ``tmcl.collect`` after the resets) sets z."""
+    deterministic policy), "online" (``eval_mode=online``: z the posterior mean of the scored episode's
+    transitions so far; the deterministic policy). ``begin_episodes`` (called by ``tmcl.collect`` after
+    the resets) sets z."""
 
     def __init__(self, model: PEARLModel, reward_fn, num_envs: int, device="cpu"):
         self.model, self.cfg, self.reward_fn = model, model.config, reward_fn
         self.num_envs, self.device = num_envs, torch.device(device)
         self.noise = Noise(torch.Generator(device=self.device).manual_seed(0))
-        self.explore_episodes = self.cfg.explore_episodes
+        # the collector runs this many exploration episodes before each scored one (none when online)
+        self.explore_episodes = self.cfg.explore_episodes if self.cfg.eval_mode == "explore" else 0
         self.mode = "train"
         self.z = torch.zeros(num_envs, self.cfg.latent_dim, device=self.device)
         self.kept: list[list[torch.Tensor]] = [[] for _ in range(num_envs)]
@@ -408,7 +430,16 @@ class PEARLAgent:
         self.mode, self.kept = "explore", [[] for _ in range(self.num_envs)]
 
     def exploit(self) -> int:
-        """Posterior z from the kept context of every env; returns the number of kept transitions."""
+        """Posterior z from the kept context of every env; returns the number of kept transitions. With
+        ``eval_mode=online``: z starts at the prior's mean and follows the posterior of the scored
+        episode's own transitions, updated after every step (``observe``)."""
+        if self.cfg.eval_mode == "online":
+            self.mode = "online"
+            self.z.zero_()
+            # the product of Gaussians, kept as running sums: sum_n 1 / var_n and sum_n mu_n / var_n
+            self.precision = torch.zeros_like(self.z)
+            self.weighted_mean = torch.zeros_like(self.z)
+            return 0
         self.mode = "exploit"
         for i, rows in enumerate(self.kept):
             ctx = torch.cat(rows) if rows else self.z.new_zeros(0, 2 * self.model.obs_dim + self.model.act_dim + 1)
@@ -446,8 +477,8 @@ class PEARLAgent:
         return sample_z(mu, var, self.noise.generator)
 
     def begin_episodes(self, seeds: Sequence[int], infos: Sequence[dict]) -> None:
-        if self.mode == "exploit":
-            return  # z is the posterior of the exploration
+        if self.mode in ("exploit", "online"):
+            return  # z is the posterior of the exploration (or of the episode so far)
         for i, (seed, info) in enumerate(zip(seeds, infos, strict=False)):
             prior = self.mode == "explore" or is_prior(seed, self.cfg.prior_frac)
             self.z[i] = self._sample(None if prior else self.model.task_context(float(info["param"])).to(self.device))
@@ -458,17 +489,25 @@ class PEARLAgent:
     @torch.no_grad()
     def act(self, obs):
         x = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device).reshape(self.num_envs, -1)
-        action = self.model.nets.policy(torch.cat([x, self.z], -1), deterministic=self.mode == "exploit",
+        action = self.model.nets.policy(torch.cat([x, self.z], -1), deterministic=self.mode in ("exploit", "online"),
                                         generator=self.noise.generator)[0]
         return action.cpu().numpy()
 
     @torch.no_grad()
     def observe(self, obs, action, next_obs) -> None:
-        if self.mode != "explore":
+        if self.mode not in ("explore", "online"):
             return
         o, a, n = (torch.as_tensor(np.asarray(x, dtype=np.float32), device=self.device).reshape(self.num_envs, -1)
                    for x in (obs, action, next_obs))
         r = self.reward_fn(o, a, n)
         rows = torch.cat([o, a, r[:, None], n], -1)
+        if self.mode == "online":  # one more factor for every env that stepped; z = the posterior's mean
+            mu, var = self.model.nets.encoder.factors(rows)
+            live = torch.as_tensor(self.active, device=self.device)[:, None]
+            prec = torch.where(live, 1.0 / var.clamp_min(VAR_FLOOR), 0.0)
+            self.precision += prec
+            self.weighted_mean += prec * mu
+            self.z = torch.where(self.precision > 0, self.weighted_mean / self.precision.clamp_min(1e-30), 0.0)
+            return
         for i in np.flatnonzero(self.active):
             self.kept[i].append(rows[i : i + 1])

@@ -1,16 +1,19 @@
-"""Does PEARL's SAC learn? The spec's two learning checks, as measurements (they do not pass yet, so they
-are not tests; docs/baselines.md, PEARL).
+"""Does PEARL's SAC learn? The spec's two learning checks at full length (docs/baselines.md, PEARL;
+tests/test_pearl.py runs shorter versions of both in the slow suite).
 
     python -m bench.pearl_learning [--check sac|posterior|both] [--rounds 25] [--episodes 4]
+                                   [--eval-episodes 4] [--init oyster|torch] [--reward-scale 5]
 
 - ``sac``: PEARL's trainer and agent alone (no Ray) on one Pendulum (length 1.0): rounds of ``--episodes``
-  episodes (200 steps each), one fit after each at 1 update per env step, [O]'s settings otherwise (20k
-  steps at the defaults). The spec asks for a return above -400 within 20k steps.
+  episodes (200 steps each, from near the bottom), one fit after each at 1 update per env step, [O]'s
+  settings otherwise (20k steps at the defaults); after each fit ``--eval-episodes`` held-out episodes of
+  the deterministic policy (z = the posterior mean of the task's context). The spec asks for a return
+  above -400 within 20k steps: the verdict reads the mean of the last 3 evaluations.
 - ``posterior``: the same on two lengths {0.5, 1.25} (2 tasks per step); then on 20 held-out episodes, a
   logistic probe of the posterior means (from one exploration episode) on the length (trained on 10, scored
   on 10; the spec asks > 90 %), and the return with the posterior z against a prior z (the spec: higher).
 
-Prints the per-round training returns and the verdicts; appends a dated entry to bench/RESULTS.md.
+Prints the per-round returns and the verdicts; appends a dated entry to bench/RESULTS.md.
 """
 
 from __future__ import annotations
@@ -73,6 +76,7 @@ def train(lengths, rounds: int, episodes: int, cfg: PEARLConfig, seed: int = 0, 
 def posterior_checks(agent: PEARLAgent, cfg: PEARLConfig, lengths=(0.5, 1.25), n: int = 20) -> dict:
     from sklearn.linear_model import LogisticRegression
 
+    agent = PEARLAgent(agent.model, pendulum.SPEC.reward, 1)  # one env at a time, the trained networks
     feats, labels, post, prior = [], [], [], []
     for i in range(n):
         env = gym.make("tmcl/Pendulum-v0", params=(lengths[i % 2],))

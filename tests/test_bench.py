@@ -64,10 +64,12 @@ def test_baselines_benchmark_reports_each_method_at_the_paper_configuration():
 
 @pytest.mark.slow  # minutes on 2 busy cores: out of the default suite's 20 minutes
 def test_pearl_learning_checks_report_their_verdicts():
-    p = run_bench("bench.pearl_learning", "--rounds", "2", "--episodes", "1")
+    p = run_bench("bench.pearl_learning", "--rounds", "2", "--episodes", "1", "--eval-episodes", "1")
     assert p.returncode == 0, p.stderr
     r = json.loads(p.stdout[p.stdout.index("{") :])
-    assert len(r["sac"]["curve"]) == 2 and r["sac"]["passes"] == (max(r["sac"]["curve"][-5:]) > -400)
+    s = r["sac"]
+    assert len(s["curve"]) == len(s["eval_curve"]) == 2 and s["passes"] == (s["final_eval"] > -400)
+    assert math.isclose(s["final_eval"], sum(s["eval_curve"]) / 2)
     assert 0 <= r["posterior"]["probe_accuracy"] <= 1 and isinstance(r["posterior"]["passes"], bool)
 
 

@@ -371,7 +371,8 @@ def _ensemble(context_at="heads", seed=0, heads=3):
 
 @pytest.mark.parametrize("context_at", ["heads", "input", "none"])
 @pytest.mark.parametrize("adaptive", [True, False])
-def test_fused_step_matches_the_models_predict(context_at, adaptive):
+@pytest.mark.parametrize("layout", ["strided", "contiguous"])
+def test_fused_step_matches_the_models_predict(context_at, adaptive, layout):
     cheetah, model = _ensemble(context_at)
     g = torch.Generator().manual_seed(5)
     e, b, r = model.ensemble_size, 3, 7
@@ -379,13 +380,36 @@ def test_fused_step_matches_the_models_predict(context_at, adaptive):
     heads = torch.randint(0, 3, (e, b), generator=g) if adaptive else None
     obs = torch.randn(e, b * r, 18, generator=g) * 2
     act = torch.rand(e, b * r, 6, generator=g) * 2 - 1
-    fused, ref = FusedStep(model, cheetah), ProtocolStep(model)
+    fused, ref = FusedStep(model, cheetah, layout=layout), ProtocolStep(model)
     fused.bind(ctx, heads, b, r)
     ref.bind(ctx, heads, b, r)
     with torch.no_grad():
         (m1, s1), (m2, s2) = fused.mean_std(obs, act), ref.mean_std(obs, act)
     assert torch.allclose(m1.reshape(m2.shape), m2, atol=1e-4, rtol=1e-4)
     assert torch.allclose(s1.reshape(s2.shape), s2, rtol=1e-4)
+    with torch.no_grad():  # a second step through the same buffers (the constant column survives)
+        (m3, _), (m4, _) = fused.mean_std(obs.flip(1), act), ref.mean_std(obs.flip(1), act)
+    assert torch.allclose(m3.reshape(m4.shape), m4, atol=1e-4, rtol=1e-4)
+
+
+def test_bfloat16_fused_step_takes_the_contiguous_layout_and_matches_float32_to_its_precision():
+    cheetah, model = _ensemble("heads")
+    g = torch.Generator().manual_seed(6)
+    e, b, r = model.ensemble_size, 2, 16
+    ctx = torch.randn(e, b, model.context_dim, generator=g)
+    heads = torch.randint(0, 3, (e, b), generator=g)
+    obs, act = torch.randn(e, b * r, 18, generator=g) * 2, torch.rand(e, b * r, 6, generator=g) * 2 - 1
+    low, full = FusedStep(model, cheetah, torch.bfloat16), FusedStep(model, cheetah)
+    assert (low.layout, full.layout) == ("contiguous", "strided")
+    for step in (low, full):
+        step.bind(ctx, heads, b, r)
+    with torch.no_grad():
+        (m1, s1), (m2, s2) = low.mean_std(obs, act), full.mean_std(obs, act)
+        m1, s1 = m1.clone(), s1.clone()
+    assert m1.dtype == torch.float32 and (m1 - m2).abs().max() < 0.05 * m2.abs().max()
+    assert ((s1 / s2).log().abs() < 0.1).all()
+    with pytest.raises(ValueError, match="layout"):
+        FusedStep(model, cheetah, layout="tiled")
 
 
 def test_planner_uses_the_fast_path_for_the_ensemble_and_agrees_with_the_generic_one():

@@ -333,3 +333,20 @@ def test_bootstrap_gives_each_member_its_own_resample():
     assert pool.shape == (2, len(store))
     assert not torch.equal(pool[0].sort().values, pool[1].sort().values)
     assert pool[0].unique().numel() < len(store)  # with replacement
+
+
+@pytest.mark.parametrize("segments", ["window", pytest.param("random", marks=pytest.mark.slow)])
+def test_the_compiled_fit_computes_what_the_eager_fit_does(segments):
+    """train.compile fuses the minibatch's ops; the losses and the weights it reaches stay the eager
+    ones (to float32 rounding), through a fit on a store that grew (dynamic shapes, no stale graph)."""
+    cfg = dict(epochs=2, cadm_losses=True, cadm_future_len=2, segments=segments, segment_len=5,
+               warmup_iterations=1, bootstrap=True)
+    eager, compiled = make(context=True, train=cfg), make(context=True, train={**cfg, "compile": True})
+    small, grown = (linear_systems(noise=0.2, episodes_per_system=n, T=20) for n in (3, 4))
+    for it, store in enumerate((small, grown)):  # warm-up (all heads), then the oracle
+        a, b = eager.fit(store, it), compiled.fit(store, it)
+        assert a.oracle == b.oracle == (it == 1)
+        torch.testing.assert_close(torch.tensor(b.epoch_losses), torch.tensor(a.epoch_losses), rtol=1e-4, atol=1e-5)
+        for name, p in eager.model.state_dict().items():
+            torch.testing.assert_close(compiled.model.state_dict()[name], p, rtol=1e-4, atol=1e-5, msg=name)
+        assert torch.equal(a.counts, b.counts)

@@ -56,9 +56,21 @@ class FusedStep:
     """A :class:`~tmcl.planning.rollout.StepModel` for a DynamicsEnsemble (see the module docstring)."""
 
     def __init__(
-        self, model: DynamicsEnsemble, spec: EnvSpec, dtype: torch.dtype = torch.float32, average: str = "samples"
+        self,
+        model: DynamicsEnsemble,
+        spec: EnvSpec,
+        dtype: torch.dtype = torch.float32,
+        average: str = "samples",
+        layout: str | None = None,
     ):
         self.model, self.dtype = model, dtype
+        # "strided": each layer writes the hidden columns of its padded buffer (float32's fastest on
+        # these CPUs); "contiguous": it writes the whole padded buffer, the constant column and the zero
+        # padding included, through weights padded to match (a few % more FLOPs; bfloat16's oneDNN
+        # kernels copy a strided output, so there it is ~1.3x faster per layer). Default: by dtype
+        self.layout = layout or ("contiguous" if dtype == torch.bfloat16 else "strided")
+        if self.layout not in ("strided", "contiguous"):
+            raise ValueError(f"layout={self.layout!r}: expected 'strided' or 'contiguous'")
         # the averaged ablation's variance (ProtocolStep): sum(var_h) / H^2 ("samples", [C]) or the mean
         self.var_div = model.num_heads if average == "samples" else 1
         net = model.net
@@ -102,15 +114,21 @@ class FusedStep:
             buf[..., w] = BIAS_IN
         n_layers = len(self.model.config.hidden_sizes)
         self.layer_io = []
+        whole = self.layout == "contiguous"
         for i in range(n_layers):
             dst = bufs[(n_layers - 1 - i) % 2]  # the last hidden layer writes bufs[0]
-            src = self.x if i == 0 else bufs[(n_layers - i) % 2][..., : w + 1]
-            self.layer_io.append((src, dst[..., :w], dst))
+            if whole:  # every column, padding included: contiguous operands
+                src = x if i == 0 else bufs[(n_layers - i) % 2]
+                self.layer_io.append((src, dst, dst))
+            else:
+                src = self.x if i == 0 else bufs[(n_layers - i) % 2][..., : w + 1]
+                self.layer_io.append((src, dst[..., :w], dst))
         # the heads' output, transposed ([groups, out, rows]: a wide, fast matmul, and the tail's loops
         # run along rows); a group is a (member, env) pair: its own head (or heads) and context
         out_cols = 2 * D if self.adaptive else D * (1 + H)
         self.out_t = torch.empty(E * b, out_cols, r, **kw)
-        self.head_in_t = bufs[0][..., : w + 1].view(E * b, r, w + 1).transpose(1, 2)
+        head_cols = bufs[0].shape[-1] if whole else w + 1
+        self.head_in_t = bufs[0][..., :head_cols].view(E * b, r, head_cols).transpose(1, 2)
         self.out_mu = self.out_t[:, :D].view(E, b, D, r)
         self.out_lv = (
             self.out_t[:, D:].view(E, b, D, r) if self.adaptive else self.out_t[:, D:].view(E, b, H, D, r)
@@ -148,6 +166,17 @@ class FusedStep:
             first[:, self.col_ctx : self.col_ctx + self.c_in] = w0[:, n_in + A :]
         first[:, -1] = b0[:, 0] - (m_in[None, :, None] * w_in).sum(1) - (m_a[None, :, None] * w_act).sum(1)
         hidden = [torch.cat([lay.weight, lay.bias / BIAS_IN], 1) for lay in layers[1:]]
+        if self.layout == "contiguous":
+            # padded to the buffers: zero rows for the padding columns read, zero columns for the padding
+            # written, and one column that writes the constant (BIAS_IN, a SiLU fixed point) for the next layer
+            cols = _padded(w + 1)
+            padded = []
+            for wt, const_row, const in [(first, self.x_cols - 1, BIAS_IN)] + [(h, w, 1.0) for h in hidden]:
+                big = wt.new_zeros(E, _padded(wt.shape[1]), cols)
+                big[:, : wt.shape[1], :w] = wt
+                big[:, const_row, w] = const
+                padded.append(big)
+            first, hidden = padded[0], padded[1:]
         self.weights = [first.to(dt)] + [wt.to(dt) for wt in hidden]
 
         # heads, per (member, env) group: rows [h | bias], the target denormalization folded into the mean
@@ -171,14 +200,14 @@ class FusedStep:
         if self.adaptive:
             idx = (torch.arange(E, device=device)[:, None], torch.arange(b, device=device)[None, :])
             chosen = head.permute(0, 1, 3, 4, 2)[idx[0], idx[1], heads]  # [E, B, 2D, w + 1]
-            self.head_t = chosen.reshape(E * b, 2 * D, w + 1).to(dt)
+            self.head_t = self._pad_head(chosen.reshape(E * b, 2 * D, w + 1)).to(dt)
             bounds = [net.max_logvar[heads][..., None], net.min_logvar[heads][..., None]]  # [E, B, D, 1]
             shape = (E, b, D, r)
         else:
             # the heads' mean is linear: average the mean columns; keep every head's log-variance
             mean_cols = head[..., :D].mean(3)  # [E, B, w + 1, D]
             lv_cols = head[..., D:].flatten(3)  # [E, B, w + 1, H D]
-            self.head_t = torch.cat([mean_cols, lv_cols], -1).transpose(2, 3).reshape(E * b, -1, w + 1).to(dt)
+            self.head_t = self._pad_head(torch.cat([mean_cols, lv_cols], -1).transpose(2, 3).reshape(E * b, -1, w + 1)).to(dt)
             bounds = [net.max_logvar[..., None], net.min_logvar[..., None]]  # [H, D, 1]
             shape = (E, b, H, D, r)
         max_lv, min_lv = bounds
@@ -190,6 +219,13 @@ class FusedStep:
         if self.c_in:
             ctx = context[:, :, None, :].expand(E, b, r, self.c_in).to(dt)
             self.x.view(E, b, r, -1)[..., self.col_ctx : self.col_ctx + self.c_in] = ctx
+
+    def _pad_head(self, head_t: torch.Tensor) -> torch.Tensor:
+        """[groups, out, w + 1] -> [groups, out, buffer width] with zeros for the padding columns it reads
+        (the contiguous layout); as it is otherwise."""
+        if self.layout != "contiguous":
+            return head_t
+        return F.pad(head_t, (0, self.head_in_t.shape[1] - head_t.shape[-1]))
 
     # ----- per step ----------------------------------------------------------------------------------
     def mean_std(self, obs: torch.Tensor, act: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

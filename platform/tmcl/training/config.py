@@ -40,3 +40,7 @@ class TrainConfig(BaseModel):
     # False decays only the heads that have samples in the batch (a head that won nothing is left alone)
     decay_idle_heads: bool = True
     score_chunk: int = Field(8192, ge=1, description="rows per no-grad pass when scoring windows")
+    # torch.compile (inductor) of the minibatch's forward pass and losses (and so of their backward): the
+    # same arithmetic with the small elementwise ops fused; the first fit pays the compilation
+    # (docs/performance.md, "Fitting")
+    compile: bool = Field(False, description="torch.compile the minibatch forward and loss (same arithmetic, fused)")

@@ -99,6 +99,12 @@ class Trainer:
         params = list(model.parameters()) + (list(self.backward.parameters()) if self.backward else [])
         # fused: one kernel for all parameters (~8 % of a CPU step at the paper's size); same arithmetic
         self.optimizer = torch.optim.Adam(params, lr=config.lr, fused=True)
+        # the minibatch's forward pass and losses, compiled with train.compile (dynamic: the store grows
+        # every fit); window scoring and the assignment table stay eager (no-grad passes over big chunks)
+        self._batch_nll, self._batch_loss = self._nll, self._loss
+        if config.compile:
+            self._batch_nll = torch.compile(self._nll, dynamic=True)
+            self._batch_loss = torch.compile(self._loss, dynamic=True)
 
     # ----- one fit -----------------------------------------------------------------------------------
     def fit(self, store: TrajectoryStore, iteration: int) -> FitResult:
@@ -246,10 +252,10 @@ class Trainer:
         for s in range(0, order.shape[1], B):
             pid = order[:, s : s + B]
             anchor, target = pair_anchor[pid], pair_target[pid]
-            nll, back = self._nll(store, data, anchor, target)
+            nll, back = self._batch_nll(store, data, anchor, target)
             hf = heads.gather(1, anchor) if heads is not None else None
             hb = back_heads.gather(1, anchor) if back_heads is not None else None
-            self._step(self._loss(nll, back, hf, hb, None), sums)
+            self._step(self._batch_loss(nll, back, hf, hb, None), sums)
         return self._means(sums, math.ceil(order.shape[1] / B))
 
     def _random_epoch(
@@ -274,13 +280,13 @@ class Trainer:
             segment = store.subsets(episodes, M, self.generator)  # [E, S, M]
             target, mask = store.future_index(segment, F)  # [E, S, M, F]
             anchor = segment.unsqueeze(-1).expand_as(target)
-            nll, back = self._nll(store, data, anchor.reshape(E, -1), target.reshape(E, -1))
+            nll, back = self._batch_nll(store, data, anchor.reshape(E, -1), target.reshape(E, -1))
             weight = mask.reshape(E, -1)
             hf = hb = None
             if use_oracle:
                 hf = self._segment_min(nll, S, M, F)
                 hb = self._segment_min(back, S, M, F) if back is not None else None
-            self._step(self._loss(nll, back, hf, hb, weight), sums)
+            self._step(self._batch_loss(nll, back, hf, hb, weight), sums)
         return self._means(sums, steps)
 
     @staticmethod

@@ -100,16 +100,18 @@ def setup(venv: Path) -> None:
 
 
 def _env(malloc: str) -> dict[str, str]:
+    if malloc == "inherit":  # both sides under this process's setting
+        return {k: v for k, v in os.environ.items() if k != "TMCL_BENCH_REEXEC"}
     env = {k: v for k, v in os.environ.items() if k not in common.TUNED_MALLOC and k != "TMCL_BENCH_REEXEC"}
     if malloc == "tuned":
         env.update(common.TUNED_MALLOC)
     return env
 
 
-def run_ours(malloc: str, calls: int) -> list[float]:
+def run_ours(malloc: str, calls: int, dtype: str = "float32") -> list[float]:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "ours.json"
-        cmd = [sys.executable, "-m", "bench.planner", "--envs", "1", "--no-reference", "--no-results",
+        cmd = [sys.executable, "-m", "bench.planner", "--envs", "1", "--dtype", dtype, "--no-reference", "--no-results",
                "--malloc", "inherit", "--calls", "2", str(calls), "--json", str(out)]
         subprocess.run(cmd, check=True, cwd=ROOT, env=_env(malloc), stdout=subprocess.DEVNULL)
         return json.loads(out.read_text())["call_times"]
@@ -132,7 +134,10 @@ def main(argv=None) -> int:
     p.add_argument("--venv", type=Path, default=DEFAULT_VENV, help=f"the peer venv (default {DEFAULT_VENV.name})")
     p.add_argument("--rounds", type=int, default=3, help="A B rounds per malloc setting")
     p.add_argument("--calls", type=int, default=4, help="timed calls per side and round (after 2 warm-up calls)")
-    p.add_argument("--malloc", choices=("tuned", "default", "both"), default="both")
+    p.add_argument("--malloc", choices=("tuned", "default", "both", "inherit"), default="both",
+                   help="the malloc thresholds both sides start with; inherit: this process's")
+    p.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32",
+                   help="our planner's plan.dtype (mbrl-lib plans in float32 either way)")
     p.add_argument("--no-results", action="store_true", help="do not append to bench/RESULTS.md")
     args = p.parse_args(argv)
     if args.setup:
@@ -150,21 +155,21 @@ def main(argv=None) -> int:
     for malloc in settings:
         ours, theirs = [], []
         for r in range(args.rounds):
-            ours += run_ours(malloc, args.calls)
+            ours += run_ours(malloc, args.calls, args.dtype)
             theirs += run_peer(python, malloc, args.calls, threads)
             print(f"[{malloc}] round {r}: ours {statistics.median(ours):.3f} s, mbrl-lib "
                   f"{statistics.median(theirs):.3f} s per action (medians so far)", file=sys.stderr)
         mo, mt = statistics.median(ours), statistics.median(theirs)
         out[malloc] = {"ours_s": mo, "mbrl_s": mt, "ratio": mt / mo, "ours_times": ours, "mbrl_times": theirs}
     result = {**common.run_info("bench.peer", load_before), "rounds": args.rounds, "calls": args.calls,
-              "peer": MBRL, **out}
+              "peer": MBRL, "ours_dtype": args.dtype, **out}
     print(json.dumps(result, indent=2))
     if not args.no_results:
         lines = [f"\n## planner vs mbrl-lib, {result['date']}: paper configuration, HalfCheetah dimensions, B = 1", "",
                  f"- command: `{result['command']}`", common.run_line(result).replace("- malloc: ", "- malloc of this process: ")]
         for malloc in settings:
             o = out[malloc]
-            lines.append(f"- malloc {malloc}: ours {o['ours_s']:.3f} s/action, {MBRL} {o['mbrl_s']:.3f} s/action "
+            lines.append(f"- malloc {malloc}: ours ({args.dtype}) {o['ours_s']:.3f} s/action, {MBRL} (float32) {o['mbrl_s']:.3f} s/action "
                          f"(medians of {args.rounds} x {args.calls} interleaved calls): **{o['ratio']:.2f}x**")
         common.append_results(lines)
     return 0

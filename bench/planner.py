@@ -9,8 +9,9 @@ configuration through a plain reference rollout written as common PETS code is (
 that shuffles rows between members, a separate bias add, float64 input normalization, every head
 computed). Reports seconds per action, the matmul FLOPs per action counted from the configuration, the
 achieved GFLOP/s, the matmul ceiling measured on the same device at the same dtype (on CUDA, float32
-runs in TF32 unless ``--no-tf32``, the planner and its ceiling alike), and their ratio; appends a dated
-entry to bench/RESULTS.md.
+runs in TF32 unless ``--no-tf32``, the planner and its ceiling alike), and their ratio, and the ratio to
+a bmm of the dominant layer's shape alone (the best the planner's matmuls could do at its shapes);
+appends a dated entry to bench/RESULTS.md.
 
 glibc's malloc thresholds change these numbers (~1.4x, docs/performance.md "The allocator matters"), and must be
 set before the process starts: ``--malloc tuned`` (the default, the Makefile's values) re-executes this
@@ -270,6 +271,8 @@ def main(argv=None) -> int:
             )
             ref_times, ref_cpu = time_calls(lambda: agent_ref.act(obs), warmup, timed)
 
+    layer_bmm = max(ceiling["bmm_layer"], ceiling["bmm_layer_strided_out"])
+
     def summary(ts, cpu_per_wall):
         call = statistics.median(ts)
         gflops = flops["total"] / call / 1e9
@@ -278,6 +281,7 @@ def main(argv=None) -> int:
             "seconds_per_action": call / args.envs,
             "gflops": gflops,
             "ratio": gflops / ceiling["ceiling"],
+            "ratio_vs_layer_bmm": gflops / layer_bmm,
             "call_times": ts,
             "cpu_per_wall": cpu_per_wall,
         }
@@ -296,7 +300,7 @@ def main(argv=None) -> int:
         "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
         "gflop_per_action": flops["total"] / args.envs / 1e9,
         "gflop_per_call": {k: v / 1e9 for k, v in flops.items()},
-        **{k: mine[k] for k in ("seconds_per_action", "seconds_per_call", "gflops", "ratio")},
+        **{k: mine[k] for k in ("seconds_per_action", "seconds_per_call", "gflops", "ratio", "ratio_vs_layer_bmm")},
         "call_times": mine["call_times"],
         "cpu_per_wall": mine["cpu_per_wall"],
         "ceiling_gflops": ceiling["ceiling"],
@@ -329,7 +333,8 @@ def append_results(r: dict) -> None:
         + ")",
         f"- planner ({'fused' if r['fused'] else 'protocol'} path): {r['seconds_per_action']:.3f} s/action "
         f"({r['seconds_per_call']:.3f} s/call), {r['gflop_per_action']:.1f} GFLOP/action, "
-        f"{r['gflops']:.1f} GFLOP/s, ratio {r['ratio']:.2f}",
+        f"{r['gflops']:.1f} GFLOP/s, ratio {r['ratio']:.2f} (to the dominant layer's bmm alone: "
+        f"{r['ratio_vs_layer_bmm']:.2f})",
     ]
     if ref:
         lines.append(

@@ -1,7 +1,7 @@
 """Model-fitting speed at the paper's model size: gradient steps per second, batched vs a per-member loop.
 
     python -m bench.train_step [--device cpu|cuda] [--blocks 5] [--steps 20] [--threads N]
-                               [--malloc tuned|default|inherit] [--no-trainer] [--no-results]
+                               [--malloc tuned|default|inherit] [--no-trainer] [--no-compile] [--no-results]
 
 One gradient step = context encoder, backbone, all heads, oracle loss (eq. 2) with per-head means,
 weight decay and log-variance bounds, backward pass, Adam step, for E = 5 members, H = 3 heads, K = 10,
@@ -14,6 +14,8 @@ a 4 x 200 backbone, minibatch 256, HalfCheetah's dimensions. Timed in the same p
 - trainer: one epoch of ``Trainer.fit`` on a synthetic store of about ``--steps`` minibatches,
   everything included (CaDM's F = 5 samples per anchor and the backward model, the window scoring
   pass, the normalizer refit, data gathering), counted in its gradient steps.
+- trainer_compiled: the same fit with ``train.compile`` (its minibatch's forward pass and losses
+  through ``torch.compile``; compiled during the warm-up, so the figure is the steady state).
 
 Blocks of steps alternate between the variants, so a busy neighbour slows both alike; the median block
 is reported. ``--device cuda`` runs all three on the GPU (each block ends with a device sync); there
@@ -164,6 +166,7 @@ def main(argv=None) -> int:
     p.add_argument("--malloc", choices=("tuned", "default", "inherit"), default="tuned")
     p.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's choice)")
     p.add_argument("--no-trainer", action="store_true", help="skip the full Trainer.fit measurement")
+    p.add_argument("--no-compile", action="store_true", help="skip Trainer.fit with train.compile")
     p.add_argument("--no-results", action="store_true", help="do not append to bench/RESULTS.md")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="where the steps run")
     args = p.parse_args(argv)
@@ -201,16 +204,21 @@ def main(argv=None) -> int:
         pairs = int(store.future_index(torch.arange(len(store)), tc.cadm_future_len)[1].sum())
         variants["trainer"] = lambda: trainer.fit(store, 1)
         steps["trainer"] = math.ceil(pairs / tc.batch_size)
+        if not args.no_compile:  # train.compile: the same fit, its minibatch compiled (warm-up compiles)
+            tcc = tc.model_copy(update={"compile": True})
+            compiled = Trainer(DynamicsEnsemble(transforms, act_dim, cfg, seed=1), tcc, seed=0, device=device)
+            variants["trainer_compiled"] = lambda: compiled.fit(store, 1)
+            steps["trainer_compiled"] = steps["trainer"]
     variants = {k: synced(v, device) for k, v in variants.items()}
     load_before = os.getloadavg()[0]
-    for name, step in variants.items():  # warm-up
-        for _ in range(3 if name != "trainer" else 1):
+    for name, step in variants.items():  # warm-up (a compiled trainer compiles here)
+        for _ in range(3 if not name.startswith("trainer") else 1):
             step()
     rates: dict[str, list[float]] = {k: [] for k in variants}
     for _ in range(args.blocks):  # blocks alternate between the variants
         for name, step in variants.items():
             t = time.perf_counter()
-            for _ in range(steps[name] if name != "trainer" else 1):
+            for _ in range(steps[name] if not name.startswith("trainer") else 1):
                 step()
             rates[name].append(steps[name] / (time.perf_counter() - t))
 
@@ -225,6 +233,7 @@ def main(argv=None) -> int:
         "blocks": rates,
         "speedup_batched_vs_loop": med["batched"] / med["loop"],
         "trainer_fit_steps_per_s": med.get("trainer"),
+        "trainer_compiled_steps_per_s": med.get("trainer_compiled"),
     }
     print(json.dumps(result, indent=2))
     if not args.no_results:
@@ -247,6 +256,11 @@ def append_results(r: dict) -> None:
         lines.append(
             f"- Trainer.fit end to end (F = 5 samples per anchor, backward model, window scoring): "
             f"{r['trainer_fit_steps_per_s']:.1f} steps/s"
+        )
+    if r.get("trainer_compiled_steps_per_s") is not None:
+        lines.append(
+            f"- the same with train.compile: {r['trainer_compiled_steps_per_s']:.1f} steps/s "
+            f"({r['trainer_compiled_steps_per_s'] / r['trainer_fit_steps_per_s']:.2f}x)"
         )
     common.append_results(lines)
 

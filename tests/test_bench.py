@@ -149,3 +149,8 @@ def test_cost_defaults_name_their_results_entry(tmp_path, monkeypatch):
     with pytest.raises(SystemExit):  # cuda planner figure but no cuda fit figure: asks for the flag
         cost.main([])
     assert cost.main(["--device", "cpu"]) == 0
+
+
+def test_peer_benchmark_without_its_venv_says_how_to_make_one(tmp_path):
+    p = run_bench("bench.peer", "--venv", str(tmp_path / "absent"))
+    assert p.returncode == 2 and "python -m bench.peer --setup" in p.stderr and str(tmp_path / "absent") in p.stderr

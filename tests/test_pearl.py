@@ -275,6 +275,57 @@ def test_pearl_reads_no_planner_and_lists_as_a_method():
 
 
 
+def test_label_free_tasks_are_episodes_each_with_its_own_context():
+    cfg = PCFG.model_copy(update={"task_id": "episode", "meta_batch": 4})
+    model = PEARLModel(3, 1, cfg, seed=0)
+    trainer = PEARLTrainer(model, cfg, seed=0)
+    envs = [gym.make("tmcl/Pendulum-v0", params=(1.0,)) for _ in range(3)]  # one parameter: no label to read
+    eps, _ = collect(envs, [1, 2, 3], None, episode_len=12)
+    store = TrajectoryStore(3, 1)
+    for e in eps:
+        store.add(e.obs, e.act, e.reward, e.param, e.terminated, e.seed)
+    seen, real_step = [], trainer.update.step
+
+    def spy(context, obs, *rest):
+        seen.append((context.clone(), obs.clone()))
+        return real_step(context, obs, *rest)
+
+    trainer.update.step = spy
+    trainer.fit(store, 0)
+    assert len(seen) > 0 and len(model.bank_params) == 0  # nothing is keyed by the parameter
+    episode_of = {tuple(o): i for i, e in enumerate(eps) for o in torch.as_tensor(e.obs[:-1], dtype=torch.float32).tolist()}
+    tasks = set()
+    for context, obs in seen:
+        for t in range(cfg.meta_batch):  # a task's RL rows and context rows come from one and the same episode
+            rl = {episode_of[tuple(o)] for o in obs[t].tolist()}
+            ctx = {episode_of[tuple(c[:3])] for c in context[t].tolist()}
+            assert len(rl) == 1 and rl == ctx
+            tasks |= rl
+    assert tasks == {0, 1, 2}  # three episodes, three tasks, although they share their parameter
+
+
+def test_label_free_posterior_episodes_follow_their_own_transitions():
+    cfg = PCFG.model_copy(update={"task_id": "episode"})
+    model = PEARLModel(3, 1, cfg, seed=0)
+    prior_seed = next(s for s in range(100) if is_prior(s, cfg.prior_frac))
+    post_seed = next(s for s in range(100) if not is_prior(s, cfg.prior_frac))
+    agent = ZLog(model, pendulum.SPEC.reward, 2)
+    envs = [gym.make("tmcl/Pendulum-v0", params=(1.0,)) for _ in range(2)]
+    eps, _ = collect(envs, [prior_seed, post_seed], agent, episode_len=8)
+    zs = torch.stack(agent.zs)  # [T, 2, L]
+    assert (zs[1:, 0] == zs[0, 0]).all()  # z ~ prior, once per episode
+    assert not (zs[1:, 1] == zs[:-1, 1]).all(-1).any()  # a new posterior sample after every step
+    o, a = torch.as_tensor(eps[1].obs, dtype=torch.float32), torch.as_tensor(eps[1].act, dtype=torch.float32)
+    rows = torch.cat([o[:-1], a, pendulum.SPEC.reward(o[:-1], a, o[1:])[:, None], o[1:]], -1)
+    _, var = model.nets.encoder.factors(rows)
+    torch.testing.assert_close(agent.precision[1], (1.0 / var).sum(0).detach(), rtol=1e-5, atol=1e-5)
+    assert torch.equal(agent.precision[0], torch.zeros(3))
+    agent.start_exploration()
+    agent.exploit()
+    agent.end_evaluation()
+    assert not agent.following.any()
+
+
 # ----- the spec's learning checks (bench/pearl_learning.py measures them at full length) ---------------
 @pytest.mark.slow  # about 6 minutes on 2 cores
 def test_sac_alone_solves_one_pendulum_within_20k_steps():

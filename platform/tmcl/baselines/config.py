@@ -88,6 +88,11 @@ class PEARLConfig(BaseModel):
     prior_frac: float = Field(0.4, ge=0.0, le=1.0, description="training episodes acting with z ~ prior [O]: 400 of 1000 steps")
     updates_per_step: float = Field(0.8, gt=0.0, description="gradient steps per env step collected [O]: 4000 per 5000")
     context_episodes: int = Field(2, ge=1, description="a task's context: its newest prior episodes [O]: 400 steps")
+    # "param": the training parameter is the task id (meta-training reads it, as meta-RL methods do; a
+    # task's context is its newest prior episodes); "episode": label-free, every training episode is its
+    # own task (RL batch and context from that episode), and a posterior episode acts with z sampled
+    # from the posterior of its own transitions so far, updated every step
+    task_id: Literal["param", "episode"] = Field("param", description="what a task is: the training parameter [O], or each episode (label-free)")
     explore_episodes: int = Field(2, ge=0, description="evaluation: episodes with z ~ prior before the scored one [O]")
     # "all": the posterior of every exploration transition [O]; "sampled": of context_batch of them, as in training
     eval_context: Literal["all", "sampled"] = Field("all", description="the scored episode's context [O]: all")

@@ -10,7 +10,8 @@ SAC in its value-function version, as [O]: twin Q(s, a, z), V(s, z) and a Polyak
 tanh-Gaussian policy pi(a | s, z); the temperature is set by the reward scale. z is reparameterized and
 reaches the encoder only through the Q loss and the KL term; V and the policy see it detached.
 
-Under the protocol (docs/baselines.md, PEARL): the training parameter is the task id; a task's context
+Under the protocol (docs/baselines.md, PEARL): the training parameter is the task id (``task_id=episode``:
+each episode is its own task, label-free, and a posterior episode follows its own running posterior); a task's context
 is its newest ``context_episodes`` prior episodes (all episodes of the random iterations count as prior),
 shipped to the workers with the weights (:class:`PEARLModel`'s context bank); a training episode acts with
 z ~ prior (a ``prior_frac`` of them, drawn by the episode's seed) or z ~ the posterior of its task's
@@ -357,10 +358,12 @@ class PEARLTrainer:
             self.context_upto = store.num_episodes
         new, self.seen = len(store) - self.seen, len(store)
         steps = max(1, round(cfg.updates_per_step * new))
-        self.build_bank(store)
+        by_episode = cfg.task_id == "episode"  # label-free: each episode its own task, its own context
+        if not by_episode:
+            self.build_bank(store)
         model = self.model
         # every task's transitions, contiguous: task j's are order[start[j] : start[j] + count[j]]
-        tasks, task_of = torch.unique(f["param"], sorted=True, return_inverse=True)
+        tasks, task_of = torch.unique(f["episode"] if by_episode else f["param"], sorted=True, return_inverse=True)
         order = torch.argsort(task_of, stable=True)
         count = torch.bincount(task_of, minlength=len(tasks))
         start = torch.cumsum(count, 0) - count
@@ -369,10 +372,13 @@ class PEARLTrainer:
             tb = torch.randint(len(tasks), (cfg.meta_batch,), generator=g, device=self.device)
             pick = (torch.rand(cfg.meta_batch, cfg.batch_size, generator=g, device=self.device) * count[tb, None]).long()
             idx = order[start[tb, None] + pick]
-            n_ctx = model.bank_count[tb]
+            n_ctx = count[tb] if by_episode else model.bank_count[tb]
             cpick = (torch.rand(cfg.meta_batch, cfg.context_batch, generator=g, device=self.device)
                      * n_ctx[:, None].clamp_min(1)).long()
-            context = model.bank_context[tb[:, None], cpick]
+            if by_episode:  # context rows from the task's (episode's) own transitions
+                context = context_rows(f, order[start[tb, None] + cpick])
+            else:
+                context = model.bank_context[tb[:, None], cpick]
             mask = (n_ctx > 0)[:, None].expand(-1, cfg.context_batch)
             out = self.update.step(context, f["obs"][idx], f["act"][idx], f["reward"][idx], f["next_obs"][idx],
                                    f["done"][idx].to(torch.float32), mask)
@@ -418,6 +424,7 @@ class PEARLAgent:
         self.explore_episodes = self.cfg.explore_episodes if self.cfg.eval_mode == "explore" else 0
         self.mode = "train"
         self.z = torch.zeros(num_envs, self.cfg.latent_dim, device=self.device)
+        self._follow(np.zeros(num_envs, dtype=bool), sample=True)  # no env follows a running posterior yet
         self.kept: list[list[torch.Tensor]] = [[] for _ in range(num_envs)]
         self.active = np.ones(num_envs, dtype=bool)
 
@@ -436,9 +443,7 @@ class PEARLAgent:
         if self.cfg.eval_mode == "online":
             self.mode = "online"
             self.z.zero_()
-            # the product of Gaussians, kept as running sums: sum_n 1 / var_n and sum_n mu_n / var_n
-            self.precision = torch.zeros_like(self.z)
-            self.weighted_mean = torch.zeros_like(self.z)
+            self._follow(np.ones(self.num_envs, dtype=bool), sample=False)
             return 0
         self.mode = "exploit"
         for i, rows in enumerate(self.kept):
@@ -450,6 +455,15 @@ class PEARLAgent:
             self.z[i] = self._posterior_mean(ctx)
         return sum(len(r) for rows in self.kept for r in rows)
 
+    def _follow(self, envs: np.ndarray, sample: bool) -> None:
+        """From now on, z of ``envs`` follows the posterior of their episode's transitions (``observe``):
+        its mean, or a sample of it (``sample``). The product of Gaussians is kept as running sums,
+        sum_n 1 / var_n and sum_n mu_n / var_n, so each step costs one encoder pass."""
+        self.following = torch.as_tensor(envs, dtype=torch.bool, device=self.device)
+        self.follow_sample = sample
+        self.precision = torch.zeros_like(self.z)
+        self.weighted_mean = torch.zeros_like(self.z)
+
     def fix_z(self, z: torch.Tensor) -> None:
         """Act deterministically with the given z [B, L] (e.g. a prior sample, to compare with the posterior)."""
         self.mode = "exploit"
@@ -457,6 +471,7 @@ class PEARLAgent:
 
     def end_evaluation(self) -> None:
         self.mode, self.kept = "train", [[] for _ in range(self.num_envs)]
+        self._follow(np.zeros(self.num_envs, dtype=bool), sample=True)
 
     @torch.no_grad()
     def _posterior_mean(self, ctx: torch.Tensor) -> torch.Tensor:
@@ -479,9 +494,15 @@ class PEARLAgent:
     def begin_episodes(self, seeds: Sequence[int], infos: Sequence[dict]) -> None:
         if self.mode in ("exploit", "online"):
             return  # z is the posterior of the exploration (or of the episode so far)
+        follow = np.zeros(self.num_envs, dtype=bool)
         for i, (seed, info) in enumerate(zip(seeds, infos, strict=False)):
             prior = self.mode == "explore" or is_prior(seed, self.cfg.prior_frac)
+            if not prior and self.cfg.task_id == "episode":  # no label: the episode's own posterior
+                follow[i] = True
+                self.z[i] = self._sample(None)
+                continue
             self.z[i] = self._sample(None if prior else self.model.task_context(float(info["param"])).to(self.device))
+        self._follow(follow, sample=True)
 
     def reset(self, env_ids=None) -> None:
         pass  # z is set per episode by begin_episodes
@@ -495,19 +516,26 @@ class PEARLAgent:
 
     @torch.no_grad()
     def observe(self, obs, action, next_obs) -> None:
-        if self.mode not in ("explore", "online"):
+        following = self.mode in ("train", "online") and bool(self.following.any())
+        if self.mode != "explore" and not following:
             return
         o, a, n = (torch.as_tensor(np.asarray(x, dtype=np.float32), device=self.device).reshape(self.num_envs, -1)
                    for x in (obs, action, next_obs))
         r = self.reward_fn(o, a, n)
         rows = torch.cat([o, a, r[:, None], n], -1)
-        if self.mode == "online":  # one more factor for every env that stepped; z = the posterior's mean
+        if following:  # one more factor for every following env that stepped; z = the posterior's mean or a sample
             mu, var = self.model.nets.encoder.factors(rows)
-            live = torch.as_tensor(self.active, device=self.device)[:, None]
+            live = (torch.as_tensor(self.active, device=self.device) & self.following)[:, None]
             prec = torch.where(live, 1.0 / var.clamp_min(VAR_FLOOR), 0.0)
             self.precision += prec
             self.weighted_mean += prec * mu
-            self.z = torch.where(self.precision > 0, self.weighted_mean / self.precision.clamp_min(1e-30), 0.0)
+            seen = self.precision > 0
+            mean = torch.where(seen, self.weighted_mean / self.precision.clamp_min(1e-30), 0.0)
+            if self.follow_sample:
+                z = sample_z(mean, torch.where(seen, 1.0 / self.precision.clamp_min(1e-30), 1.0), self.noise.generator)
+            else:
+                z = mean
+            self.z = torch.where(live, z, self.z)
             return
         for i in np.flatnonzero(self.active):
             self.kept[i].append(rows[i : i + 1])

@@ -1,7 +1,7 @@
 """Does PEARL's SAC learn? The spec's two learning checks at full length (docs/baselines.md, PEARL;
 tests/test_pearl.py runs shorter versions of both in the slow suite).
 
-    python -m bench.pearl_learning [--check sac|posterior|both] [--rounds 25] [--episodes 4]
+    python -m bench.pearl_learning [--check sac|posterior|both|sb3] [--rounds 25] [--episodes 4]
                                    [--eval-episodes 4] [--init oyster|torch] [--reward-scale 5]
 
 - ``sac``: PEARL's trainer and agent alone (no Ray) on one Pendulum (length 1.0): rounds of ``--episodes``
@@ -12,6 +12,8 @@ tests/test_pearl.py runs shorter versions of both in the slow suite).
 - ``posterior``: the same on two lengths {0.5, 1.25} (2 tasks per step); then on 20 held-out episodes, a
   logistic probe of the posterior means (from one exploration episode) on the length (trained on 10, scored
   on 10; the spec asks > 90 %), and the return with the posterior z against a prior z (the spec: higher).
+- ``sb3``: a reference, not a check: stable-baselines3's SAC with its defaults on the same Pendulum for
+  the same number of steps (``pip install stable-baselines3`` first; it is not a dependency).
 
 Prints the per-round returns and the verdicts; appends a dated entry to bench/RESULTS.md.
 """
@@ -96,9 +98,46 @@ def posterior_checks(agent: PEARLAgent, cfg: PEARLConfig, lengths=(0.5, 1.25), n
             "prior_return": float(np.mean(prior))}
 
 
+def sb3_reference(steps: int, eval_every: int = 2000, eval_episodes: int = 4, seed: int = 0) -> dict:
+    """stable-baselines3's SAC (its defaults: SAC-v2, learned temperature, 2 x 256) on the same Pendulum
+    (length 1.0, 200-step episodes): the deterministic policy's mean return every ``eval_every`` steps on
+    held-out seeds. A reference for the in-house SAC, not a dependency: ``pip install stable-baselines3``."""
+    try:
+        from stable_baselines3 import SAC
+        from stable_baselines3.common.callbacks import BaseCallback
+    except ImportError as e:
+        raise SystemExit(f"--check sb3 needs stable-baselines3 ({e}): pip install stable-baselines3") from e
+
+    def make():
+        return gym.wrappers.TimeLimit(gym.make("tmcl/Pendulum-v0", params=(1.0,)), pendulum.SPEC.episode_len)
+
+    evals, env_eval = [], make()
+
+    class Evaluate(BaseCallback):
+        def _on_step(self):
+            if self.num_timesteps % eval_every == 0:
+                rets = []
+                for i in range(eval_episodes):
+                    obs, _ = env_eval.reset(seed=800_000 + i)
+                    ret, done = 0.0, False
+                    while not done:
+                        act, _ = self.model.predict(obs, deterministic=True)
+                        obs, r, term, trunc, _ = env_eval.step(act)
+                        ret, done = ret + float(r), term or trunc
+                    rets.append(ret)
+                evals.append(float(np.mean(rets)))
+            return True
+
+    import stable_baselines3
+
+    SAC("MlpPolicy", make(), seed=seed, verbose=0).learn(steps, callback=Evaluate())
+    return {"version": stable_baselines3.__version__, "eval_every": eval_every, "eval_curve": evals}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.pearl_learning", description=__doc__.split("\n\n")[0])
-    p.add_argument("--check", choices=("sac", "posterior", "both"), default="both")
+    p.add_argument("--check", choices=("sac", "posterior", "both", "sb3"), default="both",
+                   help="sb3: stable-baselines3's SAC on the same Pendulum, as a reference (needs it installed)")
     p.add_argument("--rounds", type=int, default=25)
     p.add_argument("--episodes", type=int, default=4)
     p.add_argument("--eval-episodes", type=int, default=4, help="deterministic episodes per length after each fit")
@@ -117,6 +156,10 @@ def main(argv=None) -> int:
         _, curve, evals = train([1.0], args.rounds, args.episodes, cfg, eval_episodes=args.eval_episodes)
         final = float(np.mean(evals[-3:]))
         out["sac"] = {"curve": curve, "eval_curve": evals, "final_eval": final, "passes": final > -400,
+                      "seconds": time.perf_counter() - tic}
+    if args.check == "sb3":
+        tic = time.perf_counter()
+        out["sb3"] = {**sb3_reference(args.rounds * args.episodes * pendulum.SPEC.episode_len),
                       "seconds": time.perf_counter() - tic}
     if args.check in ("posterior", "both"):
         tic = time.perf_counter()
@@ -144,6 +187,11 @@ def main(argv=None) -> int:
                          f"step): deterministic returns after each fit {[round(c) for c in s['eval_curve']]}; probe accuracy {s['probe_accuracy']:.2f}, return with "
                          f"the posterior z {s['posterior_return']:.0f} vs a prior z {s['prior_return']:.0f} "
                          f"({'passes' if s['passes'] else 'does not pass'}), {s['seconds']:.0f} s")
+        if "sb3" in out:
+            s = out["sb3"]
+            lines.append(f"- stable-baselines3 {s['version']} SAC (its defaults), the same Pendulum, "
+                         f"{args.rounds * args.episodes * 200} steps: deterministic returns every {s['eval_every']} "
+                         f"steps {[round(c) for c in s['eval_curve']]}, {s['seconds']:.0f} s")
         common.append_results(lines)
     return 0
 

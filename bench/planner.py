@@ -1,6 +1,6 @@
 """Planner speed at the paper's configuration against this machine's matmul ceiling (docs/performance.md, Compute).
 
-    python -m bench.planner [--preset paper] [--envs B] [--dtype float32|bfloat16] [--device cpu|cuda]
+    python -m bench.planner [--preset paper|small|quick|cpu] [--envs B] [--dtype float32|bfloat16] [--device cpu|cuda]
                             [--no-tf32] [--json PATH]
 
 Times ``MPCAgent.act`` (context, head selection and CEM for B environments in one call) with the
@@ -50,6 +50,18 @@ PRESETS = {
         model={},
     ),
 }
+
+
+# the project's own CPU presets on Pendulum (T-MCL's planner and model as the run would plan them)
+EXPERIMENT_PRESETS = ("quick", "cpu")
+
+
+def experiment_preset(name: str) -> dict:
+    from tmcl import config
+
+    cfg = config.resolve("pendulum", "tmcl", name)
+    plan = cfg.plan.model_dump(exclude={"dtype", "compile", "tf32"})
+    return dict(env="pendulum", plan=plan, model=cfg.model.model_dump())
 
 
 # ----- FLOPs ---------------------------------------------------------------------------------------
@@ -177,7 +189,7 @@ def make_agent(args, model=None):
     from tmcl.models import DynamicsEnsemble, ModelConfig
     from tmcl.planning import MPCAgent, PlanConfig
 
-    preset = PRESETS[args.preset]
+    preset = PRESETS[args.preset] if args.preset in PRESETS else experiment_preset(args.preset)
     spec = tmcl.envs.spec(preset["env"])
     device = torch.device(args.device)
     if model is None:
@@ -223,7 +235,9 @@ def wait_quiet(max_seconds: float, threshold: float = 0.5) -> float:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.planner", description=__doc__.split("\n\n")[0])
-    p.add_argument("--preset", choices=sorted(PRESETS), default="paper")
+    p.add_argument("--preset", choices=sorted(PRESETS) + list(EXPERIMENT_PRESETS), default="paper",
+                   help="paper / small: HalfCheetah at the paper's planner (or a small one); quick / cpu: "
+                        "T-MCL on Pendulum at that preset's planner and model")
     p.add_argument("--envs", type=int, default=1, help="B, environments planned in one call")
     p.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32")
     p.add_argument("--compile", action="store_true", help="torch.compile the rollout step")

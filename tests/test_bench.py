@@ -154,3 +154,21 @@ def test_cost_defaults_name_their_results_entry(tmp_path, monkeypatch):
 def test_peer_benchmark_without_its_venv_says_how_to_make_one(tmp_path):
     p = run_bench("bench.peer", "--venv", str(tmp_path / "absent"))
     assert p.returncode == 2 and "python -m bench.peer --setup" in p.stderr and str(tmp_path / "absent") in p.stderr
+
+
+def test_pearl_learning_sb3_reference_needs_its_package_or_runs():
+    import importlib.util
+
+    p = run_bench("bench.pearl_learning", "--check", "sb3", "--rounds", "1", "--episodes", "1")
+    if importlib.util.find_spec("stable_baselines3") is None:  # not a dependency: a clear refusal
+        assert p.returncode != 0 and "pip install stable-baselines3" in p.stderr
+    else:
+        assert p.returncode == 0, p.stderr
+        assert json.loads(p.stdout[p.stdout.index("{") :])["sb3"]["eval_curve"] == []  # 200 steps: no evaluation yet
+
+
+def test_planner_benchmark_at_a_cpu_preset_plans_pendulum():
+    p = run_bench("bench.planner", "--preset", "quick", "--envs", "2", "--calls", "1", "1", "--no-reference")
+    assert p.returncode == 0, p.stderr
+    r = json.loads(p.stdout[p.stdout.index("{") :])
+    assert r["preset"] == "quick" and r["fused"] and 0 < r["gflop_per_action"] < 10  # Pendulum's small planner

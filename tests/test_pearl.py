@@ -327,7 +327,8 @@ def test_label_free_posterior_episodes_follow_their_own_transitions():
 
 
 # ----- the spec's learning checks (bench/pearl_learning.py measures them at full length) ---------------
-@pytest.mark.slow  # about 6 minutes on 2 cores
+@pytest.mark.slow  # about 4 minutes on 2 cores
+@pytest.mark.timeout(1800)
 def test_sac_alone_solves_one_pendulum_within_20k_steps():
     from bench.pearl_learning import train
 
@@ -338,6 +339,7 @@ def test_sac_alone_solves_one_pendulum_within_20k_steps():
 
 
 @pytest.mark.slow  # about 10 minutes on 2 cores
+@pytest.mark.timeout(1800)  # the suite's 900 s per test is too close for it
 def test_the_posterior_separates_two_pole_lengths_and_beats_the_prior():
     from bench.pearl_learning import posterior_checks, train
 

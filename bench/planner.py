@@ -1,7 +1,7 @@
 """Planner speed at the paper's configuration against this machine's matmul ceiling (docs/performance.md, Compute).
 
     python -m bench.planner [--preset paper|small|quick|cpu] [--envs B] [--dtype float32|bfloat16] [--device cpu|cuda]
-                            [--no-tf32] [--json PATH]
+                            [--no-tf32] [--profile] [--json PATH]
 
 Times ``MPCAgent.act`` (context, head selection and CEM for B environments in one call) with the
 project's DynamicsEnsemble (random weights, HalfCheetah dimensions) and, in the same process, the same
@@ -225,6 +225,15 @@ def time_calls(fn, warmup: int, timed: int) -> tuple[list[float], float]:
     return times, (time.process_time() - cpu0) / (time.perf_counter() - wall0)
 
 
+def print_profile(fn, rows: int = 25) -> None:
+    """torch.profiler's operator table (self CPU time) of one call of ``fn``, on stderr."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        fn()
+    print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=rows), file=sys.stderr)
+
+
 def wait_quiet(max_seconds: float, threshold: float = 0.5) -> float:
     """Wait (up to max_seconds) for the 1-minute load average to drop below threshold; returns it."""
     deadline = time.monotonic() + max_seconds
@@ -254,6 +263,8 @@ def main(argv=None) -> int:
         metavar="SECONDS",
         help="first wait up to this long for the load average to fall below 0.5 (shared machines)",
     )
+    p.add_argument("--profile", action="store_true",
+                   help="also print torch.profiler's table of one call after the timing (where the time goes)")
     p.add_argument("--no-results", action="store_true", help="do not append to bench/RESULTS.md")
     args = p.parse_args(argv)
     if args.device == "cuda" and not torch.cuda.is_available():
@@ -276,6 +287,8 @@ def main(argv=None) -> int:
 
     with torch.no_grad():
         times, cpu = time_calls(lambda: agent.act(obs), warmup, timed)
+        if args.profile:
+            print_profile(lambda: agent.act(obs))
         ref_times = None
         if not args.no_reference:
             # the same agent (context, selection, CEM), its rollout replaced by the reference's

@@ -1,7 +1,7 @@
 """Model-fitting speed at the paper's model size: gradient steps per second, batched vs a per-member loop.
 
     python -m bench.train_step [--device cpu|cuda] [--blocks 5] [--steps 20] [--threads N]
-                               [--malloc tuned|default|inherit] [--no-trainer] [--no-compile] [--no-results]
+                               [--malloc tuned|default|inherit] [--no-trainer] [--no-compile] [--profile] [--no-results]
 
 One gradient step = context encoder, backbone, all heads, oracle loss (eq. 2) with per-head means,
 weight decay and log-variance bounds, backward pass, Adam step, for E = 5 members, H = 3 heads, K = 10,
@@ -167,6 +167,8 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's choice)")
     p.add_argument("--no-trainer", action="store_true", help="skip the full Trainer.fit measurement")
     p.add_argument("--no-compile", action="store_true", help="skip Trainer.fit with train.compile")
+    p.add_argument("--profile", action="store_true",
+                   help="also print torch.profiler's table of one eager Trainer.fit epoch after the timing")
     p.add_argument("--no-results", action="store_true", help="do not append to bench/RESULTS.md")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="where the steps run")
     args = p.parse_args(argv)
@@ -222,6 +224,10 @@ def main(argv=None) -> int:
                 step()
             rates[name].append(steps[name] / (time.perf_counter() - t))
 
+    if args.profile and "trainer" in variants:
+        from bench.planner import print_profile
+
+        print_profile(variants["trainer"], rows=40)
     med = {k: statistics.median(v) for k, v in rates.items()}
     result = {
         **common.run_info("bench.train_step", load_before),

@@ -27,9 +27,10 @@ def run_bench(module: str, *args: str) -> subprocess.CompletedProcess:
 def test_planner_benchmark_json(tmp_path):
     out = tmp_path / "planner.json"
     p = run_bench(
-        "bench.planner", "--preset", "small", "--envs", "2", "--calls", "1", "2", "--json", str(out)
+        "bench.planner", "--preset", "small", "--envs", "2", "--calls", "1", "2", "--json", str(out), "--profile"
     )
     assert p.returncode == 0, p.stderr
+    assert "aten::bmm" in p.stderr  # the profile's operator table: where the time goes
     r = json.loads(out.read_text())
     for key in (
         "seconds_per_action",

@@ -342,6 +342,7 @@ def test_the_compiled_fit_computes_what_the_eager_fit_does(segments):
     cfg = dict(epochs=2, cadm_losses=True, cadm_future_len=2, segments=segments, segment_len=5,
                warmup_iterations=1, bootstrap=True)
     eager, compiled = make(context=True, train=cfg), make(context=True, train={**cfg, "compile": True})
+    assert eager._batch_nll == eager._nll and compiled._batch_nll != compiled._nll  # the compiled path is taken
     small, grown = (linear_systems(noise=0.2, episodes_per_system=n, T=20) for n in (3, 4))
     for it, store in enumerate((small, grown)):  # warm-up (all heads), then the oracle
         a, b = eager.fit(store, it), compiled.fit(store, it)

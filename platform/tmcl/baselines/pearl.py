@@ -460,6 +460,7 @@ class PEARLAgent:
         its mean, or a sample of it (``sample``). The product of Gaussians is kept as running sums,
         sum_n 1 / var_n and sum_n mu_n / var_n, so each step costs one encoder pass."""
         self.following = torch.as_tensor(envs, dtype=torch.bool, device=self.device)
+        self.any_following = bool(np.any(envs))  # read on the host every step: no device sync
         self.follow_sample = sample
         self.precision = torch.zeros_like(self.z)
         self.weighted_mean = torch.zeros_like(self.z)
@@ -516,7 +517,7 @@ class PEARLAgent:
 
     @torch.no_grad()
     def observe(self, obs, action, next_obs) -> None:
-        following = self.mode in ("train", "online") and bool(self.following.any())
+        following = self.mode in ("train", "online") and self.any_following
         if self.mode != "explore" and not following:
             return
         o, a, n = (torch.as_tensor(np.asarray(x, dtype=np.float32), device=self.device).reshape(self.num_envs, -1)

@@ -15,6 +15,8 @@ from pathlib import Path
 
 import torch
 
+from tmcl.experiment import cpu_name
+
 RESULTS = Path(__file__).with_name("RESULTS.md")
 
 TUNED_MALLOC = {
@@ -73,6 +75,7 @@ def run_info(module: str, load_before: float) -> dict:
         "threads": torch.get_num_threads(),
         "load_avg_1min_before": load_before,
         "load_avg_1min_after": os.getloadavg()[0],
+        "cpu": cpu_name(),
     }
 
 
@@ -81,6 +84,7 @@ def run_line(r: dict) -> str:
     return (
         f"- malloc: {r['malloc']}; torch {r['torch']}, {r['threads']} threads; "
         f"load average before/after {r['load_avg_1min_before']:.2f}/{r['load_avg_1min_after']:.2f}"
+        + (f"; CPU {r['cpu']}" if r.get("cpu") else "")
     )
 
 

@@ -23,8 +23,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
-import platform
 import statistics
 import sys
 import time
@@ -34,7 +34,8 @@ import torch
 
 from bench import common
 from bench.common import ensure_malloc, synced
-from tmcl.planning.rollout import matmul_precision
+from tmcl.experiment import cpu_name
+from tmcl.planning.rollout import matmul_precision, native_bfloat16
 
 # (warm-up calls, timed calls) per B: a paper-config call is ~1 s per environment on 2 cores
 CALLS = {1: (2, 5)}
@@ -89,34 +90,45 @@ def flop_count(model, cfg, num_envs: int) -> dict[str, float]:
 
 
 # ----- the matmul ceiling --------------------------------------------------------------------------
-def _best_time(fn, reps: int) -> float:
+def _best_time(fn, reps: int, budget_s: float = math.inf) -> float:
+    """The best of ``reps`` timed calls after two warm-up calls; fewer (at least one) once ``budget_s``
+    seconds have been spent, and the first call itself where that alone took longer than ``budget_s``."""
+    start = time.perf_counter()
     fn()
+    if time.perf_counter() - start > budget_s:
+        return time.perf_counter() - start
     fn()
     best = float("inf")
     for _ in range(reps):
         t = time.perf_counter()
         fn()
         best = min(best, time.perf_counter() - t)
+        if time.perf_counter() - start > budget_s:
+            break
     return best
 
 
-def matmul_ceiling(e: int, rows: int, width: int, dtype: torch.dtype, device=None) -> dict[str, float]:
+def matmul_ceiling(e: int, rows: int, width: int, dtype: torch.dtype, device=None,
+                   budget_s: float = math.inf) -> dict[str, float]:
     """GFLOP/s of (a) a square matmul (2048^2 on a CPU, 8192^2 on a GPU), (b) a bmm of the dominant
     layer's shape [E, rows, w] x [E, w, w] into a contiguous output, (c) the same into a strided output
-    [E, rows, w + 1][..., :w], as the planner runs it; on ``device``. The ceiling is the best of the three."""
+    [E, rows, w + 1][..., :w], as the planner runs it; on ``device``. The ceiling is the best of the three.
+    ``budget_s``: each of the three stops timing after about that long (a dtype without kernels of its own)."""
     device = torch.device(device or "cpu")
     kw = dict(dtype=dtype, device=device)
     out = {}
     n = 8192 if device.type == "cuda" else 2048
     a, b, c = torch.randn(n, n, **kw), torch.randn(n, n, **kw), torch.empty(n, n, **kw)
-    out[f"square_{n}"] = 2 * n**3 / _best_time(synced(lambda: torch.mm(a, b, out=c), device), 10) / 1e9
+    out[f"square_{n}"] = 2 * n**3 / _best_time(synced(lambda: torch.mm(a, b, out=c), device), 10, budget_s) / 1e9
     x, w = torch.randn(e, rows, width, **kw), torch.randn(e, width, width, **kw)
     y = torch.empty(e, rows, width, **kw)
     ys = torch.empty(e, rows, width + 1, **kw)[..., :width]
     flop = 2 * e * rows * width * width
     reps = max(3, int((2e12 if device.type == "cuda" else 2e10) // flop))
-    out["bmm_layer"] = flop / _best_time(synced(lambda: torch.bmm(x, w, out=y), device), reps) / 1e9
-    out["bmm_layer_strided_out"] = flop / _best_time(synced(lambda: torch.bmm(x, w, out=ys), device), reps) / 1e9
+    out["bmm_layer"] = flop / _best_time(synced(lambda: torch.bmm(x, w, out=y), device), reps, budget_s) / 1e9
+    out["bmm_layer_strided_out"] = (
+        flop / _best_time(synced(lambda: torch.bmm(x, w, out=ys), device), reps, budget_s) / 1e9
+    )
     out["ceiling"] = max(out.values())
     return out
 
@@ -266,14 +278,22 @@ def main(argv=None) -> int:
     p.add_argument("--profile", action="store_true",
                    help="also print torch.profiler's table of one call after the timing (where the time goes)")
     p.add_argument("--no-results", action="store_true", help="do not append to bench/RESULTS.md")
+    p.add_argument("--ceilings", action="store_true",
+                   help="only the matmul ceilings in float32 and bfloat16 at the preset's shapes, and their "
+                        "ratio (whether this device has bf16 kernels of its own), then exit")
     args = p.parse_args(argv)
     if args.device == "cuda" and not torch.cuda.is_available():
         p.error(f"--device cuda: torch {torch.__version__} sees no CUDA device here")
+    device = torch.device(args.device)
+    if args.dtype == "bfloat16" and not args.ceilings and not native_bfloat16(device):
+        p.error(f"--dtype bfloat16: this {'GPU' if device.type == 'cuda' else 'CPU'} ({describe(device)}) has no "
+                "bfloat16 matmul kernels of its own, so a call would take minutes; `--ceilings` measures how slow")
     ensure_malloc(args.malloc, "bench.planner")
 
     torch.manual_seed(0)
-    device = torch.device(args.device)
     spec, model, cfg, agent, obs = make_agent(args)
+    if args.ceilings:
+        return ceilings(args, model, cfg, device)
     warmup, timed = args.calls or CALLS.get(args.envs, CALLS_MANY)
     if device.type == "cuda":  # a GPU call is milliseconds: time many
         warmup, timed = args.calls or (5, 50)
@@ -323,7 +343,6 @@ def main(argv=None) -> int:
         "tf32": device.type == "cuda" and cfg.tf32 and args.dtype == "float32",
         "compile": args.compile,
         "fused": agent.planner.fused,
-        "cpu": platform.processor() or platform.machine(),
         "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
         "gflop_per_action": flops["total"] / args.envs / 1e9,
         "gflop_per_call": {k: v / 1e9 for k, v in flops.items()},
@@ -342,6 +361,46 @@ def main(argv=None) -> int:
         args.json.write_text(text + "\n")
     if not args.no_results:
         append_results(result)
+    return 0
+
+
+def describe(device: torch.device) -> str:
+    """The device's name: the CPU model and torch's vector capability, or the GPU's name."""
+    return torch.cuda.get_device_name(device) if device.type == "cuda" else cpu_name()
+
+
+def ceilings(args, model, cfg, device: torch.device) -> int:
+    """``--ceilings``: float32's and bfloat16's matmul ceilings at the preset's shapes, and their ratio."""
+    rows = args.envs * cfg.candidates * cfg.particles_per_member
+    load_before = os.getloadavg()[0]
+    per_dtype = {}
+    with matmul_precision(device, cfg.tf32):
+        for name, dtype in (("float32", torch.float32), ("bfloat16", torch.bfloat16)):
+            per_dtype[name] = matmul_ceiling(model.ensemble_size, rows, model.config.hidden_sizes[0], dtype, device,
+                                             budget_s=5.0)
+    result = {
+        **common.run_info("bench.planner", load_before),
+        "preset": args.preset,
+        "envs": args.envs,
+        "device": args.device,
+        "processor": describe(device),
+        "native_bfloat16": native_bfloat16(device),
+        "ceilings": per_dtype,
+        "bfloat16_over_float32": {k: per_dtype["bfloat16"][k] / per_dtype["float32"][k] for k in per_dtype["float32"]},
+    }
+    print(json.dumps(result, indent=2))
+    if not args.no_results:
+        lines = [
+            f"\n## matmul ceilings, {result['date']}: float32 and bfloat16, preset {args.preset}, B = {args.envs}, "
+            f"{args.device} ({result['processor']})",
+            "",
+            f"- command: `{result['command']}`",
+            common.run_line(result) + f"; bf16 kernels of its own: {'yes' if result['native_bfloat16'] else 'no'}",
+        ]
+        for k, r in result["bfloat16_over_float32"].items():
+            lines.append(f"- {k}: float32 {per_dtype['float32'][k]:.1f} GFLOP/s, bfloat16 {per_dtype['bfloat16'][k]:.1f} "
+                         f"(bf16 / fp32 = {r:.3f})")
+        common.append_results(lines)
     return 0
 
 

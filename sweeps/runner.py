@@ -143,6 +143,9 @@ def placement(trials: list[dict[str, Any]], max_concurrent: int = 0):
     # every trial of a sweep has the same worker layout (presets and --set apply to all)
     cfg = ExperimentConfig.model_validate(trials[0]["cfg"])
     resources = res.plan(cfg.run, res.cluster_info(), trial=True, concurrent=max_concurrent)
+    from workers.driver import check_plan_dtype_here
+
+    check_plan_dtype_here([ExperimentConfig.model_validate(t["cfg"]) for t in trials], resources)
     return tune.PlacementGroupFactory(resources.bundles(cfg.run.num_workers), strategy="STRICT_PACK")
 
 

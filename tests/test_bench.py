@@ -173,3 +173,26 @@ def test_planner_benchmark_at_a_cpu_preset_plans_pendulum():
     assert p.returncode == 0, p.stderr
     r = json.loads(p.stdout[p.stdout.index("{") :])
     assert r["preset"] == "quick" and r["fused"] and 0 < r["gflop_per_action"] < 10  # Pendulum's small planner
+
+
+def test_planner_benchmark_in_bfloat16_needs_bf16_kernels_or_runs():
+    from tmcl.planning import native_bfloat16
+
+    p = run_bench("bench.planner", "--preset", "small", "--envs", "1", "--calls", "0", "1", "--no-reference",
+                  "--dtype", "bfloat16")
+    if native_bfloat16("cpu"):
+        assert p.returncode == 0, p.stderr
+        assert json.loads(p.stdout[p.stdout.index("{") :])["dtype"] == "bfloat16"
+    else:  # a call would take minutes: refused, with the command that measures why
+        assert p.returncode == 2 and "no bfloat16 matmul kernels" in p.stderr and "--ceilings" in p.stderr, p.stderr
+
+
+@pytest.mark.slow
+def test_planner_benchmark_measures_both_dtypes_ceilings():
+    p = run_bench("bench.planner", "--ceilings", "--preset", "small")
+    assert p.returncode == 0, p.stderr
+    r = json.loads(p.stdout[p.stdout.index("{") :])
+    assert set(r["ceilings"]) == {"float32", "bfloat16"} and isinstance(r["native_bfloat16"], bool)
+    for key, ratio in r["bfloat16_over_float32"].items():
+        assert ratio > 0 and math.isclose(ratio, r["ceilings"]["bfloat16"][key] / r["ceilings"]["float32"][key])
+    assert r["cpu"] and r["processor"]

@@ -268,6 +268,67 @@ def test_cuda_on_a_cluster_without_gpus_exits_2_before_any_mlflow_run(tmp_path):
         assert not [r for e in c.search_experiments() for r in c.search_runs([e.experiment_id])]
 
 
+@pytest.mark.parametrize("native", [False, True])
+def test_bfloat16_planning_is_refused_where_the_device_has_no_bf16_kernels(monkeypatch, native):
+    import tmcl.experiment as experiment
+
+    monkeypatch.setattr(experiment, "native_bfloat16", lambda device: native)
+    cpu = torch.device("cpu")
+    for method in ("tmcl", "pets", "grbal", "rebal"):  # every method that plans
+        if native:
+            experiment.check_plan_dtype(smoke("plan.dtype=bfloat16", method=method), cpu)
+        else:
+            with pytest.raises(DeviceError, match=r"plan.dtype=bfloat16, but this CPU.*set plan.dtype=float32"):
+                experiment.check_plan_dtype(smoke("plan.dtype=bfloat16", method=method), cpu)
+    # PEARL does not plan (and refuses plan.* settings): a bf16 plan section (e.g. a preset's) is not its business
+    bf16_plan = smoke("plan.dtype=bfloat16").plan
+    experiment.check_plan_dtype(smoke(method="pearl").model_copy(update={"plan": bf16_plan}), cpu)
+    experiment.check_plan_dtype(smoke(), cpu)  # float32 is never refused
+    if not native:  # a rollout worker on such a node refuses it as it starts (a cluster of other machines)
+        with pytest.raises(DeviceError, match="plan.dtype=bfloat16"):
+            RolloutWorker(smoke("plan.dtype=bfloat16").model_dump(), 0)
+
+
+def test_this_cpus_bf16_kernels_are_what_oneDNN_reports():
+    from tmcl.experiment import cpu_name
+    from tmcl.planning import native_bfloat16
+
+    assert native_bfloat16("cpu") == torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    assert torch.backends.cpu.get_cpu_capability() in cpu_name()
+
+
+@pytest.mark.parametrize("command", ["train", "sweep"])
+def test_bfloat16_where_this_cpu_has_no_bf16_kernels_exits_2_before_any_mlflow_run(tmp_path, command):
+    """On this machine as it is: refused (exit 2, nothing written) where oneDNN has no bf16 kernels, a
+    finished smoke run where it has (the refusal has nothing to refuse there)."""
+    import mlflow
+
+    from tmcl.planning import native_bfloat16
+
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    env.pop("MLFLOW_TRACKING_URI", None)
+    args = {"train": ["train", "--env", "pendulum", "--run-dir", "run", "--no-progress"],
+            "sweep": ["sweep", "ablate-heads", "--env", "pendulum", "--seeds", "1", "--storage-path", "tune"]}[command]
+    out = subprocess.run(
+        [sys.executable, "-m", "tmcl.cli", *args, "--preset", "smoke",
+         "--set", "run.device=cpu", "--set", "plan.dtype=bfloat16"],
+        cwd=tmp_path, capture_output=True, text=True, timeout=600, env=env,
+    )
+    if native_bfloat16("cpu"):
+        if command == "sweep":
+            pytest.skip("this CPU has bf16 kernels: nothing to refuse (the train variant plans in bf16 here)")
+        assert out.returncode == 0, out.stderr[-2000:]
+        return
+    assert out.returncode == 2, out.stderr[-2000:]
+    assert "plan.dtype=bfloat16" in out.stderr and "plan.dtype=float32" in out.stderr
+    assert "Traceback" not in out.stderr
+    assert not (tmp_path / "run").exists() and not (tmp_path / "tune").exists()
+    db = tmp_path / "mlflow.db"
+    if db.exists():  # nothing may be tracked
+        c = mlflow.MlflowClient(f"sqlite:///{db}")
+        assert not [r for e in c.search_experiments() for r in c.search_runs([e.experiment_id])]
+
+
 # ----- on a GPU (make gpu-check) ---------------------------------------------------------------------
 needs_cuda = [pytest.mark.cuda, pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")]
 

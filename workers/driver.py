@@ -618,6 +618,7 @@ def train(
     _check_writable(run_dir)
     init_ray()
     resources = res.plan(cfg.run, res.cluster_info())  # refuses GPUs the cluster lacks: no run yet
+    check_plan_dtype_here([cfg], resources)
     tracker = Tracker(uri, experiment)
     tags = {"env": cfg.env, "method": cfg.method, "seed": str(cfg.seed), "preset": cfg.preset,
             **provenance.tags(), **(extra_tags or {})}
@@ -629,6 +630,28 @@ def train(
         meta["register_model"] = register_model
     ckpt.atomic_write_text(run_dir / "run.json", json.dumps(meta, indent=2))
     return _drive(cfg, run_dir, tracker, None, progress, resources, register_model=register_model)
+
+
+def check_plan_dtype_here(cfgs: list[ExperimentConfig], resources: res.Resources) -> None:
+    """``plan.dtype=bfloat16`` where this machine's CPU (or GPU) has no bf16 kernels is refused here,
+    before any run exists, when the cluster is this machine alone; on other clusters each rollout
+    worker refuses it on its own node (DeviceError) as it starts."""
+    import ray
+
+    from tmcl.experiment import DeviceError, check_plan_dtype, resolve_device
+
+    cfgs = [c for c in cfgs if c.plan.dtype == "bfloat16"]
+    if not cfgs:
+        return
+    nodes = [n for n in ray.nodes() if n.get("Alive")]
+    if len(nodes) != 1 or nodes[0]["NodeID"] != ray.get_runtime_context().get_node_id():
+        return
+    for cfg in cfgs:
+        try:
+            device = resolve_device(cfg.run.device, resources.worker_gpus > 0)
+        except DeviceError:
+            return  # the actors refuse that device themselves
+        check_plan_dtype(cfg, device)
 
 
 def _check_writable(run_dir: Path) -> None:
@@ -679,6 +702,7 @@ def resume(run_dir: str | os.PathLike, progress: bool = True) -> Summary:
               f"from scratch in MLflow run {meta['run_id']}")
     init_ray()
     resources = res.plan(cfg.run, res.cluster_info())
+    check_plan_dtype_here([cfg], resources)
     tracker.start(cfg.run_name, {}, {}, "", run_id=meta["run_id"])
     return _drive(cfg, run_dir, tracker, state, progress, resources, reopened=True,
                   register_model=meta.get("register_model"))

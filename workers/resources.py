@@ -178,12 +178,15 @@ def given_gpu() -> bool | None:
 
 
 def device_info(device, threads: int) -> dict:
-    """What an actor reports of where it computes: its device (and the GPU's name), threads, GPU ids."""
+    """What an actor reports of where it computes: its device and its name (the GPU's, or the CPU's model
+    and vector capability: timings differ by machine), threads, GPU ids."""
     import os
 
     import torch
 
-    name = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
+    from tmcl.experiment import cpu_name
+
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else cpu_name()
     try:
         import ray
 

@@ -16,6 +16,7 @@ from tmcl import envs as tenvs
 from tmcl.collect import collect, collect_explored
 from tmcl.config import ExperimentConfig
 from tmcl.experiment import (
+    check_plan_dtype,
     derive_seed,
     make_agent,
     make_envs,
@@ -40,6 +41,7 @@ class RolloutWorker:
         self.worker_index = worker_index
         self.threads = set_threads(self.cfg, threads)
         self.device = resolve_device(self.cfg.run.device, given_gpu())
+        check_plan_dtype(self.cfg, self.device)  # bf16 without kernels of its own: refused
         self.model = make_model(self.cfg).to(self.device)
         self.model.eval()
         self.num_envs = self.cfg.run.envs_per_worker

@@ -14,7 +14,7 @@ import torch
 from tmcl import envs as tenvs
 from tmcl.config import ExperimentConfig
 from tmcl.models import DynamicsEnsemble
-from tmcl.planning import MPCAgent
+from tmcl.planning import MPCAgent, native_bfloat16
 from tmcl.planning.model_error import kstep_errors
 from tmcl.training.trainer import Trainer
 
@@ -145,6 +145,38 @@ def resolve_device(setting: str, given_gpu: bool | None = None) -> torch.device:
     if setting == "auto":
         return torch.device("cuda" if cuda and given_gpu is not False else "cpu")
     raise DeviceError(f"run.device={setting!r}: use auto, cpu or cuda")
+
+
+def cpu_name() -> str:
+    """This machine's CPU as the OS names it, and torch's vector capability: "AMD EPYC (AVX2)"."""
+    name = ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            name = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), "")
+    except OSError:
+        pass
+    import platform
+
+    return f"{name or platform.processor() or platform.machine()} ({torch.backends.cpu.get_cpu_capability()})"
+
+
+def check_plan_dtype(cfg: ExperimentConfig, device: torch.device) -> None:
+    """Refuse ``plan.dtype=bfloat16`` for a method that plans, on a device without bfloat16 matmul kernels
+    of its own (DeviceError): there torch computes them in portable code, tens of times slower than
+    float32, and a run would take days instead of hours."""
+    if cfg.plan.dtype != "bfloat16" or cfg.algo == "pearl" or native_bfloat16(device):
+        return
+    if device.type == "cuda":
+        major, minor = torch.cuda.get_device_capability(device)
+        where = f"the GPU {torch.cuda.get_device_name(device)} (compute capability {major}.{minor}, bf16 needs 8.0)"
+    else:
+        where = f"this CPU, {cpu_name()}, where oneDNN has no bfloat16 kernels"
+    raise DeviceError(
+        f"plan.dtype=bfloat16, but {where}: its bf16 matmuls would run in portable code, tens of times slower "
+        "than float32 (44x for the planner's layers on an AVX2 CPU; `python -m bench.planner --ceilings` "
+        "measures it here); set plan.dtype=float32, or plan on a "
+        "CPU with AVX-512 (best: AVX512-BF16 or AMX) or a GPU of compute capability >= 8.0"
+    )
 
 
 def set_threads(cfg: ExperimentConfig, cpus: int | None) -> int:

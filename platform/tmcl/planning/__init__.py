@@ -11,7 +11,7 @@ from .agent import MPCAgent
 from .cem import cem
 from .config import PlanConfig
 from .noise import Noise, truncated_normal_
-from .rollout import Planner, ProtocolStep, Rollout
+from .rollout import Planner, ProtocolStep, Rollout, native_bfloat16
 from .selection import select_heads
 
 __all__ = [
@@ -22,6 +22,7 @@ __all__ = [
     "ProtocolStep",
     "Rollout",
     "cem",
+    "native_bfloat16",
     "select_heads",
     "truncated_normal_",
 ]

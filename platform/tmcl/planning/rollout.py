@@ -172,6 +172,19 @@ def matmul_precision(device: torch.device, tf32: bool):
         torch.backends.cuda.matmul.allow_tf32 = before
 
 
+def native_bfloat16(device: torch.device | str) -> bool:
+    """Whether ``device`` has bfloat16 matmul kernels of its own: on a CPU, oneDNN's (AVX-512 cores, with
+    AVX512-BF16 / AMX the fast ones), on CUDA compute capability >= 8.0. Without them torch computes
+    bf16 matmuls in portable code: on an AVX2-only CPU a bmm of the planner's dominant layer ran ~44x
+    slower than float32 (docs/performance.md, bfloat16)."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported(including_emulation=False)
+    if device.type == "cpu":
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    return False
+
+
 def model_device(model) -> torch.device:
     """The device of a model's parameters (CPU for a model without any)."""
     params = getattr(model, "parameters", None)

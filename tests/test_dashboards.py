@@ -29,8 +29,9 @@ def store(tmp_path_factory):
     """The store, the sweep's parent run id and the sweep command's stdout."""
     d = tmp_path_factory.mktemp("dash")
     uri = f"sqlite:///{d / 'mlflow.db'}"
+    # two trials at a time (one CPU each on 2 cores): a smoke trial mostly waits on its actors' start-up
     sweep = tmcl("sweep", "compare", "--env", "pendulum", "--preset", "smoke", "--seeds", str(SEEDS),
-                 "--tracking-uri", uri, "--storage-path", "results", cwd=d)
+                 "--tracking-uri", uri, "--storage-path", "results", "--max-concurrent", "2", cwd=d, timeout=1500)
     assert sweep.returncode == 0, (sweep.stdout + sweep.stderr)[-4000:]
     parent = re.search(r"MLflow parent run: (\w+)", sweep.stdout).group(1)
     return {"dir": d, "uri": uri, "parent": parent, "sweep_out": sweep.stdout, "client": mlflow.MlflowClient(uri)}

@@ -74,6 +74,10 @@ def test_smoke_run_end_to_end(tmp_path, monkeypatch):
     try:
         loaded_models = [mlflow.pytorch.load_model(u) for u in (f"runs:/{run.info.run_id}/model",
                                                                   "models:/tmcl-pendulum/1")]
+        import mlflow.pyfunc
+
+        with open(mlflow.pyfunc.get_model_dependencies(f"runs:/{run.info.run_id}/model")) as f:
+            reqs_text = f.read()
     finally:
         mlflow.set_tracking_uri(before)
     for loaded in loaded_models:
@@ -87,6 +91,11 @@ def test_smoke_run_end_to_end(tmp_path, monkeypatch):
         assert all(torch.equal(g, w) for g, w in zip(got, want, strict=True))
         assert got[0].shape == (loaded.ensemble_size, 3, n, loaded.obs_dim)  # every head
     assert "its model:  mlflow.pytorch.load_model('runs:/" in out.stdout
+    # its pip requirements: what loading it imports, pinned to this machine's versions
+    from workers.tracking import MODEL_REQUIREMENTS
+
+    pinned = dict(line.split("==") for line in reqs_text.split() if "==" in line)
+    assert set(MODEL_REQUIREMENTS) <= set(pinned) and pinned["torch"] == torch.__version__.split("+")[0]
 
 
 @pytest.mark.parametrize(

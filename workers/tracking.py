@@ -194,7 +194,7 @@ class Tracker:
 
         info = mlflow.pytorch.log_model(
             model, name=name, serialization_format="pickle", code_paths=[str(provenance.package_dir())],
-            registered_model_name=registered_name,
+            registered_model_name=registered_name, pip_requirements=model_requirements(),
         )
         return info.model_uri
 
@@ -206,6 +206,20 @@ class Tracker:
     def end(self, status: str = "FINISHED") -> None:
         if self.mlflow.active_run() is not None:
             self.mlflow.end_run(status=status)
+
+
+# what loading a run's model imports: the bundled tmcl package's own dependencies, and the pickle format's
+MODEL_REQUIREMENTS = ("torch", "numpy", "pydantic", "gymnasium", "mujoco", "cloudpickle")
+
+
+def model_requirements() -> list[str]:
+    """The logged model's pip requirements, pinned to the versions installed here (torch without a local
+    label such as ``+cpu``: each machine takes its own build). Given explicitly, MLflow skips inferring them,
+    which loads the model in a subprocess (~6 s per run on these machines) and missed gymnasium and mujoco,
+    which the bundled tmcl package imports."""
+    from importlib.metadata import version
+
+    return [f"{name}=={version(name).split('+')[0]}" for name in MODEL_REQUIREMENTS]
 
 
 def _param(v: Any) -> str:

@@ -15,8 +15,6 @@ from pathlib import Path
 
 import torch
 
-from tmcl.experiment import cpu_name
-
 RESULTS = Path(__file__).with_name("RESULTS.md")
 
 TUNED_MALLOC = {
@@ -66,7 +64,9 @@ def synced(fn, device: torch.device):
 
 
 def run_info(module: str, load_before: float) -> dict:
-    """The facts every benchmark result carries: when, the command, allocator, torch, threads, load."""
+    """The facts every benchmark result carries: when, the command, allocator, torch, threads, load, CPU."""
+    from tmcl.experiment import cpu_name  # here, not at import: bench.peer and the re-exec start lighter
+
     return {
         "date": datetime.datetime.now().isoformat(timespec="seconds"),
         "command": f"python -m {module} " + shlex.join(sys.argv[1:]),

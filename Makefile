@@ -14,7 +14,7 @@ export MALLOC_MMAP_THRESHOLD_ ?= 33554432
 export MALLOC_TRIM_THRESHOLD_ ?= 4294967296
 export MALLOC_TOP_PAD_ ?= 268435456
 
-.PHONY: setup run test test-slow test-browser gpu-check lint bench clean clean-runs study
+.PHONY: setup run test test-slow test-learning test-browser gpu-check lint bench clean clean-runs study
 
 setup: $(STAMP)
 
@@ -51,6 +51,10 @@ study: $(STAMP)
 test-slow: $(STAMP)
 	command -v initdb || ls /usr/lib/postgresql/*/bin/initdb || (apt-get update && apt-get install -y postgresql)
 	$(PY) -m pytest -m slow
+
+# the learning checks too long for CI (PEARL's posterior: ~20 minutes on 2 cores)
+test-learning: $(STAMP)
+	$(PY) -m pytest -m learning
 
 # the HTML report in real headless Chromium (Debian's package, installed when missing)
 test-browser: $(STAMP)

@@ -266,8 +266,11 @@ def run_sweep(
         tuner = tune.Tuner(
             _trainable(trials, tracking, group),
             param_space=param_space(sweep, envs, seeds),
+            # a trial's process is reused by the next trial (Tune's default for function trainables): a
+            # smoke trial spends more time starting its process (Ray, Tune, torch, MLflow imports) than
+            # running, and each trial ends its MLflow run and its actors itself (run_trial)
             tune_config=tune.TuneConfig(metric=METRIC, mode="max", max_concurrent_trials=max_concurrent or None,
-                                        reuse_actors=False),
+                                        reuse_actors=True),
             run_config=tune.RunConfig(
                 name=tune_name,
                 storage_path=root,

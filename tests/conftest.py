@@ -1,10 +1,50 @@
-"""Session-wide test settings."""
+"""Session-wide test settings, and the Ray cluster that the fault tests' runs join."""
 
 import os
+import shutil
+import subprocess
+import sys
 import tempfile
+from pathlib import Path
+
+import psutil
+import pytest
+from procs import node_ports, with_marker
+
+from sweeps.tracking_server import free_port
 
 
 def pytest_configure(config):
     # the reference returns' cache (workers/references.py) of this session's runs, and of the `tmcl`
     # processes and Ray workers they start, in a folder of its own rather than the user's ~/.cache
     os.environ.setdefault("TMCL_CACHE_DIR", tempfile.mkdtemp(prefix="tmcl-test-cache-"))
+
+
+@pytest.fixture(scope="session")
+def ray_cluster():
+    """``ray start --head`` on 127.0.0.1 for the session, as a user runs a cluster: ``{"RAY_ADDRESS": ...}``
+    for the `tmcl` commands that join it. A command that starts a cluster of its own (the default) spends
+    ~9 s of 2 cores on Ray's start and stop; one that joins this one ~1 s, which over the fault tests' dozens
+    of runs is minutes. The tests of a command's own cluster (its start, SIGTERM, a leftover cluster) do not
+    use it. Stopped by PID, never with `ray stop` (which would stop every cluster on the machine)."""
+    tmp = Path(tempfile.mkdtemp(prefix="tmclt-", dir="/tmp"))  # short: Ray's socket paths have a limit
+    port = free_port()
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    env.pop("RAY_ADDRESS", None)
+    ray = Path(sys.executable).parent / "ray"
+    try:
+        subprocess.run([str(ray), "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port),
+                        *node_ports(), "--ray-client-server-port", str(free_port()), "--include-dashboard=false",
+                        "--disable-usage-stats", f"--temp-dir={tmp}"],
+                       env=env, check=True, capture_output=True, timeout=120)
+        yield {"RAY_ADDRESS": f"127.0.0.1:{port}"}
+    finally:
+        started = with_marker(str(tmp))  # every process of this cluster names its temp dir
+        for p in started:
+            try:
+                p.kill()
+            except psutil.Error:
+                pass
+        psutil.wait_procs(started, timeout=30)
+        shutil.rmtree(tmp, ignore_errors=True)
+

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import psutil
 
+from sweeps.tracking_server import free_port
+
 
 def descendants(pid: int, title: str) -> list[psutil.Process]:
     """Processes below ``pid`` whose command line contains ``title`` (e.g. ``RolloutWorker.sample``)."""
@@ -24,3 +26,12 @@ def _has(p: psutil.Process, text: str) -> bool:
         return any(text in part for part in p.cmdline())
     except psutil.Error:
         return False
+
+
+def node_ports() -> list[str]:
+    """``ray start`` flags that give a node's agents and servers free ports of their own, so that two nodes
+    (or two clusters: the session's and a test's own) can run on one host; Ray's defaults (e.g. 52365 for the
+    dashboard agent, 10001 for the client server on a head) would clash."""
+    return [arg for flag in ("--dashboard-agent-listen-port", "--dashboard-agent-grpc-port", "--metrics-export-port",
+                             "--runtime-env-agent-port", "--node-manager-port", "--object-manager-port")
+            for arg in (flag, str(free_port()))]

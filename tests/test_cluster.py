@@ -12,8 +12,8 @@ import sys
 from pathlib import Path
 
 import pytest
-
 from runs import tmcl
+
 from sweeps import runner
 from sweeps.registry import SWEEPS
 from tmcl import config

@@ -12,10 +12,10 @@ import mlflow
 import numpy as np
 import pandas as pd
 import pytest
+from runs import tmcl
 
 from dashboards import context, report, tables
 from dashboards.load import PARAMS_OF_INTEREST, SelectionError, select
-from runs import tmcl
 from sweeps.registry import COMPARE_METHODS
 from tmcl import envs as tenvs
 from workers.tracking import TrackingError

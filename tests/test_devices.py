@@ -249,10 +249,10 @@ def test_logical_gpus_reserved_per_actor_while_computing_on_the_cpu(tmp_path, mo
         ray.shutdown()
 
 
-def test_cuda_on_a_cluster_without_gpus_exits_2_before_any_mlflow_run(tmp_path):
+def test_cuda_on_a_cluster_without_gpus_exits_2_before_any_mlflow_run(tmp_path, ray_cluster):
     import mlflow
 
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", **ray_cluster}  # the session's cluster: it has no GPUs
     env.pop("MLFLOW_TRACKING_URI", None)
     out = subprocess.run(
         [sys.executable, "-m", "tmcl.cli", "train", "--env", "pendulum", "--preset", "smoke", "--no-progress",
@@ -298,14 +298,14 @@ def test_this_cpus_bf16_kernels_are_what_oneDNN_reports():
 
 
 @pytest.mark.parametrize("command", ["train", "sweep"])
-def test_bfloat16_where_this_cpu_has_no_bf16_kernels_exits_2_before_any_mlflow_run(tmp_path, command):
+def test_bfloat16_where_this_cpu_has_no_bf16_kernels_exits_2_before_any_mlflow_run(tmp_path, ray_cluster, command):
     """On this machine as it is: refused (exit 2, nothing written) where oneDNN has no bf16 kernels, a
     finished smoke run where it has (the refusal has nothing to refuse there)."""
     import mlflow
 
     from tmcl.planning import native_bfloat16
 
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", **ray_cluster}  # the session's cluster: one machine, this one
     env.pop("MLFLOW_TRACKING_URI", None)
     args = {"train": ["train", "--env", "pendulum", "--run-dir", "run", "--no-progress"],
             "sweep": ["sweep", "ablate-heads", "--env", "pendulum", "--seeds", "1", "--storage-path", "tune"]}[command]
@@ -402,10 +402,10 @@ def test_rollout_worker_plans_on_cuda():
     assert out["planned_actions"] == 2 * 20 and worker.agent.hist_obs.device.type == "cuda"
 
 
-def test_a_cuda_sweep_on_a_cluster_without_gpus_exits_2_before_its_parent_run(tmp_path):
+def test_a_cuda_sweep_on_a_cluster_without_gpus_exits_2_before_its_parent_run(tmp_path, ray_cluster):
     import mlflow
 
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", **ray_cluster}  # the session's cluster: it has no GPUs
     env.pop("MLFLOW_TRACKING_URI", None)
     out = subprocess.run(
         [sys.executable, "-m", "tmcl.cli", "sweep", "compare", "--env", "pendulum", "--preset", "smoke",

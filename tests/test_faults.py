@@ -18,9 +18,9 @@ from pathlib import Path
 import psutil
 import pytest
 import torch
-from procs import with_marker
-
+from procs import node_ports, with_marker
 from runs import client, end_session, only_run, session_processes, start, steps, tmcl
+
 from sweeps.tracking_server import free_port
 from workers import faults
 
@@ -40,18 +40,26 @@ def of_fit(key: str) -> bool:
     return key.startswith("model/") or "/model_error_" in key
 
 
+# The runs here join the session's Ray cluster (conftest.ray_cluster), as `tmcl` does on a cluster, rather
+# than each starting one of its own: a kill of the driver then leaves Ray to end its actors, as it does on
+# any cluster. The tests of a command's own cluster (SIGTERM, a dead leftover cluster) start their own.
 @pytest.fixture(scope="module")
-def reference(tmp_path_factory) -> Path:
+def joined(ray_cluster) -> dict[str, str]:
+    return ray_cluster
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory, joined) -> Path:
     """The uninterrupted run every interrupted one is compared with."""
     d = tmp_path_factory.mktemp("reference")
-    out = tmcl("train", *RUN, cwd=d)
+    out = tmcl("train", *RUN, cwd=d, env=joined)
     assert out.returncode == 0, out.stderr[-3000:]
     return d
 
 
-def killed_run(cwd: Path, fault: str, *args: str) -> str:
+def killed_run(cwd: Path, fault: str, *args: str, env: dict) -> str:
     """``tmcl train`` killed by itself at ``fault``; whatever it started is then gone too."""
-    proc = start("train", *RUN, *args, cwd=cwd, env={faults.ENV: fault, faults.ONCE_ENV: str(cwd / "fired")})
+    proc = start("train", *RUN, *args, cwd=cwd, env={**env, faults.ENV: fault, faults.ONCE_ENV: str(cwd / "fired")})
     out, _ = proc.communicate(timeout=300)
     end_session(proc.pid)
     assert proc.returncode == -signal.SIGKILL, out[-3000:]
@@ -59,8 +67,8 @@ def killed_run(cwd: Path, fault: str, *args: str) -> str:
     return out
 
 
-def resumed(cwd: Path) -> str:
-    out = tmcl("resume", "run", "--no-progress", cwd=cwd, timeout=300)
+def resumed(cwd: Path, env: dict) -> str:
+    out = tmcl("resume", "run", "--no-progress", cwd=cwd, timeout=300, env=env)
     assert out.returncode == 0, out.stderr[-3000:]
     return out.stdout
 
@@ -122,44 +130,44 @@ def test_malformed_fault_refused_before_anything_starts(tmp_path):
 
 
 @pytest.mark.slow  # kept out of the default suite's 20 minutes; the slow resume matrix has this point too
-def test_run_killed_before_its_first_checkpoint_resumes_from_scratch_in_the_same_run(tmp_path, reference):
-    killed_run(tmp_path, "after_fit:0")
+def test_run_killed_before_its_first_checkpoint_resumes_from_scratch_in_the_same_run(tmp_path, reference, joined):
+    killed_run(tmp_path, "after_fit:0", env=joined)
     assert not (tmp_path / "run" / "checkpoints" / "latest.pt").exists()
     c, run = only_run(tmp_path)
     assert run.info.status == "RUNNING"  # SIGKILL: nothing could end it
-    out = resumed(tmp_path)
+    out = resumed(tmp_path, joined)
     assert "starting it again from scratch in MLflow run" in out
     assert_same_run(reference, tmp_path)
 
 
 @pytest.mark.slow  # kept out of the default suite's 20 minutes; the slow resume matrix has this point too
-def test_kill_in_the_middle_of_a_checkpoint_write(tmp_path, reference):
-    killed_run(tmp_path, "mid_checkpoint:1")
+def test_kill_in_the_middle_of_a_checkpoint_write(tmp_path, reference, joined):
+    killed_run(tmp_path, "mid_checkpoint:1", env=joined)
     ckpts = tmp_path / "run" / "checkpoints"
     temps = list(ckpts.glob(".latest.pt.*.tmp"))
     assert len(temps) == 1 and temps[0].stat().st_size > 0  # complete, synced, not renamed
     assert torch.load(ckpts / "latest.pt", weights_only=True)["iteration"] == 0  # the previous one, whole
-    resumed(tmp_path)
+    resumed(tmp_path, joined)
     assert_same_run(reference, tmp_path)
 
 
 @pytest.mark.slow  # kept out of the default suite's 20 minutes; the slow resume matrix has this point too
-def test_kill_between_the_checkpoint_and_the_log(tmp_path, reference):
-    killed_run(tmp_path, "after_checkpoint:1")
+def test_kill_between_the_checkpoint_and_the_log(tmp_path, reference, joined):
+    killed_run(tmp_path, "after_checkpoint:1", env=joined)
     c, run = only_run(tmp_path)
     assert steps(c, run.info.run_id, "test/return") == STEPS[:1]  # iteration 1 checkpointed, not logged
-    resumed(tmp_path)
+    resumed(tmp_path, joined)
     assert_same_run(reference, tmp_path)
 
 
-def test_checkpoint_every_two_iterations_resumes_without_logging_twice(tmp_path, reference):
+def test_checkpoint_every_two_iterations_resumes_without_logging_twice(tmp_path, reference, joined):
     # checkpoints after iterations 1 and 2 only: a kill once iteration 0 is logged leaves no checkpoint,
     # so the resume runs iteration 0 again, and must not log it again
-    killed_run(tmp_path, "after_artifacts:0", "--set", "run.checkpoint_every=2")
+    killed_run(tmp_path, "after_artifacts:0", "--set", "run.checkpoint_every=2", env=joined)
     assert not (tmp_path / "run" / "checkpoints" / "latest.pt").exists()
     c, run = only_run(tmp_path)
     assert steps(c, run.info.run_id, "test/return") == STEPS[:1]
-    resumed(tmp_path)
+    resumed(tmp_path, joined)
     assert_same_run(reference, tmp_path)  # the same run as one checkpointed every iteration
 
 
@@ -179,13 +187,13 @@ STANDARD = ["train/return", "test/return", "test/group0/return", "test/group1/re
     pytest.param("pearl", "after_collect:1", ["model/q", "model/v", "model/policy", "model/kl", "test/explore_steps"],
                  marks=pytest.mark.slow),
 ])
-def test_baseline_family_runs_every_standard_metric_and_resumes_as_uninterrupted(tmp_path, method, fault, own):
+def test_baseline_family_runs_every_standard_metric_and_resumes_as_uninterrupted(tmp_path, joined, method, fault, own):
     """GrBAL and ReBAL through the same driver, workers, checkpoints and MLflow as every method: the smoke
     run logs every standard metric at every iteration (and its family's losses), its files load, and a run
     killed at a fault point and resumed is the uninterrupted one."""
     ref, cut = tmp_path / "ref", tmp_path / "cut"
     ref.mkdir(), cut.mkdir()
-    out = tmcl("train", *RUN, "--method", method, cwd=ref)
+    out = tmcl("train", *RUN, "--method", method, cwd=ref, env=joined)
     assert out.returncode == 0, out.stderr[-3000:]
     c, run = only_run(ref)
     assert run.info.run_name == f"{method}-pendulum-s0" and run.data.params["algo"] == method
@@ -204,14 +212,14 @@ def test_baseline_family_runs_every_standard_metric_and_resumes_as_uninterrupted
     assert type(saved).__name__ == {"grbal": "GrBALModel", "rebal": "ReBALModel", "pearl": "PEARLModel"}[method]
     for k, v in saved.state_dict().items():
         assert torch.equal(v, trained.state_dict()[k]), k
-    killed_run(cut, fault, "--method", method)
-    resumed(cut)
+    killed_run(cut, fault, "--method", method, env=joined)
+    resumed(cut, joined)
     assert_same_run(ref, cut)
 
 
-def test_killed_rollout_worker_is_survived_with_the_same_transitions(tmp_path, reference):
+def test_killed_rollout_worker_is_survived_with_the_same_transitions(tmp_path, reference, joined):
     proc = start("train", *RUN, cwd=tmp_path,
-                 env={faults.ENV: "worker_mid_chunk:1", faults.ONCE_ENV: str(tmp_path / "fired")})
+                 env={**joined, faults.ENV: "worker_mid_chunk:1", faults.ONCE_ENV: str(tmp_path / "fired")})
     out, _ = proc.communicate(timeout=300)
     end_session(proc.pid)
     assert proc.returncode == 0, out[-3000:]
@@ -222,22 +230,23 @@ def test_killed_rollout_worker_is_survived_with_the_same_transitions(tmp_path, r
     assert max(m.value for m in c.get_metric_history(run.info.run_id, "worker/restarts")) == 1
 
 
-def test_hung_rollout_worker_is_killed_and_its_chunk_collected_again(tmp_path, reference):
-    proc = start("train", *RUN, "--set", "run.chunk_timeout_s=20", cwd=tmp_path,
-                 env={faults.ENV: "worker_mid_chunk:1:hang", faults.ONCE_ENV: str(tmp_path / "fired")})
+def test_hung_rollout_worker_is_killed_and_its_chunk_collected_again(tmp_path, reference, joined):
+    proc = start("train", *RUN, "--set", "run.chunk_timeout_s=12", cwd=tmp_path,
+                 env={**joined, faults.ENV: "worker_mid_chunk:1:hang", faults.ONCE_ENV: str(tmp_path / "fired")})
     out, _ = proc.communicate(timeout=300)
     end_session(proc.pid)
     assert proc.returncode == 0, out[-3000:]
     assert "fault point worker_mid_chunk:1: hang" in out
-    assert "rollout worker 0 did not answer within run.chunk_timeout_s=20 s; killed it" in out
+    assert "rollout worker 0 did not answer within run.chunk_timeout_s=12 s; killed it" in out
     assert_same_run(reference, tmp_path)
 
 
-def test_divergence_after_a_good_checkpoint_leaves_it_byte_identical(tmp_path):
-    killed_run(tmp_path, "after_artifacts:0")  # iteration 0 complete: a good checkpoint
+def test_divergence_after_a_good_checkpoint_leaves_it_byte_identical(tmp_path, joined):
+    killed_run(tmp_path, "after_artifacts:0", env=joined)  # iteration 0 complete: a good checkpoint
     latest = tmp_path / "run" / "checkpoints" / "latest.pt"
     good = latest.read_bytes()
-    out = tmcl("resume", "run", "--no-progress", cwd=tmp_path, timeout=300, env={faults.ENV: "learner_fit:1:diverge"})
+    out = tmcl("resume", "run", "--no-progress", cwd=tmp_path, timeout=300,
+               env={**joined, faults.ENV: "learner_fit:1:diverge"})
     assert out.returncode == 1, out.stderr[-3000:]
     assert "model loss diverged at iteration 1" in out.stderr
     assert latest.read_bytes() == good
@@ -246,7 +255,7 @@ def test_divergence_after_a_good_checkpoint_leaves_it_byte_identical(tmp_path):
     assert run.info.status == "FAILED"
 
 
-def test_sigterm_ends_a_run_promptly_and_it_resumes(tmp_path, reference):
+def test_sigterm_ends_a_run_promptly_and_it_resumes(tmp_path, reference, joined):
     proc = start("train", *RUN, cwd=tmp_path, env={faults.ENV: "after_collect:0:hang"})
     for line in proc.stdout:  # the driver now hangs inside iteration 0
         if "fault point after_collect:0: hang" in line:
@@ -262,7 +271,7 @@ def test_sigterm_ends_a_run_promptly_and_it_resumes(tmp_path, reference):
     assert proc.returncode == 128 + signal.SIGTERM
     _, run = only_run(tmp_path)
     assert run.info.status == "KILLED"
-    resumed(tmp_path)
+    resumed(tmp_path, joined)
     assert_same_run(reference, tmp_path)
 
 
@@ -281,7 +290,8 @@ def test_a_dead_leftover_cluster_is_not_joined(tmp_path):
     env = {"RAY_TMPDIR": str(ray_tmp), "RAY_USAGE_STATS_ENABLED": "0"}
     ray = Path(sys.executable).parent / "ray"
     try:
-        subprocess.run([str(ray), "start", "--head", "--port", str(free_port()), "--num-cpus", "1",
+        subprocess.run([str(ray), "start", "--head", "--port", str(free_port()), *node_ports(),
+                        "--ray-client-server-port", str(free_port()), "--num-cpus", "1",
                         "--include-dashboard=false", "--disable-usage-stats"],
                        env={**os.environ, **env}, check=True, capture_output=True, timeout=120)
         address_file = ray_tmp / "ray" / "ray_current_cluster"
@@ -307,15 +317,16 @@ MATRIX = [(p, i) for i in (0, 1) for p in faults.ITERATION_POINTS]
 
 @pytest.mark.slow
 @pytest.mark.parametrize("point, iteration", MATRIX, ids=[f"{p}:{i}" for p, i in MATRIX])
-def test_resume_matrix(tmp_path, reference, point, iteration):
+def test_resume_matrix(tmp_path, reference, joined, point, iteration):
     fault = f"{point}:{iteration}"
     if point == "worker_mid_chunk":  # survived in the run itself: Ray restarts the worker
-        proc = start("train", *RUN, cwd=tmp_path, env={faults.ENV: fault, faults.ONCE_ENV: str(tmp_path / "fired")})
+        proc = start("train", *RUN, cwd=tmp_path,
+                     env={**joined, faults.ENV: fault, faults.ONCE_ENV: str(tmp_path / "fired")})
         out, _ = proc.communicate(timeout=300)
         end_session(proc.pid)
         assert proc.returncode == 0 and f"fault point {fault}: kill" in out, out[-3000:]
     else:
-        killed_run(tmp_path, fault)
-        resumed(tmp_path)
+        killed_run(tmp_path, fault, env=joined)
+        resumed(tmp_path, joined)
     assert_same_run(reference, tmp_path)
     assert client(tmp_path).get_run(only_run(tmp_path)[1].info.run_id).info.status == "FINISHED"

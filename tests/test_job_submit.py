@@ -15,19 +15,17 @@ from pathlib import Path
 import mlflow
 import psutil
 import pytest
-from procs import with_marker
+from procs import node_ports, with_marker
 
 from sweeps.tracking_server import free_port
+
+# slow: the two-node cluster and its server take ~40 s to start on 2 cores and the submitted sweep ~100 s,
+# which the default suite's 20 minutes cannot spare
+pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 
-
-
-def node_ports() -> list[str]:
-    return [arg for flag in ("--dashboard-agent-listen-port", "--dashboard-agent-grpc-port", "--metrics-export-port",
-                             "--runtime-env-agent-port", "--node-manager-port", "--object-manager-port")
-            for arg in (flag, str(free_port()))]
 
 
 def wait_http(url: str, timeout: float) -> None:
@@ -46,9 +44,10 @@ def wait_http(url: str, timeout: float) -> None:
     raise TimeoutError(f"{url} did not answer within {timeout} s")
 
 
-@pytest.fixture
+@pytest.fixture(scope="module")
 def cluster():
-    """A two-node Ray cluster and an MLflow server, all on 127.0.0.1; torn down by PID."""
+    """A two-node Ray cluster and an MLflow server, all on 127.0.0.1, shared by this module's tests (each
+    start costs ~50 s on 2 cores; none of the tests changes what the others see); torn down by PID."""
     tmp = Path(tempfile.mkdtemp(prefix="tmclj-", dir="/tmp"))  # short: Ray's socket paths have a limit
     ray_tmp = tmp / "ray"
     token = secrets.token_hex(32)
@@ -62,7 +61,8 @@ def cluster():
         ray = [str(BIN / "ray"), "start", "--node-ip-address", "127.0.0.1", "--disable-usage-stats"]
         # two nodes on one host: each node's agents need ports of their own
         subprocess.run([*ray, *node_ports(), "--head", "--port", str(gcs), "--dashboard-host", "127.0.0.1",
-                        "--dashboard-port", str(dash), "--num-cpus", "1", f"--temp-dir={ray_tmp}"],
+                        "--dashboard-port", str(dash), "--ray-client-server-port", str(free_port()), "--num-cpus", "1",
+                        f"--temp-dir={ray_tmp}"],
                        env=env, check=True, capture_output=True, timeout=120)
         subprocess.run([*ray, *node_ports(), "--address", f"127.0.0.1:{gcs}", "--num-cpus", "2"],
                        env=env, check=True, capture_output=True, timeout=120)
@@ -95,7 +95,10 @@ def test_smoke_sweep_submitted_as_a_job(cluster):
                               check=True).stdout
     cmd = [str(BIN / "ray"), "job", "submit", "--address", cluster["dashboard"], "--runtime-env-json", env_json, "--",
            "tmcl", "sweep", "ablate-heads", "--env", "pendulum", "--preset", "smoke", "--seeds", "1",
-           "--tracking-uri", cluster["mlflow"], "--storage-path", str(cluster["tmp"] / "results")]
+           "--tracking-uri", cluster["mlflow"], "--storage-path", str(cluster["tmp"] / "results"),
+           # three trials at a time, one on the head and two on the second node (by default a trial takes
+           # two CPUs, which only the second node has: one trial at a time, 189 s on 2 cores against 103)
+           "--max-concurrent", "3"]
     for _ in range(30):  # the job agent of a fresh head takes a few seconds to register
         out = subprocess.run(cmd, cwd=ROOT, env=cluster["env"], capture_output=True, text=True, timeout=900)
         if "No available agent to submit job" not in out.stdout + out.stderr:

@@ -327,7 +327,7 @@ def test_label_free_posterior_episodes_follow_their_own_transitions():
 
 
 # ----- the spec's learning checks (bench/pearl_learning.py measures them at full length) ---------------
-@pytest.mark.slow  # about 4 minutes on 2 cores
+@pytest.mark.slow  # 4 minutes on a 2-core Xeon, 9 on a 2-core AVX2 EPYC (12k steps of 45 ms)
 @pytest.mark.timeout(1800)
 def test_sac_alone_solves_one_pendulum_within_20k_steps():
     from bench.pearl_learning import train
@@ -338,8 +338,10 @@ def test_sac_alone_solves_one_pendulum_within_20k_steps():
     assert np.mean(evals[:2]) < -1000  # from a policy that does not
 
 
-@pytest.mark.slow  # about 10 minutes on 2 cores
-@pytest.mark.timeout(1800)  # the suite's 900 s per test is too close for it
+# `learning`, not `slow`: 20k gradient steps of 56 ms each on a 2-core AVX2 CPU (2026-12-17), about 20 minutes,
+# which CI's 90 minutes cannot hold beside the other suites; `make test-learning` runs it
+@pytest.mark.learning
+@pytest.mark.timeout(2400)  # the suite's 900 s per test is too close for it
 def test_the_posterior_separates_two_pole_lengths_and_beats_the_prior():
     from bench.pearl_learning import posterior_checks, train
 

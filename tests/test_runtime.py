@@ -4,19 +4,30 @@ fault points: tests/test_faults.py.)"""
 
 from __future__ import annotations
 
+import shutil
+
 import pytest
 import torch
-
 from runs import only_run, steps, tmcl
+
 from tmcl.config import ExperimentConfig
 from tmcl.models import DynamicsEnsemble
 
 SMOKE = ["--env", "pendulum", "--method", "tmcl", "--preset", "smoke", "--no-progress"]
 
 
-def test_smoke_run_end_to_end(tmp_path, monkeypatch):
-    out = tmcl("train", *SMOKE, "--run-dir", "run", "--register-model", "tmcl-pendulum", cwd=tmp_path)
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    """One finished smoke run (its directory and its `tmcl train` output), made once for the module: the
+    end-to-end test reads it, the resume test damages a copy of its run directory."""
+    d = tmp_path_factory.mktemp("smoke")
+    out = tmcl("train", *SMOKE, "--run-dir", "run", "--register-model", "tmcl-pendulum", cwd=d)
     assert out.returncode == 0, out.stderr[-3000:]
+    return d, out
+
+
+def test_smoke_run_end_to_end(smoke, monkeypatch):
+    tmp_path, out = smoke
     assert "random actions:" in out.stdout and "mlflow ui --backend-store-uri sqlite:///" in out.stdout
     c, run = only_run(tmp_path)
     assert run.info.status == "FINISHED"
@@ -138,11 +149,10 @@ def test_unreachable_tracking_server_fails_fast(tmp_path):
     assert not (tmp_path / "run").exists()
 
 
-def test_resume_refuses_missing_and_corrupt_checkpoints(tmp_path):
+def test_resume_refuses_missing_and_corrupt_checkpoints(tmp_path, smoke):
     out = tmcl("resume", "nowhere", cwd=tmp_path, timeout=60)
     assert out.returncode == 2 and "is not a run directory" in out.stderr
-    ok = tmcl("train", *SMOKE, "--run-dir", "run", cwd=tmp_path)
-    assert ok.returncode == 0, ok.stderr[-3000:]
+    shutil.copytree(smoke[0] / "run", tmp_path / "run")  # a finished run's directory, to damage
     run_files = [p for p in (tmp_path / "run").rglob("*") if p.is_file()]
     assert not [p for p in run_files if p.name.startswith(".")], run_files  # durable writes leave no temp
     latest = tmp_path / "run" / "checkpoints" / "latest.pt"
@@ -161,8 +171,8 @@ def test_resume_refuses_missing_and_corrupt_checkpoints(tmp_path):
     assert out.returncode == 2 and "already holds a run" in out.stderr
 
 
-def test_diverging_loss_fails_the_run_clearly(tmp_path):
-    out = tmcl("train", *SMOKE, "--set", "train.lr=1e12", "--run-dir", "run", cwd=tmp_path)
+def test_diverging_loss_fails_the_run_clearly(tmp_path, ray_cluster):  # on the session's cluster
+    out = tmcl("train", *SMOKE, "--set", "train.lr=1e12", "--run-dir", "run", cwd=tmp_path, env=ray_cluster)
     assert out.returncode == 1, out.stderr[-3000:]
     assert "model loss diverged at iteration" in out.stderr
     _, run = only_run(tmp_path)

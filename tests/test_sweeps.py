@@ -9,8 +9,8 @@ import mlflow
 import psutil
 import pytest
 from procs import with_marker
-
 from runs import end_session, runs_of, start, tmcl
+
 from sweeps.registry import SWEEPS
 from sweeps.runner import plan_trials
 from tmcl.config import ConfigError

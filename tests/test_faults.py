@@ -2,9 +2,11 @@
 uninterrupted run of the same seed: a real driver, real Ray actors, a real MLflow SQLite store, and
 real SIGKILLs, SIGTERMs and hangs. No sleeps: every fault happens where its point says.
 
-The default suite kills at the points that once had no way back (before the first checkpoint, in the
-middle of a checkpoint write, between the checkpoint and the log, in a worker); ``test_resume_matrix``
-(slow) kills at every point."""
+The default suite kills a worker, hangs one, and ends a run with SIGTERM; the slow suite (CI runs both)
+kills at the points that once had no way back (before the first checkpoint, in the middle of a checkpoint
+write, between the checkpoint and the log), with checkpoints every two iterations, each baseline family,
+diverges after a good checkpoint, leaves a dead cluster behind, and ``test_resume_matrix`` kills at
+every point."""
 
 from __future__ import annotations
 
@@ -58,7 +60,8 @@ def reference(tmp_path_factory, joined) -> Path:
 
 
 def killed_run(cwd: Path, fault: str, *args: str, env: dict) -> str:
-    """``tmcl train`` killed by itself at ``fault``; whatever it started is then gone too."""
+    """``tmcl train`` killed by itself at ``fault``; whatever it started in its session is then gone too (its
+    actors on the joined cluster Ray ends, as it does for any driver that dies)."""
     proc = start("train", *RUN, *args, cwd=cwd, env={**env, faults.ENV: fault, faults.ONCE_ENV: str(cwd / "fired")})
     out, _ = proc.communicate(timeout=300)
     end_session(proc.pid)
@@ -160,6 +163,7 @@ def test_kill_between_the_checkpoint_and_the_log(tmp_path, reference, joined):
     assert_same_run(reference, tmp_path)
 
 
+@pytest.mark.slow  # kept out of the default suite's 20 minutes (~40 s each on 2 cores)
 def test_checkpoint_every_two_iterations_resumes_without_logging_twice(tmp_path, reference, joined):
     # checkpoints after iterations 1 and 2 only: a kill once iteration 0 is logged leaves no checkpoint,
     # so the resume runs iteration 0 again, and must not log it again
@@ -241,6 +245,7 @@ def test_hung_rollout_worker_is_killed_and_its_chunk_collected_again(tmp_path, r
     assert_same_run(reference, tmp_path)
 
 
+@pytest.mark.slow  # kept out of the default suite's 20 minutes (~40 s each on 2 cores)
 def test_divergence_after_a_good_checkpoint_leaves_it_byte_identical(tmp_path, joined):
     killed_run(tmp_path, "after_artifacts:0", env=joined)  # iteration 0 complete: a good checkpoint
     latest = tmp_path / "run" / "checkpoints" / "latest.pt"
@@ -283,6 +288,7 @@ def test_unreachable_ray_address_is_refused(tmp_path):
     assert not (tmp_path / "run").exists()
 
 
+@pytest.mark.slow  # kept out of the default suite's 20 minutes (~40 s each on 2 cores)
 def test_a_dead_leftover_cluster_is_not_joined(tmp_path):
     """``ray start --head`` whose processes died without ``ray stop`` leaves its address behind (Ray's
     ``ray_current_cluster`` file); a command without RAY_ADDRESS starts its own cluster regardless."""
@@ -311,8 +317,9 @@ def test_a_dead_leftover_cluster_is_not_joined(tmp_path):
         shutil.rmtree(ray_tmp, ignore_errors=True)
 
 
-# every point of an iteration, and the points of iteration 0 (no checkpoint yet), in the slow suite
-MATRIX = [(p, i) for i in (0, 1) for p in faults.ITERATION_POINTS]
+# every point of an iteration, and the points of iteration 0 (no checkpoint yet), in the slow suite; a worker
+# killed in iteration 1 is test_killed_rollout_worker_is_survived_with_the_same_transitions (default suite)
+MATRIX = [(p, i) for i in (0, 1) for p in faults.ITERATION_POINTS if (p, i) != ("worker_mid_chunk", 1)]
 
 
 @pytest.mark.slow

@@ -7,9 +7,8 @@ import sys
 import tempfile
 from pathlib import Path
 
-import psutil
 import pytest
-from procs import node_ports, with_marker
+from procs import kill_all, node_ports, with_marker
 
 from sweeps.tracking_server import free_port
 
@@ -39,12 +38,6 @@ def ray_cluster():
                        env=env, check=True, capture_output=True, timeout=120)
         yield {"RAY_ADDRESS": f"127.0.0.1:{port}"}
     finally:
-        started = with_marker(str(tmp))  # every process of this cluster names its temp dir
-        for p in started:
-            try:
-                p.kill()
-            except psutil.Error:
-                pass
-        psutil.wait_procs(started, timeout=30)
+        kill_all(with_marker(str(tmp)))  # every process of this cluster names its temp dir
         shutil.rmtree(tmp, ignore_errors=True)
 

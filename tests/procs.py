@@ -35,3 +35,13 @@ def node_ports() -> list[str]:
     return [arg for flag in ("--dashboard-agent-listen-port", "--dashboard-agent-grpc-port", "--metrics-export-port",
                              "--runtime-env-agent-port", "--node-manager-port", "--object-manager-port")
             for arg in (flag, str(free_port()))]
+
+
+def kill_all(procs: list[psutil.Process], timeout: float = 30) -> None:
+    """SIGKILL each of ``procs`` (those already gone are skipped) and wait until they are gone."""
+    for p in procs:
+        try:
+            p.kill()
+        except psutil.Error:
+            pass
+    psutil.wait_procs(procs, timeout=timeout)

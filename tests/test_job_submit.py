@@ -15,7 +15,7 @@ from pathlib import Path
 import mlflow
 import psutil
 import pytest
-from procs import node_ports, with_marker
+from procs import kill_all, node_ports, with_marker
 
 from sweeps.tracking_server import free_port
 
@@ -80,12 +80,7 @@ def cluster():
         if mlflow_proc is not None and mlflow_proc.poll() is None:
             server = psutil.Process(mlflow_proc.pid)
             started += [server, *server.children(recursive=True)]
-        for p in started:
-            try:
-                p.kill()
-            except psutil.Error:
-                pass
-        psutil.wait_procs(started, timeout=30)
+        kill_all(started)
         shutil.rmtree(tmp, ignore_errors=True)
 
 

@@ -40,4 +40,3 @@ def ray_cluster():
     finally:
         kill_all(with_marker(str(tmp)))  # every process of this cluster names its temp dir
         shutil.rmtree(tmp, ignore_errors=True)
-

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
 from pathlib import Path
 
 import mlflow
 import psutil
+from procs import kill_all
 
 
 def cli_env(env: dict | None = None) -> dict[str, str]:
@@ -46,13 +46,7 @@ def session_processes(sid: int) -> list[psutil.Process]:
 
 def end_session(sid: int) -> None:
     """SIGKILL whatever is left of the session ``sid`` (the Ray processes of a killed driver, if any)."""
-    procs = session_processes(sid)
-    for p in procs:
-        try:
-            p.send_signal(signal.SIGKILL)
-        except psutil.Error:
-            pass
-    psutil.wait_procs(procs, timeout=30)
+    kill_all(session_processes(sid))
 
 
 def client(cwd: Path) -> mlflow.MlflowClient:

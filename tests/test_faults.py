@@ -20,7 +20,7 @@ from pathlib import Path
 import psutil
 import pytest
 import torch
-from procs import node_ports, with_marker
+from procs import kill_all, node_ports, with_marker
 from runs import client, end_session, only_run, session_processes, start, steps, tmcl
 
 from sweeps.tracking_server import free_port
@@ -46,22 +46,17 @@ def of_fit(key: str) -> bool:
 # than each starting one of its own: a kill of the driver then leaves Ray to end its actors, as it does on
 # any cluster. The tests of a command's own cluster (SIGTERM, a dead leftover cluster) start their own.
 @pytest.fixture(scope="module")
-def joined(ray_cluster) -> dict[str, str]:
-    return ray_cluster
-
-
-@pytest.fixture(scope="module")
-def reference(tmp_path_factory, joined) -> Path:
+def reference(tmp_path_factory, ray_cluster) -> Path:
     """The uninterrupted run every interrupted one is compared with."""
     d = tmp_path_factory.mktemp("reference")
-    out = tmcl("train", *RUN, cwd=d, env=joined)
+    out = tmcl("train", *RUN, cwd=d, env=ray_cluster)
     assert out.returncode == 0, out.stderr[-3000:]
     return d
 
 
 def killed_run(cwd: Path, fault: str, *args: str, env: dict) -> str:
     """``tmcl train`` killed by itself at ``fault``; whatever it started in its session is then gone too (its
-    actors on the joined cluster Ray ends, as it does for any driver that dies)."""
+    actors on the ray_cluster cluster Ray ends, as it does for any driver that dies)."""
     proc = start("train", *RUN, *args, cwd=cwd, env={**env, faults.ENV: fault, faults.ONCE_ENV: str(cwd / "fired")})
     out, _ = proc.communicate(timeout=300)
     end_session(proc.pid)
@@ -133,45 +128,45 @@ def test_malformed_fault_refused_before_anything_starts(tmp_path):
 
 
 @pytest.mark.slow  # kept out of the default suite's 20 minutes; the slow resume matrix has this point too
-def test_run_killed_before_its_first_checkpoint_resumes_from_scratch_in_the_same_run(tmp_path, reference, joined):
-    killed_run(tmp_path, "after_fit:0", env=joined)
+def test_run_killed_before_its_first_checkpoint_resumes_from_scratch_in_the_same_run(tmp_path, reference, ray_cluster):
+    killed_run(tmp_path, "after_fit:0", env=ray_cluster)
     assert not (tmp_path / "run" / "checkpoints" / "latest.pt").exists()
     c, run = only_run(tmp_path)
     assert run.info.status == "RUNNING"  # SIGKILL: nothing could end it
-    out = resumed(tmp_path, joined)
+    out = resumed(tmp_path, ray_cluster)
     assert "starting it again from scratch in MLflow run" in out
     assert_same_run(reference, tmp_path)
 
 
 @pytest.mark.slow  # kept out of the default suite's 20 minutes; the slow resume matrix has this point too
-def test_kill_in_the_middle_of_a_checkpoint_write(tmp_path, reference, joined):
-    killed_run(tmp_path, "mid_checkpoint:1", env=joined)
+def test_kill_in_the_middle_of_a_checkpoint_write(tmp_path, reference, ray_cluster):
+    killed_run(tmp_path, "mid_checkpoint:1", env=ray_cluster)
     ckpts = tmp_path / "run" / "checkpoints"
     temps = list(ckpts.glob(".latest.pt.*.tmp"))
     assert len(temps) == 1 and temps[0].stat().st_size > 0  # complete, synced, not renamed
     assert torch.load(ckpts / "latest.pt", weights_only=True)["iteration"] == 0  # the previous one, whole
-    resumed(tmp_path, joined)
+    resumed(tmp_path, ray_cluster)
     assert_same_run(reference, tmp_path)
 
 
 @pytest.mark.slow  # kept out of the default suite's 20 minutes; the slow resume matrix has this point too
-def test_kill_between_the_checkpoint_and_the_log(tmp_path, reference, joined):
-    killed_run(tmp_path, "after_checkpoint:1", env=joined)
+def test_kill_between_the_checkpoint_and_the_log(tmp_path, reference, ray_cluster):
+    killed_run(tmp_path, "after_checkpoint:1", env=ray_cluster)
     c, run = only_run(tmp_path)
     assert steps(c, run.info.run_id, "test/return") == STEPS[:1]  # iteration 1 checkpointed, not logged
-    resumed(tmp_path, joined)
+    resumed(tmp_path, ray_cluster)
     assert_same_run(reference, tmp_path)
 
 
 @pytest.mark.slow  # kept out of the default suite's 20 minutes (~40 s each on 2 cores)
-def test_checkpoint_every_two_iterations_resumes_without_logging_twice(tmp_path, reference, joined):
+def test_checkpoint_every_two_iterations_resumes_without_logging_twice(tmp_path, reference, ray_cluster):
     # checkpoints after iterations 1 and 2 only: a kill once iteration 0 is logged leaves no checkpoint,
     # so the resume runs iteration 0 again, and must not log it again
-    killed_run(tmp_path, "after_artifacts:0", "--set", "run.checkpoint_every=2", env=joined)
+    killed_run(tmp_path, "after_artifacts:0", "--set", "run.checkpoint_every=2", env=ray_cluster)
     assert not (tmp_path / "run" / "checkpoints" / "latest.pt").exists()
     c, run = only_run(tmp_path)
     assert steps(c, run.info.run_id, "test/return") == STEPS[:1]
-    resumed(tmp_path, joined)
+    resumed(tmp_path, ray_cluster)
     assert_same_run(reference, tmp_path)  # the same run as one checkpointed every iteration
 
 
@@ -191,13 +186,13 @@ STANDARD = ["train/return", "test/return", "test/group0/return", "test/group1/re
     pytest.param("pearl", "after_collect:1", ["model/q", "model/v", "model/policy", "model/kl", "test/explore_steps"],
                  marks=pytest.mark.slow),
 ])
-def test_baseline_family_runs_every_standard_metric_and_resumes_as_uninterrupted(tmp_path, joined, method, fault, own):
+def test_baseline_family_runs_every_standard_metric_and_resumes_as_uninterrupted(tmp_path, ray_cluster, method, fault, own):
     """GrBAL and ReBAL through the same driver, workers, checkpoints and MLflow as every method: the smoke
     run logs every standard metric at every iteration (and its family's losses), its files load, and a run
     killed at a fault point and resumed is the uninterrupted one."""
     ref, cut = tmp_path / "ref", tmp_path / "cut"
     ref.mkdir(), cut.mkdir()
-    out = tmcl("train", *RUN, "--method", method, cwd=ref, env=joined)
+    out = tmcl("train", *RUN, "--method", method, cwd=ref, env=ray_cluster)
     assert out.returncode == 0, out.stderr[-3000:]
     c, run = only_run(ref)
     assert run.info.run_name == f"{method}-pendulum-s0" and run.data.params["algo"] == method
@@ -216,14 +211,14 @@ def test_baseline_family_runs_every_standard_metric_and_resumes_as_uninterrupted
     assert type(saved).__name__ == {"grbal": "GrBALModel", "rebal": "ReBALModel", "pearl": "PEARLModel"}[method]
     for k, v in saved.state_dict().items():
         assert torch.equal(v, trained.state_dict()[k]), k
-    killed_run(cut, fault, "--method", method, env=joined)
-    resumed(cut, joined)
+    killed_run(cut, fault, "--method", method, env=ray_cluster)
+    resumed(cut, ray_cluster)
     assert_same_run(ref, cut)
 
 
-def test_killed_rollout_worker_is_survived_with_the_same_transitions(tmp_path, reference, joined):
+def test_killed_rollout_worker_is_survived_with_the_same_transitions(tmp_path, reference, ray_cluster):
     proc = start("train", *RUN, cwd=tmp_path,
-                 env={**joined, faults.ENV: "worker_mid_chunk:1", faults.ONCE_ENV: str(tmp_path / "fired")})
+                 env={**ray_cluster, faults.ENV: "worker_mid_chunk:1", faults.ONCE_ENV: str(tmp_path / "fired")})
     out, _ = proc.communicate(timeout=300)
     end_session(proc.pid)
     assert proc.returncode == 0, out[-3000:]
@@ -234,9 +229,9 @@ def test_killed_rollout_worker_is_survived_with_the_same_transitions(tmp_path, r
     assert max(m.value for m in c.get_metric_history(run.info.run_id, "worker/restarts")) == 1
 
 
-def test_hung_rollout_worker_is_killed_and_its_chunk_collected_again(tmp_path, reference, joined):
+def test_hung_rollout_worker_is_killed_and_its_chunk_collected_again(tmp_path, reference, ray_cluster):
     proc = start("train", *RUN, "--set", "run.chunk_timeout_s=12", cwd=tmp_path,
-                 env={**joined, faults.ENV: "worker_mid_chunk:1:hang", faults.ONCE_ENV: str(tmp_path / "fired")})
+                 env={**ray_cluster, faults.ENV: "worker_mid_chunk:1:hang", faults.ONCE_ENV: str(tmp_path / "fired")})
     out, _ = proc.communicate(timeout=300)
     end_session(proc.pid)
     assert proc.returncode == 0, out[-3000:]
@@ -246,12 +241,12 @@ def test_hung_rollout_worker_is_killed_and_its_chunk_collected_again(tmp_path, r
 
 
 @pytest.mark.slow  # kept out of the default suite's 20 minutes (~40 s each on 2 cores)
-def test_divergence_after_a_good_checkpoint_leaves_it_byte_identical(tmp_path, joined):
-    killed_run(tmp_path, "after_artifacts:0", env=joined)  # iteration 0 complete: a good checkpoint
+def test_divergence_after_a_good_checkpoint_leaves_it_byte_identical(tmp_path, ray_cluster):
+    killed_run(tmp_path, "after_artifacts:0", env=ray_cluster)  # iteration 0 complete: a good checkpoint
     latest = tmp_path / "run" / "checkpoints" / "latest.pt"
     good = latest.read_bytes()
     out = tmcl("resume", "run", "--no-progress", cwd=tmp_path, timeout=300,
-               env={**joined, faults.ENV: "learner_fit:1:diverge"})
+               env={**ray_cluster, faults.ENV: "learner_fit:1:diverge"})
     assert out.returncode == 1, out.stderr[-3000:]
     assert "model loss diverged at iteration 1" in out.stderr
     assert latest.read_bytes() == good
@@ -260,7 +255,7 @@ def test_divergence_after_a_good_checkpoint_leaves_it_byte_identical(tmp_path, j
     assert run.info.status == "FAILED"
 
 
-def test_sigterm_ends_a_run_promptly_and_it_resumes(tmp_path, reference, joined):
+def test_sigterm_ends_a_run_promptly_and_it_resumes(tmp_path, reference, ray_cluster):
     proc = start("train", *RUN, cwd=tmp_path, env={faults.ENV: "after_collect:0:hang"})
     for line in proc.stdout:  # the driver now hangs inside iteration 0
         if "fault point after_collect:0: hang" in line:
@@ -276,7 +271,7 @@ def test_sigterm_ends_a_run_promptly_and_it_resumes(tmp_path, reference, joined)
     assert proc.returncode == 128 + signal.SIGTERM
     _, run = only_run(tmp_path)
     assert run.info.status == "KILLED"
-    resumed(tmp_path, joined)
+    resumed(tmp_path, ray_cluster)
     assert_same_run(reference, tmp_path)
 
 
@@ -304,16 +299,13 @@ def test_a_dead_leftover_cluster_is_not_joined(tmp_path):
         assert address_file.exists()
         cluster = with_marker(str(ray_tmp))  # every process of that cluster names its temp dir
         assert cluster
-        for p in cluster:  # SIGKILLed: no `ray stop`, the address file stays
-            p.kill()
-        psutil.wait_procs(cluster, timeout=30)
+        kill_all(cluster)  # SIGKILLed: no `ray stop`, the address file stays
         assert address_file.exists() and not with_marker(str(ray_tmp))
         out = tmcl("train", *RUN, cwd=tmp_path, timeout=180, env=env)
         assert out.returncode == 0, out.stderr[-3000:]
         assert only_run(tmp_path)[1].info.status == "FINISHED"
     finally:
-        for p in with_marker(str(ray_tmp)):
-            p.kill()
+        kill_all(with_marker(str(ray_tmp)))
         shutil.rmtree(ray_tmp, ignore_errors=True)
 
 
@@ -324,16 +316,16 @@ MATRIX = [(p, i) for i in (0, 1) for p in faults.ITERATION_POINTS if (p, i) != (
 
 @pytest.mark.slow
 @pytest.mark.parametrize("point, iteration", MATRIX, ids=[f"{p}:{i}" for p, i in MATRIX])
-def test_resume_matrix(tmp_path, reference, joined, point, iteration):
+def test_resume_matrix(tmp_path, reference, ray_cluster, point, iteration):
     fault = f"{point}:{iteration}"
     if point == "worker_mid_chunk":  # survived in the run itself: Ray restarts the worker
         proc = start("train", *RUN, cwd=tmp_path,
-                     env={**joined, faults.ENV: fault, faults.ONCE_ENV: str(tmp_path / "fired")})
+                     env={**ray_cluster, faults.ENV: fault, faults.ONCE_ENV: str(tmp_path / "fired")})
         out, _ = proc.communicate(timeout=300)
         end_session(proc.pid)
         assert proc.returncode == 0 and f"fault point {fault}: kill" in out, out[-3000:]
     else:
-        killed_run(tmp_path, fault, env=joined)
-        resumed(tmp_path, joined)
+        killed_run(tmp_path, fault, env=ray_cluster)
+        resumed(tmp_path, ray_cluster)
     assert_same_run(reference, tmp_path)
     assert client(tmp_path).get_run(only_run(tmp_path)[1].info.run_id).info.status == "FINISHED"

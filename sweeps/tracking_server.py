@@ -16,6 +16,7 @@ import argparse
 import contextlib
 import ctypes
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -33,9 +34,46 @@ START_TIMEOUT_S = 120.0
 
 
 def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return free_ports(1)[0]
+
+
+def free_ports(n: int) -> list[int]:
+    """``n`` distinct ports free on 127.0.0.1 now, for servers that bind them a moment later.
+
+    They are drawn from below the kernel's ephemeral range (``ip_local_port_range``, 32768-60999 on Linux
+    by default) and above Ray's worker ports (10002-19999), so that no outgoing connection of another process
+    (a Ray cluster's gRPC makes many) can take one in the moment between here and the bind. All ``n`` sockets
+    are held until the last is bound, so one port is never handed out twice."""
+    low, high = _UNCLAIMED_PORTS[0], _ephemeral_start()
+    candidates = random.sample(range(low, high), high - low) if high > low else []
+    with contextlib.ExitStack() as stack:
+        ports: list[int] = []
+        for port in candidates:
+            s = socket.socket()
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                s.close()
+                continue
+            stack.enter_context(s)
+            ports.append(port)
+            if len(ports) == n:
+                return ports
+        while len(ports) < n:  # no room below the ephemeral range: let the OS choose, still all held at once
+            s = stack.enter_context(socket.socket())
+            s.bind(("127.0.0.1", 0))
+            ports.append(s.getsockname()[1])
+        return ports
+
+
+_UNCLAIMED_PORTS = (20000, 32768)  # above Ray's default worker ports, below Linux's default ephemeral range
+
+
+def _ephemeral_start() -> int:
+    try:
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return _UNCLAIMED_PORTS[1]
 
 
 def api_answers(url: str, timeout: float = 5.0) -> bool:

@@ -2,15 +2,11 @@
 
 import os
 import shutil
-import subprocess
-import sys
 import tempfile
 from pathlib import Path
 
 import pytest
-from procs import kill_all, node_ports, with_marker
-
-from sweeps.tracking_server import free_port
+from procs import flags, kill_all, node_ports, ray_start, with_marker
 
 
 def pytest_configure(config):
@@ -27,16 +23,13 @@ def ray_cluster():
     of runs is minutes. The tests of a command's own cluster (its start, SIGTERM, a leftover cluster) do not
     use it. Stopped by PID, never with `ray stop` (which would stop every cluster on the machine)."""
     tmp = Path(tempfile.mkdtemp(prefix="tmclt-", dir="/tmp"))  # short: Ray's socket paths have a limit
-    port = free_port()
+    (ports,) = node_ports(("--port", "--ray-client-server-port"))
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
     env.pop("RAY_ADDRESS", None)
-    ray = Path(sys.executable).parent / "ray"
     try:
-        subprocess.run([str(ray), "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port),
-                        *node_ports(), "--ray-client-server-port", str(free_port()), "--include-dashboard=false",
-                        "--disable-usage-stats", f"--temp-dir={tmp}"],
-                       env=env, check=True, capture_output=True, timeout=120)
-        yield {"RAY_ADDRESS": f"127.0.0.1:{port}"}
+        ray_start(["--head", "--node-ip-address", "127.0.0.1", *flags(ports), "--include-dashboard=false",
+                   "--disable-usage-stats", f"--temp-dir={tmp}"], env)
+        yield {"RAY_ADDRESS": f"127.0.0.1:{ports['--port']}"}
     finally:
         kill_all(with_marker(str(tmp)))  # every process of this cluster names its temp dir
         shutil.rmtree(tmp, ignore_errors=True)

@@ -1,10 +1,15 @@
-"""Finding the real processes a test started (Ray titles an actor's process by the method it runs)."""
+"""The real processes the tests start: Ray nodes with ports of their own, and finding and killing them (Ray
+titles an actor's process by the method it runs)."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
+from pathlib import Path
+
 import psutil
 
-from sweeps.tracking_server import free_port
+from sweeps.tracking_server import free_ports
 
 
 def descendants(pid: int, title: str) -> list[psutil.Process]:
@@ -28,13 +33,34 @@ def _has(p: psutil.Process, text: str) -> bool:
         return False
 
 
-def node_ports() -> list[str]:
-    """``ray start`` flags that give a node's agents and servers free ports of their own, so that two nodes
-    (or two clusters: the session's and a test's own) can run on one host; Ray's defaults (e.g. 52365 for the
-    dashboard agent, 10001 for the client server on a head) would clash."""
-    return [arg for flag in ("--dashboard-agent-listen-port", "--dashboard-agent-grpc-port", "--metrics-export-port",
-                             "--runtime-env-agent-port", "--node-manager-port", "--object-manager-port")
-            for arg in (flag, str(free_port()))]
+NODE_FLAGS = ("--dashboard-agent-listen-port", "--dashboard-agent-grpc-port", "--metrics-export-port",
+              "--runtime-env-agent-port", "--node-manager-port", "--object-manager-port")
+
+
+def node_ports(*nodes: tuple[str, ...]) -> list[dict[str, int]]:
+    """For each node, a port of its own for each of Ray's per-node agents and servers (Ray's defaults, e.g.
+    52365 for the dashboard agent, would clash between two nodes or two clusters on one host) and for each
+    of that node's extra names: ``("--port", "--ray-client-server-port")`` for a head, or a name that is not
+    a flag (``"mlflow"``) for a server started beside it. All are chosen in one go, so no port is given
+    twice (one at a time, a port just closed could come back)."""
+    names = [(*NODE_FLAGS, *more) for more in nodes]
+    ports = iter(free_ports(sum(map(len, names))))
+    return [{name: next(ports) for name in node} for node in names]
+
+
+def flags(ports: dict[str, int]) -> list[str]:
+    """The ``ray start`` arguments for the flags among ``ports`` (names that start with ``--``)."""
+    return [arg for name, port in ports.items() if name.startswith("--") for arg in (name, str(port))]
+
+
+def ray_start(args: list[str], env: dict[str, str]) -> None:
+    """``ray start`` with ``args``; a failure raises with what Ray printed (``check=True`` alone shows only
+    the command)."""
+    proc = subprocess.run([str(Path(sys.executable).parent / "ray"), "start", *args], env=env,
+                          capture_output=True, text=True, timeout=120)
+    if proc.returncode != 0:
+        raise RuntimeError(f"ray start {' '.join(args)} exited {proc.returncode}:\n"
+                           f"{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
 
 
 def kill_all(procs: list[psutil.Process], timeout: float = 30) -> None:

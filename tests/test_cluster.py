@@ -33,6 +33,22 @@ def test_storage_uris_pass_unchanged_and_local_paths_are_resolved(tmp_path, monk
     assert runner._join("s3://bucket/tmcl", "x") == "s3://bucket/tmcl/x"
 
 
+def test_free_ports_are_distinct_bindable_and_outside_the_ephemeral_range():
+    """Several servers of one cluster are given ports before any binds them: none may be given twice (a Ray
+    head once got one port for two agents and failed to start), and none may be in the range the kernel
+    hands to outgoing connections, which another process could take before the server binds it."""
+    import socket
+
+    from sweeps.tracking_server import _ephemeral_start, free_ports
+
+    ports = free_ports(40)
+    assert len(set(ports)) == 40
+    assert all(20000 <= p < _ephemeral_start() for p in ports)
+    for p in ports:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", p))
+
+
 def test_sweep_state_round_trips_through_a_filesystem_uri(tmp_path):
     meta = {"sweep": "compare", "overrides": ["run.num_workers=2"]}
     runner.write_state(f"file://{tmp_path}/sweep", meta)  # pyarrow's filesystem, as for s3:// or gs://
@@ -185,7 +201,7 @@ def postgres_mlflow():
     import time
     import urllib.request
 
-    from sweeps.tracking_server import free_port
+    from sweeps.tracking_server import free_ports
 
     root = Path(tempfile.mkdtemp(prefix="tmclpg-", dir="/tmp"))
     password = secrets.token_hex(16)
@@ -199,7 +215,7 @@ def postgres_mlflow():
     (root / "pw").write_text(password)
     if run_as:
         os.chown(root / "pw", pwd.getpwnam("postgres").pw_uid, -1)
-    port, mlflow_port = free_port(), free_port()
+    port, mlflow_port = free_ports(2)
     data = root / "data"
     server = None
     try:

@@ -13,14 +13,12 @@ from __future__ import annotations
 import os
 import shutil
 import signal
-import subprocess
-import sys
 from pathlib import Path
 
 import psutil
 import pytest
 import torch
-from procs import kill_all, node_ports, with_marker
+from procs import flags, kill_all, node_ports, ray_start, with_marker
 from runs import client, end_session, only_run, session_processes, start, steps, tmcl
 
 from sweeps.tracking_server import free_port
@@ -289,12 +287,10 @@ def test_a_dead_leftover_cluster_is_not_joined(tmp_path):
     ``ray_current_cluster`` file); a command without RAY_ADDRESS starts its own cluster regardless."""
     ray_tmp = Path("/tmp") / f"tmclr-{os.getpid()}"  # short: Ray's socket paths have a limit
     env = {"RAY_TMPDIR": str(ray_tmp), "RAY_USAGE_STATS_ENABLED": "0"}
-    ray = Path(sys.executable).parent / "ray"
+    (ports,) = node_ports(("--port", "--ray-client-server-port"))
     try:
-        subprocess.run([str(ray), "start", "--head", "--port", str(free_port()), *node_ports(),
-                        "--ray-client-server-port", str(free_port()), "--num-cpus", "1",
-                        "--include-dashboard=false", "--disable-usage-stats"],
-                       env={**os.environ, **env}, check=True, capture_output=True, timeout=120)
+        ray_start(["--head", *flags(ports), "--num-cpus", "1", "--include-dashboard=false", "--disable-usage-stats"],
+                  {**os.environ, **env})
         address_file = ray_tmp / "ray" / "ray_current_cluster"
         assert address_file.exists()
         cluster = with_marker(str(ray_tmp))  # every process of that cluster names its temp dir

@@ -15,9 +15,7 @@ from pathlib import Path
 import mlflow
 import psutil
 import pytest
-from procs import kill_all, node_ports, with_marker
-
-from sweeps.tracking_server import free_port
+from procs import flags, kill_all, node_ports, ray_start, with_marker
 
 # slow: the two-node cluster and its server take ~40 s to start on 2 cores and the submitted sweep ~100 s,
 # which the default suite's 20 minutes cannot spare
@@ -55,17 +53,15 @@ def cluster():
            "RAY_USAGE_STATS_ENABLED": "0"}
     env.pop("RAY_ADDRESS", None)
     env.pop("MLFLOW_TRACKING_URI", None)
-    gcs, dash, mlf = free_port(), free_port(), free_port()
+    # two nodes on one host: each node's agents need ports of their own; all chosen at once, none twice
+    head, worker = node_ports(("--port", "--dashboard-port", "--ray-client-server-port", "mlflow"), ())
+    gcs, dash, mlf = head["--port"], head["--dashboard-port"], head["mlflow"]
     mlflow_proc = None
     try:
-        ray = [str(BIN / "ray"), "start", "--node-ip-address", "127.0.0.1", "--disable-usage-stats"]
-        # two nodes on one host: each node's agents need ports of their own
-        subprocess.run([*ray, *node_ports(), "--head", "--port", str(gcs), "--dashboard-host", "127.0.0.1",
-                        "--dashboard-port", str(dash), "--ray-client-server-port", str(free_port()), "--num-cpus", "1",
-                        f"--temp-dir={ray_tmp}"],
-                       env=env, check=True, capture_output=True, timeout=120)
-        subprocess.run([*ray, *node_ports(), "--address", f"127.0.0.1:{gcs}", "--num-cpus", "2"],
-                       env=env, check=True, capture_output=True, timeout=120)
+        ray_start(["--node-ip-address", "127.0.0.1", "--disable-usage-stats", "--head", *flags(head),
+                   "--dashboard-host", "127.0.0.1", "--num-cpus", "1", f"--temp-dir={ray_tmp}"], env)
+        ray_start(["--node-ip-address", "127.0.0.1", "--disable-usage-stats", *flags(worker),
+                   "--address", f"127.0.0.1:{gcs}", "--num-cpus", "2"], env)
         mlflow_proc = subprocess.Popen(
             [str(BIN / "mlflow"), "server", "--host", "127.0.0.1", "--port", str(mlf), "--workers", "1",
              "--backend-store-uri", f"sqlite:///{tmp / 'mlflow.db'}", "--artifacts-destination", str(tmp / "art")],

@@ -14,12 +14,10 @@ a GPU machine that has torch and the algorithm's dependencies only.
 from __future__ import annotations
 
 import contextlib
-import os
-import subprocess
-import sys
 
 import pytest
 import torch
+from runs import tmcl
 
 from tmcl import config
 from tmcl.experiment import DeviceError, resolve_device
@@ -252,13 +250,8 @@ def test_logical_gpus_reserved_per_actor_while_computing_on_the_cpu(tmp_path, mo
 def test_cuda_on_a_cluster_without_gpus_exits_2_before_any_mlflow_run(tmp_path, ray_cluster):
     import mlflow
 
-    env = {**os.environ, "PYTHONUNBUFFERED": "1", **ray_cluster}  # the session's cluster: it has no GPUs
-    env.pop("MLFLOW_TRACKING_URI", None)
-    out = subprocess.run(
-        [sys.executable, "-m", "tmcl.cli", "train", "--env", "pendulum", "--preset", "smoke", "--no-progress",
-         "--set", "run.device=cuda", "--run-dir", "run"],
-        cwd=tmp_path, capture_output=True, text=True, timeout=120, env=env,
-    )
+    out = tmcl("train", "--env", "pendulum", "--preset", "smoke", "--no-progress", "--set", "run.device=cuda",
+               "--run-dir", "run", cwd=tmp_path, timeout=120, env=ray_cluster)  # the session's cluster: no GPUs
     assert out.returncode == 2, out.stderr[-2000:]
     assert "GPUs" in out.stderr and "Traceback" not in out.stderr
     assert not (tmp_path / "run").exists()
@@ -305,15 +298,10 @@ def test_bfloat16_where_this_cpu_has_no_bf16_kernels_exits_2_before_any_mlflow_r
 
     from tmcl.planning import native_bfloat16
 
-    env = {**os.environ, "PYTHONUNBUFFERED": "1", **ray_cluster}  # the session's cluster: one machine, this one
-    env.pop("MLFLOW_TRACKING_URI", None)
     args = {"train": ["train", "--env", "pendulum", "--run-dir", "run", "--no-progress"],
             "sweep": ["sweep", "ablate-heads", "--env", "pendulum", "--seeds", "1", "--storage-path", "tune"]}[command]
-    out = subprocess.run(
-        [sys.executable, "-m", "tmcl.cli", *args, "--preset", "smoke",
-         "--set", "run.device=cpu", "--set", "plan.dtype=bfloat16"],
-        cwd=tmp_path, capture_output=True, text=True, timeout=600, env=env,
-    )
+    out = tmcl(*args, "--preset", "smoke", "--set", "run.device=cpu", "--set", "plan.dtype=bfloat16",
+               cwd=tmp_path, timeout=600, env=ray_cluster)  # the session's cluster: one machine, this one
     if native_bfloat16("cpu"):
         if command == "sweep":
             pytest.skip("this CPU has bf16 kernels: nothing to refuse (the train variant plans in bf16 here)")
@@ -405,13 +393,9 @@ def test_rollout_worker_plans_on_cuda():
 def test_a_cuda_sweep_on_a_cluster_without_gpus_exits_2_before_its_parent_run(tmp_path, ray_cluster):
     import mlflow
 
-    env = {**os.environ, "PYTHONUNBUFFERED": "1", **ray_cluster}  # the session's cluster: it has no GPUs
-    env.pop("MLFLOW_TRACKING_URI", None)
-    out = subprocess.run(
-        [sys.executable, "-m", "tmcl.cli", "sweep", "compare", "--env", "pendulum", "--preset", "smoke",
-         "--seeds", "1", "--set", "run.device=cuda", "--storage-path", str(tmp_path / "results")],
-        cwd=tmp_path, capture_output=True, text=True, timeout=120, env=env,
-    )
+    out = tmcl("sweep", "compare", "--env", "pendulum", "--preset", "smoke", "--seeds", "1",
+               "--set", "run.device=cuda", "--storage-path", str(tmp_path / "results"),
+               cwd=tmp_path, timeout=120, env=ray_cluster)  # the session's cluster: it has no GPUs
     assert out.returncode == 2, out.stderr[-2000:]
     assert "no GPUs" in out.stderr and "Traceback" not in out.stderr
     db = tmp_path / "mlflow.db"

@@ -45,7 +45,8 @@ def free_ports(n: int) -> list[int]:
     (a Ray cluster's gRPC makes many) can take one in the moment between here and the bind. All ``n`` sockets
     are held until the last is bound, so one port is never handed out twice."""
     low, high = _UNCLAIMED_PORTS[0], _ephemeral_start()
-    candidates = random.sample(range(low, high), high - low) if high > low else []
+    # the OS's randomness, not the random module's state: processes seeded alike must not draw alike
+    candidates = random.SystemRandom().sample(range(low, high), high - low) if high > low else []
     with contextlib.ExitStack() as stack:
         ports: list[int] = []
         for port in candidates:

@@ -54,7 +54,7 @@ def reference(tmp_path_factory, ray_cluster) -> Path:
 
 def killed_run(cwd: Path, fault: str, *args: str, env: dict) -> str:
     """``tmcl train`` killed by itself at ``fault``; whatever it started in its session is then gone too (its
-    actors on the ray_cluster cluster Ray ends, as it does for any driver that dies)."""
+    actors on the session's cluster Ray ends, as it does for any driver that dies)."""
     proc = start("train", *RUN, *args, cwd=cwd, env={**env, faults.ENV: fault, faults.ONCE_ENV: str(cwd / "fired")})
     out, _ = proc.communicate(timeout=300)
     end_session(proc.pid)

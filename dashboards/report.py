@@ -152,6 +152,11 @@ def build(rs: RunSet, out_dir: str | Path, context_episodes: int = 4,
     scores = tables.assignment_scores(runs)
     if not scores.empty:
         scores.to_csv(out / "assignment_scores.csv")
+    pairs = tables.paired(runs, history)
+    pairs_wide = tables.paired_wide(pairs) if not pairs.empty else None
+    if pairs_wide is not None:
+        pairs.to_csv(out / "paired.csv", index=False)
+        (out / "paired.md").write_text(tables.markdown(pairs_wide))
 
     echo("[report] 4/6 assignment tables")
     for env in tables.env_order(runs["env"].unique()):
@@ -194,7 +199,7 @@ def build(rs: RunSet, out_dir: str | Path, context_episodes: int = 4,
                                                   f"{pick['run_name']}: member 0", labels), f"context_{env}")
 
     path = out / "report.html"
-    path.write_text(_html(rs, runs, wide, diff, common, made, notes, normalized, group_md, scores))
+    path.write_text(_html(rs, runs, wide, diff, common, made, notes, normalized, group_md, scores, pairs_wide))
     echo(f"[report] wrote {path} ({len(made)} figures)")
     return Report(out, path, [p for _, p in made], long, table_md, notes)
 
@@ -260,7 +265,8 @@ def _img(path: Path) -> str:
 
 def _html(rs: RunSet, runs: pd.DataFrame, wide: pd.DataFrame, diff: pd.DataFrame, common: dict[str, str],
           made: list[tuple[str, Path]], notes: list[str], normalized: pd.DataFrame | None = None,
-          groups: dict[str, pd.DataFrame] | None = None, scores: pd.DataFrame | None = None) -> str:
+          groups: dict[str, pd.DataFrame] | None = None, scores: pd.DataFrame | None = None,
+          pairs: pd.DataFrame | None = None) -> str:
     e = html.escape
     what = {"experiment": f"experiment <code>{e(rs.label)}</code>",
             "sweep": f"sweep <code>{e(rs.label)}</code> (parent run <code>{e(rs.parent.info.run_id) if rs.parent else ''}</code>)",
@@ -282,6 +288,13 @@ def _html(rs: RunSet, runs: pd.DataFrame, wide: pd.DataFrame, diff: pd.DataFrame
         parts += ["<p>Next to each env's return, its normalized return: (R - random) / (true dynamics - random) "
                   "per test group, then the mean over groups; 0 is uniformly random actions, 1 MPC with the env's "
                   "exact physics and the same planner (<code>results_normalized.csv</code>).</p>"]
+    if pairs is not None and not pairs.empty:
+        parts += ["<h3>Paired by seed</h3>",
+                  "<p class=\"note\">Each variant against the first of the table (per env), on the seeds both "
+                  "ran: the final unseen-env return's difference per seed, its mean ± std over those seeds and on "
+                  "how many the variant scored higher; and each one's planning time per action (median over a run's "
+                  "iterations, mean over seeds) with the speed-up, the first's time over the variant's "
+                  "(<code>paired.csv</code>, <code>paired.md</code>).</p>", _table(pairs)]
     for env, table in (groups or {}).items():
         if not table.empty:
             parts += [f"<h3>{e(env)} per test group</h3>",

@@ -9,7 +9,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 import pandas as pd
 
-from sweeps.registry import ABLATION_VALUES, COMPARE_METHODS
+from sweeps.registry import ABLATION_VALUES, COMPARE_METHODS, SWEEPS
 from tmcl.envs import SPECS
 from tmcl.methods import METHODS
 
@@ -39,9 +39,20 @@ def label_order(runs: pd.DataFrame) -> list[str]:
     tmcl_non_adaptive, then any other), the variants of one method by their ablation values."""
     rank = {m: i for i, m in enumerate(COMPARE_METHODS)}
     keys = [k for k in ABLATION_KEYS if k in runs.columns]
+    registered = _registered_order()
     firsts = [row for _, row in runs.drop_duplicates("variant").iterrows()]
-    firsts.sort(key=lambda r: (rank.get(r["method"], len(rank)), r["method"], tuple(r[k] for k in keys), r["variant"]))
+    firsts.sort(key=lambda r: (rank.get(r["method"], len(rank)), r["method"], tuple(r[k] for k in keys),
+                               registered.get(r["variant"], len(registered)), r["variant"]))
     return [r["variant"] for r in firsts]
+
+
+def _registered_order() -> dict[str, int]:
+    """Each registered variant's first position in the registry (the dtype sweep: float32, then bfloat16)."""
+    order: dict[str, int] = {}
+    for sweep in SWEEPS.values():
+        for v in sweep.variants:
+            order.setdefault(v.label, len(order))
+    return order
 
 
 def variant_title(variant: str, method: str) -> str:
@@ -81,6 +92,67 @@ def results_wide(long: pd.DataFrame, digits: int = 1) -> pd.DataFrame:
     wide.index = [variant_title(v, methods[v]) for v in wide.index]
     wide.index.name, wide.columns.name = "method", None
     return wide.fillna("–")
+
+
+PLAN_MS = "plan/ms_per_action"
+
+
+def paired(runs: pd.DataFrame, history: pd.DataFrame | None = None, metric: str = METRIC) -> pd.DataFrame:
+    """Each variant against its env's first (``label_order``: T-MCL in a comparison, float32 in the
+    ``dtype`` sweep) on the seeds both ran: the final ``metric``'s difference (variant - reference) per
+    seed, its mean and std over those seeds (ddof 0), on how many of them the variant scored higher, and
+    (from ``history``, where it has ``plan/ms_per_action``) each one's planning time per action (median
+    over a run's iterations, mean over the seeds) and the speed-up (reference's time / variant's). Long:
+    env, variant, method, reference, reference_method, seeds, diff_mean, diff_std, higher, ms_per_action,
+    reference_ms_per_action, speedup; empty where no env has two variants with a seed in common."""
+    cols = ["env", "variant", "method", "reference", "reference_method", "seeds", "diff_mean", "diff_std", "higher",
+            "ms_per_action", "reference_ms_per_action", "speedup"]
+    if metric not in runs or runs.empty:
+        return pd.DataFrame(columns=cols)
+    ms = pd.Series(dtype=float)
+    if history is not None and PLAN_MS in history and history[PLAN_MS].notna().any():
+        ms = history.groupby("run_id")[PLAN_MS].median()
+    runs = runs.assign(_ms=runs["run_id"].map(ms) if len(ms) else float("nan"))
+    order, rows = label_order(runs), []
+    methods = runs.drop_duplicates("variant").set_index("variant")["method"]
+    for env in env_order(runs["env"].unique()):
+        e = runs[runs["env"] == env]
+        present = [v for v in order if v in set(e["variant"])]
+        if len(present) < 2:
+            continue
+        ref = e[e["variant"] == present[0]].drop_duplicates("seed").set_index("seed")
+        for v in present[1:]:
+            mine = e[e["variant"] == v].drop_duplicates("seed").set_index("seed")
+            seeds = sorted(set(ref.index) & set(mine.index))
+            if not seeds:
+                continue
+            diff = (mine.loc[seeds, metric] - ref.loc[seeds, metric]).to_numpy(dtype=float)
+            ms_v, ms_r = float(mine.loc[seeds, "_ms"].mean()), float(ref.loc[seeds, "_ms"].mean())
+            rows.append({"env": env, "variant": v, "method": methods[v], "reference": present[0],
+                         "reference_method": methods[present[0]], "seeds": len(seeds),
+                         "diff_mean": float(diff.mean()), "diff_std": float(diff.std()), "higher": int((diff > 0).sum()),
+                         "ms_per_action": ms_v, "reference_ms_per_action": ms_r,
+                         "speedup": ms_r / ms_v if ms_v > 0 else float("nan")})
+    return pd.DataFrame(rows, columns=cols)
+
+
+def paired_wide(long: pd.DataFrame, digits: int = 1) -> pd.DataFrame:
+    """``paired`` as rows "variant - reference", per env a column of the return difference
+    ("mean ± std, higher in k of n"; no spread for one seed) and one of the planning times."""
+    cells: dict[str, dict[str, str]] = {}
+    for _, r in long.iterrows():
+        row = f"{variant_title(r['variant'], r['method'])} - {variant_title(r['reference'], r['reference_method'])}"
+        n = int(r["seeds"])
+        spread = f" ± {r['diff_std']:.{digits}f}" if n > 1 else ""
+        cells.setdefault(row, {})[r["env"]] = f"{r['diff_mean']:+.{digits}f}{spread} (higher in {int(r['higher'])} of {n})"
+        if np.isfinite(r["ms_per_action"]) and np.isfinite(r["reference_ms_per_action"]):
+            cells[row][f"{r['env']} ms/action"] = (f"{r['ms_per_action']:.1f} vs {r['reference_ms_per_action']:.1f} "
+                                                   f"({r['speedup']:.2f}x)")
+    envs = env_order(long["env"].unique())
+    columns = [c for env in envs for c in (env, f"{env} ms/action")]
+    frame = pd.DataFrame.from_dict(cells, orient="index").reindex(columns=columns).dropna(axis=1, how="all")
+    frame.index.name = "paired by seed"
+    return frame.fillna("–")
 
 
 def side_by_side(wide: pd.DataFrame, other: pd.DataFrame, name: str) -> pd.DataFrame:

@@ -17,8 +17,11 @@ ABLATION_VALUES = {
 }
 
 
-# the paper's symbols for the swept keys, in run names (tmcl-H5-pendulum-s0)
-SYMBOLS = {"model.num_heads": "H", "train.segment_len": "M", "plan.selection_len": "N"}
+# the paper's symbols for the swept keys, in run names (tmcl-H5-pendulum-s0; the dtype by its name alone:
+# tmcl-bfloat16-pendulum-s0)
+SYMBOLS = {"model.num_heads": "H", "train.segment_len": "M", "plan.selection_len": "N", "plan.dtype": ""}
+# the planner's precisions on paired seeds, float32 (the presets' default, the paired runs' reference) first
+DTYPES = ("float32", "bfloat16")
 
 
 @dataclass(frozen=True)
@@ -95,6 +98,8 @@ SWEEPS: dict[str, Sweep] = {
         Sweep("study", "the three-seed CPU study: T-MCL, PETS, MH-PETS, T-MCL non-adaptive and without "
               "context (with --preset study --env pendulum,cartpole_swingup)", tuple(Variant(m) for m in STUDY_METHODS)),
         Sweep("paper", "every figure's runs: the methods and the three ablations", _paper),
+        Sweep("dtype", "T-MCL planning in float32 and in bfloat16 on the same seeds (bfloat16 needs a CPU "
+              "or GPU with bf16 matmul kernels)", tuple(Variant("tmcl", (("plan.dtype", d),)) for d in DTYPES)),
     ]
 }
 

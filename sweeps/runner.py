@@ -143,9 +143,16 @@ def placement(trials: list[dict[str, Any]], max_concurrent: int = 0):
     # every trial of a sweep has the same worker layout (presets and --set apply to all)
     cfg = ExperimentConfig.model_validate(trials[0]["cfg"])
     resources = res.plan(cfg.run, res.cluster_info(), trial=True, concurrent=max_concurrent)
+    from tmcl.experiment import DeviceError
     from workers.driver import check_plan_dtype_here
 
-    check_plan_dtype_here([ExperimentConfig.model_validate(t["cfg"]) for t in trials], resources)
+    try:
+        check_plan_dtype_here([ExperimentConfig.model_validate(t["cfg"]) for t in trials], resources)
+    except DeviceError as e:
+        if any("plan.dtype" in t["swept"] for t in trials):  # no --set can help: the sweep plans in both
+            raise DeviceError(f"{e}. (This sweep's own variants set plan.dtype=bfloat16, which no --set "
+                              "changes: run it on such a machine.)") from None
+        raise
     return tune.PlacementGroupFactory(resources.bundles(cfg.run.num_workers), strategy="STRICT_PACK")
 
 

@@ -233,6 +233,49 @@ def test_one_seed_cell_shows_no_spread():
     assert list(wide["pendulum"]) == ["-869.1 (n=1)", "-939.4 ± 3.0 (n=3)"]
 
 
+def test_paired_table_is_each_method_minus_tmcl_on_the_same_seed(store, children, cli_report):
+    _, out = cli_report
+    c = store["client"]
+    by = {(r.data.tags["method"], int(r.data.tags["seed"])): r.info.run_id for r in children}
+    paired = pd.read_csv(out / "paired.csv")
+    assert list(paired["variant"]) == [m for m in COMPARE_METHODS if m != "tmcl"]
+    assert set(paired["reference"]) == {"tmcl"} and set(paired["seeds"]) == {SEEDS}
+    for row in paired.itertuples():
+        diff = np.array([final(c, by[row.method, s], "test/return") - final(c, by["tmcl", s], "test/return")
+                         for s in range(SEEDS)])
+        assert row.diff_mean == pytest.approx(diff.mean()) and row.diff_std == pytest.approx(diff.std())
+        assert row.higher == int((diff > 0).sum())
+        ms = [np.median([m.value for m in c.get_metric_history(by[row.method, s], "plan/ms_per_action")])
+              for s in range(SEEDS)]
+        assert row.ms_per_action == pytest.approx(np.mean(ms))
+    md = (out / "paired.md").read_text()
+    assert "| PETS - T-MCL |" in md and "(higher in " in md
+    assert "Paired by seed" in (out / "report.html").read_text()
+
+
+def test_paired_runs_take_the_registered_reference_and_only_common_seeds():
+    """The dtype sweep's float32 is the reference although "bfloat16" sorts first; a seed only one side
+    ran is left out; the planning time is each run's median over iterations."""
+    f32, b16 = "tmcl plan.dtype=float32", "tmcl plan.dtype=bfloat16"
+    runs = pd.DataFrame({"run_id": ["a0", "a1", "b0", "b1", "b2"], "env": ["pendulum"] * 5, "method": ["tmcl"] * 5,
+                         "variant": [f32, f32, b16, b16, b16], "seed": [0, 1, 0, 1, 2],
+                         "test/return": [-100.0, -200.0, -110.0, -180.0, 0.0]})
+    history = pd.DataFrame({"run_id": ["a0", "a0", "a0", "a1", "b0", "b1", "b2"],
+                            "plan/ms_per_action": [10.0, 12.0, 90.0, 12.0, 5.0, 6.0, 1.0]})
+    p = tables.paired(runs, history)
+    assert len(p) == 1
+    r = p.iloc[0]
+    assert (r["variant"], r["reference"], r["seeds"], r["higher"]) == (b16, f32, 2, 1)
+    assert r["diff_mean"] == pytest.approx(5.0) and r["diff_std"] == pytest.approx(15.0)
+    assert (r["reference_ms_per_action"], r["ms_per_action"]) == (pytest.approx(12.0), pytest.approx(5.5))
+    assert r["speedup"] == pytest.approx(12.0 / 5.5)
+    wide = tables.paired_wide(p)
+    assert list(wide.index) == ["T-MCL (plan.dtype=bfloat16) - T-MCL (plan.dtype=float32)"]
+    assert wide.iloc[0]["pendulum"] == "+5.0 ± 15.0 (higher in 1 of 2)"
+    assert wide.iloc[0]["pendulum ms/action"] == "5.5 vs 12.0 (2.18x)"
+    assert tables.paired(runs[runs["variant"] == f32], history).empty  # one variant: nothing to pair
+
+
 def test_configs_compared_are_the_keys_that_differ(children, cli_report):
     _, out = cli_report
     diff = pd.read_csv(out / "configs.csv", index_col="run")

@@ -290,25 +290,30 @@ def test_this_cpus_bf16_kernels_are_what_oneDNN_reports():
     assert torch.backends.cpu.get_cpu_capability() in cpu_name()
 
 
-@pytest.mark.parametrize("command", ["train", "sweep"])
+@pytest.mark.parametrize("command", ["train", "sweep", "dtype-sweep"])
 def test_bfloat16_where_this_cpu_has_no_bf16_kernels_exits_2_before_any_mlflow_run(tmp_path, ray_cluster, command):
     """On this machine as it is: refused (exit 2, nothing written) where oneDNN has no bf16 kernels, a
-    finished smoke run where it has (the refusal has nothing to refuse there)."""
+    finished smoke run where it has (the refusal has nothing to refuse there). ``dtype-sweep``: the
+    bfloat16 comes from the sweep's own variant, next to a float32 one, not from --set."""
     import mlflow
 
     from tmcl.planning import native_bfloat16
 
-    args = {"train": ["train", "--env", "pendulum", "--run-dir", "run", "--no-progress"],
-            "sweep": ["sweep", "ablate-heads", "--env", "pendulum", "--seeds", "1", "--storage-path", "tune"]}[command]
-    out = tmcl(*args, "--preset", "smoke", "--set", "run.device=cpu", "--set", "plan.dtype=bfloat16",
+    bf16 = ["--set", "plan.dtype=bfloat16"]
+    args = {"train": ["train", "--env", "pendulum", "--run-dir", "run", "--no-progress", *bf16],
+            "sweep": ["sweep", "ablate-heads", "--env", "pendulum", "--seeds", "1", "--storage-path", "tune", *bf16],
+            "dtype-sweep": ["sweep", "dtype", "--env", "pendulum", "--seeds", "1", "--storage-path", "tune"]}[command]
+    out = tmcl(*args, "--preset", "smoke", "--set", "run.device=cpu",
                cwd=tmp_path, timeout=600, env=ray_cluster)  # the session's cluster: one machine, this one
     if native_bfloat16("cpu"):
-        if command == "sweep":
+        if command != "train":
             pytest.skip("this CPU has bf16 kernels: nothing to refuse (the train variant plans in bf16 here)")
         assert out.returncode == 0, out.stderr[-2000:]
         return
     assert out.returncode == 2, out.stderr[-2000:]
     assert "plan.dtype=bfloat16" in out.stderr and "plan.dtype=float32" in out.stderr
+    if command == "dtype-sweep":  # --set cannot help there
+        assert "This sweep's own variants set plan.dtype=bfloat16" in out.stderr
     assert "Traceback" not in out.stderr
     assert not (tmp_path / "run").exists() and not (tmp_path / "tune").exists()
     db = tmp_path / "mlflow.db"

@@ -27,6 +27,10 @@ def test_registered_sweeps_are_the_papers():
         "tmcl", "pets", "mh_pets", "mcl", "cadm", "tmcl_no_context", "tmcl_non_adaptive", "grbal", "rebal", "pearl"}
     assert [v.method for v in SWEEPS["study"].variants] == ["tmcl", "pets", "mh_pets", "tmcl_non_adaptive",
                                                             "tmcl_no_context"]
+    assert [v.overrides for v in SWEEPS["dtype"].variants] == [(("plan.dtype", "float32"),),
+                                                                (("plan.dtype", "bfloat16"),)]
+    assert [v.run_name("pendulum", 0) for v in SWEEPS["dtype"].variants] == ["tmcl-float32-pendulum-s0",
+                                                                           "tmcl-bfloat16-pendulum-s0"]
     labels = [v.label for v in SWEEPS["paper"].variants]
     assert len(labels) == len(set(labels)) == 10 + 3 * 4 - 1  # M = 1 is MCL, run once
     configs = [tuple(sorted(plan_trials(SWEEPS["paper"], ["pendulum"], "smoke", 1, [])[i]["cfg"].items(),

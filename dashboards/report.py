@@ -293,8 +293,8 @@ def _html(rs: RunSet, runs: pd.DataFrame, wide: pd.DataFrame, diff: pd.DataFrame
                   "<p class=\"note\">Each variant against the first of the table (per env), on the seeds both "
                   "ran: the final unseen-env return's difference per seed, its mean ± std over those seeds and on "
                   "how many the variant scored higher; and each one's planning time per action (median over a run's "
-                  "iterations, mean over seeds) with the speed-up, the first's time over the variant's "
-                  "(<code>paired.csv</code>, <code>paired.md</code>).</p>", _table(pairs)]
+                  "iterations, mean over seeds) with the speed-up, the first's time over the variant's: what the runs "
+                  "saw, beside whatever ran with them (<code>paired.csv</code>, <code>paired.md</code>).</p>", _table(pairs)]
     for env, table in (groups or {}).items():
         if not table.empty:
             parts += [f"<h3>{e(env)} per test group</h3>",

@@ -205,9 +205,16 @@ def test_reference_cache_round_trips_and_keys_on_everything(tmp_path, monkeypatc
     entry = {"env": "pendulum", "plan": {"horizon": 15}, "seeds": [1, 2]}
     k = references.key(entry)
     assert references.load(k) is None
-    references.store(k, entry, [-100.0, -200.0])
-    assert references.load(k) == [-100.0, -200.0]
+    episodes = [{"obs": torch.randn(4, 3), "act": torch.randn(3, 1)} for _ in range(2)]
+    references.store(k, entry, {"returns": [-100.0, -200.0], "episodes": episodes})
+    got = references.load(k)
+    assert got["returns"] == [-100.0, -200.0]
+    for a, b in zip(got["episodes"], episodes, strict=True):
+        assert torch.equal(a["obs"], b["obs"]) and torch.equal(a["act"], b["act"])
     assert references.key({**entry, "seeds": [1, 3]}) != k and references.key({**entry, "plan": {"horizon": 30}}) != k
+    (tmp_path / "references" / f"{k}.pt").write_bytes(b"not a checkpoint")
+    assert references.load(k) is None  # an entry without its episodes is recomputed
+    references.store(k, entry, {"returns": [-100.0, -200.0], "episodes": episodes})
     (tmp_path / "references" / f"{k}.json").write_text("{not json")
     assert references.load(k) is None  # a corrupt entry is recomputed, not trusted
 
@@ -220,7 +227,9 @@ def test_true_dynamics_mpc_beats_random_actions_on_every_test_group():
     worker = RolloutWorker(cfg.model_dump(mode="json"), 0, threads=None)
     for group in tenvs.spec("pendulum").test_groups:
         params = list(group)
-        true = worker.true_dynamics_returns(params, [0, 1], noise_seed=0)
+        ref = worker.true_dynamics_returns(params, [0, 1], noise_seed=0)
+        true = ref["returns"]
+        assert [len(e["act"]) for e in ref["episodes"]] == [200, 200]
         rand = [e.ret for p, s in zip(params, [0, 1], strict=True)
                 for e in collect([gym.make("tmcl/Pendulum-v0", params=(p,))], [s], None)[0]]
         assert np.mean(true) > np.mean(rand) + 100, (group, true, rand)

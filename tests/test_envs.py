@@ -234,6 +234,9 @@ def test_mujoco_observation_layout(slug):
         x_before = env.data.qpos[0]
         obs = env.step(env.action_space.sample())[0]
         np.testing.assert_allclose(obs, expected_obs(slug, env, x_before), atol=1e-12)
+        if slug == "crippled_ant":  # the torso's pose as MuJoCo's own kinematics computes it
+            torso = env.data.body("torso")
+            np.testing.assert_allclose(obs[29:], np.concatenate([torso.xmat, torso.xpos]), atol=1e-12)
 
 
 # docs/paper-and-code.md §2 reset noise on (qpos, qvel): ("uniform", half-width) or ("normal", std)

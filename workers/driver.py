@@ -21,8 +21,8 @@ import pandas as pd
 
 from tmcl import envs as tenvs
 from tmcl.config import ExperimentConfig
-from tmcl.experiment import chunk_seed, episode_seeds
-from tmcl.planning.model_error import ErrorSums, delta_scale, scaled_error
+from tmcl.experiment import chunk_seed, derive_seed, episode_seeds
+from tmcl.planning.model_error import ErrorSums, delta_scale, scaled_errors
 
 from . import checkpoint as ckpt
 from . import faults, figures
@@ -30,10 +30,6 @@ from . import resources as res
 from .tracking import Tracker
 
 MAX_WORKER_RESTARTS = 5
-# episodes per test group of the reference returns (at least; more where run.eval_episodes asks for more):
-# they are cheap (random actions; an exact model planned in one batch), computed once per run (cached for
-# the true dynamics), and a ratio to a noisy reference is noisier still
-REFERENCE_EPISODES = 10
 # how long the actors may wait to be scheduled (an autoscaling cluster starts nodes on demand)
 ACTOR_START_TIMEOUT_S = float(os.environ.get("TMCL_ACTOR_START_TIMEOUT", 900))
 
@@ -168,6 +164,7 @@ class Experiment:
             for i in range(cfg.run.num_workers)
         ]
         self._logged: dict[str, set[int]] = {}
+        self._shared_refs: dict[tuple[str, int], Any] | None = None  # the references' episodes, in Ray's store
         self.register_model: str | None = None  # a model-registry name for the final model (tmcl train)
         try:
             self.devices = self._started()
@@ -303,27 +300,31 @@ class Experiment:
     # ----- the protocol ----------------------------------------------------------------------------
     def references(self) -> dict[str, Any]:
         """What a run's results are measured against, per test group: the mean return of uniformly random
-        actions, of MPC with the true dynamics (this run's planner on the env's exact physics; None for envs
-        without a torch model of it), and the scale of the model errors (the std of each dimension's
-        one-step change in the random episodes; also on the training parameters). None of it depends on
-        the method: the episodes' seeds come from the run's seed alone."""
-        n = max(self.cfg.run.eval_episodes, REFERENCE_EPISODES)
-        out: dict[str, Any] = {"random": [], "true_dynamics": None, "scale": {"test": [], "train": None}}
-        for g in range(len(self.spec.test_groups)):
+        actions, of MPC with the exact dynamics (this run's planner on the env's torch physics, or on the
+        MuJoCo simulator itself), the scale of the model errors (the std of each dimension's one-step
+        change in the random episodes, on the group's and on the training parameters), and the episodes of
+        both references, on which every iteration's model is scored (the shared-episode errors). None of it
+        depends on the method: the episodes' seeds come from the run's seed alone."""
+        n = max(self.cfg.run.eval_episodes, self.cfg.run.reference_episodes)
+        groups = range(len(self.spec.test_groups))
+        out: dict[str, Any] = {"random": [], "true_dynamics": [], "scale": {"test": [], "train": None},
+                               "episodes": {"random": [], "reference": []}}
+        for g in groups:
             eps, _ = self.collect("random", "test", g, n, 0, True, -1, None)
             out["random"].append(float(np.mean([float(np.sum(e["reward"])) for e in eps])))
             out["scale"]["test"].append(delta_scale([e["obs"] for e in eps]).tolist())
+            out["episodes"]["random"].append([_tensors(e) for e in eps])
         eps, _ = self.collect("reference", "train", None, n, 0, True, -1, None)
         out["scale"]["train"] = delta_scale([e["obs"] for e in eps]).tolist()
-        if self.spec.true_dynamics is not None:
-            out["true_dynamics"] = [self._true_dynamics_return(g, n) for g in range(len(self.spec.test_groups))]
+        for g in groups:
+            ref = self._true_dynamics_reference(g, n)
+            out["true_dynamics"].append(float(np.mean(ref["returns"])))
+            out["episodes"]["reference"].append(ref["episodes"])
         return out
 
-    def _true_dynamics_return(self, g: int, n: int) -> float:
-        """MPC with the true dynamics on test group ``g``: max(n, |group|) episodes, the group's parameters
-        in turn (a stratified draw), cached (``workers.references``)."""
-        from ray.exceptions import ActorUnavailableError, RayActorError
-
+    def _true_dynamics_reference(self, g: int, n: int) -> dict[str, Any]:
+        """MPC with the exact dynamics on test group ``g``: max(n, |group|) episodes, the group's parameters
+        in turn (a stratified draw), cached (``workers.references``): their returns and episodes."""
         from . import references
 
         group = self.spec.test_groups[g]
@@ -334,22 +335,64 @@ class Experiment:
         entry = {"env": self.cfg.env, "plan": plan, "episode_len": self.cfg.run.episode_len, "params": params,
                  "seeds": seeds, "noise_seed": noise_seed}
         k = references.key(entry)
-        returns = references.load(k)
-        while returns is None:
+        result = references.load(k)
+        if result is None:
+            result = self._on_worker(0, lambda w: w.true_dynamics_returns.remote(params, seeds, noise_seed))
+            references.store(k, entry, result)
+        return result
+
+    def _on_worker(self, w: int, call):
+        """``ray.get(call(worker w))``, again on the restarted worker where it died."""
+        from ray.exceptions import ActorUnavailableError, RayActorError
+
+        while True:
             try:
-                returns = self.ray.get(self.workers[0].true_dynamics_returns.remote(params, seeds, noise_seed))
+                return self.ray.get(call(self.workers[w]))
             except (RayActorError, ActorUnavailableError) as e:
-                self._retry(0, f"died ({type(e).__name__})", e)
-                self._wait_restarted(0)
-                continue
-            references.store(k, entry, returns)
-        return float(np.mean(returns))
+                self._retry(w, f"died ({type(e).__name__})", e)
+                self._wait_restarted(w)
+
+    def shared_errors(self, it: int, refs: dict[str, Any], weights_ref) -> dict[str, float]:
+        """The model of iteration ``it`` scored on the episodes every method of this seed shares (the
+        references', ``refs["episodes"]``): ``test/group<i>/<kind>/model_error_<k>`` for kind ``random``
+        (uniformly random actions) and ``reference`` (MPC with the exact dynamics: states a good controller
+        visits), and their means over the groups. One call per (kind, group), spread over the workers."""
+        steps = tuple(self.cfg.run.model_error_steps)
+        shared = refs.get("episodes")
+        if not steps or not shared or not self.cfg.run.eval_episodes:
+            return {}
+        from ray.exceptions import ActorUnavailableError, RayActorError
+
+        if self._shared_refs is None:  # the episodes go to the object store once per run
+            self._shared_refs = {(kind, g): self.ray.put(eps) for kind, per_group in shared.items()
+                                 for g, eps in enumerate(per_group)}
+        jobs = sorted(self._shared_refs)
+        calls = [
+            (lambda w, key=key, i=i: w.model_errors.remote(
+                self._shared_refs[key], derive_seed(self.cfg.seed, it, 5, key[1], i), it + 1, weights_ref, steps))
+            for i, key in enumerate(jobs)
+        ]
+        pending = {i: calls[i](self.workers[i % len(self.workers)]) for i in range(len(jobs))}
+        row: dict[str, float] = {}
+        for i, (kind, g) in enumerate(jobs):
+            try:
+                sums = self.ray.get(pending[i])
+            except (RayActorError, ActorUnavailableError):  # a dead worker: again on its restarted self
+                sums = self._on_worker(i % len(self.workers), calls[i])
+            row.update(_errors(ErrorSums.from_dict(sums), self._scale(refs, g), f"test/group{g}/{kind}/"))
+        return row
+
+    def _scale(self, refs: dict[str, Any], g: int | None) -> list[float]:
+        """The model errors' per-dimension scale for test group ``g`` (None: the training parameters)."""
+        if g is None or self.cfg.run.error_scale == "train":
+            return refs["scale"]["train"]
+        return refs["scale"]["test"][g]
 
     def _reference_metrics(self, refs: dict[str, Any]) -> dict[str, float]:
         out = {"test/random_return": float(np.mean(refs["random"]))}
         for g, r in enumerate(refs["random"]):
             out[f"ref/group{g}/random_return"] = r
-            if refs["true_dynamics"] is not None:
+            if refs.get("true_dynamics"):
                 out[f"ref/group{g}/true_dynamics_return"] = refs["true_dynamics"][g]
         return out
 
@@ -442,15 +485,18 @@ class Experiment:
             explored += tst["explore_steps"]
             group_returns.append(float(np.mean([np.sum(e["reward"]) for e in teps])))
             row[f"test/group{g}/return"] = group_returns[-1]
-            row.update(_errors(tst["model_error"], refs["scale"]["test"][g], f"test/group{g}/"))
-            if refs["true_dynamics"] is not None:
+            row.update(_errors(tst["model_error"], self._scale(refs, g), f"test/group{g}/"))
+            if refs.get("true_dynamics"):
                 row[f"test/group{g}/normalized_return"] = normalized_return(
                     group_returns[-1], refs["random"][g], refs["true_dynamics"][g])
         if explored:  # an agent that explores before it is scored (PEARL): not training steps
             row["test/explore_steps"] = explored
+        row.update(self.shared_errors(it, refs, weights_ref))
         if group_returns:
             row["test/return"] = float(np.mean(group_returns))
-            for key in ["normalized_return"] + [f"model_error_{k}" for k in cfg.run.model_error_steps]:
+            errors = [f"{kind}model_error_{k}{stat}" for kind in ("", "random/", "reference/")
+                      for k in cfg.run.model_error_steps for stat in ("", "_median")]
+            for key in ["normalized_return"] + errors:
                 values = [row.get(f"test/group{g}/{key}") for g in range(len(group_returns))]
                 if all(v is not None for v in values):
                     row[f"test/{key}"] = float(np.mean(values))
@@ -460,7 +506,7 @@ class Experiment:
             row["eval_train/return"] = float(np.mean([np.sum(e["reward"]) for e in eteps]))
             if etst["explore_steps"]:
                 row["eval_train/explore_steps"] = etst["explore_steps"]
-            row.update(_errors(etst["model_error"], refs["scale"]["train"], "train/"))
+            row.update(_errors(etst["model_error"], self._scale(refs, None), "train/"))
         return row, plan_s, planned
 
     # ----- logging ---------------------------------------------------------------------------------
@@ -559,8 +605,21 @@ def normalized_return(ret: float, random: float, true_dynamics: float) -> float:
 
 
 def _errors(sums: ErrorSums, scale: list[float], prefix: str) -> dict[str, float]:
-    return {f"{prefix}model_error_{k}": scaled_error(sums.sq[k], sums.count[k], np.asarray(scale))
-            for k in sorted(sums.sq)}
+    """``<prefix>model_error_<k>``: the mean over dimensions of the scaled error, and ``..._median``: the
+    median over dimensions (robust to the few dimensions a test parameter makes hard to predict)."""
+    out = {}
+    for k in sorted(sums.sq):
+        per_dim = scaled_errors(sums.sq[k], sums.count[k], np.asarray(scale))
+        out[f"{prefix}model_error_{k}"] = float(np.mean(per_dim)) if per_dim.size else float("nan")
+        out[f"{prefix}model_error_{k}_median"] = float(np.median(per_dim)) if per_dim.size else float("nan")
+    return out
+
+
+def _tensors(episode: dict[str, Any]) -> dict[str, Any]:
+    """An episode's observations and actions as tensors (what a checkpoint holds)."""
+    import torch
+
+    return {"obs": torch.tensor(np.asarray(episode["obs"])), "act": torch.tensor(np.asarray(episode["act"]))}
 
 
 def returns_frame(history: list[dict[str, Any]]) -> pd.DataFrame:

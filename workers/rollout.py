@@ -22,11 +22,11 @@ from tmcl.experiment import (
     make_envs,
     make_model,
     model_errors,
+    reference_agent,
     resolve_device,
     set_threads,
 )
-from tmcl.models import TrueDynamics
-from tmcl.planning import MPCAgent, Noise
+from tmcl.planning import Noise
 
 from . import faults
 from .resources import device_info, given_gpu
@@ -127,20 +127,29 @@ class RolloutWorker:
             out["model_error"] = errors.to_dict()
         return out
 
-    def true_dynamics_returns(self, params: list[float], seeds: list[int], noise_seed: int) -> list[float]:
-        """Returns of MPC with the env's exact physics (``TrueDynamics``) and this run's planner: episode
-        i on parameter ``params[i]`` from reset seed ``seeds[i]``, all planned in one batch. One particle
-        per member: with an exact model every particle is the same."""
-        spec = tenvs.spec(self.cfg.env)
+    def true_dynamics_returns(self, params: list[float], seeds: list[int], noise_seed: int) -> dict:
+        """Episodes of MPC with the exact dynamics and this run's planner (``tmcl.experiment.reference_agent``:
+        the env's torch physics, or the MuJoCo simulator on this worker's threads): episode i on parameter
+        ``params[i]`` from reset seed ``seeds[i]``, all planned in one batch. ``{"returns": [...],
+        "episodes": [{"obs", "act"}, ...]}``."""
         envs = [tenvs.make(self.cfg.env, params=(p,)) for p in params]
-        model = TrueDynamics(spec, params, self.device)
-        plan = self.cfg.plan.model_copy(update={"particles_per_member": 1})
-        gen = torch.Generator(device=self.device).manual_seed(noise_seed)
-        agent = MPCAgent(model, spec, plan, num_envs=len(envs), device=self.device, noise=Noise(gen))
-        episodes, _ = collect(envs, seeds, agent, episode_len=self.cfg.run.episode_len)
-        for env in envs:
-            env.close()
-        return [ep.ret for ep in episodes]
+        agent = reference_agent(self.cfg, envs, params, noise_seed, self.device, self.threads)
+        try:
+            episodes, _ = collect(envs, seeds, agent, episode_len=self.cfg.run.episode_len)
+        finally:
+            for env in envs:
+                env.close()
+        return {"returns": [ep.ret for ep in episodes],
+                "episodes": [{"obs": torch.from_numpy(ep.obs), "act": torch.from_numpy(ep.act)} for ep in episodes]}
+
+    def model_errors(self, episodes: list[dict], noise_seed: int, weights_version: int, weights: dict | None,
+                     steps: tuple[int, ...]) -> dict:
+        """The model's k-step errors (``tmcl.planning.model_error``, as sums) on given episodes ({"obs",
+        "act"} each): the episodes every method of a seed shares (the references'), not its own."""
+        self._set_weights(weights_version, weights)
+        noise = Noise(torch.Generator(device=self.device).manual_seed(noise_seed))
+        return model_errors(self.cfg, self.model, [(e["obs"], e["act"]) for e in episodes], steps, noise,
+                            self.device).to_dict()
 
     def record(
         self, test_group: int, seed: int, noise_seed: int, weights_version: int, weights: dict, every: int = 2,

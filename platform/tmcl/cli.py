@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 from collections.abc import Sequence
 
@@ -102,10 +103,13 @@ def _summary(summary) -> None:
     line = f"\nunseen-env return: {final:.1f} (final iteration)   random actions: {summary.random_return:.1f}"
     if "test/normalized_return" in summary.final:  # where the env has a true-dynamics reference
         line += f"   normalized: {summary.final['test/normalized_return']:.2f} (1 = MPC with the true dynamics)"
-    errors = [k for k in summary.final if k.startswith("test/model_error_")]
-    if errors:
-        line += "\nmodel error on unseen dynamics: " + ", ".join(
-            f"{k.rsplit('_', 1)[-1]}-step {summary.final[k]:.3g}" for k in sorted(errors, key=lambda k: int(k.rsplit('_', 1)[-1])))
+    steps = sorted(int(m.group(1)) for m in (re.match(r"^test/model_error_(\d+)$", k) for k in summary.final) if m)
+    if steps:  # the run's own test episodes, then the episodes every method of the seed shares
+        kinds = [(kind, name) for kind, name in (("", "own"), ("random/", "random"), ("reference/", "reference"))
+                 if f"test/{kind}model_error_{steps[0]}" in summary.final]
+        line += (f"\nmodel error on unseen dynamics ({' / '.join(n for _, n in kinds)} episodes): " + ", ".join(
+            f"{k}-step " + " / ".join(f"{summary.final[f'test/{kind}model_error_{k}']:.3g}" for kind, _ in kinds)
+            for k in steps))
     print(line)
     print(f"run dir: {summary.run_dir}   MLflow run: {summary.run_id}")
     print(f"browse it:  mlflow ui --backend-store-uri {summary.tracking_uri}")

@@ -39,6 +39,13 @@ class RunConfig(BaseModel):
     # the model's k-step open-loop prediction error on every evaluation episode (test groups, and the
     # training parameters' eval_train episodes), heads chosen as the planner chooses them
     model_error_steps: tuple[int, ...] = Field((1, 10), description="k of the logged k-step model errors; () = none")
+    # the error's per-dimension scale (docs/diagnostics.md): the std of the one-step change in random
+    # episodes on the training parameters ("train": one unit for every group, robust to dimensions that a
+    # test parameter keeps still, e.g. CrippledAnt's crippled leg), or on the group's own ("group")
+    error_scale: Literal["train", "group"] = Field("train", description="model-error scale: train or group random episodes")
+    # episodes per test group of the references (random actions, MPC with the exact dynamics), at least
+    # run.eval_episodes; the model errors on shared episodes are taken on them
+    reference_episodes: int = Field(10, ge=1, description="reference episodes per test group (>= eval_episodes)")
     num_workers: int = Field(1, ge=1, description="rollout worker actors")
     envs_per_worker: int = Field(10, ge=1, description="environments a worker plans for in one call")
     # "auto": CUDA in every process Ray gave a GPU share, else CPU; "cuda" refuses to start without GPUs

@@ -13,8 +13,8 @@ import torch
 
 from tmcl import envs as tenvs
 from tmcl.config import ExperimentConfig
-from tmcl.models import DynamicsEnsemble
-from tmcl.planning import MPCAgent, native_bfloat16
+from tmcl.models import DynamicsEnsemble, TrueDynamics
+from tmcl.planning import MPCAgent, Noise, native_bfloat16
 from tmcl.planning.model_error import kstep_errors
 from tmcl.training.trainer import Trainer
 
@@ -120,6 +120,22 @@ def make_agent(cfg: ExperimentConfig, model, num_envs: int, device: torch.device
     if cfg.algo == "pearl":
         return _baseline("pearl").PEARLAgent(model, spec.reward, num_envs, device)
     return MPCAgent(model, spec, cfg.plan, num_envs=num_envs, device=device, seed=0)
+
+
+def reference_agent(cfg: ExperimentConfig, envs: list[gym.Env], params: list[float], noise_seed: int,
+                    device: torch.device | str = "cpu", threads: int = 1):
+    """MPC with the exact dynamics and the run's planner (``plan.*``, one particle: an exact model makes
+    every particle the same) for ``envs``, env i on parameter ``params[i]``: the env's physics as a torch
+    function where its spec has one (Pendulum, CartPoleSwingUp), else the MuJoCo simulator itself, planning
+    from each env's full physics state on ``threads`` threads (:mod:`tmcl.planning.simulator`)."""
+    spec = tenvs.spec(cfg.env)
+    plan = cfg.plan.model_copy(update={"particles_per_member": 1})
+    if spec.true_dynamics is not None:
+        noise = Noise(torch.Generator(device=device).manual_seed(noise_seed))
+        return MPCAgent(TrueDynamics(spec, params, device), spec, plan, num_envs=len(envs), device=device, noise=noise)
+    from tmcl.planning.simulator import SimulatorAgent
+
+    return SimulatorAgent(envs, spec, plan, Noise(torch.Generator().manual_seed(noise_seed)), threads=threads)
 
 
 class DeviceError(RuntimeError):

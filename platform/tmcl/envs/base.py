@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+import mujoco
 import numpy as np
 import torch
 from gymnasium.envs.mujoco import MujocoEnv
@@ -130,11 +131,30 @@ class RandomizedMujocoEnv(RandomizedParam, MujocoEnv):
         self.model.body_mass[:] = self._body_mass * self.param
 
     def _ctrl(self, act: np.ndarray) -> np.ndarray:
-        """Actuator commands for an action in [-1, 1]^nu."""
+        """Actuator commands for actions in [-1, 1]^nu, batched over any leading dimensions."""
         return self._ctrl_mid + self._ctrl_half * act
 
     def _obs(self) -> np.ndarray:
+        return self.observe_states(self.data.qpos, self.data.qvel, self._prev_qpos())
+
+    def _prev_qpos(self) -> np.ndarray:
+        """qpos at the start of the last step (only HalfCheetah's observation reads it)."""
+        return self.data.qpos
+
+    def observe_states(self, qpos: np.ndarray, qvel: np.ndarray, prev_qpos: np.ndarray) -> np.ndarray:
+        """The observation of physics states, batched over any leading dimensions: qpos [..., nq], qvel
+        [..., nv], and ``prev_qpos`` [..., nq], qpos one step (``frame_skip`` substeps) earlier -> [...,
+        obs_dim]. The env's own observation is this function of its state; the exact-simulator planner
+        (:mod:`tmcl.planning.simulator`) applies it to rolled-out states."""
         raise NotImplementedError
+
+    def physics_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """The full physics state (MuJoCo's ``mjSTATE_FULLPHYSICS``: time, qpos, qvel, act, ...) and the
+        solver's warm start ``qacc_warmstart``: what a rollout needs to continue this episode exactly."""
+        spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        state = np.empty(mujoco.mj_stateSize(self.model, spec))
+        mujoco.mj_getState(self.model, self.data, state, spec)
+        return state, self.data.qacc_warmstart.copy()
 
     def _reset_noise(self) -> tuple[np.ndarray, np.ndarray]:
         """(qpos, qvel) to reset to, drawn with ``self.np_random`` around ``init_qpos``, ``init_qvel``."""

@@ -40,6 +40,17 @@ SPEC = EnvSpec(
 )
 
 
+def quat_to_mat(quat: np.ndarray) -> np.ndarray:
+    """Rotation matrices, row-major [..., 9], of quaternions (w, x, y, z) [..., 4], normalized first as
+    MuJoCo's kinematics does."""
+    w, x, y, z = np.moveaxis(quat / np.linalg.norm(quat, axis=-1, keepdims=True), -1, 0)
+    return np.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    ], axis=-1)
+
+
 class CrippledAntEnv(RandomizedMujocoEnv):
     """obs = [qpos (15), qvel (14), torso rotation matrix (9), torso position (3)]."""
 
@@ -48,10 +59,6 @@ class CrippledAntEnv(RandomizedMujocoEnv):
     frame_skip = 5
     step_dt = DT
     camera_config = {"distance": 4.0}
-
-    def __init__(self, split="train", test_group=None, params=None, render_mode=None, width=480, height=480):
-        super().__init__(split, test_group, params, render_mode, width, height)
-        self._torso = self.data.body("torso")
 
     def _check_params(self) -> None:
         bad = [p for p in self.params if p not in LEG_ACTUATORS]
@@ -63,17 +70,19 @@ class CrippledAntEnv(RandomizedMujocoEnv):
 
     def _ctrl(self, act: np.ndarray) -> np.ndarray:
         ctrl = super()._ctrl(act)
-        ctrl[self._crippled] = 0.0
+        ctrl[..., self._crippled] = 0.0
         return ctrl
 
     def _step_mujoco_simulation(self, ctrl, n_frames):
         super()._step_mujoco_simulation(ctrl, n_frames)
-        # mj_step leaves xpos and xmat at the start of its last substep: bring them to the new qpos
+        # mj_step leaves xpos and xmat at the start of its last substep: bring them to the new qpos (the
+        # rendered frame reads them)
         mujoco.mj_kinematics(self.model, self.data)
 
-    def _obs(self) -> np.ndarray:
-        torso = self._torso
-        return np.concatenate([self.data.qpos, self.data.qvel, torso.xmat, torso.xpos])
+    def observe_states(self, qpos, qvel, prev_qpos):
+        # the torso is the free-jointed root: its position is qpos[0:3] and its rotation the unit
+        # quaternion qpos[3:7] (equal to MuJoCo's xpos / xmat to 1e-14, tested)
+        return np.concatenate([qpos, qvel, quat_to_mat(qpos[..., 3:7]), qpos[..., :3]], axis=-1)
 
     def _reset_noise(self):
         rng = self.np_random

@@ -69,9 +69,13 @@ class HalfCheetahEnv(RandomizedMujocoEnv):
         self._x_prev = float(self.data.qpos[0])
         super().do_simulation(ctrl, n_frames)
 
-    def _obs(self) -> np.ndarray:
-        qpos, qvel = self.data.qpos, self.data.qvel
-        return np.concatenate([[(qpos[0] - self._x_prev) / self.dt], qpos[1:], qvel])
+    def _prev_qpos(self) -> np.ndarray:
+        prev = self.data.qpos.copy()
+        prev[0] = self._x_prev
+        return prev
+
+    def observe_states(self, qpos, qvel, prev_qpos):
+        return np.concatenate([(qpos[..., :1] - prev_qpos[..., :1]) / self.dt, qpos[..., 1:], qvel], axis=-1)
 
     def _reset_noise(self):
         rng = self.np_random

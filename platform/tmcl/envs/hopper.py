@@ -50,8 +50,8 @@ class HopperEnv(RandomizedMujocoEnv):
         "elevation": -20.0,
     }
 
-    def _obs(self) -> np.ndarray:
-        return np.concatenate([self.data.qpos[1:], np.clip(self.data.qvel, -MAX_QVEL, MAX_QVEL)])
+    def observe_states(self, qpos, qvel, prev_qpos):
+        return np.concatenate([qpos[..., 1:], np.clip(qvel, -MAX_QVEL, MAX_QVEL)], axis=-1)
 
     def _reset_noise(self):
         rng = self.np_random

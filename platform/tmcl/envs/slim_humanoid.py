@@ -57,8 +57,8 @@ class SlimHumanoidEnv(RandomizedMujocoEnv):
         "elevation": -20.0,
     }
 
-    def _obs(self) -> np.ndarray:
-        return np.concatenate([self.data.qpos[2:], self.data.qvel])
+    def observe_states(self, qpos, qvel, prev_qpos):
+        return np.concatenate([qpos[..., 2:], qvel], axis=-1)
 
     def _reset_noise(self):
         rng = self.np_random

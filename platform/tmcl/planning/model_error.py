@@ -69,13 +69,20 @@ def delta_scale(episodes: Iterable[np.ndarray]) -> np.ndarray:
     return deltas.std(0)
 
 
-def scaled_error(sq: np.ndarray, count: int, scale: np.ndarray) -> float:
-    """mean_d (sq_d / count) / scale_d^2 over the dimensions that change at all (scale_d > 0)."""
+def scaled_errors(sq: np.ndarray, count: int, scale: np.ndarray) -> np.ndarray:
+    """(sq_d / count) / scale_d^2 for the dimensions that change at all (scale_d > 0): [kept dims]; empty
+    where nothing was counted."""
     scale = np.asarray(scale, dtype=np.float64)
     keep = scale > 1e-12
-    if count == 0 or not keep.any():
-        return float("nan")
-    return float(np.mean(np.asarray(sq)[keep] / count / scale[keep] ** 2))
+    if count == 0:
+        return np.zeros(0)
+    return np.asarray(sq, dtype=np.float64)[keep] / count / scale[keep] ** 2
+
+
+def scaled_error(sq: np.ndarray, count: int, scale: np.ndarray) -> float:
+    """mean_d (sq_d / count) / scale_d^2 over the dimensions that change at all (scale_d > 0)."""
+    per_dim = scaled_errors(sq, count, scale)
+    return float(per_dim.mean()) if per_dim.size else float("nan")
 
 
 def _starts(obs: np.ndarray, act: np.ndarray, h: int, kmax: int):

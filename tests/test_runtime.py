@@ -6,10 +6,12 @@ from __future__ import annotations
 
 import shutil
 
+import numpy as np
 import pytest
 import torch
 from runs import only_run, steps, tmcl
 
+from tmcl import envs as tenvs
 from tmcl.config import ExperimentConfig
 from tmcl.models import DynamicsEnsemble
 
@@ -107,6 +109,39 @@ def test_smoke_run_end_to_end(smoke, monkeypatch):
 
     pinned = dict(line.split("==") for line in reqs_text.split() if "==" in line)
     assert set(MODEL_REQUIREMENTS) <= set(pinned) and pinned["torch"] == torch.__version__.split("+")[0]
+
+
+# HalfCheetah and CrippledAnt (the study's) by default, ~30 s each; Hopper and SlimHumanoid (~40 s) in the slow suite
+@pytest.mark.parametrize("slug", [pytest.param("hopper", marks=pytest.mark.slow),
+                                  pytest.param("slim_humanoid", marks=pytest.mark.slow), "halfcheetah", "crippled_ant"])
+def test_mujoco_smoke_run_logs_the_exact_simulator_reference_and_shared_episode_errors(slug, tmp_path, ray_cluster):
+    """Each MuJoCo env end to end (on the session's cluster): the exact-simulator reference at step 0, a
+    normalized return and the model errors on the own, the random and the reference episodes (mean and
+    median over dimensions), every iteration, and the episode video rendered with MUJOCO_GL=egl."""
+    out = tmcl("train", "--env", slug, "--preset", "smoke", "--no-progress", "--run-dir", "run", cwd=tmp_path,
+               env={**ray_cluster, "TMCL_CACHE_DIR": str(tmp_path / "cache")})
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "normalized:" in out.stdout and "(own / random / reference episodes)" in out.stdout
+    c, run = only_run(tmp_path)
+    m, groups = run.data.metrics, range(len(tenvs.spec(slug).test_groups))
+    for g in groups:
+        assert steps(c, run.info.run_id, f"ref/group{g}/true_dynamics_return") == [0]
+        assert m[f"ref/group{g}/true_dynamics_return"] > m[f"ref/group{g}/random_return"]
+        assert m[f"test/group{g}/normalized_return"] == pytest.approx(
+            (m[f"test/group{g}/return"] - m[f"ref/group{g}/random_return"])
+            / (m[f"ref/group{g}/true_dynamics_return"] - m[f"ref/group{g}/random_return"]))
+        for kind in ("", "random/", "reference/"):
+            for k in (1, 10):
+                assert steps(c, run.info.run_id, f"test/group{g}/{kind}model_error_{k}") == [40, 80]
+                assert m[f"test/group{g}/{kind}model_error_{k}"] > 0
+                assert m[f"test/group{g}/{kind}model_error_{k}_median"] > 0
+            assert m[f"test/group{g}/{kind}model_error_1"] < m[f"test/group{g}/{kind}model_error_10"]
+    for key in ("normalized_return", "reference/model_error_1", "random/model_error_10_median"):
+        assert m[f"test/{key}"] == pytest.approx(np.mean([m[f"test/group{g}/{key}"] for g in groups]))
+    # the reference was computed once and cached: its returns and its episodes
+    assert len(list((tmp_path / "cache" / "references").glob("*.json"))) == len(groups)
+    assert len(list((tmp_path / "cache" / "references").glob("*.pt"))) == len(groups)
+    assert run.data.tags["video"].startswith("video/test_episode.gif"), run.data.tags["video"]
 
 
 @pytest.mark.parametrize(

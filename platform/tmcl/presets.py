@@ -5,6 +5,7 @@
 - ``cpu``: reduced so that one Pendulum or CartPoleSwingUp run fits in about an hour on 2 cores.
 - ``quick``: the main job (``make run``), minutes on 2 cores, and still learns.
 - ``study``: the three-seed CPU study (``tmcl sweep study``), sized to run whole in under 90 minutes.
+- ``study-mujoco``: the three-seed MuJoCo study (sweep `study-mujoco`), HalfCheetah and CrippledAnt on 2 cores.
 - ``smoke``: seconds, for tests.
 
 A preset changes sizes and budgets, never what a method is; methods are applied after presets. Every
@@ -158,6 +159,27 @@ PRESETS: dict[str, Preset] = {
             # Its 500-step episodes then cost ~4x Pendulum's: 2 test episodes per group.
             # (Pendulum keeps the common 20 epochs: 4 episodes per iteration, not the paper's 10, make an epoch short)
             {"cartpole_swingup": {"plan.horizon": 40, "run.eval_episodes": 2}},
+        ),
+        _preset(
+            "study-mujoco",
+            "the three-seed MuJoCo study (sweep `study-mujoco`): HalfCheetah and CrippledAnt, 200-step episodes, on 2 cores",
+            {
+                "model.hidden_sizes": [128, 128, 128],
+                "model.hidden_decays": [2.5e-5, 5e-5, 7.5e-5],
+                "plan.candidates": 64,
+                "plan.elites": 12,
+                "plan.iterations": 3,
+                "plan.horizon": 10,
+                "plan.particles_per_member": 1,
+                "train.epochs": 20,
+                "train.warmup_iterations": 1,
+                "run.iterations": 5,
+                "run.train_episodes": 4,
+                "run.eval_episodes": 3,
+                "run.reference_episodes": 3,
+                "run.episode_len": 200,
+                "run.envs_per_worker": 4,
+            },
         ),
     ]
 }

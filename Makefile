@@ -14,7 +14,7 @@ export MALLOC_MMAP_THRESHOLD_ ?= 33554432
 export MALLOC_TRIM_THRESHOLD_ ?= 4294967296
 export MALLOC_TOP_PAD_ ?= 268435456
 
-.PHONY: setup run test test-slow test-learning test-browser gpu-check lint bench clean clean-runs study
+.PHONY: setup run test test-slow test-learning test-browser gpu-check lint bench clean clean-runs study study-mujoco
 
 setup: $(STAMP)
 
@@ -46,6 +46,18 @@ study: $(STAMP)
 		--tracking-uri sqlite:///$(CURDIR)/$(STUDY)/mlflow.db --storage-path $(CURDIR)/$(STUDY)/tune
 	$(VENV)/bin/tmcl report --experiment cpu-study --tracking-uri sqlite:///$(CURDIR)/$(STUDY)/mlflow.db \
 		--out docs/results/cpu-study
+
+# the three-seed MuJoCo study (docs/results/mujoco-study): T-MCL, PETS and CaDM on HalfCheetah and
+# CrippledAnt, 18 runs and their exact-simulator references (computed afresh: the study's own cache), then
+# the report into docs/results/mujoco-study. It replaces an earlier study's store.
+STUDY_MUJOCO := results/mujoco-study
+study-mujoco: $(STAMP)
+	rm -rf $(STUDY_MUJOCO) && mkdir -p $(STUDY_MUJOCO)
+	TMCL_CACHE_DIR=$(CURDIR)/$(STUDY_MUJOCO)/cache $(VENV)/bin/tmcl sweep study-mujoco --env halfcheetah,crippled_ant \
+		--preset study-mujoco --seeds 3 --experiment mujoco-study --max-concurrent $(STUDY_CONCURRENT) \
+		--tracking-uri sqlite:///$(CURDIR)/$(STUDY_MUJOCO)/mlflow.db --storage-path $(CURDIR)/$(STUDY_MUJOCO)/tune
+	$(VENV)/bin/tmcl report --experiment mujoco-study --tracking-uri sqlite:///$(CURDIR)/$(STUDY_MUJOCO)/mlflow.db \
+		--out docs/results/mujoco-study
 
 # the slow tests; PostgreSQL (Debian's package, installed when missing) for the MLflow-on-PostgreSQL test
 test-slow: $(STAMP)

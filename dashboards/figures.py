@@ -119,8 +119,9 @@ def learning_curves(history: pd.DataFrame, metric: str, ylabel: str, title: str,
 @styled
 def model_errors(history: pd.DataFrame, steps: Sequence[int]) -> Figure:
     """The k-step model errors vs training env steps (log scale), one row per k and one column per env:
-    on the test groups (solid: mean over groups and seeds, band: the seeds' range) and on the training
-    parameters (dashed) where runs logged them."""
+    on the test groups (mean over groups and seeds, band: the seeds' range), on the exact-dynamics
+    references' episodes that every method of a seed shares (solid) and on each method's own evaluation
+    episodes (dotted), and on the training parameters (dashed), where runs logged them."""
     envs = tables.env_order(history["env"].unique())
     labels = tables.label_order(history.drop_duplicates("run_id"))
     col, names = colors(labels), _titles(history)
@@ -130,7 +131,8 @@ def model_errors(history: pd.DataFrame, steps: Sequence[int]) -> Figure:
             ax = axes[r, c]
             for lab in labels:
                 h = history[(history["env"] == env) & (history["variant"] == lab)]
-                for metric, where, line in ((f"test/model_error_{k}", "unseen", {}),
+                for metric, where, line in ((f"test/reference/model_error_{k}", "unseen, shared episodes", {}),
+                                            (f"test/model_error_{k}", "unseen, own episodes", {"ls": ":", "lw": 1.0}),
                                             (f"train/model_error_{k}", "training", {"ls": "--", "lw": 1.0})):
                     if metric in h and h[metric].notna().any():
                         _curve(ax, h.dropna(subset=[metric]), metric, col[lab], f"{names[lab]}: {where}",

@@ -23,15 +23,16 @@ FIGURES = {
     "unseen_returns": ("Returns on unseen environments (paper Fig. 3)",
                        "Mean (line) and std (band) over seeds of the average return on the test groups; "
                        "the dotted line and dot mark the final value. Grey dashed: uniformly random actions; "
-                       "black dash-dotted: MPC with the true dynamics and the same planner (Pendulum and "
-                       "CartPoleSwingUp), the ceiling of a perfect model."),
+                       "black dash-dotted: MPC with the true dynamics and the same planner (the torch physics, "
+                       "or on MuJoCo the simulator itself), the ceiling of a perfect model."),
     "model_error": ("Model error on unseen and training dynamics",
-                    "k-step open-loop prediction error of each iteration's model on its evaluation episodes, heads "
-                    "chosen as the planner chooses them: squared error per dimension over the variance of the "
-                    "dimension's one-step change in random episodes on the same parameters (1 = a typical step's "
-                    "change), mean over dimensions and test groups (solid) or on the training parameters (dashed); "
-                    "mean over seeds, band: the seeds' range. Each method is measured on its own evaluation "
-                    "episodes (a better controller visits harder states)."),
+                    "k-step open-loop prediction error of each iteration's model, heads chosen as the planner "
+                    "chooses them: squared error per dimension over the variance of the dimension's one-step "
+                    "change in random episodes on the training parameters (1 = a typical step's change; "
+                    "run.error_scale), mean over dimensions and test groups. Solid: on the episodes of MPC with "
+                    "the exact dynamics, the same for every method of a seed (the model-level comparison); "
+                    "dotted: on each method's own evaluation episodes (a better controller visits harder "
+                    "states); dashed: on the training parameters. Mean over seeds, band: the seeds' range."),
     "train_returns": ("Returns on training environments",
                       "Average return of the training episodes collected in each iteration, mean and std over seeds."),
     "assignment": ("Assignment of training trajectories to heads (paper Figs. 4-5)",
@@ -149,6 +150,14 @@ def build(rs: RunSet, out_dir: str | Path, context_episodes: int = 4,
                 for env in tables.env_order(runs["env"].unique())}
     (out / "groups.md").write_text("".join(f"### {env}\n\n" + tables.markdown(t) + "\n"
                                            for env, t in group_md.items() if not t.empty))
+    # the model-level comparison: the errors on the episodes every method of a seed shares
+    shared = [f"{kind}/model_error_{k}{stat}" for kind in ("reference", "random") for k in steps
+              for stat in ("", "_median")]
+    error_md = {env: tables.group_table(groups, env, shared, {}) for env in tables.env_order(runs["env"].unique())}
+    error_md = {env: t for env, t in error_md.items() if not t.empty}
+    if error_md:
+        (out / "model_errors.md").write_text("".join(f"### {env}\n\n" + tables.markdown(t) + "\n"
+                                                     for env, t in error_md.items()))
     scores = tables.assignment_scores(runs)
     if not scores.empty:
         scores.to_csv(out / "assignment_scores.csv")
@@ -199,7 +208,8 @@ def build(rs: RunSet, out_dir: str | Path, context_episodes: int = 4,
                                                   f"{pick['run_name']}: member 0", labels), f"context_{env}")
 
     path = out / "report.html"
-    path.write_text(_html(rs, runs, wide, diff, common, made, notes, normalized, group_md, scores, pairs_wide))
+    path.write_text(_html(rs, runs, wide, diff, common, made, notes, normalized, group_md, scores, pairs_wide,
+                          error_md))
     echo(f"[report] wrote {path} ({len(made)} figures)")
     return Report(out, path, [p for _, p in made], long, table_md, notes)
 
@@ -266,7 +276,7 @@ def _img(path: Path) -> str:
 def _html(rs: RunSet, runs: pd.DataFrame, wide: pd.DataFrame, diff: pd.DataFrame, common: dict[str, str],
           made: list[tuple[str, Path]], notes: list[str], normalized: pd.DataFrame | None = None,
           groups: dict[str, pd.DataFrame] | None = None, scores: pd.DataFrame | None = None,
-          pairs: pd.DataFrame | None = None) -> str:
+          pairs: pd.DataFrame | None = None, errors: dict[str, pd.DataFrame] | None = None) -> str:
     e = html.escape
     what = {"experiment": f"experiment <code>{e(rs.label)}</code>",
             "sweep": f"sweep <code>{e(rs.label)}</code> (parent run <code>{e(rs.parent.info.run_id) if rs.parent else ''}</code>)",
@@ -300,7 +310,15 @@ def _html(rs: RunSet, runs: pd.DataFrame, wide: pd.DataFrame, diff: pd.DataFrame
             parts += [f"<h3>{e(env)} per test group</h3>",
                       "<p class=\"note\">Final return, normalized return and k-step model error per test "
                       "group (g0, g1 ...; mean ± std over seeds), with the group's reference returns "
-                      "(<code>groups.csv</code>, <code>groups.md</code>).</p>", _table(table)]
+                      "(<code>groups.csv</code>, <code>groups.md</code>). The model error here is each method's "
+                      "own evaluation episodes': those differ between methods.</p>", _table(table)]
+    for env, table in (errors or {}).items():
+        parts += [f"<h3>{e(env)}: model error on shared episodes</h3>",
+                  "<p class=\"note\">The model-level comparison: each final model's k-step open-loop error on the "
+                  "episodes every method of a seed shares, those of MPC with the exact dynamics "
+                  "(<code>reference/</code>: states a good controller visits) and of random actions "
+                  "(<code>random/</code>); mean over dimensions of MSE / scale², and the median over dimensions "
+                  "(<code>_median</code>); mean ± std over seeds (<code>model_errors.md</code>).</p>", _table(table)]
     if scores is not None and not scores.empty:
         parts += ["<h3>Assignment scores</h3>",
                   "<p class=\"note\">Final NMI and purity of the assignment tables (mean over members), next "

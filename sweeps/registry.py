@@ -10,6 +10,8 @@ COMPARE_METHODS = ("tmcl", "pets", "mh_pets", "mcl", "cadm", "tmcl_no_context", 
                    "pearl")
 # the three-seed CPU study (docs/results/cpu-study): T-MCL, the baselines its paper ablates it against
 STUDY_METHODS = ("tmcl", "pets", "mh_pets", "tmcl_non_adaptive", "tmcl_no_context")
+# the three-seed MuJoCo study (docs/results/mujoco-study): T-MCL against PETS and CaDM, the paper's headline pair
+MUJOCO_STUDY_METHODS = ("tmcl", "pets", "cadm")
 ABLATION_VALUES = {
     "model.num_heads": (2, 3, 4, 5, 8),  # paper Fig. 7a
     "train.segment_len": (1, 5, 10, 20, 30),  # Fig. 7b
@@ -97,6 +99,8 @@ SWEEPS: dict[str, Sweep] = {
         Sweep("compare", "the methods under one protocol (Figs. 3, 6)", _compare),
         Sweep("study", "the three-seed CPU study: T-MCL, PETS, MH-PETS, T-MCL non-adaptive and without "
               "context (with --preset study --env pendulum,cartpole_swingup)", tuple(Variant(m) for m in STUDY_METHODS)),
+        Sweep("study-mujoco", "the three-seed MuJoCo study: T-MCL, PETS and CaDM (with --preset study-mujoco "
+              "--env halfcheetah,crippled_ant)", tuple(Variant(m) for m in MUJOCO_STUDY_METHODS)),
         Sweep("paper", "every figure's runs: the methods and the three ablations", _paper),
         Sweep("dtype", "T-MCL planning in float32 and in bfloat16 on the same seeds (bfloat16 needs a CPU "
               "or GPU with bf16 matmul kernels)", tuple(Variant("tmcl", (("plan.dtype", d),)) for d in DTYPES)),

@@ -189,6 +189,10 @@ def test_cli_report_writes_html_and_logs_to_the_sweep_parent(store, cli_report):
     assert "report/report.html" in logged and logged == beside
     assert f"logged to the sweep's parent run {store['parent']}" in proc.stdout
     assert "| T-MCL |" in proc.stdout
+    # the model-level comparison, on the episodes every method of a seed shares
+    errors = (out / "model_errors.md").read_text()
+    assert "reference/model_error_1 g0" in errors and "random/model_error_10_median g1" in errors
+    assert "model error on shared episodes" in html
 
 
 def test_every_figure_is_a_real_png(cli_report):

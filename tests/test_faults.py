@@ -172,7 +172,8 @@ def test_checkpoint_every_two_iterations_resumes_without_logging_twice(tmp_path,
 STANDARD = ["train/return", "test/return", "test/group0/return", "test/group1/return", "model/loss",
             "model/assignment_nmi", "model/assignment_purity", "plan/ms_per_action", "time/iteration_s",
             "test/normalized_return", "test/model_error_1", "test/model_error_10", "train/model_error_1",
-            "train/model_error_10", "worker/restarts"]
+            "train/model_error_10", "worker/restarts", "test/reference/model_error_1", "test/random/model_error_10",
+            "test/group1/reference/model_error_10_median", "test/model_error_1_median"]
 
 
 # slow: kept out of the default suite's 20 minutes; every family's smoke run and standard metrics are checked

@@ -319,6 +319,7 @@ class Experiment:
         for g in groups:
             ref = self._true_dynamics_reference(g, n)
             out["true_dynamics"].append(float(np.mean(ref["returns"])))
+            out.setdefault("true_dynamics_seconds", []).append(float(ref.get("seconds", float("nan"))))
             out["episodes"]["reference"].append(ref["episodes"])
         return out
 
@@ -337,7 +338,9 @@ class Experiment:
         k = references.key(entry)
         result = references.load(k)
         if result is None:
+            tic = time.perf_counter()
             result = self._on_worker(0, lambda w: w.true_dynamics_returns.remote(params, seeds, noise_seed))
+            result["seconds"] = time.perf_counter() - tic
             references.store(k, entry, result)
         return result
 
@@ -394,6 +397,9 @@ class Experiment:
             out[f"ref/group{g}/random_return"] = r
             if refs.get("true_dynamics"):
                 out[f"ref/group{g}/true_dynamics_return"] = refs["true_dynamics"][g]
+            seconds = (refs.get("true_dynamics_seconds") or [])[g:g + 1]
+            if seconds and math.isfinite(seconds[0]):  # what computing it took (where it was, cached or not)
+                out[f"ref/group{g}/true_dynamics_seconds"] = seconds[0]
         return out
 
     def run(self, start: dict[str, Any] | None, on_iteration=None, reopened: bool = False) -> Summary:

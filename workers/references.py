@@ -37,13 +37,14 @@ def key(entry: dict[str, Any]) -> str:
 
 
 def load(k: str) -> dict[str, Any] | None:
-    """The cached ``{"returns": [...], "episodes": [{"obs", "act"}, ...]}`` under key ``k``, or None (also for
-    an unreadable or incomplete entry, recomputed then)."""
+    """The cached ``{"returns": [...], "episodes": [{"obs", "act"}, ...], "seconds": what computing it took}``
+    under key ``k``, or None (also for an unreadable or incomplete entry, recomputed then)."""
     import torch
 
     d = cache_dir()
     try:
-        returns = [float(x) for x in json.loads((d / f"{k}.json").read_text())["returns"]]
+        meta = json.loads((d / f"{k}.json").read_text())
+        returns = [float(x) for x in meta["returns"]]
         episodes = torch.load(d / f"{k}.pt", map_location="cpu", weights_only=True)["episodes"]
         if len(episodes) != len(returns) or not all(
             isinstance(e["obs"], torch.Tensor) and isinstance(e["act"], torch.Tensor) for e in episodes
@@ -51,7 +52,8 @@ def load(k: str) -> dict[str, Any] | None:
             return None
     except Exception:  # noqa: BLE001 - a missing, truncated or foreign entry is recomputed, never trusted
         return None
-    return {"returns": returns, "episodes": [{"obs": e["obs"], "act": e["act"]} for e in episodes]}
+    return {"returns": returns, "episodes": [{"obs": e["obs"], "act": e["act"]} for e in episodes],
+            "seconds": float("nan") if meta.get("seconds") is None else float(meta["seconds"])}
 
 
 def store(k: str, entry: dict[str, Any], result: dict[str, Any]) -> None:
@@ -61,6 +63,7 @@ def store(k: str, entry: dict[str, Any], result: dict[str, Any]) -> None:
         d = cache_dir()
         d.mkdir(parents=True, exist_ok=True)
         atomic_save({"episodes": result["episodes"]}, d / f"{k}.pt")
-        atomic_write_text(d / f"{k}.json", json.dumps({**entry, "returns": result["returns"]}, indent=1))
+        atomic_write_text(d / f"{k}.json", json.dumps(
+            {**entry, "returns": result["returns"], "seconds": result.get("seconds")}, indent=1))
     except OSError as e:
         print(f"[tmcl] could not cache a reference return in {cache_dir()}: {e}")

@@ -82,6 +82,27 @@ def test_model_error_sums_add_up_across_batches_and_workers():
         assert np.allclose(parts.sq[k], whole.sq[k], rtol=1e-5)  # exact model: no sampling noise
 
 
+def test_model_error_on_whole_mujoco_episodes_with_a_crippled_leg():
+    """The paper's 1000-step MuJoCo episodes (here CrippledAnt with its test leg crippled, 41 dimensions) go
+    through the error computation whole: every start counted, the crippled leg's still joints included, and a
+    scale of the training parameters keeps them from dominating the mean."""
+    from tmcl.planning.model_error import scaled_errors
+
+    cfg = resolve("crippled_ant", "tmcl", "smoke")
+    model = make_model(cfg).eval()
+    test = collect([tenvs.make("crippled_ant", split="test")], [0], None)[0]
+    assert test[0].length == 1000
+    sums = kstep_errors(model, cfg.plan, [(test[0].obs, test[0].act)], (1, 10), Noise(torch.Generator().manual_seed(0)))
+    assert sums.count == {1: 1000, 10: 991}
+    group_scale = delta_scale([test[0].obs])
+    train = collect([tenvs.make("crippled_ant", split="train") for _ in range(3)], [0, 1, 2], None, episode_len=300)[0]
+    train_scale = delta_scale([e.obs for e in train])
+    hip4 = (13, 27)  # leg 3's hip angle and velocity: still when leg 3 is crippled, moving in training
+    assert (group_scale[list(hip4)] < 0.1 * train_scale[list(hip4)]).all()
+    for scale in (group_scale, train_scale):
+        assert np.isfinite(scaled_errors(sums.sq[10], sums.count[10], scale)).all()
+
+
 def test_a_one_head_model_trained_on_one_length_errs_more_on_a_far_length():
     cfg = resolve("pendulum", "pets", "smoke", overrides={"train.epochs": 40, "train.batch_size": 64,
                                                          "train.bootstrap": False})

@@ -164,7 +164,7 @@ PRESETS: dict[str, Preset] = {
             "study-mujoco",
             "the three-seed MuJoCo study (sweep `study-mujoco`): HalfCheetah and CrippledAnt, 200-step episodes, on 2 cores",
             {
-                "model.hidden_sizes": [128, 128, 128],
+                "model.hidden_sizes": [64, 64, 64],
                 "model.hidden_decays": [2.5e-5, 5e-5, 7.5e-5],
                 "plan.candidates": 64,
                 "plan.elites": 12,

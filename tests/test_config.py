@@ -40,6 +40,10 @@ def test_paper_preset_is_the_paper():
     assert (p.particles_per_member * cfg.model.ensemble_size, p.selection_len) == (20, 10)
     r = cfg.run
     assert (r.iterations, r.train_episodes, r.eval_episodes, r.random_iterations) == (10, 10, 10, 1)
+    # the exact-simulator reference, not part of the paper's protocol, is off on MuJoCo at that size (hours
+    # per group); the torch physics' reference of the classic envs stays
+    assert not r.exact_reference and config.resolve("pendulum", "tmcl", "paper").run.exact_reference
+    assert config.resolve("halfcheetah", "tmcl", "paper", overrides=["run.exact_reference=true"]).run.exact_reference
 
 
 @pytest.mark.parametrize(

@@ -21,7 +21,7 @@ import pandas as pd
 
 from tmcl import envs as tenvs
 from tmcl.config import ExperimentConfig
-from tmcl.experiment import chunk_seed, derive_seed, episode_seeds
+from tmcl.experiment import PHASES, chunk_seed, derive_seed, episode_seeds
 from tmcl.planning.model_error import ErrorSums, delta_scale, scaled_errors
 
 from . import checkpoint as ckpt
@@ -307,8 +307,8 @@ class Experiment:
         depends on the method: the episodes' seeds come from the run's seed alone."""
         n = max(self.cfg.run.eval_episodes, self.cfg.run.reference_episodes)
         groups = range(len(self.spec.test_groups))
-        out: dict[str, Any] = {"random": [], "true_dynamics": [], "scale": {"test": [], "train": None},
-                               "episodes": {"random": [], "reference": []}}
+        out: dict[str, Any] = {"random": [], "true_dynamics": [], "true_dynamics_seconds": [],
+                               "scale": {"test": [], "train": None}, "episodes": {"random": [], "reference": []}}
         for g in groups:
             eps, _ = self.collect("random", "test", g, n, 0, True, -1, None)
             out["random"].append(float(np.mean([float(np.sum(e["reward"])) for e in eps])))
@@ -316,10 +316,10 @@ class Experiment:
             out["episodes"]["random"].append([_tensors(e) for e in eps])
         eps, _ = self.collect("reference", "train", None, n, 0, True, -1, None)
         out["scale"]["train"] = delta_scale([e["obs"] for e in eps]).tolist()
-        for g in groups:
+        for g in groups if self.cfg.run.exact_reference else ():
             ref = self._true_dynamics_reference(g, n)
             out["true_dynamics"].append(float(np.mean(ref["returns"])))
-            out.setdefault("true_dynamics_seconds", []).append(float(ref.get("seconds", float("nan"))))
+            out["true_dynamics_seconds"].append(float(ref.get("seconds", float("nan"))))
             out["episodes"]["reference"].append(ref["episodes"])
         return out
 
@@ -372,7 +372,8 @@ class Experiment:
         jobs = sorted(self._shared_refs)
         calls = [
             (lambda w, key=key, i=i: w.model_errors.remote(
-                self._shared_refs[key], derive_seed(self.cfg.seed, it, 5, key[1], i), it + 1, weights_ref, steps))
+                self._shared_refs[key], derive_seed(self.cfg.seed, it, PHASES["shared_errors"], key[1], i), it + 1,
+                weights_ref, steps))
             for i, key in enumerate(jobs)
         ]
         pending = {i: calls[i](self.workers[i % len(self.workers)]) for i in range(len(jobs))}

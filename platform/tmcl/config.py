@@ -46,6 +46,9 @@ class RunConfig(BaseModel):
     # episodes per test group of the references (random actions, MPC with the exact dynamics), at least
     # run.eval_episodes; the model errors on shared episodes are taken on them
     reference_episodes: int = Field(10, ge=1, description="reference episodes per test group (>= eval_episodes)")
+    # MPC with the exact dynamics as a reference (normalized returns, reference/ model errors); on the MuJoCo
+    # envs the simulator plans every candidate substep by substep, hours at the paper's planner (docs/diagnostics.md)
+    exact_reference: bool = Field(True, description="compute the exact-dynamics reference (MuJoCo: costly at paper size)")
     num_workers: int = Field(1, ge=1, description="rollout worker actors")
     envs_per_worker: int = Field(10, ge=1, description="environments a worker plans for in one call")
     # "auto": CUDA in every process Ray gave a GPU share, else CPU; "cuda" refuses to start without GPUs

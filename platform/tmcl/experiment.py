@@ -18,7 +18,8 @@ from tmcl.planning import MPCAgent, Noise, native_bfloat16
 from tmcl.planning.model_error import kstep_errors
 from tmcl.training.trainer import Trainer
 
-PHASES = {"train": 0, "test": 1, "eval_train": 2, "random": 3, "reference": 4}
+# "shared_errors": the sampling noise of the model errors on the references' episodes
+PHASES = {"train": 0, "test": 1, "eval_train": 2, "random": 3, "reference": 4, "shared_errors": 5}
 
 
 def derive_seed(*keys: int) -> int:

@@ -38,17 +38,22 @@ def _preset(name, summary, common, per_env=None) -> Preset:
     return Preset(name, summary, MappingProxyType(dict(common)), MappingProxyType(per_env))
 
 
-# Pendulum's episodes are short: the paper fits 5 epochs per iteration there instead of 50.
-_PENDULUM_EPOCHS = {"pendulum": {"train.epochs": 5}}
+# Pendulum's episodes are short: the paper fits 5 epochs per iteration there instead of 50. On the MuJoCo
+# envs the exact-dynamics reference (MPC with the simulator itself) at the paper's planner costs 150k
+# simulator substeps per action: from the measured mujoco.rollout throughput on one core (HalfCheetah 84.5k/s,
+# CrippledAnt 17.5k/s) ~5 h and ~24 h of CPU per test group and seed (10 episodes of 1000 steps). The paper's
+# protocol has no such reference: off there (`--set run.exact_reference=true` turns it on).
+_PAPER_PER_ENV = {"pendulum": {"train.epochs": 5}} | {
+    env: {"run.exact_reference": False} for env in ("hopper", "slim_humanoid", "halfcheetah", "crippled_ant")}
 
 PRESETS: dict[str, Preset] = {
     p.name: p
     for p in [
-        _preset("paper", "the paper's exact configuration (GPU clusters)", {}, _PENDULUM_EPOCHS),
+        _preset("paper", "the paper's exact configuration (GPU clusters)", {}, _PAPER_PER_ENV),
         # the paper's Fig. 3 dotted lines ("performance at convergence") give no length: 10x the protocol's
         # 10 iterations, the paper's configuration otherwise (GPU clusters)
         _preset("converge", "the paper's configuration run 10x longer (100 iterations): performance at convergence",
-                {"run.iterations": 100}, _PENDULUM_EPOCHS),
+                {"run.iterations": 100}, _PAPER_PER_ENV),
         _preset(
             "cpu",
             "reduced planner and budgets: a Pendulum/CartPoleSwingUp run in about an hour on 2 cores",
@@ -67,7 +72,7 @@ PRESETS: dict[str, Preset] = {
                 "pearl.updates_per_step": 0.2,
                 "run.envs_per_worker": 10,
             },
-            _PENDULUM_EPOCHS,
+            {"pendulum": {"train.epochs": 5}},
         ),
         _preset(
             "quick",

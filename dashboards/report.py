@@ -14,6 +14,7 @@ from pathlib import Path
 import pandas as pd
 
 from tmcl import envs as tenvs
+from workers.tracking import masked
 
 from . import context, figures, tables
 from .load import PARAMS_OF_INTEREST, RunSet, select
@@ -96,7 +97,7 @@ def build(rs: RunSet, out_dir: str | Path, context_episodes: int = 4,
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     n = len(rs.run_ids)
-    echo(f"[report] 1/6 loading the metrics of {n} run(s) from {rs.tracking_uri}")
+    echo(f"[report] 1/6 loading the metrics of {n} run(s) from {masked(rs.tracking_uri)}")
     history, runs = rs.history, rs.runs
     history.to_csv(out / "history.csv", index=False)
     runs.to_csv(out / "runs.csv", index=False)
@@ -286,7 +287,7 @@ def _html(rs: RunSet, runs: pd.DataFrame, wide: pd.DataFrame, diff: pd.DataFrame
         f"<title>T-MCL report: {e(rs.label)}</title><style>{CSS}</style></head><body>",
         f"<h1>T-MCL report: {e(rs.label)}</h1>",
         f"<p>{what}: {len(runs)} run(s), envs {e(', '.join(tables.env_order(runs['env'].unique())))}, "
-        f"tracking URI <code>{e(rs.tracking_uri)}</code>, made {e(time.strftime('%Y-%m-%d %H:%M:%S'))}.</p>",
+        f"tracking URI <code>{e(masked(rs.tracking_uri))}</code>, made {e(time.strftime('%Y-%m-%d %H:%M:%S'))}.</p>",
     ]
     if rs.skipped:
         parts.append(f"<p class=\"note\">Left out (not finished): {e(', '.join(rs.skipped))}.</p>")
@@ -350,7 +351,7 @@ def _runs_section(rs: RunSet, runs: pd.DataFrame) -> str:
     shown = runs[[c for c in cols if c in runs.columns]].copy()
     if rs.ui_command is None:
         shown["MLflow"] = [f'<a href="{e(rs.run_url(r))}">open</a>' for r in runs["run_id"]]
-        head = f"<p>Each run's page on the MLflow server <code>{e(rs.tracking_uri)}</code>:</p>"
+        head = f"<p>Each run's page on the MLflow server <code>{e(masked(rs.tracking_uri))}</code>:</p>"
         table = '<div class="wide">' + shown.to_html(
             index=False, escape=False, border=0, na_rep="–",
             formatters={c: (lambda v: e(str(v))) for c in shown.columns if c != "MLflow"}) + "</div>"

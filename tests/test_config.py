@@ -1,5 +1,6 @@
 """Configuration: registered methods and presets resolve for every env; bad input is refused by name."""
 
+import re
 import subprocess
 import sys
 
@@ -67,7 +68,7 @@ def test_paper_preset_is_the_paper():
         (("pendulum", "tmcl", "quick", 0, ["model.context_at=middle"]), "model.context_at"),
         (("pendulum", "tmcl", "quick", 0, ["run.device=tpu"]), "run.device"),
         (("pendulum", "tmcl", "quick", 0, ["modle.num_heads=2"]), "unknown config key 'modle.num_heads'"),
-        (("pendulum", "tmcl", "quick", -1), "seed=-1 must be an integer >= 0"),
+        (("pendulum", "tmcl", "quick", -1), "seed=-1 must be an integer in [0, 4294967295]"),
         (("pendulum", "cadm", "quick", 0, ["model.context_at=heads"]), "contradicts method 'cadm'"),
         (("pendulum", "tmcl", "quick", 0, ["method=pets"]), "use --method pets"),
         (("pendulum", "tmcl", "quick", 0, ["env=nosuch"]), "use --env nosuch"),
@@ -88,3 +89,54 @@ def test_core_imports_neither_ray_nor_mlflow():
             "assert not bad, bad")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
+
+
+def numeric_keys():
+    """Every numeric config key (ints, floats, their optional and tuple forms) with a method that reads it."""
+    reader = {"model": "tmcl", "train": "tmcl", "plan": "tmcl", "run": "tmcl", "grbal": "grbal", "rebal": "rebal",
+              "pearl": "pearl"}
+    for section, cls in config.SECTIONS.items():
+        for name, info in cls.model_fields.items():
+            ann = str(info.annotation)
+            if "Literal" not in ann and ("int" in ann.lower() or "float" in ann.lower()):
+                yield f"{section}.{name}", reader[section], ann.startswith("tuple")
+
+
+NUMERIC = list(numeric_keys())
+
+
+def test_the_schema_walk_finds_every_numeric_key():
+    keys = {k for k, _, _ in NUMERIC}
+    assert {"model.num_heads", "plan.horizon", "run.iterations", "train.lr", "plan.init_var", "run.worker_gpus",
+            "model.hidden_sizes", "run.model_error_steps", "pearl.discount", "rebal.grad_clip"} <= keys
+    assert len(keys) >= 75
+
+
+@pytest.mark.parametrize("key, method, is_tuple", NUMERIC, ids=[k for k, _, _ in NUMERIC])
+@pytest.mark.parametrize("bad", [float("inf"), float("-inf"), float("nan"), 10**12, True, "5"],
+                         ids=["inf", "-inf", "nan", "huge", "bool", "string"])
+def test_every_numeric_key_refuses_non_finite_huge_and_wrongly_typed_values(key, method, is_tuple, bad):
+    value = [bad] if is_tuple else bad
+    with pytest.raises(config.ConfigError) as e:
+        config.resolve("pendulum", method, "smoke", overrides={key: value})
+    assert key in str(e.value) and "Traceback" not in str(e.value)
+
+
+@pytest.mark.parametrize("item, message", [
+    ("run.worker_gpus=.inf", "run.worker_gpus: Input should be a finite number"),
+    ("plan.horizon=true", "plan.horizon: Input should be a valid integer"),
+    ("plan.horizon='5'", "plan.horizon: Input should be a valid integer"),
+    ("plan.horizon=1e9", "plan.horizon: Input should be a valid integer"),
+    ("plan.horizon=1000000000", "plan.horizon: Input should be less than or equal to 1000"),
+    ("model.num_heads=1000000", "model.num_heads: Input should be less than or equal to 64"),
+    ("train.lr=.inf", "train.lr: Input should be a finite number"),
+])
+def test_set_values_from_the_command_line_are_bounded_and_strictly_typed(item, message):
+    with pytest.raises(config.ConfigError, match=re.escape(message)):
+        config.resolve("pendulum", "tmcl", "smoke", overrides=[item])
+
+
+def test_seeds_beyond_32_bits_are_refused():
+    with pytest.raises(config.ConfigError, match=r"seed=18446744073709551616 must be an integer in \[0, 4294967295\]"):
+        config.resolve("pendulum", "tmcl", "smoke", seed=2**64)
+    assert config.resolve("pendulum", "tmcl", "smoke", seed=2**32 - 1).seed == 2**32 - 1

@@ -184,6 +184,24 @@ def test_unreachable_tracking_server_fails_fast(tmp_path):
     assert not (tmp_path / "run").exists()
 
 
+@pytest.mark.parametrize("uri, message, secret", [
+    ("ftp://x", "--tracking-uri ftp://x: the scheme ftp:// is not supported; use one of http://, https://", None),
+    ("postgresql://alice:pw0rd@127.0.0.1:1/mlflow",
+     "no postgresql server answers at 127.0.0.1:1 for the tracking store postgresql://alice:***@127.0.0.1:1/mlflow",
+     "pw0rd"),
+    ("mysql+pymysql://127.0.0.1:1/mlflow", "no mysql server answers at 127.0.0.1:1", None),
+    ("http://alice:s3cretPW@127.0.0.1:1", "cannot reach the MLflow tracking server at http://alice:***@127.0.0.1:1 "
+     "(", "s3cretPW"),
+])
+def test_tracking_uris_are_checked_before_ray_starts_and_passwords_never_shown(tmp_path, uri, message, secret):
+    out = tmcl("train", *SMOKE, "--tracking-uri", uri, "--run-dir", "run", cwd=tmp_path, timeout=60)
+    assert out.returncode == 2, out.stderr[-2000:]
+    assert message in out.stderr
+    assert "Traceback" not in out.stderr and "Ray" not in out.stdout + out.stderr
+    assert secret is None or secret not in out.stdout + out.stderr
+    assert not (tmp_path / "run").exists()
+
+
 def test_resume_refuses_missing_and_corrupt_checkpoints(tmp_path, smoke):
     out = tmcl("resume", "nowhere", cwd=tmp_path, timeout=60)
     assert out.returncode == 2 and "is not a run directory" in out.stderr
@@ -204,6 +222,39 @@ def test_resume_refuses_missing_and_corrupt_checkpoints(tmp_path, smoke):
     # a second train into the same run dir is refused instead of overwriting it
     out = tmcl("train", *SMOKE, "--run-dir", "run", cwd=tmp_path, timeout=60)
     assert out.returncode == 2 and "already holds a run" in out.stderr
+
+
+def test_resume_refuses_what_it_cannot_honour_and_leaves_the_mlflow_run_alone(tmp_path, smoke):
+    """A damaged or edited run directory, and a finished run: exit 2, one line, before Ray starts; the MLflow
+    run keeps its status and its artifacts (no second model)."""
+    c, run = only_run(smoke[0])
+    artifacts = sorted(a.path for a in c.list_artifacts(run.info.run_id, "model"))
+    meta_text = (smoke[0] / "run" / "run.json").read_text()
+    config_text = (smoke[0] / "run" / "config.yaml").read_text()
+    cases = [
+        ("run.json", "{not json", "run.json cannot be read (JSONDecodeError"),
+        ("run.json", '{"tracking_uri": "sqlite:///x.db", "experiment": "tmcl"}', "run.json lacks run_id"),
+        ("config.yaml", config_text.replace("horizon: 5", "horizon: 0"),
+         "config.yaml is not a valid configuration (invalid configuration:\n  plan.horizon: Input should be greater"),
+        ("config.yaml", ": [", "config.yaml cannot be read (ScannerError)"),
+        ("config.yaml", config_text.replace("method: tmcl", "method: pets").replace("num_heads: 3", "num_heads: 1"),
+         "differs from the configuration its checkpoint was made with: method ('tmcl' in the checkpoint, 'pets' "
+         "in config.yaml), model.num_heads (3 in the checkpoint, 1 in config.yaml)"),
+        (None, None, "finished (all 2 of its iterations are done): nothing to resume; for a longer run start a new "
+                     "one (`tmcl train --env pendulum --method tmcl --preset smoke --seed 0 --set run.iterations=N`)"),
+    ]
+    for i, (name, text, message) in enumerate(cases):
+        d = tmp_path / f"case{i}"
+        shutil.copytree(smoke[0] / "run", d)
+        if name:
+            (d / name).write_text(text)
+        out = tmcl("resume", str(d), cwd=smoke[0], timeout=60)
+        assert out.returncode == 2, (name, out.stdout[-2000:], out.stderr[-2000:])
+        assert message in out.stderr, (message, out.stderr)
+        assert "Traceback" not in out.stderr and "Ray" not in out.stdout + out.stderr
+    assert c.get_run(run.info.run_id).info.status == "FINISHED"
+    assert sorted(a.path for a in c.list_artifacts(run.info.run_id, "model")) == artifacts
+    assert (smoke[0] / "run" / "run.json").read_text() == meta_text
 
 
 def test_diverging_loss_fails_the_run_clearly(tmp_path, ray_cluster):  # on the session's cluster

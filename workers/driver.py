@@ -730,11 +730,9 @@ def _check_writable(run_dir: Path) -> None:
 
 
 def resume(run_dir: str | os.PathLike, progress: bool = True) -> Summary:
-    """Continue an interrupted run from its last completed iteration, in the same MLflow run."""
-    import json
-
-    import yaml
-
+    """Continue an interrupted run from its last completed iteration, in the same MLflow run. What it cannot
+    honour (an unreadable run.json or config.yaml, a config.yaml edited since the checkpoint, a finished run)
+    is refused before anything starts, the MLflow run untouched."""
     from .tracking import check_reachable
 
     faults.active()
@@ -743,11 +741,15 @@ def resume(run_dir: str | os.PathLike, progress: bool = True) -> Summary:
     if not meta_path.is_file() or not cfg_path.is_file():
         raise RunDirError(f"{run_dir} is not a run directory (no run.json / config.yaml): start a run with `tmcl train`")
     ckpt.clean(run_dir)  # temp files of writes a kill interrupted
-    meta = json.loads(meta_path.read_text())
-    cfg = ExperimentConfig.model_validate(yaml.safe_load(cfg_path.read_text()))
+    meta, cfg = _run_identity(meta_path), _run_config(cfg_path)
     d = ckpt.checkpoint_dir(run_dir)
     check_reachable(meta["tracking_uri"])
     tracker = Tracker(meta["tracking_uri"], meta["experiment"])
+    try:
+        status = tracker.client.get_run(meta["run_id"]).info.status
+    except Exception as e:  # noqa: BLE001 - MLflow raises its own kinds for a missing run
+        raise ckpt.CheckpointError(f"{run_dir} belongs to MLflow run {meta['run_id']}, which "
+                                   f"{meta['tracking_uri']} does not have ({type(e).__name__})") from None
     state = None
     if (d / ckpt.LATEST).exists() or (d / ckpt.FINAL).exists():
         state = ckpt.load(d / ckpt.LATEST)
@@ -755,15 +757,15 @@ def resume(run_dir: str | os.PathLike, progress: bool = True) -> Summary:
             raise ckpt.CheckpointError(
                 f"checkpoint of run {state['mlflow_run_id']} in {run_dir}, which belongs to run {meta['run_id']}"
             )
-    else:  # killed before its first checkpoint: start again from scratch, in the same MLflow run
-        try:
-            status = tracker.client.get_run(meta["run_id"]).info.status
-        except Exception as e:  # noqa: BLE001 - MLflow raises its own kinds for a missing run
-            raise ckpt.CheckpointError(f"{run_dir} belongs to MLflow run {meta['run_id']}, which "
-                                       f"{meta['tracking_uri']} does not have ({type(e).__name__})") from None
-        if status == "FINISHED":
-            raise ckpt.CheckpointError(f"no checkpoint at {d / ckpt.LATEST}, but the run finished: its checkpoints "
-                                       "were removed; nothing to resume")
+        _same_config(state["config"], cfg, cfg_path)
+    if status == "FINISHED":
+        what = ("its checkpoints were removed" if state is None else
+                f"all {state['iteration'] + 1} of its iterations are done")
+        raise ckpt.CheckpointError(
+            f"MLflow run {meta['run_id']} of {run_dir} finished ({what}): nothing to resume; for a longer run "
+            f"start a new one (`tmcl train --env {cfg.env} --method {cfg.method} --preset {cfg.preset} --seed "
+            f"{cfg.seed} --set run.iterations=N`)")
+    if state is None:  # killed before its first checkpoint: start again from scratch, in the same MLflow run
         print(f"[tmcl] {run_dir} has no checkpoint yet (killed during its first iteration): starting it again "
               f"from scratch in MLflow run {meta['run_id']}")
     init_ray()
@@ -772,6 +774,52 @@ def resume(run_dir: str | os.PathLike, progress: bool = True) -> Summary:
     tracker.start(cfg.run_name, {}, {}, "", run_id=meta["run_id"])
     return _drive(cfg, run_dir, tracker, state, progress, resources, reopened=True,
                   register_model=meta.get("register_model"))
+
+
+def _run_identity(path: Path) -> dict[str, Any]:
+    """run.json: which MLflow run (tracking URI, experiment, run id) a run directory belongs to."""
+    import json
+
+    try:
+        meta = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise RunDirError(f"{path} cannot be read ({type(e).__name__}: {e}): the run directory has lost its "
+                          "identity and cannot be resumed; start a new run with `tmcl train`") from None
+    missing = [k for k in ("tracking_uri", "experiment", "run_id")
+               if not isinstance(meta, dict) or not isinstance(meta.get(k), str) or not meta[k]]
+    if missing:
+        raise RunDirError(f"{path} lacks {', '.join(missing)}: the run directory has lost its identity and cannot "
+                          "be resumed; start a new run with `tmcl train`")
+    return meta
+
+
+def _run_config(path: Path) -> ExperimentConfig:
+    """config.yaml, validated as every configuration is."""
+    import yaml
+    from pydantic import ValidationError
+
+    from tmcl.config import explain
+
+    try:
+        return ExperimentConfig.model_validate(yaml.safe_load(path.read_text()))
+    except (OSError, yaml.YAMLError) as e:
+        raise RunDirError(f"{path} cannot be read ({type(e).__name__}): restore the file the run wrote") from None
+    except ValidationError as e:
+        raise RunDirError(f"{path} is not a valid configuration ({explain(e)}): restore the file the run "
+                          "wrote") from None
+
+
+def _same_config(saved: dict[str, Any], cfg: ExperimentConfig, path: Path) -> None:
+    """Refuse a config.yaml that differs from the configuration the checkpoint was made with: a resume
+    continues that experiment, and half a run under other settings would be neither."""
+    before, now = ExperimentConfig.model_validate(saved).flat(), cfg.flat()
+    diff = [k for k in dict.fromkeys([*before, *now]) if before.get(k) != now.get(k)]
+    if diff:
+        shown = ", ".join(f"{k} ({before[k]!r} in the checkpoint, {now.get(k)!r} in config.yaml)" for k in diff[:5])
+        raise ckpt.CheckpointError(
+            f"{path} differs from the configuration its checkpoint was made with: {shown}"
+            f"{f' and {len(diff) - 5} more' if len(diff) > 5 else ''}; restore it to resume, or start a new "
+            "run with those settings (`tmcl train ... --set KEY=VALUE`)")
 
 
 def _drive(cfg, run_dir, tracker, state, progress, resources, reopened: bool = False,

@@ -44,31 +44,59 @@ def resolve_uri(uri: str | None) -> str:
     return uri
 
 
+# the database schemes MLflow's SQLAlchemy store takes (a +driver suffix allowed) and their default ports
+DATABASE_PORTS = {"postgresql": 5432, "mysql": 3306, "mssql": 1433}
+SUPPORTED = "http://, https://, sqlite:///, file: (with MLFLOW_ALLOW_FILE_STORE=true), postgresql://, mysql://, mssql://"
+
+
+def masked(uri: str) -> str:
+    """``uri`` with the password of its user info replaced by ``***`` (for every message and summary)."""
+    parts = urllib.parse.urlsplit(uri)
+    if "@" not in parts.netloc:
+        return uri
+    userinfo, _, host = parts.netloc.rpartition("@")
+    user, sep, _ = userinfo.partition(":")
+    return urllib.parse.urlunsplit(parts._replace(netloc=f"{user}{':***' if sep else ''}@{host}"))
+
+
 def check_reachable(uri: str, timeout: float = 5.0) -> None:
-    """Fail fast, before any compute, when the store cannot be reached or written."""
+    """Fail fast, before any compute, when the store cannot be reached or written: an HTTP(S) server that does
+    not answer an API call, a database server that accepts no connection within ``timeout``, an SQLite or
+    file store in a directory that cannot be written, a scheme the platform does not support. Messages show
+    the URI with its password masked."""
+    shown = masked(uri)
+    scheme = uri.split("://", 1)[0].split("+", 1)[0].lower() if "://" in uri else ""
     if uri.startswith(("http://", "https://")):
         # an API call, not /health: MLflow exempts /health from its host check, so only a real endpoint
         # shows a server that would answer every logging call with 403 Invalid Host header
-        url = uri.rstrip("/") + "/api/2.0/mlflow/experiments/search?max_results=1"
+        parts = urllib.parse.urlsplit(uri)
+        # user info in the URI: sent as basic auth, never as part of the host
+        bare = urllib.parse.urlunsplit(parts._replace(netloc=parts.netloc.rpartition("@")[2]))
+        request = urllib.request.Request(bare.rstrip("/") + "/api/2.0/mlflow/experiments/search?max_results=1")
+        if parts.username is not None:
+            import base64
+
+            token = f"{urllib.parse.unquote(parts.username)}:{urllib.parse.unquote(parts.password or '')}"
+            request.add_header("Authorization", "Basic " + base64.b64encode(token.encode()).decode())
         try:
-            with urllib.request.urlopen(url, timeout=timeout) as resp:
+            with urllib.request.urlopen(request, timeout=timeout) as resp:
                 resp.read()
         except urllib.error.HTTPError as e:
             body = e.read().decode(errors="replace")[:300].strip()
             if e.code == 403:
                 raise TrackingError(
-                    f"the MLflow server at {uri} refused this client (403: {body or e.reason}). A server that "
+                    f"the MLflow server at {shown} refused this client (403: {body or e.reason}). A server that "
                     "checks Host headers (MLflow 3's default: localhost and private IPs) must be started with "
-                    f"--allowed-hosts naming the host in this URI ({urllib.parse.urlsplit(uri).netloc})"
+                    f"--allowed-hosts naming the host in this URI ({urllib.parse.urlsplit(uri).hostname})"
                 ) from None
             if e.code == 401:
-                raise TrackingError(f"the MLflow server at {uri} needs credentials (401): set "
+                raise TrackingError(f"the MLflow server at {shown} needs credentials (401): set "
                                     "MLFLOW_TRACKING_USERNAME and MLFLOW_TRACKING_PASSWORD") from None
-            raise TrackingError(f"the MLflow server at {uri} answered {e.code} to {url}: {body}") from None
+            raise TrackingError(f"the MLflow server at {shown} answered {e.code}: {body}") from None
         except (urllib.error.URLError, OSError, ValueError) as e:
             reason = getattr(e, "reason", e)
             raise TrackingError(
-                f"cannot reach the MLflow tracking server at {uri} ({reason}). Start it (e.g. "
+                f"cannot reach the MLflow tracking server at {shown} ({reason}). Start it (e.g. "
                 f"`mlflow server --host 127.0.0.1 --port 5000`), or pass another --tracking-uri "
                 f"(e.g. {DEFAULT_URI} for a local store)"
             ) from None
@@ -76,12 +104,33 @@ def check_reachable(uri: str, timeout: float = 5.0) -> None:
         parent = Path(uri[len("sqlite:///") :]).parent
         if not parent.is_dir() or not os.access(parent, os.W_OK):
             raise TrackingError(f"cannot write the MLflow store {uri}: {parent} is not a writable directory")
+    elif scheme in DATABASE_PORTS:
+        import socket
+
+        parts = urllib.parse.urlsplit(uri)
+        try:
+            host, port = parts.hostname, parts.port or DATABASE_PORTS[scheme]
+        except ValueError as e:
+            raise TrackingError(f"--tracking-uri {shown}: {e}") from None
+        if not host:
+            raise TrackingError(f"--tracking-uri {shown} names no database host (e.g. {scheme}://user@127.0.0.1/mlflow)")
+        try:
+            with socket.create_connection((host, port), timeout=timeout):
+                pass
+        except OSError as e:
+            raise TrackingError(
+                f"no {scheme} server answers at {host}:{port} for the tracking store {shown} "
+                f"({e.strerror or e}, within {timeout:g} s): start it, or pass another --tracking-uri"
+            ) from None
     elif uri.startswith("file:") or "://" not in uri:
         if os.environ.get("MLFLOW_ALLOW_FILE_STORE", "").lower() != "true":
             raise TrackingError(
                 f"{uri} is a file store, which MLflow 3 refuses by default: use {DEFAULT_URI} or an "
                 "http:// server, or set MLFLOW_ALLOW_FILE_STORE=true"
             )
+    else:
+        raise TrackingError(f"--tracking-uri {shown}: the scheme {scheme or uri.split(':', 1)[0]}:// is not "
+                            f"supported; use one of {SUPPORTED}")
 
 
 class Tracker:

@@ -112,9 +112,11 @@ def _summary(summary) -> None:
             for k in steps))
     print(line)
     print(f"run dir: {summary.run_dir}   MLflow run: {summary.run_id}")
-    print(f"browse it:  mlflow ui --backend-store-uri {summary.tracking_uri}")
+    from workers.tracking import masked
+
+    print(f"browse it:  mlflow ui --backend-store-uri {masked(summary.tracking_uri)}")
     print(f"its model:  mlflow.pytorch.load_model('runs:/{summary.run_id}/model')  (the ensemble's: model(obs, act, context); GrBAL's, ReBAL's, PEARL's: docs/baselines.md)")
-    print(f"report: tmcl report --runs {summary.run_id} --tracking-uri {summary.tracking_uri} --out reports/{summary.run_id}")
+    print(f"report: tmcl report --runs {summary.run_id} --tracking-uri {masked(summary.tracking_uri)} --out reports/{summary.run_id}")
 
 
 def _fmt(v) -> str:
@@ -176,8 +178,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         print(f"\n{len(failed)} trial(s) failed: {', '.join(failed['variant'])}")
     print(f"\nsweep dir: {result.path}   MLflow parent run: {result.parent_run_id}")
     print(f"resume it: tmcl sweep --resume {result.path}")
-    print(f"browse it: mlflow ui --backend-store-uri {result.tracking_uri}")
-    print(f"report: tmcl report --sweep {result.parent_run_id} --tracking-uri {result.tracking_uri} "
+    from workers.tracking import masked
+
+    print(f"browse it: mlflow ui --backend-store-uri {masked(result.tracking_uri)}")
+    print(f"report: tmcl report --sweep {result.parent_run_id} --tracking-uri {masked(result.tracking_uri)} "
           f"--out reports/{result.path.name}")
     return 1 if len(failed) else 0
 

@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import difflib
 from collections.abc import Iterable, Mapping
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt, ValidationError, model_validator
 
 from tmcl.baselines.config import GrBALConfig, PEARLConfig, ReBALConfig
 from tmcl.models.config import ModelConfig
@@ -25,45 +25,49 @@ class ConfigError(ValueError):
     """A configuration that cannot run; the message names the key and the allowed values."""
 
 
+# the largest seed: numpy's and most tools' 32-bit range
+MAX_SEED = 2**32 - 1
+
+
 class RunConfig(BaseModel):
     """The experiment protocol (docs/paper-and-code.md §1) and where it runs."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
-    iterations: int = Field(10, ge=1, description="collect, fit, evaluate; repeated")
-    train_episodes: int = Field(10, ge=1, description="training-env episodes collected per iteration")
-    random_iterations: int = Field(1, ge=0, description="first iterations acting uniformly at random [C]")
-    eval_episodes: int = Field(10, ge=0, description="episodes per test group after every iteration")
-    eval_train_episodes: int = Field(0, ge=0, description="episodes on training envs after every iteration")
-    episode_len: int | None = Field(None, ge=1, description="cut episodes to this length; None = the env's")
+    iterations: StrictInt = Field(10, ge=1, le=100_000, description="collect, fit, evaluate; repeated")
+    train_episodes: StrictInt = Field(10, ge=1, le=100_000, description="training-env episodes collected per iteration")
+    random_iterations: StrictInt = Field(1, ge=0, le=100_000, description="first iterations acting uniformly at random [C]")
+    eval_episodes: StrictInt = Field(10, ge=0, le=10_000, description="episodes per test group after every iteration")
+    eval_train_episodes: StrictInt = Field(0, ge=0, le=10_000, description="episodes on training envs after every iteration")
+    episode_len: StrictInt | None = Field(None, ge=1, le=1_000_000, description="cut episodes to this length; None = the env's")
     # the model's k-step open-loop prediction error on every evaluation episode (test groups, and the
     # training parameters' eval_train episodes), heads chosen as the planner chooses them
-    model_error_steps: tuple[int, ...] = Field((1, 10), description="k of the logged k-step model errors; () = none")
+    model_error_steps: tuple[Annotated[StrictInt, Field(ge=1, le=1000)], ...] = Field((1, 10), description="k of the logged k-step model errors; () = none")
     # the error's per-dimension scale (docs/diagnostics.md): the std of the one-step change in random
     # episodes on the training parameters ("train": one unit for every group, robust to dimensions that a
     # test parameter keeps still, e.g. CrippledAnt's crippled leg), or on the group's own ("group")
     error_scale: Literal["train", "group"] = Field("train", description="model-error scale: train or group random episodes")
     # episodes per test group of the references (random actions, MPC with the exact dynamics), at least
     # run.eval_episodes; the model errors on shared episodes are taken on them
-    reference_episodes: int = Field(10, ge=1, description="reference episodes per test group (>= eval_episodes)")
+    reference_episodes: StrictInt = Field(10, ge=1, le=10_000, description="reference episodes per test group (>= eval_episodes)")
     # MPC with the exact dynamics as a reference (normalized returns, reference/ model errors); on the MuJoCo
     # envs the simulator plans every candidate substep by substep, hours at the paper's planner (docs/diagnostics.md)
     exact_reference: bool = Field(True, description="compute the exact-dynamics reference (MuJoCo: costly at paper size)")
-    num_workers: int = Field(1, ge=1, description="rollout worker actors")
-    envs_per_worker: int = Field(10, ge=1, description="environments a worker plans for in one call")
+    num_workers: StrictInt = Field(1, ge=1, le=1024, description="rollout worker actors")
+    envs_per_worker: StrictInt = Field(10, ge=1, le=10_000, description="environments a worker plans for in one call")
     # "auto": CUDA in every process Ray gave a GPU share, else CPU; "cuda" refuses to start without GPUs
     device: Literal["auto", "cpu", "cuda"] = "auto"
     # what each actor asks Ray for; None derives it from the cluster (GPUs only where it has them, one GPU
     # per experiment shared by its learner and workers: collection and fitting never overlap)
-    learner_gpus: float | None = Field(None, ge=0.0, description="GPU share of the learner; None = derived")
-    worker_gpus: float | None = Field(None, ge=0.0, description="GPU share of each rollout worker; None = derived")
-    learner_cpus: float | None = Field(None, gt=0.0, description="CPUs of the learner; None = derived")
-    worker_cpus: float | None = Field(None, gt=0.0, description="CPUs of each rollout worker; None = derived")
-    torch_threads: int = Field(0, ge=0, description="torch threads per process; 0 = from the CPUs Ray reserved")
-    checkpoint_every: int = Field(1, ge=1, description="iterations between checkpoints (the last is always saved)")
+    learner_gpus: StrictFloat | None = Field(None, ge=0.0, le=64.0, description="GPU share of the learner; None = derived")
+    worker_gpus: StrictFloat | None = Field(None, ge=0.0, le=64.0, description="GPU share of each rollout worker; None = derived")
+    learner_cpus: StrictFloat | None = Field(None, gt=0.0, le=1024.0, description="CPUs of the learner; None = derived")
+    worker_cpus: StrictFloat | None = Field(None, gt=0.0, le=1024.0, description="CPUs of each rollout worker; None = derived")
+    torch_threads: StrictInt = Field(0, ge=0, le=1024, description="torch threads per process; 0 = from the CPUs Ray reserved")
+    checkpoint_every: StrictInt = Field(1, ge=1, le=100_000, description="iterations between checkpoints (the last is always saved)")
     # a rollout worker that has not answered a chunk in this time is killed, restarted by Ray, and the chunk
     # collected again from the same seeds; None waits forever
-    chunk_timeout_s: float | None = Field(3600.0, gt=0.0, description="seconds a chunk may take; None = no limit")
+    chunk_timeout_s: StrictFloat | None = Field(3600.0, gt=0.0, le=10000000.0, description="seconds a chunk may take; None = no limit")
 
     @model_validator(mode="after")
     def _resources(self) -> RunConfig:
@@ -83,12 +87,12 @@ class RunConfig(BaseModel):
 
 
 class ExperimentConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     env: str
     method: str
     preset: str
-    seed: int = Field(0, ge=0)
+    seed: StrictInt = Field(0, ge=0, le=MAX_SEED)
     # the algorithm family: which model, trainer and agent the factories of tmcl.experiment build; the
     # method fixes it (ALGO_SECTIONS: the sections each family reads)
     algo: Literal["ensemble", "grbal", "rebal", "pearl"] = "ensemble"
@@ -191,7 +195,7 @@ def _nest(flat: Mapping[str, Any]) -> dict[str, Any]:
     return nested
 
 
-def _explain(err: ValidationError) -> str:
+def explain(err: ValidationError) -> str:
     lines = []
     for e in err.errors():
         key = ".".join(str(p) for p in e["loc"]) or "config"
@@ -208,7 +212,7 @@ def build(layers: Iterable[Mapping[str, Any]]) -> ExperimentConfig:
     try:
         return ExperimentConfig(**_nest(merged))
     except ValidationError as e:
-        raise ConfigError(_explain(e)) from None
+        raise ConfigError(explain(e)) from None
 
 
 def resolve(
@@ -247,8 +251,8 @@ def resolve(
             f"it reads {', '.join(reads)}"
         )
     user = {k: v for k, v in user.items() if k not in unread_keys}
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ConfigError(f"seed={seed!r} must be an integer >= 0")
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
+        raise ConfigError(f"seed={seed!r} must be an integer in [0, {MAX_SEED}]")
     cfg = build(
         [
             {"env": env, "method": method, "preset": preset, "seed": seed, "algo": m.algo},

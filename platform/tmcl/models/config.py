@@ -9,33 +9,30 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
-
-PositiveInt = Annotated[int, Field(ge=1)]
-Decay = Annotated[float, Field(ge=0.0)]
+from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt, model_validator
 
 
 class ModelConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
-    ensemble_size: int = Field(5, ge=1, description="E, independently trained members")
-    num_heads: int = Field(3, ge=1, description="H, Gaussian prediction heads per member")
-    hidden_sizes: tuple[PositiveInt, ...] = Field((200, 200, 200, 200), min_length=1)
+    ensemble_size: StrictInt = Field(5, ge=1, le=100, description="E, independently trained members")
+    num_heads: StrictInt = Field(3, ge=1, le=64, description="H, Gaussian prediction heads per member")
+    hidden_sizes: tuple[Annotated[StrictInt, Field(ge=1, le=8192)], ...] = Field((200, 200, 200, 200), min_length=1)
     # coefficient c of c * |W|^2 / 2 per hidden layer; biases are not decayed
-    hidden_decays: tuple[Decay, ...] = (2.5e-5, 5e-5, 7.5e-5, 7.5e-5)
-    head_decay: Decay = Field(1e-4, description="decay of each head's mean and log-variance layer")
-    context_len: int = Field(10, ge=0, description="K, past transitions the context encoder reads; 0 = none")
-    context_dim: int = Field(10, ge=1, description="C, width of the context vector g(tau)")
-    context_hidden_sizes: tuple[PositiveInt, ...] = Field((256, 128, 64), min_length=1)
+    hidden_decays: tuple[Annotated[StrictFloat, Field(ge=0.0, le=1.0)], ...] = (2.5e-5, 5e-5, 7.5e-5, 7.5e-5)
+    head_decay: StrictFloat = Field(1e-4, ge=0.0, le=1.0, description="decay of each head's mean and log-variance layer")
+    context_len: StrictInt = Field(10, ge=0, le=1000, description="K, past transitions the context encoder reads; 0 = none")
+    context_dim: StrictInt = Field(10, ge=1, le=1024, description="C, width of the context vector g(tau)")
+    context_hidden_sizes: tuple[Annotated[StrictInt, Field(ge=1, le=8192)], ...] = Field((256, 128, 64), min_length=1)
     # "heads": concatenated to the backbone output (T-MCL, [C]); "input": to the network input (CaDM)
     context_at: Literal["heads", "input", "none"] = "heads"
     # [C] builds the encoder's decay (these values; its output layer reuses the last) but never applies it
     context_decay: bool = False
-    context_decays: tuple[Decay, ...] = (2.5e-5, 5e-5, 7.5e-5, 7.5e-5)
-    max_logvar_init: float = 0.5
-    min_logvar_init: float = -10.0
-    logvar_bound_coef: Decay = Field(0.01, description="loss += coef * (sum max_logvar - sum min_logvar)")
-    norm_eps: float = Field(1e-6, gt=0.0, description="floor of the normalizer's standard deviations")
+    context_decays: tuple[Annotated[StrictFloat, Field(ge=0.0, le=1.0)], ...] = (2.5e-5, 5e-5, 7.5e-5, 7.5e-5)
+    max_logvar_init: StrictFloat = Field(0.5, ge=-20.0, le=20.0)
+    min_logvar_init: StrictFloat = Field(-10.0, ge=-20.0, le=20.0)
+    logvar_bound_coef: StrictFloat = Field(0.01, ge=0.0, le=1.0, description="loss += coef * (sum max_logvar - sum min_logvar)")
+    norm_eps: StrictFloat = Field(1e-6, gt=0.0, le=1.0, description="floor of the normalizer's standard deviations")
 
     @model_validator(mode="after")
     def _check_lengths(self) -> ModelConfig:

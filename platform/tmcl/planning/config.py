@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt, model_validator
 
 
 class PlanConfig(BaseModel):
@@ -14,23 +14,23 @@ class PlanConfig(BaseModel):
     transitions among the last N real observations, the newest transition excluded (eq. 3).
     """
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     # "cem": the paper's (and every method's) optimizer; "random_shooting": the best of `candidates`
     # uniform sequences, no iterations or warm start ([L]'s GrBAL/ReBAL planner: 500 candidates, horizon 10)
     optimizer: Literal["cem", "random_shooting"] = Field("cem", description="cem, or random_shooting ([L])")
-    candidates: int = Field(200, ge=2, description="action sequences sampled per CEM iteration")
-    elites: int = Field(50, ge=1, description="best candidates whose statistics update the sampler")
-    iterations: int = Field(5, ge=1, description="CEM iterations per planned action")
-    alpha: float = Field(0.1, ge=0.0, lt=1.0, description="smoothing: new = alpha old + (1 - alpha) elite")
-    horizon: int = Field(30, ge=1, description="planned steps")
-    particles_per_member: int = Field(4, ge=1, description="TS-inf particles per ensemble member")
-    init_var: float = Field(0.25, gt=0.0, description="sampler variance at the start of every plan")
-    selection_len: int = Field(10, ge=1, description="N: real observations head selection looks back on")
+    candidates: StrictInt = Field(200, ge=2, le=100_000, description="action sequences sampled per CEM iteration")
+    elites: StrictInt = Field(50, ge=1, le=100_000, description="best candidates whose statistics update the sampler")
+    iterations: StrictInt = Field(5, ge=1, le=1000, description="CEM iterations per planned action")
+    alpha: StrictFloat = Field(0.1, ge=0.0, lt=1.0, description="smoothing: new = alpha old + (1 - alpha) elite")
+    horizon: StrictInt = Field(30, ge=1, le=1000, description="planned steps")
+    particles_per_member: StrictInt = Field(4, ge=1, le=1000, description="TS-inf particles per ensemble member")
+    init_var: StrictFloat = Field(0.25, gt=0.0, le=100.0, description="sampler variance at the start of every plan")
+    selection_len: StrictInt = Field(10, ge=1, le=1000, description="N: real observations head selection looks back on")
     head_selection: Literal["adaptive", "average"] = "adaptive"
     # [C] scores each head by the squared error averaged over n_particles = 20 sampled predictions per
     # member; 0 scores the expected squared error of a sample (squared error of the mean + the variance)
-    selection_samples: int = Field(20, ge=0, description="sampled predictions per member scoring a head; 0 = expected error")
+    selection_samples: StrictInt = Field(20, ge=0, le=1000, description="sampled predictions per member scoring a head; 0 = expected error")
     # the averaged ablation: [C] samples every head and averages the samples, i.e. a Gaussian with the
     # heads' mean and variance sum(var_h) / H^2; "moments" samples the heads' mean and mean variance
     average_heads: Literal["samples", "moments"] = Field(

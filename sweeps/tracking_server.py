@@ -17,6 +17,7 @@ import contextlib
 import ctypes
 import os
 import random
+import shutil
 import signal
 import socket
 import subprocess
@@ -92,13 +93,17 @@ def serve(sqlite_uri: str, artifact_root: str | os.PathLike) -> Iterator[str]:
     """An ``mlflow server`` over ``sqlite_uri`` for the duration of the block; yields its URL."""
     port = free_port()
     url = f"http://127.0.0.1:{port}"
-    log = Path(tempfile.gettempdir()) / f"tmcl-mlflow-server-{port}.log"
+    # a private directory (mkdtemp: 0700, an unpredictable name) for its log: nobody else can read it or
+    # plant a link there; removed with the server unless the server failed to start (its log says why)
+    logdir = Path(tempfile.mkdtemp(prefix="tmcl-mlflow-server-"))
+    log = logdir / "server.log"
     cmd = [sys.executable, "-m", "sweeps.tracking_server", "--parent", str(os.getpid()), "--port", str(port),
            "--backend-store-uri", sqlite_uri, "--default-artifact-root", str(Path(artifact_root).absolute()),
            "--log", str(log)]
     root = Path(__file__).resolve().parents[1]
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])}
     keeper = subprocess.Popen(cmd, env=env, stdin=subprocess.DEVNULL, start_new_session=True)
+    started = False
     try:
         deadline = time.monotonic() + START_TIMEOUT_S
         while not api_answers(url):
@@ -109,11 +114,14 @@ def serve(sqlite_uri: str, artifact_root: str | os.PathLike) -> Iterator[str]:
                 raise TrackingError(f"the sweep's mlflow server over {sqlite_uri} did not answer within "
                                     f"{START_TIMEOUT_S:g} s (its log: {log})")
             time.sleep(0.25)
-        print(f"[tmcl] trials log through an mlflow server on {url} over {sqlite_uri} (one writer; log {log})",
-              flush=True)
+        started = True
+        print(f"[tmcl] trials log through an mlflow server on {url} over {sqlite_uri} (one writer; its log, "
+              f"while it runs: {log})", flush=True)
         yield url
     finally:
         stop(keeper)
+        if started:
+            shutil.rmtree(logdir, ignore_errors=True)
 
 
 def stop(keeper: subprocess.Popen, timeout: float = 20.0) -> None:

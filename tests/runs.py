@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -29,8 +30,11 @@ def tmcl(*args: str, cwd: Path, timeout: float = 600, env: dict | None = None) -
 def start(*args: str, cwd: Path, env: dict | None = None) -> subprocess.Popen:
     """``tmcl`` in a session of its own (stdout and stderr together, as text), so that the test can end
     everything it started with ``end_session``."""
+    # SIGINT at its default in the child whatever this process inherited (a non-interactive shell starts its
+    # background jobs with SIGINT ignored, and Python then installs no KeyboardInterrupt handler)
     return subprocess.Popen([sys.executable, "-m", "tmcl.cli", *args], cwd=cwd, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, env=cli_env(env), start_new_session=True)
+                            stderr=subprocess.STDOUT, text=True, env=cli_env(env), start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
 def session_processes(sid: int) -> list[psutil.Process]:

@@ -254,20 +254,26 @@ def test_divergence_after_a_good_checkpoint_leaves_it_byte_identical(tmp_path, r
     assert run.info.status == "FAILED"
 
 
-def test_sigterm_ends_a_run_promptly_and_it_resumes(tmp_path, reference, ray_cluster):
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_a_signal_ends_a_run_promptly_and_cleanly_and_it_resumes(tmp_path, reference, ray_cluster, sig):
+    """SIGTERM (a scheduler's stop) and SIGINT (Ctrl-C) at a named point: exit 128 + signal with one line and
+    no traceback, the run KILLED, nothing left running, and the resumed run is the uninterrupted one."""
     proc = start("train", *RUN, cwd=tmp_path, env={faults.ENV: "after_collect:0:hang"})
     for line in proc.stdout:  # the driver now hangs inside iteration 0
         if "fault point after_collect:0: hang" in line:
             break
-    proc.send_signal(signal.SIGTERM)
+    proc.send_signal(sig)
     try:
-        proc.communicate(timeout=60)
+        rest, _ = proc.communicate(timeout=60)
         # nothing left running: the command stopped its Ray cluster on the way out
         _, alive = psutil.wait_procs(session_processes(proc.pid), timeout=30)
         assert not alive, [p.cmdline() for p in alive]
     finally:
         end_session(proc.pid)
-    assert proc.returncode == 128 + signal.SIGTERM
+    assert proc.returncode == 128 + sig
+    assert "Traceback" not in rest and "KeyboardInterrupt" not in rest, rest[-3000:]
+    if sig == signal.SIGINT:
+        assert "tmcl train: interrupted (continue it with `tmcl resume RUN_DIR`)" in rest
     _, run = only_run(tmp_path)
     assert run.info.status == "KILLED"
     resumed(tmp_path, ray_cluster)

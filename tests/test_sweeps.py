@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import re
 import signal
+import tempfile
 from pathlib import Path
 
 import mlflow
@@ -74,6 +76,9 @@ def test_smoke_ablate_heads_sweep_nests_five_children(tmp_path):
     assert "database is locked" not in out.stdout + out.stderr
     _, alive = psutil.wait_procs(with_marker(str(tmp_path / "mlflow.db")), timeout=30)
     assert not alive, "the sweep's mlflow server outlived it"
+    # its log lived in a private directory (0700), removed with the server
+    logdir = Path(re.search(r"its log, while it runs: (\S+)\)", out.stdout).group(1)).parent
+    assert logdir.parent == Path(tempfile.gettempdir()) and not logdir.exists()
     c, runs = runs_of(tmp_path, "sweep-ablate-heads")
     parents = [r for r in runs if "mlflow.parentRunId" not in r.data.tags]
     children = [r for r in runs if "mlflow.parentRunId" in r.data.tags]

@@ -283,6 +283,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         os.environ.setdefault("TMCL_QUIET", "1")  # workers.tracking.quiet: Ray's and MLflow's INFO lines
     try:
         return args.func(args)
+    except KeyboardInterrupt:  # Ctrl-C: the run is already marked KILLED (workers.driver), and resumable
+        hint = {"train": " (continue it with `tmcl resume RUN_DIR`)", "resume": " (run the same resume again)",
+                "sweep": " (continue it with `tmcl sweep --resume SWEEP_DIR`)"}.get(args.command, "")
+        print(f"tmcl {args.command}: interrupted{hint}", file=sys.stderr)
+        return 130
     except Exception as e:
         names = {c.__name__ for c in type(e).__mro__}
         if names & set(USER_ERRORS):

@@ -254,7 +254,9 @@ def test_divergence_after_a_good_checkpoint_leaves_it_byte_identical(tmp_path, r
     assert run.info.status == "FAILED"
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+# SIGINT in the slow suite: the default suite's 20 minutes are nearly spent
+@pytest.mark.parametrize("sig", [signal.SIGTERM, pytest.param(signal.SIGINT, marks=pytest.mark.slow)],
+                         ids=["SIGTERM", "SIGINT"])
 def test_a_signal_ends_a_run_promptly_and_cleanly_and_it_resumes(tmp_path, reference, ray_cluster, sig):
     """SIGTERM (a scheduler's stop) and SIGINT (Ctrl-C) at a named point: exit 128 + signal with one line and
     no traceback, the run KILLED, nothing left running, and the resumed run is the uninterrupted one."""

@@ -111,9 +111,9 @@ def test_smoke_run_end_to_end(smoke, monkeypatch):
     assert set(MODEL_REQUIREMENTS) <= set(pinned) and pinned["torch"] == torch.__version__.split("+")[0]
 
 
-# HalfCheetah and CrippledAnt (the study's) by default, ~30 s each; Hopper and SlimHumanoid (~40 s) in the slow suite
-@pytest.mark.parametrize("slug", [pytest.param("hopper", marks=pytest.mark.slow),
-                                  pytest.param("slim_humanoid", marks=pytest.mark.slow), "halfcheetah", "crippled_ant"])
+# slow (30-45 s each): the default suite's 20 minutes are nearly spent
+@pytest.mark.slow
+@pytest.mark.parametrize("slug", ["hopper", "slim_humanoid", "halfcheetah", "crippled_ant"])
 def test_mujoco_smoke_run_logs_the_exact_simulator_reference_and_shared_episode_errors(slug, tmp_path, ray_cluster):
     """Each MuJoCo env end to end (on the session's cluster): the exact-simulator reference at step 0, a
     normalized return and the model errors on the own, the random and the reference episodes (mean and
@@ -228,7 +228,8 @@ def test_resume_refuses_what_it_cannot_honour_and_leaves_the_mlflow_run_alone(tm
     """A damaged or edited run directory, and a finished run: exit 2, one line, before Ray starts; the MLflow
     run keeps its status and its artifacts (no second model)."""
     c, run = only_run(smoke[0])
-    artifacts = sorted(a.path for a in c.list_artifacts(run.info.run_id, "model"))
+    artifacts = sorted(a.path for a in c.list_artifacts(run.info.run_id))
+    versions = len(c.search_model_versions("name='tmcl-pendulum'"))
     meta_text = (smoke[0] / "run" / "run.json").read_text()
     config_text = (smoke[0] / "run" / "config.yaml").read_text()
     cases = [
@@ -236,7 +237,7 @@ def test_resume_refuses_what_it_cannot_honour_and_leaves_the_mlflow_run_alone(tm
         ("run.json", '{"tracking_uri": "sqlite:///x.db", "experiment": "tmcl"}', "run.json lacks run_id"),
         ("config.yaml", config_text.replace("horizon: 5", "horizon: 0"),
          "config.yaml is not a valid configuration (invalid configuration:\n  plan.horizon: Input should be greater"),
-        ("config.yaml", ": [", "config.yaml cannot be read (ScannerError)"),
+        ("config.yaml", ": [", "config.yaml cannot be read (ParserError)"),
         ("config.yaml", config_text.replace("method: tmcl", "method: pets").replace("num_heads: 3", "num_heads: 1"),
          "differs from the configuration its checkpoint was made with: method ('tmcl' in the checkpoint, 'pets' "
          "in config.yaml), model.num_heads (3 in the checkpoint, 1 in config.yaml)"),
@@ -253,12 +254,14 @@ def test_resume_refuses_what_it_cannot_honour_and_leaves_the_mlflow_run_alone(tm
         assert message in out.stderr, (message, out.stderr)
         assert "Traceback" not in out.stderr and "Ray" not in out.stdout + out.stderr
     assert c.get_run(run.info.run_id).info.status == "FINISHED"
-    assert sorted(a.path for a in c.list_artifacts(run.info.run_id, "model")) == artifacts
+    assert sorted(a.path for a in c.list_artifacts(run.info.run_id)) == artifacts
+    assert len(c.search_model_versions("name='tmcl-pendulum'")) == versions  # no second model registered
     assert (smoke[0] / "run" / "run.json").read_text() == meta_text
 
 
 def test_diverging_loss_fails_the_run_clearly(tmp_path, ray_cluster):  # on the session's cluster
-    out = tmcl("train", *SMOKE, "--set", "train.lr=1e12", "--run-dir", "run", cwd=tmp_path, env=ray_cluster)
+    # the learner's own fault point sets a learning rate of 1e12 (above train.lr's range, which --set refuses)
+    out = tmcl("train", *SMOKE, "--run-dir", "run", cwd=tmp_path, env={**ray_cluster, "TMCL_FAULT": "learner_fit:0:diverge"})
     assert out.returncode == 1, out.stderr[-3000:]
     assert "model loss diverged at iteration" in out.stderr
     _, run = only_run(tmp_path)

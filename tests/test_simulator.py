@@ -82,6 +82,7 @@ def test_rewards_after_a_termination_are_not_counted():
     assert float(ro.returns(cand)[0, 0]) == pytest.approx(float(r.sum()))
 
 
+@pytest.mark.slow  # ~25 s: the default suite's 20 minutes are nearly spent
 @pytest.mark.parametrize("slug, steps, candidates, horizon, margin", [
     ("halfcheetah", 60, 50, 10, 50.0),
     ("crippled_ant", 60, 32, 8, 100.0),

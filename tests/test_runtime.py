@@ -142,6 +142,11 @@ def test_mujoco_smoke_run_logs_the_exact_simulator_reference_and_shared_episode_
     assert len(list((tmp_path / "cache" / "references").glob("*.json"))) == len(groups)
     assert len(list((tmp_path / "cache" / "references").glob("*.pt"))) == len(groups)
     assert run.data.tags["video"].startswith("video/test_episode.gif"), run.data.tags["video"]
+    if slug == "crippled_ant":  # the errors' training scale saw every training leg: none of their joints is still
+        scale = np.asarray(torch.load(tmp_path / "run" / "checkpoints" / "final.pt", weights_only=True)
+                           ["references"]["scale"]["train"])
+        joints = scale[[*range(7, 15), *range(21, 29)]]  # the 8 leg joints' angles and velocities
+        assert (joints > 0.05 * np.median(joints)).all(), joints
 
 
 @pytest.mark.parametrize(

@@ -97,7 +97,6 @@ def test_exact_simulator_mpc_beats_random_actions_on_every_test_group(slug, step
         seeds = list(range(len(group)))
         agent = SimulatorAgent(envs, spec, cfg, Noise(torch.Generator().manual_seed(0)), threads=2)
         planned, _ = collect(envs, seeds, agent, episode_len=steps)
-        agent.close()
         random, _ = collect(envs, seeds, None, episode_len=steps)
         for p, r in zip(planned, random, strict=True):
             assert p.ret > r.ret + margin, (slug, g, p.param, p.ret, r.ret)

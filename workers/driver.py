@@ -30,6 +30,8 @@ from . import resources as res
 from .tracking import Tracker
 
 MAX_WORKER_RESTARTS = 5
+# random episodes per training parameter (at least) behind the model errors' training scale
+SCALE_EPISODES_PER_PARAM = 2
 # how long the actors may wait to be scheduled (an autoscaling cluster starts nodes on demand)
 ACTOR_START_TIMEOUT_S = float(os.environ.get("TMCL_ACTOR_START_TIMEOUT", 900))
 
@@ -314,7 +316,12 @@ class Experiment:
             out["random"].append(float(np.mean([float(np.sum(e["reward"])) for e in eps])))
             out["scale"]["test"].append(delta_scale([e["obs"] for e in eps]).tolist())
             out["episodes"]["random"].append([_tensors(e) for e in eps])
-        eps, _ = self.collect("reference", "train", None, n, 0, True, -1, None)
+        # the training scale from every training parameter in turn: a random draw of few episodes can miss
+        # one, and the dimensions only it moves then get a near-zero scale (CrippledAnt's legs)
+        train = self.spec.train_params
+        params = [float(train[i % len(train)]) for i in range(max(n, SCALE_EPISODES_PER_PARAM * len(train)))]
+        seeds = episode_seeds(self.cfg.seed, 0, "reference", 0, len(params))
+        eps = self._on_worker(0, lambda w: w.random_episodes.remote(params, seeds))
         out["scale"]["train"] = delta_scale([e["obs"] for e in eps]).tolist()
         for g in groups if self.cfg.run.exact_reference else ():
             ref = self._true_dynamics_reference(g, n)

@@ -142,6 +142,16 @@ class RolloutWorker:
         return {"returns": [ep.ret for ep in episodes],
                 "episodes": [{"obs": torch.from_numpy(ep.obs), "act": torch.from_numpy(ep.act)} for ep in episodes]}
 
+    def random_episodes(self, params: list[float], seeds: list[int]) -> list[dict]:
+        """Uniformly random episodes, episode i on parameter ``params[i]`` from reset seed ``seeds[i]``."""
+        envs = [tenvs.make(self.cfg.env, params=(p,)) for p in params]
+        try:
+            episodes, _ = collect(envs, seeds, None, episode_len=self.cfg.run.episode_len)
+        finally:
+            for env in envs:
+                env.close()
+        return [ep.to_dict() for ep in episodes]
+
     def model_errors(self, episodes: list[dict], noise_seed: int, weights_version: int, weights: dict | None,
                      steps: tuple[int, ...]) -> dict:
         """The model's k-step errors (``tmcl.planning.model_error``, as sums) on given episodes ({"obs",

@@ -119,6 +119,3 @@ class SimulatorAgent:
         plan = optimize(self.rollout.returns, self.prev_plan, self.cfg, self.noise)
         self.prev_plan = torch.cat([plan[:, 1:], torch.zeros_like(plan[:, :1])], 1)
         return plan[:, 0].clamp(-1.0, 1.0).numpy()
-
-    def close(self) -> None:
-        mj_rollout.shutdown_persistent_pool()

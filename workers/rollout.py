@@ -132,25 +132,25 @@ class RolloutWorker:
         the env's torch physics, or the MuJoCo simulator on this worker's threads): episode i on parameter
         ``params[i]`` from reset seed ``seeds[i]``, all planned in one batch. ``{"returns": [...],
         "episodes": [{"obs", "act"}, ...]}``."""
-        envs = [tenvs.make(self.cfg.env, params=(p,)) for p in params]
-        agent = reference_agent(self.cfg, envs, params, noise_seed, self.device, self.threads)
-        try:
-            episodes, _ = collect(envs, seeds, agent, episode_len=self.cfg.run.episode_len)
-        finally:
-            for env in envs:
-                env.close()
+        episodes = self._pinned(params, seeds, lambda envs: reference_agent(
+            self.cfg, envs, params, noise_seed, self.device, self.threads))
         return {"returns": [ep.ret for ep in episodes],
                 "episodes": [{"obs": torch.from_numpy(ep.obs), "act": torch.from_numpy(ep.act)} for ep in episodes]}
 
     def random_episodes(self, params: list[float], seeds: list[int]) -> list[dict]:
         """Uniformly random episodes, episode i on parameter ``params[i]`` from reset seed ``seeds[i]``."""
+        return [ep.to_dict() for ep in self._pinned(params, seeds, lambda envs: None)]
+
+    def _pinned(self, params: list[float], seeds: list[int], make_agent_for) -> list:
+        """One episode per parameter, each on an env pinned to it, all in one batch; the agent is
+        ``make_agent_for(envs)`` (None: uniformly random actions)."""
         envs = [tenvs.make(self.cfg.env, params=(p,)) for p in params]
         try:
-            episodes, _ = collect(envs, seeds, None, episode_len=self.cfg.run.episode_len)
+            episodes, _ = collect(envs, seeds, make_agent_for(envs), episode_len=self.cfg.run.episode_len)
         finally:
             for env in envs:
                 env.close()
-        return [ep.to_dict() for ep in episodes]
+        return episodes
 
     def model_errors(self, episodes: list[dict], noise_seed: int, weights_version: int, weights: dict | None,
                      steps: tuple[int, ...]) -> dict:

@@ -307,12 +307,34 @@ def _fault_callbacks() -> list:
     return [AfterTrial()]
 
 
+def check_trusted(path: Path) -> None:
+    """Resuming unpickles Tune's state from ``path``: refuse a local sweep directory with anything in it
+    that another user wrote or can write (owned by another user than you or root, or writable by every
+    user), naming it and the fix. Group write is accepted (a umask of 002 gives it): share the group only
+    with whom you trust. A remote storage URI's trust is its bucket's access policy (docs/cluster.md)."""
+    import stat
+
+    uid = os.getuid()
+    for p in (path, *path.rglob("*")):
+        st = p.lstat()
+        if st.st_uid not in (uid, 0):
+            raise ConfigError(f"refusing to resume {path}: {p} belongs to uid {st.st_uid}, not to you (uid {uid}); "
+                              "resuming unpickles the sweep's Tune state, so resume only a directory that only you "
+                              "(or root) wrote")
+        if st.st_mode & stat.S_IWOTH and not stat.S_ISLNK(st.st_mode):
+            raise ConfigError(f"refusing to resume {path}: {p} is writable by every user (mode "
+                              f"{stat.filemode(st.st_mode)}); resuming unpickles the sweep's Tune state. If you trust "
+                              f"what is there: chmod -R o-w {path}")
+
+
 def resume_sweep(path: str | os.PathLike, max_failures: int = 2) -> SweepResult:
     """Continue an interrupted sweep; finished trials are kept, not rerun."""
     from ray import tune
 
     provenance.tags()  # while the working directory exists
     path = str(path) if "://" in str(path) else str(Path(path).resolve())
+    if "://" not in path and Path(path).is_dir():
+        check_trusted(Path(path))
     meta = read_state(path)
     if meta is None or not tune.Tuner.can_restore(path):
         raise ConfigError(f"{path} is not a sweep directory that can be resumed (no {STATE_FILE} / Tune state)")

@@ -76,23 +76,16 @@ def test_smoke_run_end_to_end(smoke, monkeypatch):
     for k, v in model.state_dict().items():
         assert torch.equal(v, learner.model.state_dict()[k]), k
     ExperimentConfig.model_validate(state["config"])
-    # the MLflow model: loads with mlflow.pytorch and predicts what the saved model predicts
-    import mlflow.pytorch
+    # the MLflow model (tmcl flavor): loads by run and by registry without unpickling
+    from workers.model_flavor import load_model
 
-    # runs:/ and models:/ resolve against the current tracking URI: this store's, then back (set_tracking_uri
-    # exports MLFLOW_TRACKING_URI, which monkeypatch takes back after the test)
-    before = mlflow.get_tracking_uri()
+    # runs:/ and models:/ resolve against the current tracking URI (MLFLOW_TRACKING_URI)
     monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlflow.db'}")
-    mlflow.set_tracking_uri(f"sqlite:///{tmp_path / 'mlflow.db'}")
-    try:
-        loaded_models = [mlflow.pytorch.load_model(u) for u in (f"runs:/{run.info.run_id}/model",
-                                                                  "models:/tmcl-pendulum/1")]
-        import mlflow.pyfunc
+    loaded_models = [load_model(u) for u in (f"runs:/{run.info.run_id}/model", "models:/tmcl-pendulum/1")]
+    import mlflow.pyfunc
 
-        with open(mlflow.pyfunc.get_model_dependencies(f"runs:/{run.info.run_id}/model")) as f:
-            reqs_text = f.read()
-    finally:
-        mlflow.set_tracking_uri(before)
+    with open(mlflow.pyfunc.get_model_dependencies(f"runs:/{run.info.run_id}/model")) as f:
+        reqs_text = f.read()
     for loaded in loaded_models:
         assert isinstance(loaded, DynamicsEnsemble)
         n, k = 4, loaded.context_len
@@ -103,7 +96,7 @@ def test_smoke_run_end_to_end(smoke, monkeypatch):
             want = model.predict(obs, act, model.encode_context(*hist))
         assert all(torch.equal(g, w) for g, w in zip(got, want, strict=True))
         assert got[0].shape == (loaded.ensemble_size, 3, n, loaded.obs_dim)  # every head
-    assert "its model:  mlflow.pytorch.load_model('runs:/" in out.stdout
+    assert "its model:  workers.model_flavor.load_model('runs:/" in out.stdout
     # its pip requirements: what loading it imports, pinned to this machine's versions
     from workers.tracking import MODEL_REQUIREMENTS
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 import signal
 import tempfile
@@ -59,6 +60,28 @@ def test_bad_sweeps_fail_before_ray_starts(tmp_path, args, message):
     assert out.returncode == 2, out.stderr
     assert message in out.stderr
     assert "Ray" not in out.stdout + out.stderr and not (tmp_path / "mlflow.db").exists()
+
+
+def test_resume_refuses_a_sweep_directory_others_could_have_written(tmp_path):
+    """Resuming unpickles Tune's state: a file there writable by every user (or, as root can arrange, owned
+    by another user) is refused before Ray starts or anything is read."""
+    sweep = tmp_path / "sweep"
+    (sweep / "trial").mkdir(parents=True)
+    planted = sweep / "trial" / "tuner.pkl"
+    planted.write_bytes(b"not read")
+    planted.chmod(0o666)
+    out = tmcl("sweep", "--resume", str(sweep), cwd=tmp_path, timeout=60)
+    assert out.returncode == 2, out.stderr
+    assert f"{planted} is writable by every user" in out.stderr and "chmod -R o-w" in out.stderr
+    assert "Traceback" not in out.stderr and "Ray" not in out.stdout + out.stderr
+    planted.chmod(0o644)
+    if os.geteuid() == 0:  # only root can give a file away
+        os.chown(planted, 65534, 65534)
+        out = tmcl("sweep", "--resume", str(sweep), cwd=tmp_path, timeout=60)
+        assert out.returncode == 2 and f"{planted} belongs to uid 65534" in out.stderr, out.stderr
+        os.chown(planted, 0, 0)
+    out = tmcl("sweep", "--resume", str(sweep), cwd=tmp_path, timeout=60)  # trusted, but no sweep there
+    assert out.returncode == 2 and "is not a sweep directory that can be resumed" in out.stderr, out.stderr
 
 
 def test_plan_refuses_bad_values():

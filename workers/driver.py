@@ -564,7 +564,7 @@ class Experiment:
         model = model_from_state(self.ray.get(self.learner.model_state.remote()))
         model.save(model_path)
         self.tracker.artifact(model_path, "model")  # the state file (the model class's load), beside:
-        self.tracker.pytorch_model(model.eval(), "model", self.register_model)  # mlflow.pytorch.load_model
+        self.tracker.model(model, "model", self.register_model)  # workers.model_flavor.load_model
         ckpt.atomic_write_text(self.run_dir / "returns.csv", returns_frame(history).to_csv(index=False))
         self._video()
 

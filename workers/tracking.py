@@ -233,18 +233,16 @@ class Tracker:
     def artifact(self, local: str | os.PathLike, folder: str | None = None) -> None:
         self.mlflow.log_artifact(str(local), folder)
 
-    def pytorch_model(self, model, name: str = "model", registered_name: str | None = None) -> str:
-        """``model`` as an MLflow PyTorch model of this run (``runs:/<run id>/<name>``), with the ``tmcl``
-        package bundled so that it loads where tmcl is not installed; registered in the model registry
-        as ``registered_name`` when given. Returns the model URI."""
-        import mlflow.pytorch
+    def model(self, model, name: str = "model", registered_name: str | None = None) -> str:
+        """``model`` as an MLflow model of this run (``runs:/<run id>/<name>``) in the ``tmcl`` flavor
+        (``workers.model_flavor``: its state only, loaded without unpickling); registered in the model
+        registry as ``registered_name`` when given. Returns the model URI."""
+        from mlflow.models import Model
 
-        from . import provenance
+        from . import model_flavor
 
-        info = mlflow.pytorch.log_model(
-            model, name=name, serialization_format="pickle", code_paths=[str(provenance.package_dir())],
-            registered_model_name=registered_name, pip_requirements=model_requirements(),
-        )
+        info = Model.log(None, name=name, flavor=model_flavor, model=model, registered_model_name=registered_name,
+                         requirements=model_requirements())
         return info.model_uri
 
     def csv(self, frame, path: str) -> None:
@@ -257,15 +255,14 @@ class Tracker:
             self.mlflow.end_run(status=status)
 
 
-# what loading a run's model imports: the bundled tmcl package's own dependencies, and the pickle format's
-MODEL_REQUIREMENTS = ("torch", "numpy", "pydantic", "gymnasium", "mujoco", "cloudpickle")
+# what loading a run's model imports: tmcl's own dependencies (tmcl itself is installed from this project)
+MODEL_REQUIREMENTS = ("torch", "numpy", "pydantic", "gymnasium", "mujoco")
 
 
 def model_requirements() -> list[str]:
     """The logged model's pip requirements, pinned to the versions installed here (torch without a local
     label such as ``+cpu``: each machine takes its own build). Given explicitly, MLflow skips inferring them,
-    which loads the model in a subprocess (~6 s per run on these machines) and missed gymnasium and mujoco,
-    which the bundled tmcl package imports."""
+    which would load the model in a subprocess."""
     from importlib.metadata import version
 
     return [f"{name}=={version(name).split('+')[0]}" for name in MODEL_REQUIREMENTS]

@@ -115,7 +115,7 @@ def _summary(summary) -> None:
     from workers.tracking import masked
 
     print(f"browse it:  mlflow ui --backend-store-uri {masked(summary.tracking_uri)}")
-    print(f"its model:  mlflow.pytorch.load_model('runs:/{summary.run_id}/model')  (the ensemble's: model(obs, act, context); GrBAL's, ReBAL's, PEARL's: docs/baselines.md)")
+    print(f"its model:  workers.model_flavor.load_model('runs:/{summary.run_id}/model')  (the ensemble's: model(obs, act, context); GrBAL's, ReBAL's, PEARL's: docs/baselines.md)")
     print(f"report: tmcl report --runs {summary.run_id} --tracking-uri {masked(summary.tracking_uri)} --out reports/{summary.run_id}")
 
 

@@ -55,6 +55,20 @@ class Sweep:
     summary: str
     variants: tuple[Variant, ...]
 
+    def only(self, names: list[str] | None) -> Sweep:
+        """This sweep restricted to the variants named (by ``short``, as `tmcl sweep --list` shows them), in
+        the sweep's order; None or empty: all of them. An unknown name is refused with the known ones."""
+        if not names:
+            return self
+        from tmcl.config import ConfigError
+
+        known = [v.short for v in self.variants]
+        unknown = [n for n in names if n not in known]
+        if unknown:
+            raise ConfigError(f"--only {', '.join(unknown)}: sweep {self.name!r} has no such variant "
+                              f"(its variants: {', '.join(known)})")
+        return Sweep(self.name, self.summary, tuple(v for v in self.variants if v.short in names))
+
     @property
     def swept_keys(self) -> tuple[str, ...]:
         keys: list[str] = []

@@ -26,7 +26,15 @@ from tmcl.config import ConfigError, ExperimentConfig
 from workers import checkpoint as ckpt
 from workers import faults, provenance
 from workers import resources as res
-from workers.tracking import Tracker, TrackingError, check_reachable, resolve_uri
+from workers.tracking import (
+    Tracker,
+    TrackingError,
+    check_reachable,
+    has_password,
+    resolve_uri,
+    with_password,
+    without_password,
+)
 
 from .registry import Sweep, get
 
@@ -98,7 +106,7 @@ def run_trial(param: dict[str, Any], plan: dict[str, dict[str, Any]], tracking: 
 
     config = plan[trial_key(param["env"], param["variant"], param["seed"])]
     cfg = ExperimentConfig.model_validate(config["cfg"])
-    trial_dir = Path(tempfile.mkdtemp(prefix="tmcl-trial-"))
+    trial_dir = Path(tempfile.mkdtemp(prefix=trial_dir_prefix(tracking["parent_run_id"])))
     run_dir = trial_dir / "run"
     tracker = Tracker(tracking["uri"], tracking["experiment"])
     state = None
@@ -126,6 +134,9 @@ def run_trial(param: dict[str, Any], plan: dict[str, dict[str, Any]], tracking: 
     exp = Experiment(cfg, run_dir, tracker, resources, progress=False, placement_group=group)
     try:
         exp.run(state, on_iteration=report)
+    except SystemExit:  # tune.report's way of ending a trial that Tune stops (an interrupted sweep)
+        tracker.end("KILLED")
+        raise
     except BaseException:
         tracker.end("FAILED")
         raise
@@ -234,13 +245,14 @@ def run_sweep(
     max_concurrent: int = 0,
     storage_path: str | None = None,
     max_failures: int = 2,
+    only: list[str] | None = None,
 ) -> SweepResult:
     """Run a registered sweep from scratch."""
     faults.active()  # a malformed TMCL_FAULT is refused before anything starts
     provenance.tags()  # while the working directory exists (see there)
     if max_concurrent < 0:
         raise ConfigError(f"--max-concurrent={max_concurrent} must be >= 1 (or 0: as resources allow)")
-    sweep = get(name)
+    sweep = get(name).only(only)
     trials = plan_trials(sweep, envs, preset, seeds, list(overrides or []))
     uri = resolve_uri(tracking_uri)
     check_reachable(uri)
@@ -254,7 +266,8 @@ def run_sweep(
     init_ray()
     check_store(uri, res.cluster_info())
     meta = {"sweep": name, "envs": envs, "preset": preset, "seeds": seeds, "overrides": list(overrides or []),
-            "tracking_uri": uri, "experiment": experiment, "trials": len(trials), "max_concurrent": max_concurrent}
+            "tracking_uri": without_password(uri), "tracking_password": has_password(uri), "experiment": experiment, "trials": len(trials), "max_concurrent": max_concurrent,
+            "only": list(only or [])}
     group = placement(trials, max_concurrent)  # refuses what the cluster lacks: no run yet
     with one_writer(uri) as writer:
         tracker = Tracker(writer, experiment)
@@ -327,8 +340,9 @@ def check_trusted(path: Path) -> None:
                               f"what is there: chmod -R o-w {path}")
 
 
-def resume_sweep(path: str | os.PathLike, max_failures: int = 2) -> SweepResult:
-    """Continue an interrupted sweep; finished trials are kept, not rerun."""
+def resume_sweep(path: str | os.PathLike, max_failures: int = 2, tracking_uri: str | None = None) -> SweepResult:
+    """Continue an interrupted sweep; finished trials are kept, not rerun. ``tracking_uri``: its store with
+    the password that the sweep's state file does not hold (else from the environment)."""
     from ray import tune
 
     provenance.tags()  # while the working directory exists
@@ -338,13 +352,14 @@ def resume_sweep(path: str | os.PathLike, max_failures: int = 2) -> SweepResult:
     meta = read_state(path)
     if meta is None or not tune.Tuner.can_restore(path):
         raise ConfigError(f"{path} is not a sweep directory that can be resumed (no {STATE_FILE} / Tune state)")
-    check_reachable(meta["tracking_uri"])
+    uri = meta["tracking_uri"] = with_password(meta["tracking_uri"], bool(meta.get("tracking_password")), tracking_uri)
+    check_reachable(uri)
     from workers.driver import init_ray
 
     init_ray()
-    check_store(meta["tracking_uri"], res.cluster_info())
+    check_store(uri, res.cluster_info())
     # the same trials as the interrupted sweep: its --set overrides are in its state file
-    trials = plan_trials(get(meta["sweep"]), meta["envs"], meta["preset"], meta["seeds"], meta.get("overrides", []))
+    trials = plan_trials(get(meta["sweep"]).only(meta.get("only")), meta["envs"], meta["preset"], meta["seeds"], meta.get("overrides", []))
     group = placement(trials, meta.get("max_concurrent", 0))
     with one_writer(meta["tracking_uri"]) as writer:
         tracking = {"uri": writer, "experiment": meta["experiment"], "sweep": meta["sweep"],
@@ -354,12 +369,66 @@ def resume_sweep(path: str | os.PathLike, max_failures: int = 2) -> SweepResult:
         return _finish(tuner, path, meta, tracker, trials)
 
 
+class SweepInterrupted(Exception):
+    """Ctrl-C (SIGINT) or SIGTERM ended the sweep: its state is saved, the parent run and the interrupted
+    trials' runs are KILLED; ``tmcl sweep --resume <path>`` finishes it."""
+
+    def __init__(self, path: str, signum: int):
+        super().__init__(f"interrupted; continue it with `tmcl sweep --resume {path}`")
+        self.path, self.signum = path, signum
+
+
+def trial_dir_prefix(parent_run_id: str) -> str:
+    """A trial's run directory is a temp directory named by its sweep, so that the sweep removes on every
+    node what the trials it stopped (or Ray killed) could not."""
+    return f"tmcl-trial-{parent_run_id}-"
+
+
 def _finish(tuner, path: str, meta: dict[str, Any], tracker: Tracker, trials: list[dict[str, Any]]) -> SweepResult:
+    """Run ``tuner`` to its end, or to an interruption: the first Ctrl-C (or a SIGTERM, passed on as one) lets
+    Tune stop the trials and save its state; then the trials that were stopped, and the parent, are ended
+    KILLED (finished trials untouched), every node's trial temp dirs removed, and SweepInterrupted raised.
+    A second Ctrl-C skips Tune's saving step and is handled the same way."""
+    import signal
+
+    from workers.driver import threading_is_main
+
     # Under `ray job submit` the working directory is Ray's unpacked copy of the upload, which Ray may
     # delete once the trials' actors end; Tune then fails on os.getcwd(). Every path here is absolute.
     os.chdir(path if "://" not in path else tempfile.gettempdir())
-    results = tuner.fit()
+    received: list[int] = []
+
+    def on_term(signum, frame):  # Tune handles SIGINT gracefully (while fit runs); SIGTERM the same way
+        received.append(signum)
+        handler = signal.getsignal(signal.SIGINT)
+        if callable(handler) and handler is not signal.default_int_handler:
+            handler(signal.SIGINT, frame)
+        else:
+            raise KeyboardInterrupt
+
+    main_thread = threading_is_main()
+    previous = signal.signal(signal.SIGTERM, on_term) if main_thread else None
     plan = {t["key"]: t for t in trials}
+    try:
+        results = tuner.fit()
+        # Tune ends the trials it stops on Ctrl-C as TERMINATED and never creates those not yet started:
+        # the sweep was interrupted when a trial neither failed nor reached its last iteration
+        ended = [r for r in results if r.config]
+        complete = [r for r in ended if r.error is not None or (r.metrics or {}).get("iteration") == plan[
+            trial_key(r.config["env"], r.config["variant"], r.config["seed"])]["cfg"]["run"]["iterations"] - 1]
+        interrupted = bool(received) or len(complete) < len(trials)
+    except KeyboardInterrupt:
+        results, interrupted = None, True
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
+        remove_trial_dirs(meta["parent_run_id"])
+    if interrupted:
+        signum = received[0] if received else signal.SIGINT
+        tracker.end_children(meta["parent_run_id"], "KILLED")
+        tracker.client.set_tag(meta["parent_run_id"], "interrupted", signal.Signals(signum).name)
+        tracker.client.set_terminated(meta["parent_run_id"], "KILLED")
+        raise SweepInterrupted(path, signum)
     rows = []
     for r in results:
         c = r.config
@@ -376,6 +445,32 @@ def _finish(tuner, path: str, meta: dict[str, Any], tracker: Tracker, trials: li
     tracker.log_to(meta["parent_run_id"], {"summary.csv": table, "trials.csv": trials_frame}, status)
     return SweepResult(Path(path) if "://" not in path else path, meta["parent_run_id"], table, trials_frame,
                        meta["tracking_uri"])
+
+
+def remove_trial_dirs(parent_run_id: str, timeout_s: float = 30.0) -> None:
+    """Remove this sweep's trial temp dirs on every live node of the cluster (one zero-CPU task pinned to
+    each): those of trials stopped or killed before their own cleanup ran."""
+    import ray
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+    if not ray.is_initialized():
+        return
+    remove = ray.remote(num_cpus=0, max_retries=0)(_remove_local_trial_dirs)
+    refs = [remove.options(scheduling_strategy=NodeAffinitySchedulingStrategy(n["NodeID"], soft=False)).remote(
+        trial_dir_prefix(parent_run_id)) for n in ray.nodes() if n.get("Alive")]
+    try:
+        ray.get(refs, timeout=timeout_s)
+    except Exception:  # noqa: BLE001 - a node that died meanwhile keeps its temp dir; nothing else to do
+        pass
+
+
+def _remove_local_trial_dirs(prefix: str) -> int:
+    import glob
+
+    found = glob.glob(os.path.join(tempfile.gettempdir(), glob.escape(prefix) + "*"))
+    for d in found:
+        shutil.rmtree(d, ignore_errors=True)
+    return len(found)
 
 
 def summarize(trials: pd.DataFrame) -> pd.DataFrame:

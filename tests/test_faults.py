@@ -136,6 +136,30 @@ def test_run_killed_before_its_first_checkpoint_resumes_from_scratch_in_the_same
     assert_same_run(reference, tmp_path)
 
 
+@pytest.mark.slow  # kept out of the default suite's 20 minutes
+@pytest.mark.parametrize("point", ["before_mlflow_run", "after_mlflow_run"])
+def test_a_run_killed_as_its_mlflow_run_starts_is_resumable(tmp_path, reference, ray_cluster, point):
+    """run.json comes first, with the run's identity: killed before its MLflow run exists, the resume creates
+    it; killed once it exists but before run.json names it, the resume finds it by its identity tag. Either
+    way one MLflow run, ending as the uninterrupted one does."""
+    import json
+
+    killed_run(tmp_path, f"{point}:0", env=ray_cluster)
+    meta = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert meta["run_id"] is None and meta["identity"]
+    c = client(tmp_path)
+    exp = c.get_experiment_by_name("tmcl")
+    runs = [] if exp is None else c.search_runs([exp.experiment_id])
+    if point == "before_mlflow_run":
+        assert not runs
+    else:
+        assert [(r.info.status, r.data.tags["tmcl.identity"]) for r in runs] == [("RUNNING", meta["identity"])]
+    out = resumed(tmp_path, ray_cluster)
+    assert ("before its MLflow run existed" if point == "before_mlflow_run" else "as its MLflow run") in out
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["run_id"] == only_run(tmp_path)[1].info.run_id
+    assert_same_run(reference, tmp_path)
+
+
 @pytest.mark.slow  # kept out of the default suite's 20 minutes; the slow resume matrix has this point too
 def test_kill_in_the_middle_of_a_checkpoint_write(tmp_path, reference, ray_cluster):
     killed_run(tmp_path, "mid_checkpoint:1", env=ray_cluster)

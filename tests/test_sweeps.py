@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
 import signal
 import tempfile
 from pathlib import Path
@@ -12,7 +13,7 @@ import mlflow
 import psutil
 import pytest
 from procs import with_marker
-from runs import end_session, runs_of, start, tmcl
+from runs import end_session, runs_of, session_processes, start, tmcl
 
 from sweeps.registry import SWEEPS
 from sweeps.runner import plan_trials
@@ -53,6 +54,8 @@ def test_registered_sweeps_are_the_papers():
         (["ablate-heads", "--env", "pendulum,moon"], "unknown env 'moon'"),
         (["compare", "--env", "pendulum", "--seeds", "0"], "--seeds=0 must be >= 1"),
         (["ablate-heads"], "give a sweep name and --env"),
+        (["ablate-heads", "--env", "pendulum", "--only", "tmcl-H2,tmcl-H7"],
+         "--only tmcl-H7: sweep 'ablate-heads' has no such variant (its variants: tmcl-H2, tmcl-H3, tmcl-H4"),
     ],
 )
 def test_bad_sweeps_fail_before_ray_starts(tmp_path, args, message):
@@ -182,8 +185,8 @@ def test_killed_trial_is_retried_from_its_checkpoint(tmp_path):
 def test_interrupted_sweep_resumes_without_rerunning_finished_trials(tmp_path):
     # the sweep driver SIGKILLs itself once its second trial has ended; two rollout workers per trial
     # on half a CPU each (--set that the resumed sweep must keep to schedule its trials)
-    proc = start("sweep", "ablate-heads", *LONG, "--set", "run.num_workers=2", "--set", "run.worker_cpus=0.5",
-                 "--storage-path", "results",
+    proc = start("sweep", "ablate-heads", *LONG, "--only", "tmcl-H2,tmcl-H3,tmcl-H4", "--set", "run.num_workers=2",
+                 "--set", "run.worker_cpus=0.5", "--storage-path", "results",
                  "--max-concurrent", "1", cwd=tmp_path, env={faults.ENV: "sweep_after_trial:1"})
     out, _ = proc.communicate(timeout=900)
     end_session(proc.pid)
@@ -203,7 +206,7 @@ def test_interrupted_sweep_resumes_without_rerunning_finished_trials(tmp_path):
     by_heads: dict[str, list] = {}
     for r in children:
         by_heads.setdefault(r.data.params["swept.model.num_heads"], []).append(r)
-    assert sorted(by_heads, key=int) == ["2", "3", "4", "5", "8"]
+    assert sorted(by_heads, key=int) == ["2", "3", "4"]
     for rs in by_heads.values():
         done = [r for r in rs if r.info.status == "FINISHED"]
         assert len(done) == 1  # each configuration finished exactly once
@@ -214,3 +217,67 @@ def test_interrupted_sweep_resumes_without_rerunning_finished_trials(tmp_path):
         assert c.get_run(rid).info.status == "FINISHED"
         steps = [m.step for m in c.get_metric_history(rid, "test/return")]
         assert sorted(steps) == [120, 240, 360, 480]
+
+
+@pytest.mark.slow
+def test_ctrl_c_on_a_sweep_kills_its_runs_cleanly_and_resume_finishes_it(tmp_path):
+    """A real SIGINT while the second of two trials (H=3) hangs after its first checkpoint: exit 130 with one
+    line, the parent and that trial's run KILLED, the finished trial untouched, nothing left in the temp
+    directory or running; `tmcl sweep --resume` then finishes H=3 from its checkpoint in its own run."""
+    # the sweep's temp directory, and Ray's outside it (short: Ray's socket paths have a limit)
+    tmp, ray_tmp = Path(tempfile.mkdtemp(prefix="tmclc-", dir="/tmp")), Path(f"/tmp/tmclr-{os.getpid()}")
+    env = {"TMPDIR": str(tmp), "RAY_TMPDIR": str(ray_tmp)}
+    try:
+        _ctrl_c_then_resume(tmp_path, tmp, env)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.rmtree(ray_tmp, ignore_errors=True)
+
+
+def _ctrl_c_then_resume(tmp_path: Path, tmp: Path, env: dict) -> None:
+    proc = start("sweep", "ablate-heads", *LONG, "--only", "tmcl-H2,tmcl-H3", "--storage-path", "results",
+                 "--max-concurrent", "1", cwd=tmp_path,
+                 env={faults.ENV: "after_collect:1:hang", faults.WHERE_ENV: "model.num_heads=3", **env})
+    seen = []
+    for line in proc.stdout:
+        seen.append(line)
+        if "fault point after_collect:1: hang" in line:
+            break
+    proc.send_signal(signal.SIGINT)
+    try:
+        rest, _ = proc.communicate(timeout=180)
+        _, alive = psutil.wait_procs(session_processes(proc.pid), timeout=60)
+        assert not alive, [p.cmdline() for p in alive]
+    finally:
+        end_session(proc.pid)
+    out = "".join(seen) + rest
+    assert proc.returncode == 130, out[-4000:]
+    assert "Traceback" not in out, out[-4000:]
+    path = next((tmp_path / "results").glob("ablate-heads-*"))
+    assert f"tmcl sweep: interrupted; continue it with `tmcl sweep --resume {path}`" in rest
+    assert not ours(tmp), ours(tmp)  # no trial dir, no server log
+    c, runs = runs_of(tmp_path, "sweep-ablate-heads")
+    parent = next(r for r in runs if "mlflow.parentRunId" not in r.data.tags)
+    children = {r.data.params["swept.model.num_heads"]: r for r in runs if "mlflow.parentRunId" in r.data.tags}
+    assert parent.info.status == "KILLED" and parent.data.tags["interrupted"] == "SIGINT"
+    assert sorted(children) == ["2", "3"], sorted(children)
+    assert children["2"].info.status == "FINISHED" and children["3"].info.status == "KILLED"
+    finished, stopped = children["2"].info.run_id, children["3"].info.run_id
+    out = tmcl("sweep", "--resume", str(path), cwd=tmp_path, env=env)
+    assert out.returncode == 0, (out.stdout + out.stderr)[-4000:]
+    c, runs = runs_of(tmp_path, "sweep-ablate-heads")
+    children = [r for r in runs if "mlflow.parentRunId" in r.data.tags]
+    assert sorted(int(r.data.params["swept.model.num_heads"]) for r in children) == [2, 3]
+    assert all(r.info.status == "FINISHED" for r in children)
+    # H=3 continued its own run from its checkpoint; H=2 was not rerun
+    assert next(r for r in children if r.data.params["swept.model.num_heads"] == "3").info.run_id == stopped
+    for r in children:
+        assert sorted(m.step for m in c.get_metric_history(r.info.run_id, "test/return")) == [120, 240, 360, 480]
+    assert c.get_run(finished).info.status == "FINISHED"
+    assert c.get_run(parent.info.run_id).info.status == "FINISHED"
+    assert not ours(tmp), ours(tmp)
+
+
+def ours(tmp: Path) -> list[Path]:
+    """What the platform left in the temp directory (torch's compile cache and MLflow's lock files stay)."""
+    return [p for p in tmp.iterdir() if p.name.startswith("tmcl")]

@@ -136,6 +136,7 @@ class Experiment:
 
         self.ray = ray
         self.cfg, self.run_dir, self.tracker = cfg, Path(run_dir), tracker
+        faults.set_config(cfg.flat())
         self.progress = progress
         self.spec = tenvs.spec(cfg.env)
         self.restarts = 0
@@ -697,12 +698,35 @@ def train(
             **provenance.tags(), **(extra_tags or {})}
     run_dir.mkdir(parents=True, exist_ok=True)
     ckpt.atomic_write_text(run_dir / "config.yaml", cfg.to_yaml())
-    tracker.start(cfg.run_name, tags, cfg.flat(), cfg.to_yaml(), parent_run_id=parent_run_id)
-    meta = {"tracking_uri": uri, "experiment": experiment, "run_id": tracker.run_id}
+    # the run's identity before its MLflow run: a kill between the two leaves a run directory that
+    # `tmcl resume` completes (it finds the MLflow run by the identity tag, or creates it)
+    import uuid
+
+    from .tracking import has_password, without_password
+
+    # no password in files: a resume takes it from the environment or --tracking-uri (tracking.with_password)
+    meta = {"tracking_uri": without_password(uri), "tracking_password": has_password(uri), "experiment": experiment,
+            "run_id": None, "identity": uuid.uuid4().hex, "tags": tags, "parent_run_id": parent_run_id}
     if register_model:
         meta["register_model"] = register_model
     ckpt.atomic_write_text(run_dir / "run.json", json.dumps(meta, indent=2))
+    faults.hit("before_mlflow_run", 0)
+    _open_run(tracker, cfg, run_dir, meta)
     return _drive(cfg, run_dir, tracker, None, progress, resources, register_model=register_model)
+
+
+IDENTITY_TAG = "tmcl.identity"
+
+
+def _open_run(tracker: Tracker, cfg: ExperimentConfig, run_dir: Path, meta: dict[str, Any]) -> None:
+    """Create the MLflow run that run.json announces (tagged with its identity), then record its id there."""
+    import json
+
+    tracker.start(cfg.run_name, {**meta["tags"], IDENTITY_TAG: meta["identity"]}, cfg.flat(), cfg.to_yaml(),
+                  parent_run_id=meta.get("parent_run_id"))
+    faults.hit("after_mlflow_run", 0)
+    meta["run_id"] = tracker.run_id
+    ckpt.atomic_write_text(run_dir / "run.json", json.dumps(meta, indent=2))
 
 
 def check_plan_dtype_here(cfgs: list[ExperimentConfig], resources: res.Resources) -> None:
@@ -736,11 +760,12 @@ def _check_writable(run_dir: Path) -> None:
         raise RunDirError(f"cannot create the run directory {run_dir}: {why}; pick another --run-dir")
 
 
-def resume(run_dir: str | os.PathLike, progress: bool = True) -> Summary:
+def resume(run_dir: str | os.PathLike, progress: bool = True, tracking_uri: str | None = None) -> Summary:
     """Continue an interrupted run from its last completed iteration, in the same MLflow run. What it cannot
     honour (an unreadable run.json or config.yaml, a config.yaml edited since the checkpoint, a finished run)
-    is refused before anything starts, the MLflow run untouched."""
-    from .tracking import check_reachable
+    is refused before anything starts, the MLflow run untouched. ``tracking_uri``: the run's store with its
+    password, which run.json does not hold (else from the environment: ``tracking.with_password``)."""
+    from .tracking import check_reachable, with_password
 
     faults.active()
     run_dir = Path(run_dir)
@@ -750,8 +775,11 @@ def resume(run_dir: str | os.PathLike, progress: bool = True) -> Summary:
     ckpt.clean(run_dir)  # temp files of writes a kill interrupted
     meta, cfg = _run_identity(meta_path), _run_config(cfg_path)
     d = ckpt.checkpoint_dir(run_dir)
-    check_reachable(meta["tracking_uri"])
-    tracker = Tracker(meta["tracking_uri"], meta["experiment"])
+    uri = with_password(meta["tracking_uri"], bool(meta.get("tracking_password")), tracking_uri)
+    check_reachable(uri)
+    tracker = Tracker(uri, meta["experiment"])
+    if meta["run_id"] is None:  # killed between run.json and its MLflow run, or before run.json had its id
+        return _resume_unopened(run_dir, meta, cfg, tracker, progress)
     try:
         status = tracker.client.get_run(meta["run_id"]).info.status
     except Exception as e:  # noqa: BLE001 - MLflow raises its own kinds for a missing run
@@ -783,6 +811,32 @@ def resume(run_dir: str | os.PathLike, progress: bool = True) -> Summary:
                   register_model=meta.get("register_model"))
 
 
+def _resume_unopened(run_dir: Path, meta: dict[str, Any], cfg: ExperimentConfig, tracker: Tracker,
+                     progress: bool) -> Summary:
+    """A run whose MLflow run was never recorded in run.json: adopt the run tagged with its identity (a
+    kill came after its creation), else create it as ``train`` would have; then run it from scratch (no
+    checkpoint can exist before the MLflow run)."""
+    import json
+
+    exp = tracker.client.get_experiment_by_name(meta["experiment"])
+    found = [] if exp is None else tracker.client.search_runs(
+        [exp.experiment_id], f"tags.`{IDENTITY_TAG}` = '{meta['identity']}'", max_results=2)
+    init_ray()
+    resources = res.plan(cfg.run, res.cluster_info())
+    check_plan_dtype_here([cfg], resources)
+    if found:
+        meta["run_id"] = found[0].info.run_id
+        ckpt.atomic_write_text(run_dir / "run.json", json.dumps(meta, indent=2))
+        print(f"[tmcl] {run_dir} was stopped as its MLflow run {meta['run_id']} started: starting it from scratch "
+              "in that run")
+        tracker.start(cfg.run_name, {}, {}, "", run_id=meta["run_id"])
+    else:
+        print(f"[tmcl] {run_dir} was stopped before its MLflow run existed: starting it from scratch")
+        _open_run(tracker, cfg, run_dir, meta)
+    return _drive(cfg, run_dir, tracker, None, progress, resources, reopened=bool(found),
+                  register_model=meta.get("register_model"))
+
+
 def _run_identity(path: Path) -> dict[str, Any]:
     """run.json: which MLflow run (tracking URI, experiment, run id) a run directory belongs to."""
     import json
@@ -794,6 +848,9 @@ def _run_identity(path: Path) -> dict[str, Any]:
                           "identity and cannot be resumed; start a new run with `tmcl train`") from None
     missing = [k for k in ("tracking_uri", "experiment", "run_id")
                if not isinstance(meta, dict) or not isinstance(meta.get(k), str) or not meta[k]]
+    if missing == ["run_id"] and meta.get("run_id") is None and isinstance(meta.get("identity"), str) \
+            and isinstance(meta.get("tags"), dict) and meta["identity"]:
+        return meta  # written before its MLflow run (train): resume finds or creates that run
     if missing:
         raise RunDirError(f"{path} lacks {', '.join(missing)}: the run directory has lost its identity and cannot "
                           "be resumed; start a new run with `tmcl train`")

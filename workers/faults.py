@@ -7,6 +7,8 @@ Actions: ``kill`` (SIGKILL, the default: nothing is cleaned up, as after a power
 iteration runs with a learning rate of 1e12 and diverges for real).
 ``TMCL_FAULT_ONCE=<path>``: fire only in the first process that creates ``<path>``, so a restarted actor
 or a retried trial runs normally afterwards (without it, every process that reaches the point fires).
+``TMCL_FAULT_WHERE=<key>=<value>``: the driver points fire only in an experiment whose config has that
+value (e.g. ``model.num_heads=3``: one trial of a sweep; the others run through).
 
 The points, in the order of one iteration (docs/developing.md lists them with what each exercises):
 """
@@ -18,9 +20,12 @@ import signal
 import time
 from dataclasses import dataclass
 
-ENV, ONCE_ENV = "TMCL_FAULT", "TMCL_FAULT_ONCE"
+ENV, ONCE_ENV, WHERE_ENV = "TMCL_FAULT", "TMCL_FAULT_ONCE", "TMCL_FAULT_WHERE"
+_config: dict = {}  # the flat config of the experiment this process drives (set_config), for TMCL_FAULT_WHERE
 
 POINTS = {
+    "before_mlflow_run": "driver (train): run.json is written, its MLflow run not yet created (iteration 0)",
+    "after_mlflow_run": "driver (train): the MLflow run exists, run.json does not yet name it (iteration 0)",
     "after_collect": "driver: the iteration's training episodes are in the learner's store, not fitted",
     "after_fit": "driver: the model is fitted, nothing evaluated or saved",
     "mid_checkpoint": "driver: the checkpoint's temp file is written and synced, not renamed",
@@ -68,7 +73,13 @@ def active() -> Fault | None:
 
 def env_vars() -> dict[str, str]:
     """The fault variables of this process, for the actors it starts (empty when off)."""
-    return {k: os.environ[k] for k in (ENV, ONCE_ENV) if os.environ.get(k)}
+    return {k: os.environ[k] for k in (ENV, ONCE_ENV, WHERE_ENV) if os.environ.get(k)}
+
+
+def set_config(flat: dict) -> None:
+    """The flat config of the experiment this process drives now (``TMCL_FAULT_WHERE``)."""
+    global _config
+    _config = dict(flat)
 
 
 def due(point: str, iteration: int) -> Fault | None:
@@ -76,6 +87,11 @@ def due(point: str, iteration: int) -> Fault | None:
     fault = active()
     if fault is None or fault.point != point or fault.iteration != iteration:
         return None
+    where = os.environ.get(WHERE_ENV)
+    if where:
+        key, _, value = where.partition("=")
+        if key not in _config or str(_config[key]) != value:
+            return None
     once = os.environ.get(ONCE_ENV)
     if once:
         try:

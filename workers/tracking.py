@@ -59,6 +59,65 @@ def masked(uri: str) -> str:
     return urllib.parse.urlunsplit(parts._replace(netloc=f"{user}{':***' if sep else ''}@{host}"))
 
 
+def without_password(uri: str) -> str:
+    """``uri`` as the platform writes it into files (run.json, the sweep's state): its user kept, its
+    password left out. ``with_password`` puts one back on resume."""
+    parts = urllib.parse.urlsplit(uri)
+    if "@" not in parts.netloc:
+        return uri
+    userinfo, _, host = parts.netloc.rpartition("@")
+    return urllib.parse.urlunsplit(parts._replace(netloc=f"{userinfo.partition(':')[0]}@{host}"))
+
+
+def has_password(uri: str) -> bool:
+    return without_password(uri) != uri
+
+
+# where a resume finds the password of a store whose URI, as written to files, has none
+PASSWORD_ENV = {"http": "MLFLOW_TRACKING_PASSWORD", "https": "MLFLOW_TRACKING_PASSWORD", "postgresql": "PGPASSWORD",
+                "mysql": "MYSQL_PWD"}
+ANY_PASSWORD_ENV = "TMCL_TRACKING_PASSWORD"
+
+
+def with_password(stored: str, needed: bool, given: str | None = None) -> str:
+    """The URI to use for a store written to a file as ``stored`` (``without_password``); ``needed``: it had
+    a password. ``given`` (``--tracking-uri`` on resume) must name the same store and is used as is; else
+    the password comes from TMCL_TRACKING_PASSWORD or the variable the store's own tools read
+    (MLFLOW_TRACKING_PASSWORD for an HTTP(S) server, PGPASSWORD, MYSQL_PWD), or the resume is refused with
+    how to give it."""
+    if given is not None:
+        given = resolve_uri(given)
+        if without_password(given) != stored:
+            raise TrackingError(f"--tracking-uri {masked(given)} is not this run's store ({stored}): give that one")
+        return given
+    if not needed:
+        return stored
+    scheme = stored.split("://", 1)[0].split("+", 1)[0].lower()
+    names = [ANY_PASSWORD_ENV, *([PASSWORD_ENV[scheme]] if scheme in PASSWORD_ENV else [])]
+    password = next((os.environ[n] for n in names if os.environ.get(n)), None)
+    if password is None:
+        raise TrackingError(f"the tracking store {stored} needs its password, which the platform does not write "
+                            f"to files: set {' or '.join(names)}, or pass --tracking-uri with the whole URI")
+    parts = urllib.parse.urlsplit(stored)
+    user, _, host = parts.netloc.rpartition("@")
+    return urllib.parse.urlunsplit(parts._replace(netloc=f"{user}:{urllib.parse.quote(password, safe='')}@{host}"))
+
+
+def basic_auth(uri: str) -> str | None:
+    """The HTTP basic-auth header value for ``uri``: its user info, else MLflow's MLFLOW_TRACKING_USERNAME /
+    MLFLOW_TRACKING_PASSWORD (a user in the URI with the password from there), else None."""
+    import base64
+
+    parts = urllib.parse.urlsplit(uri)
+    user = urllib.parse.unquote(parts.username) if parts.username is not None else \
+        os.environ.get("MLFLOW_TRACKING_USERNAME")
+    password = urllib.parse.unquote(parts.password) if parts.password is not None else \
+        os.environ.get("MLFLOW_TRACKING_PASSWORD")
+    if user is None and password is None:
+        return None
+    return "Basic " + base64.b64encode(f"{user or ''}:{password or ''}".encode()).decode()
+
+
 def check_reachable(uri: str, timeout: float = 5.0) -> None:
     """Fail fast, before any compute, when the store cannot be reached or written: an HTTP(S) server that does
     not answer an API call, a database server that accepts no connection within ``timeout``, an SQLite or
@@ -73,11 +132,9 @@ def check_reachable(uri: str, timeout: float = 5.0) -> None:
         # user info in the URI: sent as basic auth, never as part of the host
         bare = urllib.parse.urlunsplit(parts._replace(netloc=parts.netloc.rpartition("@")[2]))
         request = urllib.request.Request(bare.rstrip("/") + "/api/2.0/mlflow/experiments/search?max_results=1")
-        if parts.username is not None:
-            import base64
-
-            token = f"{urllib.parse.unquote(parts.username)}:{urllib.parse.unquote(parts.password or '')}"
-            request.add_header("Authorization", "Basic " + base64.b64encode(token.encode()).decode())
+        auth = basic_auth(uri)
+        if auth is not None:
+            request.add_header("Authorization", auth)
         try:
             with urllib.request.urlopen(request, timeout=timeout) as resp:
                 resp.read()
@@ -198,6 +255,20 @@ class Tracker:
             self.client.set_tag(rid, "superseded_by", self.run_id)
             self.client.set_terminated(rid, "KILLED")
         return old
+
+    def end_children(self, parent_run_id: str, status: str) -> list[str]:
+        """End with ``status`` every run of this experiment whose parent is ``parent_run_id`` and which is
+        still RUNNING (the trials an interrupted sweep stopped before they could end their own runs).
+        Returns their ids."""
+        exp = self.client.get_experiment_by_name(self.experiment)
+        found = self.client.search_runs(
+            [exp.experiment_id],
+            f"tags.`mlflow.parentRunId` = '{parent_run_id}' and attributes.status = 'RUNNING'",
+            max_results=10000,
+        )
+        for r in found:
+            self.client.set_terminated(r.info.run_id, status)
+        return [r.info.run_id for r in found]
 
     def log_to(self, run_id: str, tables: Mapping[str, Any], status: str) -> None:
         """Tables (pandas) as CSV artifacts of another run, then end it with ``status``."""

@@ -145,7 +145,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_resume(args: argparse.Namespace) -> int:
     from workers import driver
 
-    summary = driver.resume(args.run_dir, progress=not args.no_progress)
+    summary = driver.resume(args.run_dir, progress=not args.no_progress, tracking_uri=args.tracking_uri)
     _summary(summary)
     return 0
 
@@ -163,14 +163,15 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from sweeps import runner
 
     if args.resume:
-        result = runner.resume_sweep(args.resume)
+        result = runner.resume_sweep(args.resume, tracking_uri=args.tracking_uri)
     else:
         if not args.name or not args.env:
             raise ConfigError("give a sweep name and --env (e.g. `tmcl sweep ablate-heads --env pendulum`), "
                               "or --list, or --resume PATH")
         envs = [e.strip() for e in args.env.split(",") if e.strip()]
+        only = [v.strip() for v in args.only.split(",") if v.strip()] if args.only else None
         result = runner.run_sweep(args.name, envs, args.preset, args.seeds, args.set or [], args.tracking_uri,
-                                  args.experiment, args.max_concurrent, args.storage_path)
+                                  args.experiment, args.max_concurrent, args.storage_path, only=only)
     print()
     print(format_table(list(result.table.columns), result.table.itertuples(index=False)))
     failed = result.trials[result.trials["error"] != ""]
@@ -244,8 +245,12 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--env", metavar="ENV[,ENV...]", help=f"env(s), comma separated: {envs}")
     w.add_argument("--preset", default="quick", metavar="PRESET", help=f"one of {presets} (default quick)")
     w.add_argument("--seeds", type=int, default=3, help="seeds per configuration (default 3)")
+    w.add_argument("--only", metavar="VARIANT[,VARIANT...]",
+                   help="run only these of the sweep's variants (names as `tmcl sweep --list` shows them, e.g. tmcl-H2)")
     w.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key in every trial")
-    w.add_argument("--tracking-uri", default=None)
+    w.add_argument("--tracking-uri", default=None,
+                   help="MLflow URI (default $MLFLOW_TRACKING_URI or sqlite:///mlflow.db); with --resume: the sweep's "
+                        "store with its password, which the sweep's state leaves out")
     w.add_argument("--experiment", default=None, help="MLflow experiment (default sweep-<name>)")
     w.add_argument("--max-concurrent", type=int, default=0, help="trials at once (default: as resources allow)")
     w.add_argument("--storage-path", default=None, help="Tune storage (default results/sweeps; shared on clusters)")
@@ -264,6 +269,8 @@ def build_parser() -> argparse.ArgumentParser:
                        parents=[verbose])
     r.add_argument("run_dir")
     r.add_argument("--no-progress", action="store_true")
+    r.add_argument("--tracking-uri", default=None,
+                   help="the run's store with its password, which run.json leaves out (or set TMCL_TRACKING_PASSWORD)")
     r.set_defaults(func=cmd_resume)
     return p
 
@@ -290,6 +297,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
     except Exception as e:
         names = {c.__name__ for c in type(e).__mro__}
+        if "SweepInterrupted" in names:  # sweeps.runner: the sweep's state saved, its runs ended KILLED
+            print(f"tmcl {args.command}: {e}", file=sys.stderr)
+            return 128 + e.signum
         if names & set(USER_ERRORS):
             print(f"tmcl {args.command}: error: {e}", file=sys.stderr)
             return 2

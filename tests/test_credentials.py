@@ -1,0 +1,96 @@
+"""Tracking credentials never reach a file the platform writes: run.json keeps the store's URI without its
+password, and a resume takes it from the environment or --tracking-uri. Against a real ``mlflow server``
+on 127.0.0.1 (MLflow's own server has no authentication: it accepts the URI's user info as given)."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+import urllib.request
+
+import pytest
+from runs import end_session, start, tmcl
+
+from workers import faults
+from workers.tracking import TrackingError, has_password, with_password, without_password
+
+
+def test_the_password_is_left_out_and_put_back(monkeypatch):
+    uri = "postgresql://alice:p%40ss@db.example:5432/mlflow"
+    assert without_password(uri) == "postgresql://alice@db.example:5432/mlflow" and has_password(uri)
+    assert without_password("sqlite:////tmp/m.db") == "sqlite:////tmp/m.db"
+    assert not has_password("http://alice@h:5000") and not has_password("http://h:5000")
+    for name in ("TMCL_TRACKING_PASSWORD", "PGPASSWORD", "MLFLOW_TRACKING_PASSWORD"):
+        monkeypatch.delenv(name, raising=False)
+    stored = without_password(uri)
+    with pytest.raises(TrackingError, match="needs its password.*set TMCL_TRACKING_PASSWORD or PGPASSWORD"):
+        with_password(stored, True)
+    monkeypatch.setenv("PGPASSWORD", "p@ss")
+    assert with_password(stored, True) == uri
+    assert with_password(stored, True, given=uri) == uri
+    with pytest.raises(TrackingError, match="is not this run's store"):
+        with_password(stored, True, given="postgresql://bob:x@db.example:5432/mlflow")
+    assert with_password("sqlite:////tmp/m.db", False) == "sqlite:////tmp/m.db"
+
+
+@pytest.fixture
+def server(tmp_path):
+    from sweeps.tracking_server import free_port
+
+    port = free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "mlflow", "server", "--host", "127.0.0.1", "--port", str(port), "--workers", "1",
+         "--backend-store-uri", f"sqlite:///{tmp_path / 'srv.db'}", "--artifacts-destination",
+         str(tmp_path / "artifacts")], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline:
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=2):
+                break
+        except OSError:
+            time.sleep(0.3)
+    try:
+        yield port
+    finally:
+        import os
+
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+
+
+def test_run_json_holds_no_password_and_resume_asks_for_it(tmp_path, server, monkeypatch):
+    for name in ("TMCL_TRACKING_PASSWORD", "MLFLOW_TRACKING_PASSWORD"):
+        monkeypatch.delenv(name, raising=False)
+    uri = f"http://alice:s3cretPW@127.0.0.1:{server}"
+    # stopped right after run.json is written (before its MLflow run exists): what a kill there leaves
+    proc = start("train", "--env", "pendulum", "--preset", "smoke", "--no-progress", "--tracking-uri", uri,
+                 "--run-dir", "run", cwd=tmp_path, env={faults.ENV: "before_mlflow_run:0"})
+    out, _ = proc.communicate(timeout=180)
+    end_session(proc.pid)
+    assert proc.returncode == -signal.SIGKILL, out[-3000:]
+    assert "s3cretPW" not in out
+    written = "".join(p.read_text(errors="replace") for p in (tmp_path / "run").rglob("*") if p.is_file())
+    assert "s3cretPW" not in written
+    meta = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert meta["tracking_uri"] == f"http://alice@127.0.0.1:{server}" and meta["tracking_password"] is True
+    # the resume asks for it, and takes it from the environment or --tracking-uri (the same store only)
+    out = tmcl("resume", "run", cwd=tmp_path, timeout=60)
+    assert out.returncode == 2 and "needs its password, which the platform does not write to files" in out.stderr
+    assert "TMCL_TRACKING_PASSWORD or MLFLOW_TRACKING_PASSWORD" in out.stderr and "Traceback" not in out.stderr
+    out = tmcl("resume", "run", "--tracking-uri", f"http://bob:x@127.0.0.1:{server + 1}", cwd=tmp_path, timeout=60)
+    assert out.returncode == 2 and "is not this run's store" in out.stderr and "bob:x" not in out.stderr
+    # given: the resume creates the MLflow run (killed again as it is created: the store was reached)
+    proc = start("resume", "run", "--no-progress", cwd=tmp_path,
+                 env={"TMCL_TRACKING_PASSWORD": "s3cretPW", faults.ENV: "after_mlflow_run:0"})
+    out, _ = proc.communicate(timeout=180)
+    end_session(proc.pid)
+    assert proc.returncode == -signal.SIGKILL and "before its MLflow run existed" in out, out[-3000:]
+    import mlflow
+
+    runs = mlflow.MlflowClient(f"http://127.0.0.1:{server}").search_runs(
+        [mlflow.MlflowClient(f"http://127.0.0.1:{server}").get_experiment_by_name("tmcl").experiment_id])
+    assert [r.data.tags["tmcl.identity"] for r in runs] == [meta["identity"]]
+    assert "s3cretPW" not in json.dumps([r.to_dictionary() for r in runs])

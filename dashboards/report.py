@@ -77,13 +77,15 @@ def report(
     echo: Callable[[str], None] = print,
 ) -> Report:
     """Select the runs, write the report, and log it to the sweep's parent run when given a sweep."""
-    from tmcl.durable import unwritable
+    from tmcl.durable import make_output_dir, remove_if_empty
 
-    why = unwritable(out_dir)
-    if why:
-        raise OutputError(f"cannot create the output directory {out_dir}: {why}; pick another --out")
+    created = make_output_dir(out_dir, "the output directory", "pick another --out")
     echo("[report] selecting runs")
-    rs = select(tracking_uri, experiment, sweep, run_ids)
+    try:
+        rs = select(tracking_uri, experiment, sweep, run_ids)
+    except BaseException:
+        remove_if_empty(created)  # nothing to report: no empty directory left
+        raise
     rep = build(rs, out_dir, context_episodes, echo)
     if rs.parent is not None:
         echo(f"[report] logging the report to the sweep's parent run {rs.parent.info.run_id}")

@@ -257,18 +257,28 @@ def run_sweep(
     uri = resolve_uri(tracking_uri)
     check_reachable(uri)
     experiment = experiment or f"sweep-{name}"
+    from workers.tracking import check_names
+
+    check_names(experiment)
     root = storage_root(storage_path)
     tune_name = f"{name}-{'_'.join(envs)}-{preset}-{time.strftime('%Y%m%d-%H%M%S')}"
     path = _join(root, tune_name)
+    from tmcl.durable import make_output_dir, remove_if_empty
+    from workers.driver import ensure_cache_dir, init_ray
 
-    from workers.driver import init_ray
-
-    init_ray()
-    check_store(uri, res.cluster_info())
+    created = ensure_cache_dir()
+    try:
+        if "://" not in root:  # a bucket is Tune's to reach (pyarrow), at its first write
+            created += make_output_dir(root, "the sweep's storage path", "pick another --storage-path")
+        init_ray()
+        check_store(uri, res.cluster_info())
+        group = placement(trials, max_concurrent)  # refuses what the cluster lacks: no run yet
+    except BaseException:
+        remove_if_empty(created)
+        raise
     meta = {"sweep": name, "envs": envs, "preset": preset, "seeds": seeds, "overrides": list(overrides or []),
-            "tracking_uri": without_password(uri), "tracking_password": has_password(uri), "experiment": experiment, "trials": len(trials), "max_concurrent": max_concurrent,
-            "only": list(only or [])}
-    group = placement(trials, max_concurrent)  # refuses what the cluster lacks: no run yet
+            "tracking_uri": without_password(uri), "tracking_password": has_password(uri), "experiment": experiment,
+            "trials": len(trials), "max_concurrent": max_concurrent, "only": list(only or [])}
     with one_writer(uri) as writer:
         tracker = Tracker(writer, experiment)
         parent = tracker.create_parent(name, {"sweep": name, "env": ",".join(envs), "preset": preset,

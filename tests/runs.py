@@ -27,6 +27,41 @@ def tmcl(*args: str, cwd: Path, timeout: float = 600, env: dict | None = None) -
                           timeout=timeout, env=cli_env(env))
 
 
+def refused(*args: str, cwd: Path) -> tuple[int, str, str]:
+    """``tmcl <args>`` through ``tmcl.cli.main`` in this process, for refusals: (exit code, stdout, stderr).
+    Ray's start is a tripwire (a refusal must come before it); the working directory, the environment and
+    MLflow's tracking URI are restored after."""
+    import contextlib
+    import io
+
+    import ray
+
+    from tmcl.cli import main
+
+    def started(*a, **k):
+        raise AssertionError("Ray started: the refusal came too late")
+
+    out, err = io.StringIO(), io.StringIO()
+    saved_env, saved_cwd, saved_init, saved_uri = dict(os.environ), os.getcwd(), ray.init, mlflow.get_tracking_uri()
+    ray.init = started
+    try:
+        os.chdir(cwd)
+        for k in ("MLFLOW_TRACKING_URI", "RAY_ADDRESS"):
+            os.environ.pop(k, None)
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                code = main(list(args))
+            except SystemExit as e:  # argparse
+                code = e.code
+    finally:
+        ray.init = saved_init
+        os.chdir(saved_cwd)
+        mlflow.set_tracking_uri(saved_uri)  # (exports MLFLOW_TRACKING_URI: the environment after it)
+        os.environ.clear()
+        os.environ.update(saved_env)
+    return code, out.getvalue(), err.getvalue()
+
+
 def start(*args: str, cwd: Path, env: dict | None = None) -> subprocess.Popen:
     """``tmcl`` in a session of its own (stdout and stderr together, as text), so that the test can end
     everything it started with ``end_session``."""

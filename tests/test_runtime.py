@@ -9,7 +9,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
-from runs import only_run, steps, tmcl
+from runs import only_run, refused, steps, tmcl
 
 from tmcl import envs as tenvs
 from tmcl.config import ExperimentConfig
@@ -142,67 +142,12 @@ def test_mujoco_smoke_run_logs_the_exact_simulator_reference_and_shared_episode_
         assert (joints > 0.05 * np.median(joints)).all(), joints
 
 
-@pytest.mark.parametrize(
-    "args, message",
-    [
-        (["--env", "pendulm"], "unknown env 'pendulm': use one of cartpole_swingup, pendulum"),
-        (["--env", "pendulum", "--method", "tmlc"], "unknown method 'tmlc': use one of tmcl, pets"),
-        (["--env", "pendulum", "--preset", "huge"], "unknown preset 'huge': use one of paper, converge, cpu, quick, smoke"),
-        (["--env", "pendulum", "--set", "model.num_head=2"], "unknown config key 'model.num_head'. Did you mean model.num_heads"),
-        (["--env", "pendulum", "--set", "model.num_heads=0"], "model.num_heads: Input should be greater than or equal to 1"),
-        (["--env", "pendulum", "--set", "train.segment_len=ten"], "train.segment_len: Input should be a valid integer"),
-        (["--env", "pendulum", "--set", "plan.horizon"], "is not of the form key=value"),
-        (["--env", "pendulum", "--method", "pets", "--set", "model.num_heads=3"], "contradicts method 'pets'"),
-        (["--env", "pendulum", "--set", "method=pets"], "method is not a config override; use --method pets"),
-        (["--env", "pendulum", "--set", "env=nosuch"], "env is not a config override; use --env nosuch"),
-    ],
-)
-def test_bad_config_refused_before_anything_starts(tmp_path, args, message):
-    out = tmcl("train", *args, "--run-dir", "run", cwd=tmp_path, timeout=60)
-    assert out.returncode == 2
-    assert message in out.stderr
-    assert "Traceback" not in out.stderr
-    assert "Ray" not in out.stdout + out.stderr
-    assert not (tmp_path / "mlflow.db").exists() and not (tmp_path / "run").exists()
-
-
-def test_unusable_run_dir_refused_before_anything_starts(tmp_path):
-    (tmp_path / "a-file").write_text("not a directory")
-    out = tmcl("train", *SMOKE, "--run-dir", "a-file/run", cwd=tmp_path, timeout=60)
-    assert out.returncode == 2, out.stderr[-2000:]
-    assert "cannot create the run directory a-file/run" in out.stderr and "is not a directory" in out.stderr
-    assert "Traceback" not in out.stderr and "Ray" not in out.stdout + out.stderr
-    assert not (tmp_path / "mlflow.db").exists()
-
-
-def test_unreachable_tracking_server_fails_fast(tmp_path):
-    out = tmcl("train", *SMOKE, "--tracking-uri", "http://127.0.0.1:9", "--run-dir", "run", cwd=tmp_path, timeout=60)
-    assert out.returncode == 2
-    assert "cannot reach the MLflow tracking server at http://127.0.0.1:9" in out.stderr
-    assert not (tmp_path / "run").exists()
-
-
-@pytest.mark.parametrize("uri, message, secret", [
-    ("ftp://x", "--tracking-uri ftp://x: the scheme ftp:// is not supported; use one of http://, https://", None),
-    ("postgresql://alice:pw0rd@127.0.0.1:1/mlflow",
-     "no postgresql server answers at 127.0.0.1:1 for the tracking store postgresql://alice:***@127.0.0.1:1/mlflow",
-     "pw0rd"),
-    ("mysql+pymysql://127.0.0.1:1/mlflow", "no mysql server answers at 127.0.0.1:1", None),
-    ("http://alice:s3cretPW@127.0.0.1:1", "cannot reach the MLflow tracking server at http://alice:***@127.0.0.1:1 "
-     "(", "s3cretPW"),
-])
-def test_tracking_uris_are_checked_before_ray_starts_and_passwords_never_shown(tmp_path, uri, message, secret):
-    out = tmcl("train", *SMOKE, "--tracking-uri", uri, "--run-dir", "run", cwd=tmp_path, timeout=60)
-    assert out.returncode == 2, out.stderr[-2000:]
-    assert message in out.stderr
-    assert "Traceback" not in out.stderr and "Ray" not in out.stdout + out.stderr
-    assert secret is None or secret not in out.stdout + out.stderr
-    assert not (tmp_path / "run").exists()
+# bad configurations, tracking URIs and run directories: tests/test_bad_inputs.py
 
 
 def test_resume_refuses_missing_and_corrupt_checkpoints(tmp_path, smoke):
-    out = tmcl("resume", "nowhere", cwd=tmp_path, timeout=60)
-    assert out.returncode == 2 and "is not a run directory" in out.stderr
+    code, _, err = refused("resume", "nowhere", cwd=tmp_path)
+    assert code == 2 and "is not a run directory" in err
     shutil.copytree(smoke[0] / "run", tmp_path / "run")  # a finished run's directory, to damage
     run_files = [p for p in (tmp_path / "run").rglob("*") if p.is_file()]
     assert not [p for p in run_files if p.name.startswith(".")], run_files  # durable writes leave no temp
@@ -211,15 +156,15 @@ def test_resume_refuses_missing_and_corrupt_checkpoints(tmp_path, smoke):
     latest.write_bytes(good[: len(good) // 2])
     stale = latest.parent / ".latest.pt.k1ll3d.tmp"  # what a kill in the middle of a checkpoint write leaves
     stale.write_bytes(good[:100])
-    out = tmcl("resume", "run", cwd=tmp_path, timeout=60)
-    assert out.returncode == 2 and "is corrupt or not a checkpoint" in out.stderr
+    code, _, err = refused("resume", "run", cwd=tmp_path)
+    assert code == 2 and "is corrupt or not a checkpoint" in err
     assert not stale.exists()
     latest.unlink()
-    out = tmcl("resume", "run", cwd=tmp_path, timeout=60)
-    assert out.returncode == 2 and "no checkpoint at" in out.stderr
+    code, _, err = refused("resume", "run", cwd=tmp_path)
+    assert code == 2 and "no checkpoint at" in err
     # a second train into the same run dir is refused instead of overwriting it
-    out = tmcl("train", *SMOKE, "--run-dir", "run", cwd=tmp_path, timeout=60)
-    assert out.returncode == 2 and "already holds a run" in out.stderr
+    code, _, err = refused("train", *SMOKE, "--run-dir", "run", cwd=tmp_path)
+    assert code == 2 and "already holds a run" in err
 
 
 def test_resume_refuses_what_it_cannot_honour_and_leaves_the_mlflow_run_alone(tmp_path, smoke):
@@ -234,7 +179,7 @@ def test_resume_refuses_what_it_cannot_honour_and_leaves_the_mlflow_run_alone(tm
         ("run.json", "{not json", "run.json cannot be read (JSONDecodeError"),
         ("run.json", '{"tracking_uri": "sqlite:///x.db", "experiment": "tmcl"}', "run.json lacks run_id"),
         ("config.yaml", config_text.replace("horizon: 5", "horizon: 0"),
-         "config.yaml is not a valid configuration (invalid configuration:\n  plan.horizon: Input should be greater"),
+         "config.yaml is not a valid configuration (invalid configuration: plan.horizon: Input should be greater"),
         ("config.yaml", ": [", "config.yaml cannot be read (ParserError)"),
         ("config.yaml", config_text.replace("method: tmcl", "method: pets").replace("num_heads: 3", "num_heads: 1"),
          "differs from the configuration its checkpoint was made with: method ('tmcl' in the checkpoint, 'pets' "
@@ -247,10 +192,10 @@ def test_resume_refuses_what_it_cannot_honour_and_leaves_the_mlflow_run_alone(tm
         shutil.copytree(smoke[0] / "run", d)
         if name:
             (d / name).write_text(text)
-        out = tmcl("resume", str(d), cwd=smoke[0], timeout=60)
-        assert out.returncode == 2, (name, out.stdout[-2000:], out.stderr[-2000:])
-        assert message in out.stderr, (message, out.stderr)
-        assert "Traceback" not in out.stderr and "Ray" not in out.stdout + out.stderr
+        code, out, err = refused("resume", str(d), cwd=smoke[0])
+        assert code == 2, (name, out[-2000:], err[-2000:])
+        assert message in err, (message, err)
+        assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
     assert c.get_run(run.info.run_id).info.status == "FINISHED"
     assert sorted(a.path for a in c.list_artifacts(run.info.run_id)) == artifacts
     assert len(c.search_model_versions("name='tmcl-pendulum'")) == versions  # no second model registered

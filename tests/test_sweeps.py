@@ -45,46 +45,32 @@ def test_registered_sweeps_are_the_papers():
     assert sorted({t["cfg"]["model"]["num_heads"] for t in trials}) == [2, 3, 4, 5, 8]
 
 
-@pytest.mark.parametrize(
-    "args, message",
-    [
-        (["nope", "--env", "pendulum"], "unknown sweep 'nope'"),
-        (["ablate-heads", "--env", "pendulum", "--set", "model.num_head=2"], "unknown config key 'model.num_head'"),
-        (["ablate-heads", "--env", "pendulum", "--set", "model.num_heads=2"], "sweeps that key itself"),
-        (["ablate-heads", "--env", "pendulum,moon"], "unknown env 'moon'"),
-        (["compare", "--env", "pendulum", "--seeds", "0"], "--seeds=0 must be >= 1"),
-        (["ablate-heads"], "give a sweep name and --env"),
-        (["ablate-heads", "--env", "pendulum", "--only", "tmcl-H2,tmcl-H7"],
-         "--only tmcl-H7: sweep 'ablate-heads' has no such variant (its variants: tmcl-H2, tmcl-H3, tmcl-H4"),
-    ],
-)
-def test_bad_sweeps_fail_before_ray_starts(tmp_path, args, message):
-    out = tmcl("sweep", *args, cwd=tmp_path, timeout=60)
-    assert out.returncode == 2, out.stderr
-    assert message in out.stderr
-    assert "Ray" not in out.stdout + out.stderr and not (tmp_path / "mlflow.db").exists()
+# bad sweep arguments: tests/test_bad_inputs.py
 
 
 def test_resume_refuses_a_sweep_directory_others_could_have_written(tmp_path):
-    """Resuming unpickles Tune's state: a file there writable by every user (or, as root can arrange, owned
-    by another user) is refused before Ray starts or anything is read."""
+    """Resuming unpickles Tune's state: a file there writable by every user, or (as root can arrange) owned by
+    another user, is refused with the file and the fix; a directory only its owner wrote is accepted.
+    (The command-level refusal: tests/test_bad_inputs.py.)"""
+    from sweeps.runner import check_trusted
+
     sweep = tmp_path / "sweep"
     (sweep / "trial").mkdir(parents=True)
     planted = sweep / "trial" / "tuner.pkl"
     planted.write_bytes(b"not read")
     planted.chmod(0o666)
-    out = tmcl("sweep", "--resume", str(sweep), cwd=tmp_path, timeout=60)
-    assert out.returncode == 2, out.stderr
-    assert f"{planted} is writable by every user" in out.stderr and "chmod -R o-w" in out.stderr
-    assert "Traceback" not in out.stderr and "Ray" not in out.stdout + out.stderr
+    with pytest.raises(ConfigError, match=f"{re.escape(str(planted))} is writable by every user.*chmod -R o-w"):
+        check_trusted(sweep)
     planted.chmod(0o644)
+    check_trusted(sweep)
+    (sweep / "trial").chmod(0o777)
+    with pytest.raises(ConfigError, match="trial is writable by every user"):
+        check_trusted(sweep)
+    (sweep / "trial").chmod(0o755)
     if os.geteuid() == 0:  # only root can give a file away
         os.chown(planted, 65534, 65534)
-        out = tmcl("sweep", "--resume", str(sweep), cwd=tmp_path, timeout=60)
-        assert out.returncode == 2 and f"{planted} belongs to uid 65534" in out.stderr, out.stderr
-        os.chown(planted, 0, 0)
-    out = tmcl("sweep", "--resume", str(sweep), cwd=tmp_path, timeout=60)  # trusted, but no sweep there
-    assert out.returncode == 2 and "is not a sweep directory that can be resumed" in out.stderr, out.stderr
+        with pytest.raises(ConfigError, match=f"{re.escape(str(planted))} belongs to uid 65534"):
+            check_trusted(sweep)
 
 
 def test_plan_refuses_bad_values():

@@ -689,14 +689,24 @@ def train(
     run_dir = Path(run_dir) if run_dir else default_run_dir(cfg)
     if (ckpt.checkpoint_dir(run_dir) / ckpt.LATEST).exists() or (run_dir / "run.json").exists():
         raise RunDirError(f"{run_dir} already holds a run: continue it with `tmcl resume {run_dir}` or pick another --run-dir")
-    _check_writable(run_dir)
-    init_ray()
-    resources = res.plan(cfg.run, res.cluster_info())  # refuses GPUs the cluster lacks: no run yet
-    check_plan_dtype_here([cfg], resources)
+    from tmcl.durable import make_output_dir, remove_if_empty
+
+    from .tracking import check_names
+
+    check_names(experiment, register_model)
+    # every output directory exists before anything starts (a run dir that cannot be made is one line)
+    created = make_output_dir(run_dir, "the run directory", "pick another --run-dir")
+    try:
+        created += ensure_cache_dir()
+        init_ray()
+        resources = res.plan(cfg.run, res.cluster_info())  # refuses GPUs the cluster lacks: no run yet
+        check_plan_dtype_here([cfg], resources)
+    except BaseException:
+        remove_if_empty(created)  # refused before anything was written: no run directory left
+        raise
     tracker = Tracker(uri, experiment)
     tags = {"env": cfg.env, "method": cfg.method, "seed": str(cfg.seed), "preset": cfg.preset,
             **provenance.tags(), **(extra_tags or {})}
-    run_dir.mkdir(parents=True, exist_ok=True)
     ckpt.atomic_write_text(run_dir / "config.yaml", cfg.to_yaml())
     # the run's identity before its MLflow run: a kill between the two leaves a run directory that
     # `tmcl resume` completes (it finds the MLflow run by the identity tag, or creates it)
@@ -751,13 +761,14 @@ def check_plan_dtype_here(cfgs: list[ExperimentConfig], resources: res.Resources
         check_plan_dtype(cfg, device)
 
 
-def _check_writable(run_dir: Path) -> None:
-    """Refuse a run directory that cannot be created or written, before anything starts."""
-    from tmcl.durable import unwritable
+def ensure_cache_dir() -> list[Path]:
+    """The reference cache (workers/references.py) created before anything starts: one line naming it and
+    TMCL_CACHE_DIR when it cannot be. Returns the directories created (``remove_if_empty``)."""
+    from tmcl.durable import make_output_dir
 
-    why = unwritable(run_dir)
-    if why:
-        raise RunDirError(f"cannot create the run directory {run_dir}: {why}; pick another --run-dir")
+    from .references import cache_dir
+
+    return make_output_dir(cache_dir(), "the reference cache", "set TMCL_CACHE_DIR to a writable directory")
 
 
 def resume(run_dir: str | os.PathLike, progress: bool = True, tracking_uri: str | None = None) -> Summary:
@@ -777,6 +788,9 @@ def resume(run_dir: str | os.PathLike, progress: bool = True, tracking_uri: str 
     d = ckpt.checkpoint_dir(run_dir)
     uri = with_password(meta["tracking_uri"], bool(meta.get("tracking_password")), tracking_uri)
     check_reachable(uri)
+    if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///"):]).is_file():
+        raise RunDirError(f"{meta_path} names the MLflow store {uri}, which does not exist: restore that file, or "
+                          "start a new run with `tmcl train`")
     tracker = Tracker(uri, meta["experiment"])
     if meta["run_id"] is None:  # killed between run.json and its MLflow run, or before run.json had its id
         return _resume_unopened(run_dir, meta, cfg, tracker, progress)

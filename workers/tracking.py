@@ -118,6 +118,24 @@ def basic_auth(uri: str) -> str | None:
     return "Basic " + base64.b64encode(f"{user or ''}:{password or ''}".encode()).decode()
 
 
+def check_names(experiment: str | None, registered_model: str | None = None) -> None:
+    """An experiment or registered-model name MLflow would refuse, refused now (with MLflow's own rules)
+    rather than when the run starts or, for the model, after its last iteration."""
+    from mlflow.exceptions import MlflowException
+    from mlflow.utils.validation import _validate_experiment_name, _validate_model_name
+
+    try:
+        if experiment is not None:
+            _validate_experiment_name(experiment)
+    except MlflowException as e:
+        raise TrackingError(f"--experiment {experiment!r}: {e.message}") from None
+    try:
+        if registered_model is not None:
+            _validate_model_name(registered_model)
+    except MlflowException as e:
+        raise TrackingError(f"--register-model {registered_model!r}: {e.message}") from None
+
+
 def check_reachable(uri: str, timeout: float = 5.0) -> None:
     """Fail fast, before any compute, when the store cannot be reached or written: an HTTP(S) server that does
     not answer an API call, a database server that accepts no connection within ``timeout``, an SQLite or

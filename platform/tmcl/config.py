@@ -201,7 +201,7 @@ def explain(err: ValidationError) -> str:
         key = ".".join(str(p) for p in e["loc"]) or "config"
         got = f" (got {e['input']!r})" if "input" in e and not isinstance(e["input"], dict) else ""
         lines.append(f"{key}: {e['msg']}{got}")
-    return "invalid configuration:\n  " + "\n  ".join(lines)
+    return "invalid configuration: " + "; ".join(lines)  # one line, however many keys
 
 
 def build(layers: Iterable[Mapping[str, Any]]) -> ExperimentConfig:

@@ -64,17 +64,46 @@ def atomic_copy(src: str | os.PathLike, dst: str | os.PathLike) -> None:
     atomic_write(dst, copy)
 
 
-def unwritable(path: str | os.PathLike) -> str | None:
-    """Why the directory ``path`` cannot be created or written (its nearest existing ancestor is a file,
-    or not writable), or None when it can."""
-    existing = Path(path).absolute()
-    while not existing.exists():
-        existing = existing.parent
-    if not existing.is_dir():
-        return f"{existing} is not a directory"
-    if not os.access(existing, os.W_OK | os.X_OK):
-        return f"{existing} is not writable"
-    return None
+def make_dirs(path: str | os.PathLike) -> list[Path]:
+    """Create the directory ``path`` and its missing parents, each made durable in its parent; returns the
+    directories it created, outermost first (``remove_if_empty`` takes them back). Raises OSError (ENOENT
+    under /proc, EACCES, ENOTDIR, EROFS, ...) as mkdir does."""
+    path = Path(path).absolute()
+    missing = []
+    p = path
+    while not p.exists():
+        missing.append(p)
+        p = p.parent
+    for d in reversed(missing):
+        d.mkdir()
+        fsync_dir(d.parent)
+    if not path.is_dir():
+        raise NotADirectoryError(f"{path} is not a directory")
+    return list(reversed(missing))
+
+
+def remove_if_empty(created: list[Path]) -> None:
+    """Remove the directories ``make_dirs`` created, innermost first, as far as they are still empty."""
+    for d in reversed(created):
+        try:
+            d.rmdir()
+        except OSError:
+            return
+
+
+def make_output_dir(path: str | os.PathLike, what: str, fix: str) -> list[Path]:
+    """``make_dirs`` for an output the platform is about to write, with any OSError as one line naming
+    ``what`` (e.g. "the run directory"), the path, the reason and ``fix`` (OutputPathError)."""
+    try:
+        return make_dirs(path)
+    except OSError as e:
+        reason = e.strerror or str(e)
+        where = f" ({e.filename})" if getattr(e, "filename", None) and str(e.filename) != str(path) else ""
+        raise OutputPathError(f"cannot create {what} {path}: {reason}{where}; {fix}") from None
+
+
+class OutputPathError(OSError):
+    """An output directory cannot be created; the message names it and how to fix it."""
 
 
 def fsync_dir(directory: str | os.PathLike) -> None:

@@ -23,12 +23,16 @@ COPY --chown=ray:users platform ./platform
 COPY --chown=ray:users workers ./workers
 COPY --chown=ray:users sweeps ./sweeps
 COPY --chown=ray:users dashboards ./dashboards
+COPY --chown=ray:users docker/mlflow-auth.ini ./docker/mlflow-auth.ini
 # the project with its pinned ranges, plus the PostgreSQL driver (psycopg 3: SQLAlchemy 2.1 takes it for
-# postgresql:// URIs) for the MLflow server's backend store
-RUN pip install --no-cache-dir ".[test]" "psycopg[binary]>=3.2" \
+# postgresql:// URIs) for the MLflow server's backend store and MLflow's auth extra (its basic-auth app)
+RUN pip install --no-cache-dir ".[test]" "psycopg[binary]>=3.2" "mlflow[auth]>=3.18,<4" \
     && python -c "import tmcl, ray, mlflow, mujoco; assert ray.__version__ == '${RAY_VERSION}', ray.__version__"
 
 ENV MUJOCO_GL=egl \
     MALLOC_MMAP_THRESHOLD_=33554432 \
     MALLOC_TRIM_THRESHOLD_=4294967296 \
     MALLOC_TOP_PAD_=268435456
+# the compose volumes' mount points, the ray user's (a new named volume takes the owner of what it covers)
+RUN sudo mkdir -p /mlflow/artifacts /mlflow/auth /shared/results \
+    && sudo chown ray:users /mlflow/artifacts /mlflow/auth /shared/results

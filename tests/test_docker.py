@@ -1,5 +1,6 @@
 """The images can't be built here (no Docker engine): check that what they pin agrees with the project."""
 
+import json
 import re
 import sys
 import tomllib
@@ -56,8 +57,9 @@ def test_compose_has_the_cluster_services():
     compose = yaml.safe_load((ROOT / "docker" / "compose.yaml").read_text())
     services = compose["services"]
     assert {"postgres", "mlflow", "ray-head", "ray-worker"} <= set(services)
-    assert "postgresql://" in services["mlflow"]["command"]
-    assert "--artifacts-destination /mlflow/artifacts" in services["mlflow"]["command"]
+    server = services["mlflow"]["entrypoint"][-1]
+    assert "postgresql://mlflow@postgres" in server and "--app-name basic-auth" in server
+    assert "--artifacts-destination /mlflow/artifacts" in server
     for name in ("mlflow", "ray-head", "ray-worker"):
         assert "mlflow-artifacts:/mlflow/artifacts" in services[name]["volumes"]
         assert services[name]["image"] == "tmcl-platform:cpu"
@@ -75,12 +77,24 @@ def test_cluster_launcher_config():
 def test_compose_is_safe_and_reachable():
     text = (ROOT / "docker" / "compose.yaml").read_text()
     services = yaml.safe_load(text)["services"]
-    # secrets required, never defaulted
-    assert "POSTGRES_PASSWORD:?" in services["postgres"]["environment"]["POSTGRES_PASSWORD"]
-    assert ":-" not in text
+    # secrets: files, each only where it is used, never on a command line, in the environment or defaulted
+    assert ":-" not in text and "PASSWORD:" not in text.replace("POSTGRES_PASSWORD_FILE:", "")
+    declared = yaml.safe_load(text)["secrets"]
+    assert all(v["file"].startswith("./secrets/") for v in declared.values())
+    node = yaml.safe_load(text)["x-node"]
+    uses = {name: set(s.get("secrets", node["secrets"] if name.startswith("ray-") else [])) for name, s in services.items()}
+    assert uses["postgres"] == {"postgres_password"}
+    assert uses["mlflow"] == {"postgres_password", "mlflow_admin_password", "mlflow_flask_secret"}
+    assert uses["ray-head"] == uses["ray-worker"] == {"ray_auth_token", "mlflow_admin_password"}
+    assert all("RAY_AUTH_TOKEN" not in json.dumps(s) for n, s in services.items() if not n.startswith("ray-"))
+    # nothing interpolated from the host's environment (a secret there would land in the command lines); every
+    # password a process needs it reads from its file, in the shell that execs it
+    assert "${" not in text
+    assert services["mlflow"]["entrypoint"][-1].count("$$(cat /run/secrets/") == 3
+    auth = (ROOT / "docker" / "mlflow-auth.ini").read_text()
+    assert not re.search(r"^admin_password", auth, re.M) and "default_permission = NO_PERMISSIONS" in auth
     # the names the clients use are allowed hosts (MLflow 3 answers 403 to others)
-    cmd = services["mlflow"]["command"]
-    allowed = cmd.split("--allowed-hosts", 1)[1].split()[0].split(",")
+    allowed = services["mlflow"]["entrypoint"][-1].split("--allowed-hosts", 1)[1].split()[0].split(",")
     assert {"mlflow:5000", "localhost:5000"} <= set(allowed)
     # published ports on the loopback only
     for name, service in services.items():
@@ -90,9 +104,9 @@ def test_compose_is_safe_and_reachable():
     assert gpu["image"] == "tmcl-platform:gpu" and gpu["build"]["args"]["VARIANT"] == "-gpu"
     assert gpu["deploy"]["resources"]["reservations"]["devices"][0]["capabilities"] == ["gpu"]
     ignored = (ROOT / ".gitignore").read_text().split()
-    assert ".env" in ignored and "docker/.env" in ignored
+    assert ".env" in ignored and "docker/.env" in ignored and "docker/secrets/" in ignored
     excludes = yaml.safe_load((ROOT / "workers" / "runtime_env.yaml").read_text())["excludes"]
-    assert {".env", "docker/.env", ".git"} <= set(excludes)
+    assert {".env", "docker/.env", "docker/secrets", ".git"} <= set(excludes)
 
 
 def test_cluster_launcher_has_gpu_workers():

@@ -15,6 +15,7 @@ excludes:
   - .venv
   - .env
   - docker/.env
+  - docker/secrets
   - "*.egg-info"
   - __pycache__
   - .pytest_cache

@@ -63,3 +63,27 @@ def test_copy_and_the_store_and_model_saves_are_atomic(tmp_path):
     store.save(tmp_path / "store.pt")
     assert len(TrajectoryStore.load(tmp_path / "store.pt")) == 3
     assert leftovers(tmp_path) == []
+
+
+def test_atomic_files_follow_the_umask_and_create_their_directories(tmp_path):
+    """Like every other file: 0644 under umask 022, 0664 under 002 (not mkstemp's 0600)."""
+    import os
+
+    from tmcl.durable import atomic_write_text, make_dirs, remove_if_empty
+
+    old = os.umask(0o022)
+    try:
+        atomic_write_text(tmp_path / "a" / "b" / "f.txt", "x")
+        plain = tmp_path / "plain.txt"
+        plain.write_text("x")
+        assert (tmp_path / "a" / "b" / "f.txt").stat().st_mode & 0o777 == plain.stat().st_mode & 0o777 == 0o644
+        os.umask(0o002)
+        atomic_write_text(tmp_path / "g.txt", "x")
+        assert (tmp_path / "g.txt").stat().st_mode & 0o777 == 0o664
+    finally:
+        os.umask(old)
+    created = make_dirs(tmp_path / "x" / "y" / "z")
+    assert created == [tmp_path / "x", tmp_path / "x" / "y", tmp_path / "x" / "y" / "z"]
+    (tmp_path / "x" / "keep").write_text("")
+    remove_if_empty(created)  # the empty ones go, innermost first, up to one that is not empty
+    assert not (tmp_path / "x" / "y").exists() and (tmp_path / "x").is_dir()

@@ -13,7 +13,7 @@ from typing import Any
 
 import torch
 
-from tmcl.durable import atomic_copy, atomic_save, atomic_write_text, remove_stale_temps  # noqa: F401
+from tmcl.durable import atomic_copy, atomic_save, atomic_write, atomic_write_text, remove_stale_temps  # noqa: F401
 
 FORMAT = "tmcl-checkpoint-1"
 LATEST = "latest.pt"

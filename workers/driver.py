@@ -584,7 +584,9 @@ class Experiment:
             self.tracker.tag("video", f"skipped: {out['error']}"[:5000])
             return
         path = self.run_dir / "test_episode.gif"
-        imageio.mimsave(path, list(out["frames"]), duration=1000.0 / out["fps"], loop=0)
+        frames = list(out["frames"])
+        ckpt.atomic_write(path, lambda f: imageio.mimsave(f, frames, format="GIF",
+                                                          duration=1000.0 / out["fps"], loop=0))
         self.tracker.artifact(path, "video")
         self.tracker.tag("video", f"video/test_episode.gif: test group 0, return {out['return']:.1f}")
 

@@ -1,7 +1,7 @@
 """Durable files: one atomic-write helper for every file that must survive a kill.
 
-``atomic_write(path, write)`` writes a temp file in the same directory, flushes and fsyncs it, renames it
-over ``path`` and fsyncs the directory, so that a process killed at any moment (or a machine that loses
+``atomic_write(path, write)`` writes a temp file in the same directory (with the mode the umask gives any
+new file, not mkstemp's 0600), flushes and fsyncs it, renames it over ``path`` and fsyncs the directory, so that a process killed at any moment (or a machine that loses
 power after the call returned) leaves either the old file or the new one, never a part. A kill before the
 rename leaves a temp file named ``.<name>.<random>.tmp``; ``remove_stale_temps`` deletes those, and the
 runtime calls it when a run starts or resumes.
@@ -26,9 +26,11 @@ def atomic_write(
     """Call ``write(f)`` on a temp file beside ``path``, then make it ``path`` atomically and durably.
     ``before_rename(temp)`` runs once the temp file is complete and synced (a hook for fault tests)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    if not path.parent.is_dir():
+        make_dirs(path.parent)  # each created directory made durable in its parent
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=TEMP_SUFFIX)
     try:
+        os.fchmod(fd, 0o666 & ~_umask())  # mkstemp's 0600 would differ from every other file written here
         with os.fdopen(fd, "wb") as f:
             write(f)
             f.flush()
@@ -41,6 +43,20 @@ def atomic_write(
             os.unlink(tmp)
         raise
     fsync_dir(path.parent)
+
+
+def _umask() -> int:
+    """The process's umask: from /proc on Linux, else read by setting it and putting it back at once."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:

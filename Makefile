@@ -64,7 +64,7 @@ test-slow: $(STAMP)
 	command -v initdb || ls /usr/lib/postgresql/*/bin/initdb || (apt-get update && apt-get install -y postgresql)
 	$(PY) -m pytest -m slow
 
-# the learning checks too long for CI (PEARL's posterior: ~20 minutes on 2 cores)
+# the learning checks too long for CI (PEARL's SAC alone, ~10 minutes on 2 cores, and its posterior, ~20)
 test-learning: $(STAMP)
 	$(PY) -m pytest -m learning
 

@@ -160,26 +160,6 @@ def test_a_run_killed_as_its_mlflow_run_starts_is_resumable(tmp_path, reference,
     assert_same_run(reference, tmp_path)
 
 
-@pytest.mark.slow  # kept out of the default suite's 20 minutes; the slow resume matrix has this point too
-def test_kill_in_the_middle_of_a_checkpoint_write(tmp_path, reference, ray_cluster):
-    killed_run(tmp_path, "mid_checkpoint:1", env=ray_cluster)
-    ckpts = tmp_path / "run" / "checkpoints"
-    temps = list(ckpts.glob(".latest.pt.*.tmp"))
-    assert len(temps) == 1 and temps[0].stat().st_size > 0  # complete, synced, not renamed
-    assert torch.load(ckpts / "latest.pt", weights_only=True)["iteration"] == 0  # the previous one, whole
-    resumed(tmp_path, ray_cluster)
-    assert_same_run(reference, tmp_path)
-
-
-@pytest.mark.slow  # kept out of the default suite's 20 minutes; the slow resume matrix has this point too
-def test_kill_between_the_checkpoint_and_the_log(tmp_path, reference, ray_cluster):
-    killed_run(tmp_path, "after_checkpoint:1", env=ray_cluster)
-    c, run = only_run(tmp_path)
-    assert steps(c, run.info.run_id, "test/return") == STEPS[:1]  # iteration 1 checkpointed, not logged
-    resumed(tmp_path, ray_cluster)
-    assert_same_run(reference, tmp_path)
-
-
 @pytest.mark.slow  # kept out of the default suite's 20 minutes (~40 s each on 2 cores)
 def test_checkpoint_every_two_iterations_resumes_without_logging_twice(tmp_path, reference, ray_cluster):
     # checkpoints after iterations 1 and 2 only: a kill once iteration 0 is logged leaves no checkpoint,
@@ -355,6 +335,14 @@ def test_resume_matrix(tmp_path, reference, ray_cluster, point, iteration):
         assert proc.returncode == 0 and f"fault point {fault}: kill" in out, out[-3000:]
     else:
         killed_run(tmp_path, fault, env=ray_cluster)
+        ckpts = tmp_path / "run" / "checkpoints"
+        if fault == "mid_checkpoint:1":  # the new checkpoint complete and synced, not renamed; the old one whole
+            temps = list(ckpts.glob(".latest.pt.*.tmp"))
+            assert len(temps) == 1 and temps[0].stat().st_size > 0
+            assert torch.load(ckpts / "latest.pt", weights_only=True)["iteration"] == 0
+        if fault == "after_checkpoint:1":  # iteration 1 checkpointed, not logged
+            c, run = only_run(tmp_path)
+            assert steps(c, run.info.run_id, "test/return") == STEPS[:1]
         resumed(tmp_path, ray_cluster)
     assert_same_run(reference, tmp_path)
     assert client(tmp_path).get_run(only_run(tmp_path)[1].info.run_id).info.status == "FINISHED"

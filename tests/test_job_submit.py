@@ -67,8 +67,8 @@ def cluster():
              "--backend-store-uri", f"sqlite:///{tmp / 'mlflow.db'}", "--artifacts-destination", str(tmp / "art")],
             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
         )
-        wait_http(f"http://127.0.0.1:{mlf}/health", 60)
-        wait_http(f"http://127.0.0.1:{dash}/api/version", 60)
+        wait_http(f"http://127.0.0.1:{mlf}/health", 180)  # loaded machines: minutes
+        wait_http(f"http://127.0.0.1:{dash}/api/version", 180)
         yield {"tmp": tmp, "env": env, "dashboard": f"http://127.0.0.1:{dash}", "mlflow": f"http://127.0.0.1:{mlf}",
                "gcs": f"127.0.0.1:{gcs}"}
     finally:

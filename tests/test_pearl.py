@@ -327,7 +327,9 @@ def test_label_free_posterior_episodes_follow_their_own_transitions():
 
 
 # ----- the spec's learning checks (bench/pearl_learning.py measures them at full length) ---------------
-@pytest.mark.slow  # 4 minutes on a 2-core Xeon, 10.5 (628 s) on a 2-core AVX2 EPYC: 12k steps of 45 ms
+# `learning`, not `slow`: 4 minutes on a 2-core Xeon, 10.5 (628 s) on a 2-core AVX2 EPYC (12k steps of 45 ms),
+# 19 minutes on a loaded one: more than CI's 75 minutes can hold beside the other suites; `make test-learning`
+@pytest.mark.learning
 @pytest.mark.timeout(1800)
 def test_sac_alone_solves_one_pendulum_within_20k_steps():
     from bench.pearl_learning import train

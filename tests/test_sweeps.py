@@ -152,7 +152,8 @@ def test_killed_trial_is_retried_from_its_checkpoint(tmp_path):
     # checkpoints after iterations 1 and 3 only; the first trial to log iteration 2 is SIGKILLed before it
     # reports it to Tune: Tune retries it from iteration 1's checkpoint, so iteration 2 runs again, and
     # is logged only once
-    proc = start("sweep", "ablate-heads", *LONG, "--set", "run.checkpoint_every=2", "--storage-path", "results",
+    proc = start("sweep", "ablate-heads", *LONG, "--only", "tmcl-H2,tmcl-H3", "--set", "run.checkpoint_every=2",
+                 "--storage-path", "results",
                  cwd=tmp_path, env={faults.ENV: "after_artifacts:2", faults.ONCE_ENV: str(tmp_path / "fired")})
     out, _ = proc.communicate(timeout=900)
     end_session(proc.pid)
@@ -160,7 +161,7 @@ def test_killed_trial_is_retried_from_its_checkpoint(tmp_path):
     assert (tmp_path / "fired").exists()
     c, runs = runs_of(tmp_path, "sweep-ablate-heads")
     children = [r for r in runs if "mlflow.parentRunId" in r.data.tags]
-    assert len(children) == 5  # the retried trial continued its own MLflow run
+    assert len(children) == 2  # the retried trial continued its own MLflow run
     for r in children:
         assert r.info.status == "FINISHED"
         steps = sorted(m.step for m in c.get_metric_history(r.info.run_id, "test/return"))

@@ -369,13 +369,20 @@ def resume_sweep(path: str | os.PathLike, max_failures: int = 2, tracking_uri: s
     init_ray()
     check_store(uri, res.cluster_info())
     # the same trials as the interrupted sweep: its --set overrides are in its state file
-    trials = plan_trials(get(meta["sweep"]).only(meta.get("only")), meta["envs"], meta["preset"], meta["seeds"], meta.get("overrides", []))
+    trials = plan_trials(get(meta["sweep"]).only(meta.get("only")), meta["envs"], meta["preset"], meta["seeds"],
+                         meta.get("overrides", []))
     group = placement(trials, meta.get("max_concurrent", 0))
     with one_writer(meta["tracking_uri"]) as writer:
         tracking = {"uri": writer, "experiment": meta["experiment"], "sweep": meta["sweep"],
                     "parent_run_id": meta["parent_run_id"], "tags": provenance.tags()}
         tracker = Tracker(writer, meta["experiment"])
-        tuner = tune.Tuner.restore(path, trainable=_trainable(trials, tracking, group), resume_errored=True)
+        tracker.client.update_run(meta["parent_run_id"], "RUNNING")  # an interrupted sweep's parent was KILLED
+        try:
+            tuner = tune.Tuner.restore(path, trainable=_trainable(trials, tracking, group), resume_errored=True)
+        except KeyboardInterrupt:  # Ctrl-C before Tune runs: no trial started again
+            import signal
+
+            _end_interrupted(tracker, meta, path, signal.SIGINT)
         return _finish(tuner, path, meta, tracker, trials)
 
 
@@ -386,6 +393,17 @@ class SweepInterrupted(Exception):
     def __init__(self, path: str, signum: int):
         super().__init__(f"interrupted; continue it with `tmcl sweep --resume {path}`")
         self.path, self.signum = path, signum
+
+
+def _end_interrupted(tracker: Tracker, meta: dict[str, Any], path: str, signum: int) -> None:
+    """The parent and every child still RUNNING ended KILLED (the parent tagged with the signal), then
+    SweepInterrupted raised."""
+    import signal
+
+    tracker.end_children(meta["parent_run_id"], "KILLED")
+    tracker.client.set_tag(meta["parent_run_id"], "interrupted", signal.Signals(signum).name)
+    tracker.client.set_terminated(meta["parent_run_id"], "KILLED")
+    raise SweepInterrupted(path, signum)
 
 
 def trial_dir_prefix(parent_run_id: str) -> str:
@@ -434,11 +452,7 @@ def _finish(tuner, path: str, meta: dict[str, Any], tracker: Tracker, trials: li
             signal.signal(signal.SIGTERM, previous)
         remove_trial_dirs(meta["parent_run_id"])
     if interrupted:
-        signum = received[0] if received else signal.SIGINT
-        tracker.end_children(meta["parent_run_id"], "KILLED")
-        tracker.client.set_tag(meta["parent_run_id"], "interrupted", signal.Signals(signum).name)
-        tracker.client.set_terminated(meta["parent_run_id"], "KILLED")
-        raise SweepInterrupted(path, signum)
+        _end_interrupted(tracker, meta, path, received[0] if received else signal.SIGINT)
     rows = []
     for r in results:
         c = r.config

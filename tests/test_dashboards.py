@@ -149,13 +149,7 @@ def test_a_missing_store_is_not_created(tmp_path):
     assert not (tmp_path / "none.db").exists()
 
 
-def test_cli_unwritable_out_exits_2_before_reading_runs(store):
-    (store["dir"] / "a-file").write_text("not a directory")
-    out = tmcl("report", "--experiment", "nope", "--tracking-uri", store["uri"], "--out",
-               str(store["dir"] / "a-file" / "report"), cwd=store["dir"], timeout=120)
-    assert out.returncode == 2, out.stdout + out.stderr
-    assert "cannot create the output directory" in out.stderr and "is not a directory" in out.stderr
-    assert "Traceback" not in out.stderr and "[report] selecting runs" not in out.stdout
+# an --out that cannot be created: tests/test_bad_inputs.py
 
 
 @pytest.mark.parametrize(

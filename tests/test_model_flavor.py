@@ -40,9 +40,9 @@ def _plant(path: Path, marker: Path) -> None:
 def logged(tmp_path, monkeypatch):
     """A T-MCL model logged as run ``model`` and registered as ``m``, in a fresh SQLite store."""
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    before = mlflow.get_tracking_uri()  # put back after (Tracker sets the process's tracking URI)
     monkeypatch.chdir(tmp_path)  # the store's default artifact root (./mlruns) under tmp_path
     monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
-    before = mlflow.get_tracking_uri()
     cfg = config.resolve("pendulum", "tmcl", "smoke")
     model = make_model(cfg)
     tracker = Tracker(uri, "flavor")

@@ -77,15 +77,21 @@ def test_smoke_run_end_to_end(smoke, monkeypatch):
         assert torch.equal(v, learner.model.state_dict()[k]), k
     ExperimentConfig.model_validate(state["config"])
     # the MLflow model (tmcl flavor): loads by run and by registry without unpickling
-    from workers.model_flavor import load_model
-
-    # runs:/ and models:/ resolve against the current tracking URI (MLFLOW_TRACKING_URI)
-    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlflow.db'}")
-    loaded_models = [load_model(u) for u in (f"runs:/{run.info.run_id}/model", "models:/tmcl-pendulum/1")]
+    # runs:/ and models:/ resolve against the current tracking URI: this store's, then back (set_tracking_uri
+    # exports MLFLOW_TRACKING_URI, which monkeypatch takes back after the test)
     import mlflow.pyfunc
 
-    with open(mlflow.pyfunc.get_model_dependencies(f"runs:/{run.info.run_id}/model")) as f:
-        reqs_text = f.read()
+    from workers.model_flavor import load_model
+
+    before = mlflow.get_tracking_uri()
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlflow.db'}")
+    mlflow.set_tracking_uri(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    try:
+        loaded_models = [load_model(u) for u in (f"runs:/{run.info.run_id}/model", "models:/tmcl-pendulum/1")]
+        with open(mlflow.pyfunc.get_model_dependencies(f"runs:/{run.info.run_id}/model")) as f:
+            reqs_text = f.read()
+    finally:
+        mlflow.set_tracking_uri(before)
     for loaded in loaded_models:
         assert isinstance(loaded, DynamicsEnsemble)
         n, k = 4, loaded.context_len

@@ -63,10 +63,6 @@ class Report:
     logged_to: str | None = None  # the sweep parent run the report was logged to
 
 
-class OutputError(OSError):
-    """The report's output directory cannot be created or written."""
-
-
 def report(
     out_dir: str | Path,
     tracking_uri: str | None = None,

@@ -1,15 +1,18 @@
-"""The real processes the tests start: Ray nodes with ports of their own, and finding and killing them (Ray
+"""The real processes the tests start: Ray nodes and MLflow servers with ports of their own, and finding and killing them (Ray
 titles an actor's process by the method it runs)."""
 
 from __future__ import annotations
 
+import contextlib
+import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
 
 import psutil
 
-from sweeps.tracking_server import free_ports
+from sweeps.tracking_server import free_port, free_ports
 
 
 def descendants(pid: int, title: str) -> list[psutil.Process]:
@@ -71,3 +74,32 @@ def kill_all(procs: list[psutil.Process], timeout: float = 30) -> None:
         except psutil.Error:
             pass
     psutil.wait_procs(procs, timeout=timeout)
+
+
+@contextlib.contextmanager
+def mlflow_server(backend_db: Path, *args: str, timeout: float = 90.0):
+    """``mlflow server`` on 127.0.0.1 (a free port, one worker) over the SQLite file ``backend_db`` with
+    ``args`` added, in a session of its own; yields its URL once ``/health`` answers, SIGKILLs it after."""
+    import time
+    import urllib.request
+
+    port = free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "mlflow", "server", "--host", "127.0.0.1", "--port", str(port), "--workers", "1",
+         "--backend-store-uri", f"sqlite:///{backend_db}", *args],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+    )
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:  # /health is exempt from MLflow's host check
+            try:
+                with urllib.request.urlopen(f"{url}/health", timeout=2):
+                    break
+            except OSError:
+                time.sleep(0.3)
+        yield url
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+

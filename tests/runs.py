@@ -72,6 +72,24 @@ def start(*args: str, cwd: Path, env: dict | None = None) -> subprocess.Popen:
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
+def signal_at(proc: subprocess.Popen, marker: str, sig: int, timeout: float = 60) -> str:
+    """Send ``sig`` to ``proc`` (from ``start``) once it prints ``marker``; wait for it to end and check that
+    nothing it started is left running (its session). Returns everything it printed."""
+    seen = []
+    for line in proc.stdout:
+        seen.append(line)
+        if marker in line:
+            break
+    proc.send_signal(sig)
+    try:
+        rest, _ = proc.communicate(timeout=timeout)
+        _, alive = psutil.wait_procs(session_processes(proc.pid), timeout=60)
+        assert not alive, [p.cmdline() for p in alive]
+    finally:
+        end_session(proc.pid)
+    return "".join(seen) + rest
+
+
 def session_processes(sid: int) -> list[psutil.Process]:
     found = []
     for p in psutil.process_iter():

@@ -139,34 +139,13 @@ def test_runtime_env_uploads_the_packages_and_names_the_commit():
 @pytest.fixture
 def strict_server(tmp_path):
     """An mlflow server on 127.0.0.1 that accepts only the Host header ``mlflow.invalid``."""
-    from sweeps.tracking_server import api_answers, free_port
+    from procs import mlflow_server
 
-    port = free_port()
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "mlflow", "server", "--host", "127.0.0.1", "--port", str(port), "--workers", "1",
-         "--backend-store-uri", f"sqlite:///{tmp_path / 'srv.db'}", "--allowed-hosts", "mlflow.invalid"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
-    )
-    url = f"http://127.0.0.1:{port}"
-    import time
-    import urllib.request
+    from sweeps.tracking_server import api_answers
 
-    deadline = time.monotonic() + 90
-    while time.monotonic() < deadline:  # up once /health answers (it is exempt from the host check)
-        try:
-            with urllib.request.urlopen(f"{url}/health", timeout=2):
-                break
-        except OSError:
-            time.sleep(0.3)
-    try:
+    with mlflow_server(tmp_path / "srv.db", "--allowed-hosts", "mlflow.invalid") as url:
         assert not api_answers(url)
         yield url
-    finally:
-        import os
-        import signal
-
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
 
 
 def test_a_server_refusing_our_host_header_is_refused_before_ray_starts(strict_server, tmp_path):

@@ -6,12 +6,9 @@ from __future__ import annotations
 
 import json
 import signal
-import subprocess
-import sys
-import time
-import urllib.request
 
 import pytest
+from procs import mlflow_server
 from runs import end_session, start, tmcl
 
 from workers import faults
@@ -38,27 +35,9 @@ def test_the_password_is_left_out_and_put_back(monkeypatch):
 
 @pytest.fixture
 def server(tmp_path):
-    from sweeps.tracking_server import free_port
-
-    port = free_port()
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "mlflow", "server", "--host", "127.0.0.1", "--port", str(port), "--workers", "1",
-         "--backend-store-uri", f"sqlite:///{tmp_path / 'srv.db'}", "--artifacts-destination",
-         str(tmp_path / "artifacts")], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    deadline = time.monotonic() + 90
-    while time.monotonic() < deadline:
-        try:
-            with urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=2):
-                break
-        except OSError:
-            time.sleep(0.3)
-    try:
-        yield port
-    finally:
-        import os
-
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
+    """A plain mlflow server (no authentication); yields its port."""
+    with mlflow_server(tmp_path / "srv.db", "--artifacts-destination", str(tmp_path / "artifacts")) as url:
+        yield int(url.rsplit(":", 1)[1])
 
 
 def test_run_json_holds_no_password_and_resume_asks_for_it(tmp_path, server, monkeypatch):

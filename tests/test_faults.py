@@ -15,11 +15,10 @@ import shutil
 import signal
 from pathlib import Path
 
-import psutil
 import pytest
 import torch
 from procs import flags, kill_all, node_ports, ray_start, with_marker
-from runs import client, end_session, only_run, session_processes, start, steps, tmcl
+from runs import client, end_session, only_run, signal_at, start, steps, tmcl
 
 from sweeps.tracking_server import free_port
 from workers import faults
@@ -265,17 +264,8 @@ def test_a_signal_ends_a_run_promptly_and_cleanly_and_it_resumes(tmp_path, refer
     """SIGTERM (a scheduler's stop) and SIGINT (Ctrl-C) at a named point: exit 128 + signal with one line and
     no traceback, the run KILLED, nothing left running, and the resumed run is the uninterrupted one."""
     proc = start("train", *RUN, cwd=tmp_path, env={faults.ENV: "after_collect:0:hang"})
-    for line in proc.stdout:  # the driver now hangs inside iteration 0
-        if "fault point after_collect:0: hang" in line:
-            break
-    proc.send_signal(sig)
-    try:
-        rest, _ = proc.communicate(timeout=60)
-        # nothing left running: the command stopped its Ray cluster on the way out
-        _, alive = psutil.wait_procs(session_processes(proc.pid), timeout=30)
-        assert not alive, [p.cmdline() for p in alive]
-    finally:
-        end_session(proc.pid)
+    # the driver hangs inside iteration 0; nothing left running: it stopped its Ray cluster on the way out
+    rest = signal_at(proc, "fault point after_collect:0: hang", sig)
     assert proc.returncode == 128 + sig
     assert "Traceback" not in rest and "KeyboardInterrupt" not in rest, rest[-3000:]
     if sig == signal.SIGINT:

@@ -13,7 +13,7 @@ import mlflow
 import psutil
 import pytest
 from procs import with_marker
-from runs import end_session, runs_of, session_processes, start, tmcl
+from runs import end_session, runs_of, signal_at, start, tmcl
 
 from sweeps.registry import SWEEPS
 from sweeps.runner import plan_trials
@@ -225,23 +225,11 @@ def _ctrl_c_then_resume(tmp_path: Path, tmp: Path, env: dict) -> None:
     proc = start("sweep", "ablate-heads", *LONG, "--only", "tmcl-H2,tmcl-H3", "--storage-path", "results",
                  "--max-concurrent", "1", cwd=tmp_path,
                  env={faults.ENV: "after_collect:1:hang", faults.WHERE_ENV: "model.num_heads=3", **env})
-    seen = []
-    for line in proc.stdout:
-        seen.append(line)
-        if "fault point after_collect:1: hang" in line:
-            break
-    proc.send_signal(signal.SIGINT)
-    try:
-        rest, _ = proc.communicate(timeout=180)
-        _, alive = psutil.wait_procs(session_processes(proc.pid), timeout=60)
-        assert not alive, [p.cmdline() for p in alive]
-    finally:
-        end_session(proc.pid)
-    out = "".join(seen) + rest
+    out = signal_at(proc, "fault point after_collect:1: hang", signal.SIGINT, timeout=180)
     assert proc.returncode == 130, out[-4000:]
     assert "Traceback" not in out, out[-4000:]
     path = next((tmp_path / "results").glob("ablate-heads-*"))
-    assert f"tmcl sweep: interrupted; continue it with `tmcl sweep --resume {path}`" in rest
+    assert f"tmcl sweep: interrupted; continue it with `tmcl sweep --resume {path}`" in out
     assert not ours(tmp), ours(tmp)  # no trial dir, no server log
     c, runs = runs_of(tmp_path, "sweep-ablate-heads")
     parent = next(r for r in runs if "mlflow.parentRunId" not in r.data.tags)

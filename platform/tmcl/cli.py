@@ -278,7 +278,7 @@ def build_parser() -> argparse.ArgumentParser:
 # errors that are the user's to fix: a clear message and exit code 2, no traceback
 USER_ERRORS = (
     "ConfigError", "TrackingError", "RunDirError", "CheckpointError", "SelectionError", "ResourceError", "DeviceError",
-    "OutputError", "ClusterError", "FaultSpecError", "OutputPathError", "ModelLoadError",
+    "ClusterError", "FaultSpecError", "OutputPathError", "ModelLoadError",
 )
 
 

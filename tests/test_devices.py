@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 
+import numpy as np
 import pytest
 import torch
 
@@ -23,6 +24,7 @@ from tmcl.experiment import DeviceError, resolve_device
 from tmcl.planning.rollout import matmul_precision
 from workers import resources as res
 from workers.learner import Learner
+from workers.pool import chunk_threads
 from workers.rollout import RolloutWorker
 
 from runs import tmcl
@@ -413,3 +415,32 @@ def test_a_cuda_sweep_on_a_cluster_without_gpus_exits_2_before_its_parent_run(tm
     if db.exists():
         c = mlflow.MlflowClient(f"sqlite:///{db}")
         assert not [r for e in c.search_experiments() for r in c.search_runs([e.experiment_id])]
+
+
+def test_a_job_of_fewer_chunks_than_workers_plans_on_the_idle_actors_threads():
+    # (chunks, workers, the experiment's threads, a worker's own) -> threads per chunk (None: its own)
+    assert chunk_threads(1, 2, 2, 1) == 2  # the main job's training chunk on a 2-core machine
+    assert chunk_threads(2, 2, 2, 1) is None and chunk_threads(5, 2, 2, 1) is None
+    assert chunk_threads(1, 1, 2, 2) is None  # one worker has every thread already
+    assert chunk_threads(2, 4, 8, 2) == 4 and chunk_threads(3, 4, 8, 2) is None  # 8 // 3 = 2, its own
+    assert chunk_threads(1, 3, 3, 1) == 3
+
+
+def test_a_chunk_on_borrowed_threads_plans_the_same_episodes():
+    """The planner's result does not depend on its thread count (MKL's sgemm splits rows, not sums), so a
+    chunk on the idle workers' threads gives what it gives on its own worker's one; and the worker goes
+    back to its own threads after it."""
+    cfg = smoke("train.warmup_iterations=0", "plan.candidates=64", "run.episode_len=15").model_dump(mode="json")
+    learner, worker = Learner(cfg), RolloutWorker(cfg, 0, threads=1)
+    first = worker.sample(split="train", test_group=None, seeds=[11, 12], noise_seed=1, random_actions=True,
+                          weights_version=-1, weights=None)
+    learner.add(first["episodes"])
+    learner.fit(0)
+    job = dict(split="test", test_group=0, seeds=[21, 22], noise_seed=2, random_actions=False, weights_version=0,
+               weights=learner.get_weights(), model_error_steps=(1, 5))
+    own, borrowed = worker.sample(**job), worker.sample(**job, threads=2)
+    assert (own["threads"], borrowed["threads"], torch.get_num_threads()) == (1, 2, 1)
+    for a, b in zip(own["episodes"], borrowed["episodes"], strict=True):
+        for key in ("obs", "act", "reward"):
+            assert np.array_equal(np.asarray(a[key]), np.asarray(b[key])), key
+    assert own["model_error"] == borrowed["model_error"]

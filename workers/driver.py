@@ -186,9 +186,15 @@ class Experiment:
             gpus = f", GPU ids {','.join(info['gpu_ids'])}" if info["gpu_ids"] else ""
             return f"{info['device']} ({info['device_name']}), {info['threads']} threads{gpus}"
 
+        # a job of fewer chunks than workers plans on the idle actors' threads too, where they are on one node
+        nodes = {info.get("node_id") for info in [learner, *workers]}
+        if len(nodes) == 1 and None not in nodes and not self.cfg.run.torch_threads:
+            self.pool.spare_threads = (r.learner_threads, r.worker_threads)
+        alone = self.pool.chunk_threads(1)
         tags = {"device.learner": where(learner), "device.workers": "; ".join(sorted({where(w) for w in workers}))}
         tags["resources"] = (f"learner {r.learner_cpus:g} CPU {r.learner_gpus:g} GPU; each of "
-                             f"{len(workers)} workers {r.worker_cpus:g} CPU {r.worker_gpus:g} GPU")
+                             f"{len(workers)} workers {r.worker_cpus:g} CPU {r.worker_gpus:g} GPU"
+                             + (f"; a chunk planned alone takes {alone} threads" if alone else ""))
         for key, value in tags.items():
             self.tracker.tag(key, value)
         for name, info, share in [("learner", learner, r.learner_gpus)] + [

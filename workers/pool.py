@@ -4,6 +4,12 @@ A job is ``n`` episodes of one phase of the protocol; its episodes are dealt to 
 ``run.envs_per_worker`` (planned together in one batched call). Every chunk's seeds are derived from the
 run's seed, so a chunk whose worker died, or hung past ``run.chunk_timeout_s``, is collected again,
 identically, on the worker Ray restarts: a run ends with exactly the planned transitions.
+
+A job of fewer chunks than workers leaves workers (and the learner) idle while it runs: where all of the
+experiment's actors share one node, its chunks plan on the idle ones' threads too (``spare_threads``;
+e.g. the main job's four training episodes, one chunk, on both of a 2-core machine's cores instead of
+one). The thread count follows from the job's chunk count alone, so a chunk redone runs as it first ran;
+the planner's results do not depend on it (tests/test_runtime.py checks a chunk on 1 and 2 threads).
 """
 
 from __future__ import annotations
@@ -47,6 +53,16 @@ class WorkerPool:
     def __init__(self, ray, actors: list, cfg: ExperimentConfig):
         self.ray, self.actors, self.cfg = ray, actors, cfg
         self.restarts = 0
+        # (threads of the whole experiment, each worker's own): set where the actors share a node
+        self.spare_threads: tuple[int, int] | None = None
+
+    def chunk_threads(self, chunks: int) -> int | None:
+        """The torch threads of each chunk of a job of ``chunks`` chunks: the experiment's threads shared by
+        the chunks that run at once, never fewer than a worker's own; None (as the worker started) where
+        threads are not shared (``spare_threads`` unset) or there is nothing spare."""
+        if self.spare_threads is None:
+            return None
+        return chunk_threads(chunks, len(self.actors), *self.spare_threads)
 
     def __len__(self) -> int:
         return len(self.actors)
@@ -72,6 +88,7 @@ class WorkerPool:
             seeds = episode_seeds(self.cfg.seed, job.iteration, job.phase, job.group or 0, job.n)
             chunks += [(j, c, seeds[i : i + b]) for c, i in enumerate(range(0, job.n, b))]
         results: list[dict | None] = [None] * len(chunks)
+        threads = self.chunk_threads(len(chunks))
         queue, free = list(range(len(chunks))), list(range(len(self.actors)))
         pending: dict[Any, tuple[int, int, float]] = {}
         while queue or pending:
@@ -85,6 +102,7 @@ class WorkerPool:
                     random_actions=job.random_actions, weights_version=job.weights_version,
                     weights=None if job.random_actions else job.weights_ref, phase=job.phase, iteration=job.iteration,
                     model_error_steps=tuple(self.cfg.run.model_error_steps) if job.model_error else (),
+                    **({"threads": threads} if threads is not None else {}),
                 )
                 pending[ref] = (k, w, time.monotonic())
             wait = None
@@ -161,3 +179,12 @@ class WorkerPool:
             except (RayActorError, ActorUnavailableError) as e:
                 self.retry(w, f"died ({type(e).__name__})", e)
                 self.wait_restarted(w)
+
+
+def chunk_threads(chunks: int, workers: int, total: int, own: int) -> int | None:
+    """Threads per chunk when ``chunks`` chunks go to ``workers`` workers of an experiment of ``total``
+    threads (each worker's own: ``own``): ``total`` shared by the chunks that run at once; None where that
+    is no more than ``own``."""
+    running = max(1, min(chunks, workers))
+    threads = total // running
+    return threads if threads > own else None

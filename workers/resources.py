@@ -306,7 +306,7 @@ def given_gpu() -> bool | None:
 
 def device_info(device, threads: int) -> dict:
     """What an actor reports of where it computes: its device and its name (the GPU's, or the CPU's model
-    and vector capability: timings differ by machine), threads, GPU ids."""
+    and vector capability: timings differ by machine), threads, GPU ids, its Ray node (None outside Ray)."""
     import os
 
     import torch
@@ -314,10 +314,13 @@ def device_info(device, threads: int) -> dict:
     from tmcl.experiment import cpu_name
 
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else cpu_name()
+    gpu_ids, node_id = [], None
     try:
         import ray
 
-        gpu_ids = [str(g) for g in ray.get_gpu_ids()] if ray.is_initialized() else []
+        if ray.is_initialized():
+            gpu_ids, node_id = [str(g) for g in ray.get_gpu_ids()], ray.get_runtime_context().get_node_id()
     except ImportError:
-        gpu_ids = []
-    return {"device": str(device), "device_name": name, "threads": threads, "gpu_ids": gpu_ids, "pid": os.getpid()}
+        pass
+    return {"device": str(device), "device_name": name, "threads": threads, "gpu_ids": gpu_ids, "pid": os.getpid(),
+            "node_id": node_id}

@@ -76,6 +76,7 @@ class RolloutWorker:
         phase: str = "",
         iteration: int = -1,
         model_error_steps: tuple[int, ...] = (),
+        threads: int | None = None,
     ) -> dict:
         """Run one episode per seed (in rounds of B envs) and return them as plain arrays.
 
@@ -85,8 +86,21 @@ class RolloutWorker:
         ``worker_mid_chunk``, which fires in the training chunks of its iteration).
         ``model_error_steps``: also return the model's k-step prediction errors on these episodes
         (``tmcl.planning.model_error``; sums, added up by the driver), from a generator seeded by
-        ``noise_seed`` after the episodes.
+        ``noise_seed`` after the episodes. ``threads``: torch threads for this chunk alone (the pool's
+        ``chunk_threads``: the threads of idle actors beside it); None: the worker's own.
         """
+        if threads is None or threads == self.threads:
+            return self._sample(split, test_group, seeds, noise_seed, random_actions, weights_version, weights,
+                                phase, iteration, model_error_steps)
+        torch.set_num_threads(threads)
+        try:
+            return self._sample(split, test_group, seeds, noise_seed, random_actions, weights_version, weights,
+                                phase, iteration, model_error_steps)
+        finally:
+            torch.set_num_threads(self.threads)
+
+    def _sample(self, split, test_group, seeds, noise_seed, random_actions, weights_version, weights, phase,
+                iteration, model_error_steps) -> dict:
         key = (split, test_group)
         if key not in self._envs:
             self._envs[key] = make_envs(self.cfg, split, test_group, self.num_envs)
@@ -124,6 +138,7 @@ class RolloutWorker:
             "planned_actions": stats.planned_actions,
             "worker_index": self.worker_index,
             "explore_steps": explored,
+            "threads": torch.get_num_threads(),
         }
         if model_error_steps and not random_actions:
             noise = Noise(torch.Generator(device=self.device).manual_seed(noise_seed))

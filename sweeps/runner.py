@@ -34,7 +34,9 @@ from workers.tracking import (
     TrackingError,
     check_reachable,
     has_password,
+    outage_error,
     resolve_uri,
+    unreachable,
     with_password,
     without_password,
 )
@@ -138,8 +140,9 @@ def run_trial(param: dict[str, Any], plan: dict[str, dict[str, Any]], tracking: 
     except SystemExit:  # tune.report's way of ending a trial that Tune stops (an interrupted sweep)
         tracker.end("KILLED")
         raise
-    except BaseException:
-        tracker.end("FAILED")
+    except BaseException as e:
+        if not unreachable(e):  # a run whose server does not answer cannot be marked: it stays RUNNING
+            tracker.end("FAILED")
         raise
     finally:
         exp.shutdown()
@@ -464,8 +467,21 @@ def _finish(tuner, path: str, meta: dict[str, Any], tracker: Tracker, trials: li
         if main_thread:
             signal.signal(signal.SIGTERM, previous)
         remove_trial_dirs(meta["parent_run_id"])
-    if interrupted:
-        _end_interrupted(tracker, meta, path, received[0] if received else signal.SIGINT)
+    try:
+        if interrupted:
+            _end_interrupted(tracker, meta, path, received[0] if received else signal.SIGINT)
+        return _summarized(results, path, meta, tracker, plan)
+    except Exception as e:
+        if tracker.uri.startswith(("http://", "https://")) and unreachable(e):
+            # the server gone for longer than MLflow's retries (the trials' own retries spent too)
+            raise outage_error(tracker.uri, path, f"tmcl sweep --resume {path}", what="sweep") from None
+        raise
+
+
+def _summarized(results, path: str, meta: dict[str, Any], tracker: Tracker,
+                plan: dict[str, dict[str, Any]]) -> SweepResult:
+    """The sweep's summary of Tune's ``results``: its tables and description logged to the parent run, which
+    ends FINISHED (FAILED where a trial failed)."""
     rows = []
     for r in results:
         c = r.config

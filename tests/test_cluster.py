@@ -48,6 +48,9 @@ def test_the_jobs_runtime_env_carries_families_and_faults_but_not_what_a_submitt
     assert job_env_vars({families.ENV: "my_family", faults.ENV: "after_fit:1",
                          "RAY_JOB_CONFIG_JSON_ENV_VAR": submitted}) == {faults.ENV: "after_fit:1"}
     assert job_env_vars({"RAY_JOB_CONFIG_JSON_ENV_VAR": json.dumps({"runtime_env": None})}) == {}
+    # how long MLflow's client waits for the tracking server: as the command was told, in every trial
+    wait = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "12", "MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR": "4"}
+    assert job_env_vars({**wait, "MLFLOW_TRACKING_PASSWORD": "secret"}) == wait  # never the credentials
 
 
 def test_free_ports_are_distinct_bindable_and_outside_the_ephemeral_range():

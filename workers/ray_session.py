@@ -11,6 +11,10 @@ from workers.errors import ClusterError
 
 from . import faults
 
+# MLflow's client settings of how long a tracking request is retried (docs/cluster.md, the fault table)
+MLFLOW_CLIENT_WAIT = ("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR",
+                      "MLFLOW_HTTP_REQUEST_BACKOFF_JITTER", "MLFLOW_HTTP_REQUEST_TIMEOUT")
+
 
 def init_ray(num_cpus: int | None = None) -> None:
     """Join the cluster at ``RAY_ADDRESS`` if it is set (refused with ClusterError when nothing answers
@@ -41,13 +45,15 @@ def init_ray(num_cpus: int | None = None) -> None:
 def job_env_vars(environ: Mapping[str, str] | None = None) -> dict[str, str]:
     """The variables every process of this Ray job must see as this one does, on any cluster (the job's
     runtime env, so a sweep's Tune trials and their actors get them too): the plug-in families
-    (``TMCL_FAMILIES``) and a developer test's fault variables; nothing when neither is set. Under ``ray job
-    submit`` the keys the submitted job's own runtime env already sets are left out: its processes have
-    them, and Ray refuses a key set twice."""
+    (``TMCL_FAMILIES``), how long MLflow's client waits for the tracking server (``MLFLOW_HTTP_REQUEST_*``:
+    a trial on a joined cluster logs as the command was told to) and a developer test's fault variables;
+    nothing when none is set. Under ``ray job submit`` the keys the submitted job's own runtime env already
+    sets are left out: its processes have them, and Ray refuses a key set twice."""
     import json
 
     environ = os.environ if environ is None else environ
     passed = faults.env_vars(environ) | ({families.ENV: environ[families.ENV]} if environ.get(families.ENV) else {})
+    passed |= {k: environ[k] for k in MLFLOW_CLIENT_WAIT if environ.get(k)}
     injected = environ.get("RAY_JOB_CONFIG_JSON_ENV_VAR")
     if injected and passed:
         submitted = (json.loads(injected).get("runtime_env") or {}).get("env_vars") or {}

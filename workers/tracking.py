@@ -152,16 +152,19 @@ def unreachable(e: BaseException | None) -> bool:
     return False
 
 
-def outage_error(uri: str, run_dir, resume: str) -> TrackingError:
-    """What a run that lost its tracking server for longer than MLflow's retries says as it stops."""
+def outage_error(uri: str, run_dir, resume: str, what: str = "run") -> TrackingError:
+    """What a run (``what="sweep"``: a sweep's driver) that lost its tracking server for longer than MLflow's
+    retries says as it stops."""
     import os
 
     retries = os.environ.get("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "7")
+    kept = (f"the run stopped, its last checkpoint in {run_dir}" if what == "run"
+            else f"the sweep stopped, its state and its trials' checkpoints in {run_dir}")
+    runs = "the MLflow run stays" if what == "run" else "its MLflow runs stay"
     return TrackingError(
         f"the tracking server {masked(uri)} did not answer for longer than MLflow's client retries "
-        f"(MLFLOW_HTTP_REQUEST_MAX_RETRIES={retries}, MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR raise the wait); the run "
-        f"stopped, its last checkpoint in {run_dir}: once the server answers again, `{resume}` completes it "
-        "(the MLflow run stays RUNNING until then)")
+        f"(MLFLOW_HTTP_REQUEST_MAX_RETRIES={retries}, MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR raise the wait); {kept}: "
+        f"once the server answers again, `{resume}` completes it ({runs} RUNNING until then)")
 
 
 def check_reachable(uri: str, timeout: float = 5.0) -> None:

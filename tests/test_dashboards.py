@@ -86,7 +86,7 @@ def test_history_has_one_row_per_run_and_iteration_with_mlflows_values(store, ch
 
 def test_every_method_of_the_sweep_logs_every_standard_metric_at_every_iteration(store, children):
     """The ensemble methods, GrBAL and ReBAL alike: one driver, one set of metrics (plus each family's own)."""
-    from test_faults import STANDARD
+    from test_faults import HEADED, STANDARD
 
     c = store["client"]
     own = {"grbal": ["model/pre_adaptation", "model/inner_lr", "model/epochs_run"], "rebal": ["model/epochs_run"],
@@ -94,8 +94,10 @@ def test_every_method_of_the_sweep_logs_every_standard_metric_at_every_iteration
     for r in children:
         method = r.data.tags["method"]
         standard = [k for k in STANDARD if method != "pearl" or "model_error" not in k]  # PEARL: no dynamics model
-        for key in standard + own.get(method, []):
+        headed = HEADED if method not in own else []  # GrBAL, ReBAL, PEARL: no heads, no assignment
+        for key in standard + headed + own.get(method, []):
             assert sorted(m.step for m in c.get_metric_history(r.info.run_id, key)) == [40, 80], (method, key)
+        assert (method in own) == (not [k for k in r.data.metrics if k.startswith("model/assignment")]), method
         assert r.data.params.get("algo") == {"grbal": "grbal", "rebal": "rebal", "pearl": "pearl"}.get(method, "ensemble")
 
 

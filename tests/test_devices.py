@@ -80,7 +80,7 @@ def test_collect_fit_and_plan_with_meta_as_the_default_device(method, sets):
         learner.add(planned["episodes"])
         fit = learner.fit(1)
         state, model_state = learner.get_state(), learner.model_state()
-    assert fit["oracle"] == (method == "tmcl") and len(fit["assignment"]) == 2
+    assert fit["oracle"] == (method == "tmcl") and len(fit["assignment"]["table"]) == 2
     assert planned["planned_actions"] == 2 * 20
     handed_out = [weights, state, model_state]
     assert all(t.device.type == "cpu" for t in tensors(handed_out))

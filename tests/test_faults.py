@@ -201,12 +201,14 @@ def test_checkpoint_every_two_iterations_resumes_without_logging_twice(tmp_path,
     assert_same_run(reference, tmp_path)  # the same run as one checkpointed every iteration
 
 
-# the standard metrics every family logs at every iteration (GrBAL and ReBAL add their own model/ losses)
+# the standard metrics every family logs at every iteration (GrBAL and ReBAL add their own model/ losses; a
+# model with heads its assignment's, HEADED)
 STANDARD = ["train/return", "test/return", "test/group0/return", "test/group1/return", "model/loss",
-            "model/assignment_nmi", "model/assignment_purity", "plan/ms_per_action", "time/iteration_s",
+            "plan/ms_per_action", "time/iteration_s",
             "test/normalized_return", "test/model_error_1", "test/model_error_10", "eval_train/model_error_1",
             "eval_train/model_error_10", "worker/restarts", "test/reference/model_error_1", "test/random/model_error_10",
             "test/group1/reference/model_error_10_median", "test/model_error_1_median"]
+HEADED = ["model/assignment_nmi", "model/assignment_purity"]
 
 
 # slow: kept out of the default suite's 20 minutes; every family's smoke run and standard metrics are checked
@@ -232,7 +234,9 @@ def test_baseline_family_runs_every_standard_metric_and_resumes_as_uninterrupted
     for key in [k for k in STANDARD if method != "pearl" or "model_error" not in k] + own:  # PEARL: no dynamics model
         assert steps(c, run.info.run_id, key) == STEPS, key
     m = run.data.metrics
-    assert m["model/assignment_nmi"] == 0.0
+    # a model without heads has no assignment to report: no scores, no tables
+    assert not [k for k in m if k.startswith("model/assignment")]
+    assert "assignment" not in {a.path for a in c.list_artifacts(run.info.run_id)}
     if method != "pearl":
         assert 0 < m["test/model_error_1"] < m["test/model_error_10"]
     from tmcl.experiment import load_model, model_from_state

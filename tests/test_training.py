@@ -185,7 +185,8 @@ def test_outside_warmup_only_the_winning_head_learns():
     result = trainer.fit(store, iteration=2)  # warm-up is iterations 0 and 1
     assert result.oracle
     # head 0 won everything
-    assert (result.counts[:, :, 0] > 0).all() and (result.counts[:, :, 1:] == 0).all()
+    counts = result.assignment.counts
+    assert (counts[:, :, 0] > 0).all() and (counts[:, :, 1:] == 0).all()
     after = snapshot(trainer)
     for key in before:
         moved = not torch.equal(before[key], after[key])
@@ -222,11 +223,11 @@ def test_tmcl_separates_unlabeled_systems():
     trainer = make(train=dict(segment_len=10))
     results = fit_iterations(trainer, store, 4)
     assert [r.oracle for r in results] == [False, False, True, True]
-    assert results[1].nmi < 0.3  # warm-up: every head learns everything, no clusters yet
-    final = results[-1]
+    assert results[1].assignment.nmi < 0.3  # warm-up: every head learns everything, no clusters yet
+    final = results[-1].assignment
     assert final.nmi >= 0.9 and final.purity >= 0.95
-    assert final.params == (0.0, 1.0, 2.0) and final.assignment.shape == (2, 3, 3)
-    torch.testing.assert_close(final.assignment.sum(-1), torch.ones(2, 3, dtype=torch.float64))
+    assert final.params == (0.0, 1.0, 2.0) and final.table.shape == (2, 3, 3)
+    torch.testing.assert_close(final.table.sum(-1), torch.ones(2, 3, dtype=torch.float64))
 
     # each system's head predicts it far better than one head fit to the mixture
     test = linear_systems(noise=0.3, episodes_per_system=5, seed=1)
@@ -234,7 +235,7 @@ def test_tmcl_separates_unlabeled_systems():
     fit_iterations(pets, store, 4)
     pets_error = mean_error(pets.model, test, 0).mean()
     system = test.flat["param"].long()
-    own = final.assignment.argmax(-1)  # [E, systems]: the head each member gives each system
+    own = final.table.argmax(-1)  # [E, systems]: the head each member gives each system
     for s in range(3):
         rows = system == s
         head_error = mean_error(trainer.model, test, own[:, s])[:, rows].mean()
@@ -249,16 +250,17 @@ def test_random_segments_separate_systems_too():
     result = fit_iterations(trainer, store, 4)[-1]
     # (T-)MCL can settle in a local optimum where two systems share a head; over seeds about one
     # member in twenty does so here, so ask it of all members but one
-    assert sorted(result.nmi_per_member)[1] >= 0.9, result.nmi_per_member
+    nmi = result.assignment.nmi_per_member
+    assert sorted(nmi)[1] >= 0.9, nmi
 
 
 def test_single_transition_mcl_separates_noisy_systems_less():
     """The paper's MCL vs T-MCL point: with M = 1 the oracle assigns single noisy transitions and the
     heads specialize much less distinctly than with segments of M = 10."""
     store = linear_systems(noise=0.3)
-    tmcl = fit_iterations(make(train=dict(segment_len=10)), store, 4)[-1]
+    tmcl = fit_iterations(make(train=dict(segment_len=10)), store, 4)[-1].assignment
     mcl_trainer = make(train=dict(segment_len=1))
-    mcl = fit_iterations(mcl_trainer, store, 4)[-1]
+    mcl = fit_iterations(mcl_trainer, store, 4)[-1].assignment
     assert mcl.nmi < 0.6 and mcl.nmi < tmcl.nmi - 0.3
     # judged on the same windows of 10, MCL's heads still mix the systems more (0.52-0.95 over seeds)
     mcl_on_windows, _ = mcl_trainer.assignment(store, segment_len=10)
@@ -297,7 +299,7 @@ def test_every_method_is_expressible(method):
     trainer = Trainer(DynamicsEnsemble(ModelTransforms(obs_dim=2), 1, mc), tc)
     store = linear_systems(noise=0.1, episodes_per_system=2, T=15)
     result = trainer.fit(store, iteration=0)
-    assert result.counts.shape == (2, 3, mc.num_heads) and math.isfinite(result.losses["loss"])
+    assert result.assignment.counts.shape == (2, 3, mc.num_heads) and math.isfinite(result.losses["loss"])
     assert result.oracle == (tc.oracle and mc.num_heads > 1)
     assert (trainer.backward is not None) == tc.cadm_losses
     assert trainer.model.context_len == (3 if mc.context_at != "none" else 0)
@@ -352,4 +354,4 @@ def test_the_compiled_fit_computes_what_the_eager_fit_does(segments):
         torch.testing.assert_close(torch.tensor(b.epoch_losses), torch.tensor(a.epoch_losses), rtol=1e-4, atol=1e-5)
         for name, p in eager.model.state_dict().items():
             torch.testing.assert_close(compiled.model.state_dict()[name], p, rtol=1e-4, atol=1e-5, msg=name)
-        assert torch.equal(a.counts, b.counts)
+        assert torch.equal(a.assignment.counts, b.assignment.counts)

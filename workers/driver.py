@@ -288,11 +288,14 @@ class Experiment:
         row.update(evaluation)
         row.update({f"model/{k}": v for k, v in fit["losses"].items()})
         with step.clock.phase("scores"):
-            row.update(assignment_scores(fit))
+            if "assignment" in fit:
+                row.update(assignment_scores(fit["assignment"]))
         if planned:
             row["plan/ms_per_action"] = 1000.0 * plan_s / planned
         row["worker/restarts"] = self.pool.restarts
-        row["_assignment"] = {"params": fit["params"], "table": fit["assignment"], "counts": fit["counts"]}
+        if "assignment" in fit:
+            a = fit["assignment"]
+            row["_assignment"] = {"params": a["params"], "table": a["table"], "counts": a["counts"]}
         step.row = row
         step.history.append(row)
 

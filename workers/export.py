@@ -21,15 +21,16 @@ from .tracking import Tracker
 
 def iteration_artifacts(tracker: Tracker, cfg: ExperimentConfig, param_name: str, row: dict[str, Any],
                         history: list[dict[str, Any]], run_dir: Path, saved: bool) -> None:
-    """Iteration ``row``'s assignment table (CSV, every member) and member 0's heatmap, the returns so far,
-    and its checkpoint where one was saved. Rewritten whole, so logging an iteration again (on resume)
+    """Iteration ``row``'s assignment table (CSV, every member) and member 0's heatmap (a model with heads),
+    the returns so far, and its checkpoint where one was saved. Rewritten whole, so logging an iteration again (on resume)
     completes what a kill cut short."""
-    it, a = row["iteration"], row["_assignment"]
-    table = figures.assignment_frame(a["params"], a["table"], param_name)
-    tracker.csv(table, f"assignment/iter_{it:03d}.csv")
-    fig = figures.assignment_heatmap(table, f"{cfg.run_name}: iteration {it}, member 0", param_name)
-    tracker.figure(fig, f"assignment/iter_{it:03d}.png")
-    figures.close(fig)
+    it, a = row["iteration"], row.get("_assignment")
+    if a is not None:  # a model with heads
+        table = figures.assignment_frame(a["params"], a["table"], param_name)
+        tracker.csv(table, f"assignment/iter_{it:03d}.csv")
+        fig = figures.assignment_heatmap(table, f"{cfg.run_name}: iteration {it}, member 0", param_name)
+        tracker.figure(fig, f"assignment/iter_{it:03d}.png")
+        figures.close(fig)
     tracker.csv(returns_frame(history), "returns.csv")
     latest = ckpt.checkpoint_dir(run_dir) / ckpt.LATEST
     if saved and latest.is_file():

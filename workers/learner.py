@@ -46,7 +46,8 @@ class Learner:
         return len(self.store)
 
     def fit(self, iteration: int) -> dict:
-        """One fit on everything collected so far; losses, assignment table and clustering scores."""
+        """One fit on everything collected so far: its losses and, for a model with heads, ``assignment``
+        (the assignment table, its counts and clustering scores)."""
         if faults.due("learner_fit", iteration):  # TMCL_FAULT=learner_fit:<i>:diverge, for tests
             for group in self.trainer.optimizer.param_groups:
                 group["lr"] = 1e12
@@ -57,17 +58,18 @@ class Learner:
                 f"model loss diverged at iteration {iteration}: {bad or result.epoch_losses}; "
                 "lower train.lr or check the data (nothing was checkpointed for this iteration)"
             )
-        return {
-            "iteration": iteration,
-            "oracle": result.oracle,
-            "losses": dict(result.losses),
-            "params": list(result.params),
-            # per member [E, P, H]: head numbers mean different things in different members
-            "assignment": result.assignment.tolist(),
-            "counts": result.counts.tolist(),
-            "nmi": result.nmi,
-            "purity": result.purity,
-        }
+        out = {"iteration": iteration, "oracle": result.oracle, "losses": dict(result.losses)}
+        a = result.assignment
+        if a is not None:  # a model with heads
+            out["assignment"] = {
+                "params": list(a.params),
+                # per member [E, P, H]: head numbers mean different things in different members
+                "table": a.table.tolist(),
+                "counts": a.counts.tolist(),
+                "nmi": a.nmi,
+                "purity": a.purity,
+            }
+        return out
 
     def get_weights(self) -> dict:
         return to_cpu(self.model.state_dict())

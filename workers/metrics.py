@@ -51,9 +51,9 @@ def current_names(values: dict[str, Any]) -> dict[str, Any]:
 
 
 def assignment_scores(fit: dict[str, Any]) -> dict[str, float]:
-    """NMI and purity of the assignment table (mean over members), the most any assignment of these
-    windows to the heads could reach (``best_nmi``, ``best_purity``: with fewer heads than training
-    parameters a perfect 1 is impossible), and the ratio of the two."""
+    """NMI and purity of a fit's assignment table (``Learner.fit``'s ``assignment``; mean over members), the
+    most any assignment of these windows to the heads could reach (``best_nmi``, ``best_purity``: with fewer
+    heads than training parameters a perfect 1 is impossible), and the ratio of the two."""
     import torch
 
     from tmcl.training.metrics import best_nmi, best_purity

@@ -15,8 +15,7 @@ from ..data import TrajectoryStore
 from ..durable import atomic_save
 from ..envs.spec import ModelTransforms
 from ..seeding import restore_generator
-from ..training.metrics import assignment_counts, normalized_mutual_info, purity
-from ..training.trainer import FitResult, to_cpu
+from ..training.trainer import to_cpu
 
 
 def transforms_state(t: ModelTransforms) -> dict[str, Any]:
@@ -119,18 +118,6 @@ def glorot_(w: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
     """Glorot (Xavier) uniform for a weight stored [in, out]."""
     bound = math.sqrt(6.0 / (w.shape[0] + w.shape[1]))
     return w.uniform_(-bound, bound, generator=generator)
-
-
-def trivial_fit(store: TrajectoryStore, iteration: int, losses: dict[str, float],
-                epoch_losses: list[float]) -> FitResult:
-    """A FitResult for a model without heads: every transition in the one head, as PETS reports it."""
-    param = store.flat["param"].cpu()
-    counts, params = assignment_counts(param, torch.zeros(1, len(param), dtype=torch.long), 1)
-    return FitResult(
-        iteration=iteration, oracle=False, losses=losses, epoch_losses=tuple(epoch_losses), params=params,
-        counts=counts, assignment=counts / counts.sum(-1, keepdim=True).clamp_min(1.0),
-        nmi_per_member=(normalized_mutual_info(counts[0]),), purity_per_member=(purity(counts[0]),),
-    )
 
 
 def split_episodes(store: TrajectoryStore, eligible: torch.Tensor, early_stop: bool,

@@ -40,7 +40,6 @@ from .common import (
     SavedModel,
     glorot_,
     split_episodes,
-    trivial_fit,
     zero_std,
 )
 from .config import GrBALConfig
@@ -167,7 +166,7 @@ class GrBALTrainer(BaselineTrainer):
                     break
         last["inner_lr"] = float(model.log_inner_lr.exp())
         last["epochs_run"] = float(len(epoch_losses))
-        return trivial_fit(store, iteration, last, epoch_losses)
+        return FitResult(iteration=iteration, losses=last, epoch_losses=tuple(epoch_losses))
 
     def _segments(self, store: TrajectoryStore, mask: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
         """[meta_batch, M + K] indices: one window of consecutive transitions per drawn episode."""

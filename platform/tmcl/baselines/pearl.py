@@ -35,7 +35,7 @@ from ..data import TrajectoryStore
 from ..planning.noise import Noise
 from ..seeding import restore_generator
 from ..training.trainer import FitResult, to_cpu
-from .common import StateFile, trivial_fit
+from .common import StateFile
 from .config import PEARLConfig
 
 VAR_FLOOR = 1e-7  # [O]'s clamp of each factor's sigma^2
@@ -388,7 +388,7 @@ class PEARLTrainer:
         losses = {k: float(v) / steps for k, v in sums.items()}  # one host sync per fit
         losses["loss"] = losses["q"] + losses["v"] + losses["policy"] + losses["kl"]
         losses["updates"] = float(steps)
-        return trivial_fit(store, iteration, losses, [losses["loss"]])
+        return FitResult(iteration=iteration, losses=losses, epoch_losses=(losses["loss"],))
 
     def state_dict(self) -> dict[str, Any]:
         return to_cpu({"model": self.model.get_state(), "optimizers": {k: o.state_dict() for k, o in self.update.opt.items()},

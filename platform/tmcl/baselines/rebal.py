@@ -35,7 +35,6 @@ from .common import (
     SavedModel,
     glorot_,
     split_episodes,
-    trivial_fit,
     zero_std,
 )
 from .config import ReBALConfig
@@ -182,7 +181,7 @@ class ReBALTrainer(BaselineTrainer):
                 if stop.should_stop(last["valid_loss"]):
                     break
         last["epochs_run"] = float(len(epoch_losses))
-        return trivial_fit(store, iteration, last, epoch_losses)
+        return FitResult(iteration=iteration, losses=last, epoch_losses=tuple(epoch_losses))
 
     def chunk_losses(self, x: torch.Tensor, y: torch.Tensor, mask: torch.Tensor):
         """The masked MSE of each ``bptt_len`` chunk of padded episodes x [B, T, in], y [B, T, out], mask

@@ -39,18 +39,21 @@ from .oracle import all_heads_loss, gaussian_nll, head_usage, oracle_loss, segme
 
 
 @dataclass(frozen=True)
-class FitResult:
-    """What one fit reports. Shapes: E members, P distinct true parameters, H heads."""
+class Assignment:
+    """Which head each training parameter's windows went to, after a fit of a multi-headed model.
+    Shapes: E members, P distinct true parameters, H heads."""
 
-    iteration: int
-    oracle: bool  # whether the oracle min was used (False in warm-up and with train.oracle off)
-    losses: dict[str, float]  # means over the last epoch: loss, forward, backward, regularizer
-    epoch_losses: tuple[float, ...]  # total loss per epoch
     params: tuple[float, ...]  # the true parameters, the rows of the tables
     counts: torch.Tensor  # [E, P, H] windows of each parameter assigned to each head
-    assignment: torch.Tensor  # [E, P, H] the same as fractions of each parameter's windows
+    table: torch.Tensor  # [E, P, H] the same as fractions of each parameter's windows
     nmi_per_member: tuple[float, ...]
     purity_per_member: tuple[float, ...]
+
+    @classmethod
+    def of(cls, counts: torch.Tensor, params: tuple[float, ...]) -> Assignment:
+        return cls(params=params, counts=counts, table=counts / counts.sum(-1, keepdim=True).clamp_min(1.0),
+                   nmi_per_member=tuple(normalized_mutual_info(c) for c in counts),
+                   purity_per_member=tuple(purity(c) for c in counts))
 
     @property
     def nmi(self) -> float:
@@ -61,6 +64,18 @@ class FitResult:
     def purity(self) -> float:
         """Purity of the assignment table, mean over members."""
         return sum(self.purity_per_member) / len(self.purity_per_member)
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """What one fit reports, whatever the family: its losses and, for a model with heads, their
+    assignment (None for a model without heads: GrBAL, ReBAL, PEARL)."""
+
+    iteration: int
+    losses: dict[str, float]  # means over the last epoch: loss, forward, backward, regularizer
+    epoch_losses: tuple[float, ...]  # total loss per epoch
+    oracle: bool = False  # whether the oracle min was used (False in warm-up and with train.oracle off)
+    assignment: Assignment | None = None
 
 
 class Trainer:
@@ -120,19 +135,8 @@ class Trainer:
             last = run_epoch(store, data, use_oracle)
             epoch_losses.append(last["loss"])
         counts, params = self.assignment(store, data=data)
-        nmi = tuple(normalized_mutual_info(c) for c in counts)
-        pur = tuple(purity(c) for c in counts)
-        return FitResult(
-            iteration=iteration,
-            oracle=use_oracle,
-            losses=last,
-            epoch_losses=tuple(epoch_losses),
-            params=params,
-            counts=counts,
-            assignment=counts / counts.sum(-1, keepdim=True).clamp_min(1.0),
-            nmi_per_member=nmi,
-            purity_per_member=pur,
-        )
+        return FitResult(iteration=iteration, losses=last, epoch_losses=tuple(epoch_losses), oracle=use_oracle,
+                         assignment=Assignment.of(counts, params))
 
     @torch.no_grad()
     def assignment(

@@ -449,7 +449,8 @@ def _postfix(row: dict[str, Any]) -> str:
     parts = [f"train {row[names.TRAIN_RETURN]:.1f}"]
     if names.TEST_RETURN in row:
         parts.append(f"test {row[names.TEST_RETURN]:.1f}")
-    parts.append(f"nmi {row['model/assignment_nmi']:.2f}")
+    if names.ASSIGNMENT_NMI in row:  # a model with heads
+        parts.append(f"nmi {row[names.ASSIGNMENT_NMI]:.2f}")
     return ", ".join(parts)
 
 

@@ -16,6 +16,7 @@ TRAIN_RETURN = "train/return"  # the iteration's training episodes
 EVAL_TRAIN = "eval_train/"  # the fitted model on training parameters (run.eval_train_episodes): return, errors
 RANDOM_RETURN = "ref/random_return"  # uniformly random actions, mean over the test groups (once, at step 0)
 NORMALIZED_RETURN = "test/normalized_return"  # 0 random actions, 1 MPC with the exact dynamics
+ASSIGNMENT_NMI = "model/assignment_nmi"  # how well the heads' windows follow the parameters (models with heads)
 
 
 def group(g: int, key: str) -> str:
@@ -59,7 +60,7 @@ def assignment_scores(fit: dict[str, Any]) -> dict[str, float]:
     from tmcl.training.metrics import best_nmi, best_purity
 
     counts = torch.as_tensor(fit["counts"], dtype=torch.float64)  # [E, P, H]
-    out = {"model/assignment_nmi": fit["nmi"], "model/assignment_purity": fit["purity"]}
+    out = {ASSIGNMENT_NMI: fit["nmi"], "model/assignment_purity": fit["purity"]}
     if counts.numel() and float(counts.sum()) > 0:
         out["model/assignment_nmi_max"] = float(np.mean([best_nmi(c) for c in counts]))
         out["model/assignment_purity_max"] = float(np.mean([best_purity(c) for c in counts]))

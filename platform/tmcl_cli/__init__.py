@@ -121,7 +121,9 @@ def cmd_presets(args: argparse.Namespace) -> int:
 def _summary(summary) -> None:
     """The table at the end of a run, the random-action floor, and where to browse the run."""
     from workers import metrics as names
-    keys = ["iteration", "env_steps", names.TRAIN_RETURN, names.TEST_RETURN, "model/assignment_nmi", "plan/ms_per_action"]
+    keys = ["iteration", "env_steps", names.TRAIN_RETURN, names.TEST_RETURN, names.ASSIGNMENT_NMI, "plan/ms_per_action"]
+    if not any(names.ASSIGNMENT_NMI in r for r in summary.history):  # a model without heads
+        keys.remove(names.ASSIGNMENT_NMI)
     rows = [[_fmt(r.get(k)) for k in keys] for r in summary.history]
     print()
     print(format_table(keys, rows))

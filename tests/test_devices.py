@@ -140,6 +140,12 @@ def test_resources_on_a_two_core_machine_match_the_cores():
     assert (r.learner_threads, r.worker_threads) == (2, 2)  # fitting and collection alternate
     r = res.plan(run_section("run.num_workers=3"), TWO_CORES)
     assert r.worker_cpus == 0.5 and (r.learner_threads, r.worker_threads) == (2, 1)
+    # the main job's two workers: three shares of 0.6666 CPU (Ray's 4 decimals) are still the 2 cores, so
+    # the learner fits on both (it fitted on one until 2026-12-22)
+    r = res.plan(run_section("run.num_workers=2"), TWO_CORES)
+    assert r.worker_cpus == r.learner_cpus == 0.6666 and (r.learner_threads, r.worker_threads) == (2, 1)
+    r = res.plan(run_section("run.num_workers=6"), res.Cluster(cpus=3, gpus=0, node_cpus=3, node_gpus=0))
+    assert (r.learner_threads, r.worker_threads) == (3, 1)
     trial = res.plan(run_section(), TWO_CORES, trial=True)
     assert trial.bundles(1) == [{"CPU": 0.1}, {"CPU": 0.9}, {"CPU": 1.0}]
     assert (trial.learner_threads, trial.worker_threads) == (2, 2)

@@ -266,6 +266,9 @@ def from_bundles(bundles: list[dict[str, float]], node_cpus: float) -> Resources
 
 
 def _with_threads(driver, learner_cpus, worker_cpus, learner_gpus, worker_gpus, n, node_cpus) -> Resources:
+    # each fractional share was rounded down to 1e-4 (_share): 2 cores over a learner and 2 workers are
+    # 3 x 0.6666 = 1.9998 CPUs, which are the 2 cores
+    slack = (n + 2) * 1e-4
     reserved = driver + learner_cpus + n * worker_cpus
     cap = max(1, int(node_cpus))
     return Resources(
@@ -273,8 +276,8 @@ def _with_threads(driver, learner_cpus, worker_cpus, learner_gpus, worker_gpus, 
         worker_cpus=float(worker_cpus),
         learner_gpus=float(learner_gpus),
         worker_gpus=float(worker_gpus),
-        learner_threads=min(cap, max(1, math.floor(reserved + 1e-6))),
-        worker_threads=min(cap, max(1, math.floor(reserved / max(n, 1) + 1e-6))),
+        learner_threads=min(cap, max(1, math.floor(reserved + slack))),
+        worker_threads=min(cap, max(1, math.floor(reserved / max(n, 1) + slack))),
         driver_cpus=float(driver),
     )
 

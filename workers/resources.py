@@ -13,7 +13,9 @@ running Ray cluster. Rules:
   takes one CPU per actor (its learner 0.9, beside the trial's own 0.1), so trials pack side by side;
   with ``--max-concurrent N`` where that would not fit N trials, each trial gets 1/N of the cluster.
 - **Threads** (``run.torch_threads`` overrides): collection and fitting alternate, so the learner runs
-  on all the CPUs reserved for its experiment, and each worker on an equal share of them.
+  on all the CPUs reserved for its experiment, and each worker on an equal share of them; a job of fewer
+  chunks than workers plans each chunk on the idle workers' share too, where the experiment's actors
+  share one node (``workers.pool.chunk_threads``).
 - **Refusals**: GPUs asked of a cluster that has none (``run.device=cuda``, or explicit shares), more
   of anything than its largest node has, or a trial whose placement group (packed on one node) no node
   holds, raise :class:`ResourceError` before anything is scheduled: Ray would otherwise wait forever.

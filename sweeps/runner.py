@@ -167,7 +167,7 @@ def placement(trials: list[dict[str, Any]], max_concurrent: int = 0, cluster: re
     cfg = ExperimentConfig.model_validate(trials[0]["cfg"])
     resources = res.plan(cfg.run, cluster or res.cluster_info(), trial=True, concurrent=max_concurrent)
     from tmcl.experiment import DeviceError
-    from workers.driver import check_plan_dtype_here
+    from workers.commands import check_plan_dtype_here
 
     try:
         check_plan_dtype_here([ExperimentConfig.model_validate(t["cfg"]) for t in trials], resources)
@@ -279,7 +279,7 @@ def run_sweep(
     tune_name = f"{name}-{'_'.join(envs)}-{preset}-{time.strftime('%Y%m%d-%H%M%S')}"
     path = _join(root, tune_name)
     from tmcl.durable import make_output_dir, remove_if_empty
-    from workers.driver import ensure_cache_dir
+    from workers.commands import ensure_cache_dir
     from workers.ray_session import init_ray
 
     created = ensure_cache_dir()

@@ -162,19 +162,19 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.num_workers is not None:
         overrides.append(f"run.num_workers={args.num_workers}")
     cfg = config.resolve(args.env, args.method, args.preset, args.seed, overrides)
-    from workers import driver  # Ray and MLflow are imported only once the config is valid
+    from workers import commands  # Ray and MLflow are imported only once the config is valid
 
-    summary = driver.train(cfg, args.run_dir, args.tracking_uri, args.experiment, progress=not args.no_progress,
+    summary = commands.train(cfg, args.run_dir, args.tracking_uri, args.experiment, progress=not args.no_progress,
                            register_model=args.register_model, resource_wait_s=args.wait_for_resources)
     _summary(summary)
     return 0
 
 
 def cmd_resume(args: argparse.Namespace) -> int:
-    from workers import driver
+    from workers import commands
 
-    summary = driver.resume(args.run_dir, progress=not args.no_progress, tracking_uri=args.tracking_uri,
-                            resource_wait_s=args.wait_for_resources)
+    summary = commands.resume(args.run_dir, progress=not args.no_progress, tracking_uri=args.tracking_uri,
+                              resource_wait_s=args.wait_for_resources)
     _summary(summary)
     return 0
 
@@ -364,7 +364,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         # Python's own recipe: what is still buffered goes to /dev/null so the exit's flush cannot fail too
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 128 + 13  # as if killed by SIGPIPE, as the shell's own tools end
-    except KeyboardInterrupt:  # Ctrl-C: the run is already marked KILLED (workers.driver), and resumable
+    except KeyboardInterrupt:  # Ctrl-C: the run is already marked KILLED (workers.commands), and resumable
         hint = {"train": " (continue it with `tmcl resume RUN_DIR`)", "resume": " (run the same resume again)",
                 "sweep": " (continue it with `tmcl sweep --resume SWEEP_DIR`)"}.get(args.command, "")
         print(f"tmcl {args.command}: interrupted{hint}", file=sys.stderr)

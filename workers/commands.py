@@ -1,0 +1,290 @@
+"""The commands ``tmcl train`` and ``tmcl resume`` below the CLI: the run directory and its identity, the
+MLflow run opened (or reopened), the checks a resume makes before it accepts a directory, and the
+experiment driven (``workers.driver.Experiment``) with what a run that fails or is stopped leaves behind.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+from tmcl.config import ExperimentConfig
+from workers.errors import RunDirError
+
+from . import checkpoint as ckpt
+from . import faults
+from . import resources as res
+from .driver import Experiment, Summary
+from .ray_session import init_ray
+from .tracking import Tracker, outage_error, unreachable
+
+
+def default_run_dir(cfg: ExperimentConfig) -> Path:
+    return Path("runs") / f"{cfg.run_name}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def train(
+    cfg: ExperimentConfig,
+    run_dir: str | os.PathLike | None = None,
+    tracking_uri: str | None = None,
+    experiment: str = "tmcl",
+    progress: bool = True,
+    parent_run_id: str | None = None,
+    extra_tags: dict[str, str] | None = None,
+    register_model: str | None = None,
+    resource_wait_s: float | None = None,
+) -> Summary:
+    """Run one experiment from scratch in a new run directory, tracked in a new MLflow run;
+    ``register_model``: register the final model in MLflow's model registry under this name;
+    ``resource_wait_s``: how long to wait for a joined cluster's nodes (``resources.wait_seconds``)."""
+    import json
+
+    from .tracking import check_reachable, resolve_uri
+
+    faults.active()  # a malformed TMCL_FAULT is refused before anything starts
+    wait_s = res.wait_seconds(resource_wait_s)
+    from . import provenance
+
+    provenance.tags()  # read while the working directory exists
+    uri = resolve_uri(tracking_uri)
+    check_reachable(uri)
+    run_dir = Path(run_dir) if run_dir else default_run_dir(cfg)
+    if (ckpt.checkpoint_dir(run_dir) / ckpt.LATEST).exists() or (run_dir / "run.json").exists():
+        raise RunDirError(f"{run_dir} already holds a run: continue it with `tmcl resume {run_dir}` or pick another --run-dir")
+    from tmcl.durable import make_output_dir, remove_if_empty
+
+    from .tracking import check_names
+
+    check_names(experiment, register_model)
+    # every output directory exists before anything starts (a run dir that cannot be made is one line)
+    created = make_output_dir(run_dir, "the run directory", "pick another --run-dir")
+    try:
+        created += ensure_cache_dir()
+        init_ray()
+        # refuses GPUs the cluster lacks (once the wait for joining nodes is over): no run yet
+        resources = res.plan(cfg.run, res.ready_cluster(cfg.run, seconds=wait_s))
+        check_plan_dtype_here([cfg], resources)
+    except BaseException:
+        remove_if_empty(created)  # refused before anything was written: no run directory left
+        raise
+    tracker = Tracker(uri, experiment)
+    tags = {"env": cfg.env, "method": cfg.method, "seed": str(cfg.seed), "preset": cfg.preset,
+            **provenance.tags(), **(extra_tags or {})}
+    ckpt.atomic_write_text(run_dir / "config.yaml", cfg.to_yaml())
+    # the run's identity before its MLflow run: a kill between the two leaves a run directory that
+    # `tmcl resume` completes (it finds the MLflow run by the identity tag, or creates it)
+    import uuid
+
+    from .tracking import has_password, without_password
+
+    # no password in files: a resume takes it from the environment or --tracking-uri (tracking.with_password)
+    meta = {"tracking_uri": without_password(uri), "tracking_password": has_password(uri), "experiment": experiment,
+            "run_id": None, "identity": uuid.uuid4().hex, "tags": tags, "parent_run_id": parent_run_id}
+    if register_model:
+        meta["register_model"] = register_model
+    ckpt.atomic_write_text(run_dir / "run.json", json.dumps(meta, indent=2))
+    faults.hit("before_mlflow_run", 0)
+    _open_run(tracker, cfg, run_dir, meta)
+    return _drive(cfg, run_dir, tracker, None, progress, resources, register_model=register_model)
+
+
+IDENTITY_TAG = "tmcl.identity"
+
+
+def _open_run(tracker: Tracker, cfg: ExperimentConfig, run_dir: Path, meta: dict[str, Any]) -> None:
+    """Create the MLflow run that run.json announces (tagged with its identity), then record its id there."""
+    import json
+
+    tracker.start(cfg.run_name, {**meta["tags"], IDENTITY_TAG: meta["identity"]}, cfg.flat(), cfg.to_yaml(),
+                  parent_run_id=meta.get("parent_run_id"))
+    faults.hit("after_mlflow_run", 0)
+    meta["run_id"] = tracker.run_id
+    ckpt.atomic_write_text(run_dir / "run.json", json.dumps(meta, indent=2))
+
+
+def check_plan_dtype_here(cfgs: list[ExperimentConfig], resources: res.Resources) -> None:
+    """``plan.dtype=bfloat16`` where this machine's CPU (or GPU) has no bf16 kernels is refused here,
+    before any run exists, when the cluster is this machine alone; on other clusters each rollout
+    worker refuses it on its own node (DeviceError) as it starts."""
+    import ray
+
+    from tmcl.experiment import DeviceError, check_plan_dtype, resolve_device
+
+    cfgs = [c for c in cfgs if c.plan.dtype == "bfloat16"]
+    if not cfgs:
+        return
+    nodes = [n for n in ray.nodes() if n.get("Alive")]
+    if len(nodes) != 1 or nodes[0]["NodeID"] != ray.get_runtime_context().get_node_id():
+        return
+    for cfg in cfgs:
+        try:
+            device = resolve_device(cfg.run.device, resources.worker_gpus > 0)
+        except DeviceError:
+            return  # the actors refuse that device themselves
+        check_plan_dtype(cfg, device)
+
+
+def ensure_cache_dir() -> list[Path]:
+    """The reference cache (workers/references.py) created before anything starts: one line naming it and
+    TMCL_CACHE_DIR when it cannot be. Returns the directories created (``remove_if_empty``)."""
+    from tmcl.durable import make_output_dir
+
+    from .references import cache_dir
+
+    return make_output_dir(cache_dir(), "the reference cache", "set TMCL_CACHE_DIR to a writable directory")
+
+
+def resume(run_dir: str | os.PathLike, progress: bool = True, tracking_uri: str | None = None,
+           resource_wait_s: float | None = None) -> Summary:
+    """Continue an interrupted run from its last completed iteration, in the same MLflow run. What it cannot
+    honour (an unreadable run.json or config.yaml, a config.yaml edited since the checkpoint, a finished run)
+    is refused before anything starts, the MLflow run untouched. ``tracking_uri``: the run's store with its
+    password, which run.json does not hold (else from the environment: ``tracking.with_password``)."""
+    from .tracking import check_reachable, with_password
+
+    faults.active()
+    res.wait_seconds(resource_wait_s)  # a bad value refused before anything starts
+    run_dir = Path(run_dir)
+    meta_path, cfg_path = run_dir / "run.json", run_dir / "config.yaml"
+    if not meta_path.is_file() or not cfg_path.is_file():
+        raise RunDirError(f"{run_dir} is not a run directory (no run.json / config.yaml): start a run with `tmcl train`")
+    ckpt.clean(run_dir)  # temp files of writes a kill interrupted
+    meta, cfg = _run_identity(meta_path), _run_config(cfg_path)
+    d = ckpt.checkpoint_dir(run_dir)
+    uri = with_password(meta["tracking_uri"], bool(meta.get("tracking_password")), tracking_uri)
+    check_reachable(uri)
+    if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///"):]).is_file():
+        raise RunDirError(f"{meta_path} names the MLflow store {uri}, which does not exist: restore that file, or "
+                          "start a new run with `tmcl train`")
+    tracker = Tracker(uri, meta["experiment"])
+    if meta["run_id"] is None:  # killed between run.json and its MLflow run, or before run.json had its id
+        return _resume_unopened(run_dir, meta, cfg, tracker, progress, resource_wait_s)
+    try:
+        status = tracker.client.get_run(meta["run_id"]).info.status
+    except Exception as e:  # noqa: BLE001 - MLflow raises its own kinds for a missing run
+        raise ckpt.CheckpointError(f"{run_dir} belongs to MLflow run {meta['run_id']}, which "
+                                   f"{meta['tracking_uri']} does not have ({type(e).__name__})") from None
+    state = None
+    if (d / ckpt.LATEST).exists() or (d / ckpt.FINAL).exists():
+        state = ckpt.load(d / ckpt.LATEST)
+        if state["mlflow_run_id"] != meta["run_id"]:
+            raise ckpt.CheckpointError(
+                f"checkpoint of run {state['mlflow_run_id']} in {run_dir}, which belongs to run {meta['run_id']}"
+            )
+        _same_config(state["config"], cfg, cfg_path)
+    if status == "FINISHED":
+        what = ("its checkpoints were removed" if state is None else
+                f"all {state['iteration'] + 1} of its iterations are done")
+        raise ckpt.CheckpointError(
+            f"MLflow run {meta['run_id']} of {run_dir} finished ({what}): nothing to resume; for a longer run "
+            f"start a new one (`tmcl train --env {cfg.env} --method {cfg.method} --preset {cfg.preset} --seed "
+            f"{cfg.seed} --set run.iterations=N`)")
+    if state is None:  # killed before its first checkpoint: start again from scratch, in the same MLflow run
+        print(f"[tmcl] {run_dir} has no checkpoint yet (killed during its first iteration): starting it again "
+              f"from scratch in MLflow run {meta['run_id']}")
+    init_ray()
+    resources = res.plan(cfg.run, res.ready_cluster(cfg.run, seconds=res.wait_seconds(resource_wait_s)))
+    check_plan_dtype_here([cfg], resources)
+    tracker.start(cfg.run_name, {}, {}, "", run_id=meta["run_id"])
+    return _drive(cfg, run_dir, tracker, state, progress, resources, reopened=True,
+                  register_model=meta.get("register_model"))
+
+
+def _resume_unopened(run_dir: Path, meta: dict[str, Any], cfg: ExperimentConfig, tracker: Tracker,
+                     progress: bool, resource_wait_s: float | None = None) -> Summary:
+    """A run whose MLflow run was never recorded in run.json: adopt the run tagged with its identity (a
+    kill came after its creation), else create it as ``train`` would have; then run it from scratch (no
+    checkpoint can exist before the MLflow run)."""
+    import json
+
+    exp = tracker.client.get_experiment_by_name(meta["experiment"])
+    found = [] if exp is None else tracker.client.search_runs(
+        [exp.experiment_id], f"tags.`{IDENTITY_TAG}` = '{meta['identity']}'", max_results=2)
+    init_ray()
+    resources = res.plan(cfg.run, res.ready_cluster(cfg.run, seconds=res.wait_seconds(resource_wait_s)))
+    check_plan_dtype_here([cfg], resources)
+    if found:
+        meta["run_id"] = found[0].info.run_id
+        ckpt.atomic_write_text(run_dir / "run.json", json.dumps(meta, indent=2))
+        print(f"[tmcl] {run_dir} was stopped as its MLflow run {meta['run_id']} started: starting it from scratch "
+              "in that run")
+        tracker.start(cfg.run_name, {}, {}, "", run_id=meta["run_id"])
+    else:
+        print(f"[tmcl] {run_dir} was stopped before its MLflow run existed: starting it from scratch")
+        _open_run(tracker, cfg, run_dir, meta)
+    return _drive(cfg, run_dir, tracker, None, progress, resources, reopened=bool(found),
+                  register_model=meta.get("register_model"))
+
+
+def _run_identity(path: Path) -> dict[str, Any]:
+    """run.json: which MLflow run (tracking URI, experiment, run id) a run directory belongs to."""
+    import json
+
+    try:
+        meta = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise RunDirError(f"{path} cannot be read ({type(e).__name__}: {e}): the run directory has lost its "
+                          "identity and cannot be resumed; start a new run with `tmcl train`") from None
+    missing = [k for k in ("tracking_uri", "experiment", "run_id")
+               if not isinstance(meta, dict) or not isinstance(meta.get(k), str) or not meta[k]]
+    if missing == ["run_id"] and meta.get("run_id") is None and isinstance(meta.get("identity"), str) \
+            and isinstance(meta.get("tags"), dict) and meta["identity"]:
+        return meta  # written before its MLflow run (train): resume finds or creates that run
+    if missing:
+        raise RunDirError(f"{path} lacks {', '.join(missing)}: the run directory has lost its identity and cannot "
+                          "be resumed; start a new run with `tmcl train`")
+    return meta
+
+
+def _run_config(path: Path) -> ExperimentConfig:
+    """config.yaml, validated as every configuration is."""
+    import yaml
+    from pydantic import ValidationError
+
+    from tmcl.config import explain
+
+    try:
+        return ExperimentConfig.model_validate(yaml.safe_load(path.read_text()))
+    except (OSError, yaml.YAMLError) as e:
+        raise RunDirError(f"{path} cannot be read ({type(e).__name__}): restore the file the run wrote") from None
+    except ValidationError as e:
+        raise RunDirError(f"{path} is not a valid configuration ({explain(e)}): restore the file the run "
+                          "wrote") from None
+
+
+def _same_config(saved: dict[str, Any], cfg: ExperimentConfig, path: Path) -> None:
+    """Refuse a config.yaml that differs from the configuration the checkpoint was made with: a resume
+    continues that experiment, and half a run under other settings would be neither."""
+    before, now = ExperimentConfig.model_validate(saved).flat(), cfg.flat()
+    diff = [k for k in dict.fromkeys([*before, *now]) if before.get(k) != now.get(k)]
+    if diff:
+        shown = ", ".join(f"{k} ({before[k]!r} in the checkpoint, {now.get(k)!r} in config.yaml)" for k in diff[:5])
+        raise ckpt.CheckpointError(
+            f"{path} differs from the configuration its checkpoint was made with: {shown}"
+            f"{f' and {len(diff) - 5} more' if len(diff) > 5 else ''}; restore it to resume, or start a new "
+            "run with those settings (`tmcl train ... --set KEY=VALUE`)")
+
+
+def _drive(cfg, run_dir, tracker, state, progress, resources, reopened: bool = False,
+           register_model: str | None = None) -> Summary:
+    exp = None
+    try:
+        exp = Experiment(cfg, run_dir, tracker, resources, progress)
+        exp.register_model = register_model
+        summary = exp.run(state, reopened=reopened)
+    except (KeyboardInterrupt, SystemExit):
+        tracker.end("KILLED")
+        raise
+    except BaseException as e:
+        if tracker.uri.startswith(("http://", "https://")) and unreachable(e):
+            # the server gone for longer than MLflow's retries: the run cannot be marked, it is resumed
+            raise outage_error(tracker.uri, run_dir, f"tmcl resume {run_dir}") from None
+        tracker.end("FAILED")
+        raise
+    finally:
+        if exp is not None:
+            exp.shutdown()
+    tracker.end("FINISHED")
+    return summary

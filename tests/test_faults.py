@@ -342,13 +342,18 @@ def test_a_dead_leftover_cluster_is_not_joined(tmp_path):
         shutil.rmtree(ray_tmp, ignore_errors=True)
 
 
-# every point of an iteration, and the points of iteration 0 (no checkpoint yet), in the slow suite; a worker
-# killed in iteration 1 is test_killed_rollout_worker_is_survived_with_the_same_transitions (default suite)
+# every point of an iteration, and the points of iteration 0 (no checkpoint yet); a worker killed in iteration
+# 1 is test_killed_rollout_worker_is_survived_with_the_same_transitions (default suite). In the slow suite
+# every point at iteration 1 (a resume from a checkpoint) and those of iteration 0 before its checkpoint (a
+# resume from scratch); iteration 0's points after its checkpoint (resumed as iteration 1's are) in `make
+# test-extended`, to keep CI within its time
 MATRIX = [(p, i) for i in (0, 1) for p in faults.ITERATION_POINTS if (p, i) != ("worker_mid_chunk", 1)]
+CHECKPOINTED_AT_0 = {("after_checkpoint", 0), ("after_metrics", 0), ("after_artifacts", 0)}
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("point, iteration", MATRIX, ids=[f"{p}:{i}" for p, i in MATRIX])
+@pytest.mark.parametrize("point, iteration", [
+    pytest.param(p, i, id=f"{p}:{i}", marks=pytest.mark.extended if (p, i) in CHECKPOINTED_AT_0 else pytest.mark.slow)
+    for p, i in MATRIX])
 def test_resume_matrix(tmp_path, reference, ray_cluster, point, iteration):
     fault = f"{point}:{iteration}"
     if point == "worker_mid_chunk":  # survived in the run itself: Ray restarts the worker
@@ -477,7 +482,9 @@ def _paused_before_logging(tmp_path: Path, server: Server, env: dict):
     return proc, flag
 
 
-@pytest.mark.slow  # the run, and a minute of outage
+# a minute of outage, past CI's time beside the rest: `make test-extended`, with the same outage under a sweep
+# (tests/test_sweep_outage.py); the outage past the client's retries (below) stays in the slow suite
+@pytest.mark.extended
 def test_the_tracking_server_down_for_a_minute_loses_nothing(tmp_path, reference, ray_cluster):
     """A real `mlflow server` stopped (connections refused) as the run is about to log iteration 1, for a
     minute, then started again on the same port and store: the run waits it out and ends as the

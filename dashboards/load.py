@@ -195,12 +195,20 @@ class RunSet:
             return load_model(path)
 
     def _download(self, run_id: str, path: str, dst: str) -> str:
+        import mlflow
+
         # MLflow draws a progress bar per file on stderr; the report prints its own steps
         old = os.environ.get("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR")
         os.environ["MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR"] = "false"
+        # a file under a run's MLflow model ("model/...") is looked up through the *default* tracking store
+        # (MLflow 3.18's logged-model artifact repository): made this store for the download, or a sweep's
+        # report, after the sweep's own mlflow server ended, waited minutes on that server's retries
+        default = mlflow.get_tracking_uri()
+        mlflow.set_tracking_uri(self.tracking_uri)
         try:
             return self.client.download_artifacts(run_id, path, dst)
         finally:
+            mlflow.set_tracking_uri(default)
             if old is None:
                 del os.environ["MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR"]
             else:

@@ -240,10 +240,15 @@ def one_writer(uri: str) -> Iterator[str]:
     if not uri.startswith("sqlite:"):
         yield uri
         return
+    import mlflow
+
     from .tracking_server import serve
 
-    with serve(uri, Path.cwd() / "mlruns") as url:
-        yield url
+    try:
+        with serve(uri, Path.cwd() / "mlruns") as url:
+            yield url
+    finally:  # the sweep's Tracker made the server MLflow's default store: it is gone now, the store is not
+        mlflow.set_tracking_uri(uri)
 
 
 def run_sweep(

@@ -362,6 +362,24 @@ def test_runs_link_to_an_mlflow_server(store, children):
     assert f'<a href="{server.run_url(r.run_id)}">open</a>' in page and "&lt;a" not in page
 
 
+def test_a_runs_model_loads_from_its_own_store_not_mlflows_default(store, children, tmp_path):
+    """MLflow 3.18 looks a file of a run's MLflow model up through the *default* tracking store first: after a
+    sweep, that was the sweep's own mlflow server, gone, and each model its report loaded waited out the
+    client's retries (minutes) before the fallback found it. Here the default is another SQLite store, which
+    such a lookup would create."""
+    other = tmp_path / "other.db"
+    default = mlflow.get_tracking_uri()
+    mlflow.set_tracking_uri(f"sqlite:///{other}")
+    try:
+        rs = select(store["uri"], sweep=store["parent"])
+        run = next(r for r in children if r.data.tags["method"] == "tmcl")
+        assert rs.model(run.info.run_id) is not None
+        assert not other.exists()  # never consulted
+        assert mlflow.get_tracking_uri() == f"sqlite:///{other}"  # and left as it was
+    finally:
+        mlflow.set_tracking_uri(default)
+
+
 # ----- the pieces --------------------------------------------------------------------------------
 def test_seed_average_aligns_heads_by_the_best_permutation(store, children):
     rs = select(store["uri"], sweep=store["parent"])

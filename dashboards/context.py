@@ -80,9 +80,10 @@ def tsne(x: np.ndarray, seed: int = 0) -> np.ndarray:
     if n < 3:
         return np.zeros((n, 2))
     perplexity = float(min(30.0, (n - 1) / 3.0))
-    # one OpenMP thread: in a process where torch's OpenMP threads have run, scikit-learn's own OpenMP runtime
-    # can crawl beside them (the test of this took 494 s in the default suite, 2 s alone); a few thousand
-    # points take seconds on one thread
+    # one OpenMP thread, so that scikit-learn's OpenMP runtime never competes with torch's in one process; a
+    # few thousand points take seconds on one thread. (The 494 s its test once took in the default suite
+    # were not t-SNE's, as first thought, but two model downloads waiting out MLflow's retries on a dead
+    # default store, 2 x 244 s: dashboards.load.RunSet._download)
     with threadpool_limits(limits=1, user_api="openmp"):
         return TSNE(2, perplexity=perplexity, init="pca", random_state=seed).fit_transform(x.astype(np.float64))
 

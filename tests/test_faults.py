@@ -106,9 +106,10 @@ def assert_same_run(ref: Path, cut: Path) -> None:
         return {p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file()}
 
     assert artifacts(run_b) == artifacts(run_a)
-    assert {f"assignment/iter_{i:03d}.csv" for i in range(3)} <= artifacts(run_b)
     assert {"model/model.pt", "checkpoints/final.pt", "video/test_episode.gif", "returns.csv"} <= artifacts(run_b)
-    for i in range(3):  # the tables themselves
+    headed = "model/assignment_nmi" in run_a.data.metrics  # a model with heads logs its assignment tables
+    assert ({f"assignment/iter_{i:03d}.csv" for i in range(3)} <= artifacts(run_b)) == headed
+    for i in range(3 if headed else 0):  # the tables themselves
         path = f"assignment/iter_{i:03d}.csv"
         got = [Path(c.download_artifacts(r.info.run_id, path, str(d / "downloaded"))).read_text()
                for c, r, d in ((ca, run_a, cut / "a"), (cb, run_b, cut / "b"))]

@@ -9,7 +9,7 @@ A job of fewer chunks than workers leaves workers (and the learner) idle while i
 experiment's actors share one node, its chunks plan on the idle ones' threads too (``spare_threads``;
 e.g. the main job's four training episodes, one chunk, on both of a 2-core machine's cores instead of
 one). The thread count follows from the job's chunk count alone, so a chunk redone runs as it first ran;
-the planner's results do not depend on it (tests/test_runtime.py checks a chunk on 1 and 2 threads).
+the planner's results do not depend on it (tests/test_devices.py checks a chunk on 1 and 2 threads).
 """
 
 from __future__ import annotations

@@ -467,6 +467,26 @@ class Server:
         if self.proc is not None:
             self.proc.wait()
 
+    def down_under(self, proc, flag: Path, seconds: float | None = None) -> None:
+        """Stopped under ``proc``, paused at ``flag`` (which is then removed: it goes on, into refused
+        connections); with ``seconds``, started again that long after, ``proc`` alive all the while."""
+        import time
+
+        self.stop()
+        flag.unlink()
+        if seconds is None:
+            return
+        outage = time.monotonic() + seconds
+        while time.monotonic() < outage:
+            assert proc.poll() is None, proc.stdout.read()[-3000:]  # it waits, it does not give up
+            time.sleep(1)
+        self.serve()
+
+
+# MLflow's client told to retry a request once (by default it retries for about 4 minutes)
+BRIEF_RETRIES = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "1", "MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR": "1",
+                 "MLFLOW_HTTP_REQUEST_TIMEOUT": "10"}
+
 
 def _paused_before_logging(tmp_path: Path, server: Server, env: dict):
     """``tmcl train`` against ``server``, paused once iteration 1 is checkpointed and nothing of it logged:
@@ -490,19 +510,11 @@ def test_the_tracking_server_down_for_a_minute_loses_nothing(tmp_path, reference
     """A real `mlflow server` stopped (connections refused) as the run is about to log iteration 1, for a
     minute, then started again on the same port and store: the run waits it out and ends as the
     uninterrupted run, every metric, parameter and artifact logged once, FINISHED."""
-    import time
-
     server = Server(tmp_path)
     server.serve()
     proc, flag = _paused_before_logging(tmp_path, server, ray_cluster)
     try:
-        server.stop()
-        flag.unlink()  # the run goes on, into a refused connection
-        outage = time.monotonic() + 60
-        while time.monotonic() < outage:
-            assert proc.poll() is None, proc.stdout.read()[-3000:]  # it waits, it does not give up
-            time.sleep(1)
-        server.serve()
+        server.down_under(proc, flag, seconds=60)
         out, _ = proc.communicate(timeout=600)
         assert proc.returncode == 0, out[-3000:]
     finally:
@@ -520,12 +532,9 @@ def test_a_tracking_outage_past_the_clients_retries_stops_the_run_and_resume_com
     uninterrupted one, nothing missing."""
     server = Server(tmp_path)
     server.serve()
-    brief = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "1", "MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR": "1",
-             "MLFLOW_HTTP_REQUEST_TIMEOUT": "10"}
-    proc, flag = _paused_before_logging(tmp_path, server, {**ray_cluster, **brief})
+    proc, flag = _paused_before_logging(tmp_path, server, {**ray_cluster, **BRIEF_RETRIES})
     try:
-        server.stop()
-        flag.unlink()
+        server.down_under(proc, flag)
         out, _ = proc.communicate(timeout=300)
     finally:
         end_session(proc.pid)

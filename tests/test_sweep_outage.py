@@ -22,14 +22,12 @@ from mlflow import MlflowClient
 from workers import faults
 
 from runs import end_session, start, tmcl
-from test_faults import FIT_REL, VARIES, Server, of_fit
+from test_faults import BRIEF_RETRIES, FIT_REL, VARIES, Server, of_fit
 
 pytestmark = pytest.mark.extended  # three sweeps and a minute of outage: `make test-extended`
 
 SWEEP = ["ablate-heads", "--env", "pendulum", "--preset", "smoke", "--seeds", "1", "--only", "tmcl-H3",
          "--set", "run.iterations=3", "--storage-path", "results"]
-BRIEF = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "1", "MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR": "1",
-         "MLFLOW_HTTP_REQUEST_TIMEOUT": "10"}
 
 
 def logged(url: str, experiment: str) -> dict:
@@ -96,13 +94,7 @@ def test_a_sweeps_tracking_server_down_for_a_minute_loses_nothing(tmp_path, refe
     server.serve()
     proc, flag = paused_sweep(tmp_path, server, ray_cluster)
     try:
-        server.stop()
-        flag.unlink()  # the trial goes on, into refused connections
-        outage = time.monotonic() + 60
-        while time.monotonic() < outage:
-            assert proc.poll() is None, proc.stdout.read()[-3000:]  # the sweep waits, it does not give up
-            time.sleep(1)
-        server.serve()
+        server.down_under(proc, flag, seconds=60)  # the sweep waits, it does not give up
         out, _ = proc.communicate(timeout=900)
         assert proc.returncode == 0, out[-4000:]
         assert_same_sweep(reference, logged(server.url, "sweep-ablate-heads"))
@@ -118,10 +110,9 @@ def test_a_sweeps_tracking_outage_past_the_clients_retries_stops_it_and_resume_c
     into the same outage; the sweep then stops with one line, exit 2, no traceback."""
     server = Server(tmp_path)
     server.serve()
-    proc, flag = paused_sweep(tmp_path, server, {**ray_cluster, **BRIEF})
+    proc, flag = paused_sweep(tmp_path, server, {**ray_cluster, **BRIEF_RETRIES})
     try:
-        server.stop()
-        flag.unlink()
+        server.down_under(proc, flag)
         out, _ = proc.communicate(timeout=900)
     finally:
         end_session(proc.pid)

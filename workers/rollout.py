@@ -89,10 +89,8 @@ class RolloutWorker:
         ``noise_seed`` after the episodes. ``threads``: torch threads for this chunk alone (the pool's
         ``chunk_threads``: the threads of idle actors beside it); None: the worker's own.
         """
-        if threads is None or threads == self.threads:
-            return self._sample(split, test_group, seeds, noise_seed, random_actions, weights_version, weights,
-                                phase, iteration, model_error_steps)
-        torch.set_num_threads(threads)
+        if threads is not None and threads != self.threads:
+            torch.set_num_threads(threads)
         try:
             return self._sample(split, test_group, seeds, noise_seed, random_actions, weights_version, weights,
                                 phase, iteration, model_error_steps)

@@ -3,6 +3,7 @@ measured in bench/, never asserted in tests)."""
 
 import json
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -231,3 +232,49 @@ def test_early_stop_benchmark_fits_a_runs_store_both_ways(tmp_path):
     assert all(float(r[2]) >= 0 for r in rows)
     assert int(rows[0][3]) == 2 and int(rows[2][3]) == 2  # off: every epoch of the smoke preset
     assert 1 <= int(rows[1][3]) <= 2 and 1 <= int(rows[3][3]) <= 2
+
+
+def _smoke_checkpoint(run_dir: Path, method: str = "tmcl") -> None:
+    """A run directory holding what a run's last checkpoint holds for bench.main_job: config, iteration,
+    history, the trainer's state after one fit, the store (random episodes of Pendulum's shape)."""
+    import numpy as np
+    import torch
+
+    from tmcl.config import resolve
+    from tmcl.data import TrajectoryStore
+    from tmcl.experiment import make_model, make_trainer
+
+    cfg = resolve("pendulum", method, "smoke")
+    rng = np.random.default_rng(0)
+    store = TrajectoryStore(3, 1)
+    for i in range(4):
+        obs = rng.normal(size=(31, 3)).astype(np.float32)
+        store.add(obs, rng.uniform(-1, 1, (30, 1)).astype(np.float32), np.zeros(30, np.float32), 1.0, seed=i)
+    state = {"config": cfg.model_dump(mode="json"), "iteration": 0,
+             "history": [{"time/fit_s": 1.5, "time/iteration_s": 2.0}]}
+    if cfg.algo == "ensemble":
+        trainer = make_trainer(cfg, make_model(cfg))
+        trainer.fit(store, 0)
+        state["learner"] = {"trainer": trainer.state_dict(), "store": store.state_dict()}
+    (run_dir / "checkpoints").mkdir(parents=True)
+    torch.save(state, run_dir / "checkpoints" / "latest.pt")
+
+
+def test_main_job_benchmark_prints_a_runs_floor_and_its_phases(tmp_path):
+    _smoke_checkpoint(tmp_path / "run")
+    p = run_bench("bench.main_job", str(tmp_path / "run"), "--steps", "3", "--epochs", "1", "--cores", "2")
+    assert p.returncode == 0, p.stderr
+    out = p.stdout
+    # the smoke preset: 2 iterations, 1 random; the run's own planned chunks and its phase times
+    assert "floor over 2 cores" in out and "floor, matmuls at the square ceiling" in out
+    gflop = [float(x) for x in re.findall(r"planning ([\d.e+]+) GFLOP, fitting ([\d.e+]+) GFLOP", out)[0]]
+    assert all(g > 0 for g in gflop)  # the profiler counted the matmuls of both
+    assert "fit 1.5" in out and "iteration 2.0" in out
+
+
+def test_main_job_benchmark_refuses_what_it_cannot_read(tmp_path):
+    p = run_bench("bench.main_job", str(tmp_path))
+    assert p.returncode != 0 and "checkpoint" in p.stderr and "Traceback" not in p.stderr
+    _smoke_checkpoint(tmp_path / "grbal", method="grbal")
+    p = run_bench("bench.main_job", str(tmp_path / "grbal"))
+    assert p.returncode != 0 and "'grbal' family" in p.stderr and "Traceback" not in p.stderr

@@ -9,8 +9,9 @@ where ``make run`` writes). From its last checkpoint (model and data) this measu
 - one planning chunk: ``run.envs_per_worker`` test episodes of ``--steps`` steps with the run's agent,
   under ``torch.profiler``: the matmul FLOPs per planned action, and the seconds of the matmuls and of
   SiLU per action;
-- one fit of ``--epochs`` epochs on the checkpoint's data: its matmul FLOPs and seconds per
-  transition and epoch;
+- one fit of ``--epochs`` epochs on the checkpoint's data, at the checkpoint's iteration: its matmul
+  FLOPs and seconds per transition and epoch (the oracle's window scoring included, which warm-up fits
+  skip: for those a slight overestimate);
 - the ceiling: a 2048 x 2048 float32 matmul, and a bmm of the planner's hidden-layer shape alone.
 
 It then scales these to the whole run from its configuration (the planned chunks, the transitions each

@@ -96,8 +96,14 @@ def main(argv: list[str] | None = None) -> None:
     ckpt = run_dir / "checkpoints" / "latest.pt"
     if not ckpt.is_file():
         raise SystemExit(f"bench.main_job: {ckpt} not found: RUN_DIR must be a run directory with a checkpoint")
-    state = torch.load(ckpt, map_location="cpu", weights_only=True)
-    cfg = ExperimentConfig.model_validate(state["config"])
+    try:
+        state = torch.load(ckpt, map_location="cpu", weights_only=True)
+        cfg = ExperimentConfig.model_validate(state["config"])
+        if cfg.algo == "ensemble":
+            state["learner"]["trainer"], state["learner"]["store"], state["iteration"]  # noqa: B018 (read below)
+    except Exception as e:  # unreadable, or not a run's checkpoint
+        raise SystemExit(f"bench.main_job: {ckpt} is not a readable run checkpoint ({type(e).__name__}: {e}); "
+                         "name the directory of a run of `tmcl train`") from None
     if cfg.algo != "ensemble":
         raise SystemExit(f"bench.main_job: {run_dir} is a run of the {cfg.algo!r} family; this bench reads ensemble runs")
     load_before = os.getloadavg()[0]
@@ -108,6 +114,8 @@ def main(argv: list[str] | None = None) -> None:
     store = TrajectoryStore.from_state_dict(state["learner"]["store"])
     spec = env_spec(cfg.env)
     B = cfg.run.envs_per_worker
+    T, it = cfg.run.episode_len or spec.episode_len, cfg.run.iterations
+    steps = min(args.steps, T)  # an episode ends at T
 
     # one planning chunk
     envs = make_envs(cfg, "test", 0, B)
@@ -116,9 +124,9 @@ def main(argv: list[str] | None = None) -> None:
     collect(envs, seeds, agent, episode_len=2)  # warm-up: the step's buffers
     with profile(activities=[ProfilerActivity.CPU], with_flops=True) as prof:
         tic = time.perf_counter()
-        collect(envs, seeds, agent, episode_len=args.steps)
+        collect(envs, seeds, agent, episode_len=steps)
         chunk_s = time.perf_counter() - tic
-    plan_flops, plan_mm_s, silu_s, _ = (v / args.steps for v in _ops(prof))
+    plan_flops, plan_mm_s, silu_s, _ = (v / steps for v in _ops(prof))
 
     # one fit
     trainer.config = trainer.config.model_copy(update={"epochs": args.epochs})
@@ -139,7 +147,6 @@ def main(argv: list[str] | None = None) -> None:
     layer = _rate(lambda: torch.bmm(x, y, out=z), 2 * E * rows * (w + 1) * w, 50)
 
     # the run, from its configuration
-    T, it = cfg.run.episode_len or spec.episode_len, cfg.run.iterations
     planned = max(0, it - cfg.run.random_iterations) * math.ceil(cfg.run.train_episodes / B)
     groups = len(spec.test_groups) if cfg.run.eval_episodes else 0
     planned += it * groups * math.ceil(cfg.run.eval_episodes / B)
@@ -157,8 +164,8 @@ def main(argv: list[str] | None = None) -> None:
 
     lines = [
         f"run {run_dir} ({cfg.env}, {cfg.method}, preset {cfg.preset}); one thread; floor over {k} cores",
-        f"planning: {planned} chunks x {T} actions of {B} envs; profiled {args.steps} actions in {chunk_s:.2f} s "
-        f"({chunk_s / args.steps * 1e3:.0f} ms/action; profiler on)",
+        f"planning: {planned} chunks x {T} actions of {B} envs; profiled {steps} actions in {chunk_s:.2f} s "
+        f"({chunk_s / steps * 1e3:.0f} ms/action; profiler on)",
         f"  per action: matmul {plan_flops / 1e9:.2f} GFLOP in {plan_mm_s * 1e3:.0f} ms "
         f"({plan_flops / plan_mm_s / 1e9:.0f} GFLOP/s), SiLU {silu_s * 1e3:.0f} ms",
         f"fitting: {transitions} transitions x {cfg.train.epochs} epochs over the run; profiled {args.epochs} "

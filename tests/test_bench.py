@@ -278,3 +278,7 @@ def test_main_job_benchmark_refuses_what_it_cannot_read(tmp_path):
     _smoke_checkpoint(tmp_path / "grbal", method="grbal")
     p = run_bench("bench.main_job", str(tmp_path / "grbal"))
     assert p.returncode != 0 and "'grbal' family" in p.stderr and "Traceback" not in p.stderr
+    (tmp_path / "corrupt" / "checkpoints").mkdir(parents=True)
+    (tmp_path / "corrupt" / "checkpoints" / "latest.pt").write_bytes(b"not a checkpoint")
+    p = run_bench("bench.main_job", str(tmp_path / "corrupt"))
+    assert p.returncode != 0 and "not a readable run checkpoint" in p.stderr and "Traceback" not in p.stderr

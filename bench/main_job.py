@@ -12,7 +12,8 @@ where ``make run`` writes). From its last checkpoint (model and data) this measu
 - one fit of ``--epochs`` epochs on the checkpoint's data, at the checkpoint's iteration: its matmul
   FLOPs and seconds per transition and epoch (the oracle's window scoring included, which warm-up fits
   skip: for those a slight overestimate);
-- the ceiling: a 2048 x 2048 float32 matmul, and a bmm of the planner's hidden-layer shape alone.
+- the ceiling: a 2048 x 2048 float32 matmul, and a bmm of the planner's hidden-layer shape alone
+  (``bench.planner.matmul_ceiling``).
 
 It then scales these to the whole run from its configuration (the planned chunks, the transitions each
 fit sees) and prints the floor over ``--cores`` cores (default: this machine's): the matmuls at the
@@ -35,6 +36,7 @@ import torch
 from torch.profiler import ProfilerActivity, profile
 
 from bench import common
+from bench.planner import matmul_ceiling
 
 MATMULS = ("aten::bmm", "aten::baddbmm", "aten::mm", "aten::addmm", "aten::matmul")
 
@@ -51,19 +53,6 @@ def _ops(prof) -> tuple[float, float, float, int]:
             silu_s += e.self_cpu_time_total / 1e6
             silu_calls += e.count
     return flops, mm_s, silu_s, silu_calls
-
-
-def _rate(fn, flops: float, reps: int) -> float:
-    """GFLOP/s of ``fn`` (``flops`` each call), median of 5 blocks of ``reps`` calls after a warm-up."""
-    for _ in range(3):
-        fn()
-    times = []
-    for _ in range(5):
-        tic = time.perf_counter()
-        for _ in range(reps):
-            fn()
-        times.append((time.perf_counter() - tic) / reps)
-    return flops / sorted(times)[2] / 1e9
 
 
 def newest_run(root: Path) -> Path:
@@ -137,14 +126,11 @@ def main(argv: list[str] | None = None) -> None:
     per = len(store) * args.epochs
     fit_flops, fit_mm_s, fit_silu_s, _ = (v / per for v in _ops(prof))
 
-    # the ceiling, and the planner's hidden layer alone
-    n = 2048
-    a, b, c = torch.randn(n, n), torch.randn(n, n), torch.empty(n, n)
-    square = _rate(lambda: torch.mm(a, b, out=c), 2 * n**3, 3)
+    # the ceiling: a square matmul, and bmms of the planner's hidden-layer shape (bench.planner's)
     E, w = cfg.model.ensemble_size, cfg.model.hidden_sizes[0]
     rows = B * cfg.plan.candidates * cfg.plan.particles_per_member
-    x, y, z = torch.randn(E, rows, w + 1), torch.randn(E, w + 1, w), torch.empty(E, rows, w)
-    layer = _rate(lambda: torch.bmm(x, y, out=z), 2 * E * rows * (w + 1) * w, 50)
+    ceiling = matmul_ceiling(E, rows, w, torch.float32)
+    square, layer = ceiling["square_2048"], max(ceiling["bmm_layer"], ceiling["bmm_layer_strided_out"])
 
     # the run, from its configuration
     planned = max(0, it - cfg.run.random_iterations) * math.ceil(cfg.run.train_episodes / B)
@@ -172,8 +158,8 @@ def main(argv: list[str] | None = None) -> None:
         f"epochs on {len(store)} in {fit_s:.2f} s",
         f"  per transition-epoch: matmul {fit_flops / 1e6:.2f} MFLOP in {fit_mm_s * 1e6:.0f} us "
         f"({fit_flops / fit_mm_s / 1e9 if fit_mm_s else 0:.0f} GFLOP/s), SiLU and its backward {fit_silu_s * 1e6:.0f} us",
-        f"ceiling: 2048 square matmul {square:.0f} GFLOP/s; the planner's hidden layer [{E}, {rows}, {w + 1}] x "
-        f"[{E}, {w + 1}, {w}] {layer:.0f} GFLOP/s",
+        f"ceiling: 2048 square matmul {square:.0f} GFLOP/s; the planner's hidden-layer shape [{E}, {rows}, {w}] x "
+        f"[{E}, {w}, {w}] {layer:.0f} GFLOP/s",
         f"the run's arithmetic: planning {plan_gflop:.4g} GFLOP, fitting {fit_gflop:.4g} GFLOP",
         f"floor, matmuls at the square ceiling + SiLU, all else free: {at_ceiling + silu_total / k:.0f} s "
         f"(matmuls {at_ceiling:.0f} s, SiLU {silu_total / k:.0f} s)",

@@ -457,5 +457,3 @@ def _progress(total: int, initial: int, enabled: bool):
 
     return tqdm(total=total, initial=initial, disable=not enabled, unit="iter", dynamic_ncols=True)
 
-
-# ----- entry points -------------------------------------------------------------------------------

@@ -55,6 +55,11 @@ def _ops(prof) -> tuple[float, float, float, int]:
     return flops, mm_s, silu_s, silu_calls
 
 
+def _gflop(x: float) -> str:
+    """Whole GFLOP for a real run, 3 significant digits for a tiny one (a smoke run's fraction of one)."""
+    return f"{x:.0f}" if x >= 100 else f"{x:.3g}"
+
+
 def newest_run(root: Path) -> Path:
     runs = sorted((p for p in root.glob("*/checkpoints/latest.pt")), key=lambda p: p.stat().st_mtime)
     if not runs:
@@ -160,7 +165,7 @@ def main(argv: list[str] | None = None) -> None:
         f"({fit_flops / fit_mm_s / 1e9 if fit_mm_s else 0:.0f} GFLOP/s), SiLU and its backward {fit_silu_s * 1e6:.0f} us",
         f"ceiling: 2048 square matmul {square:.0f} GFLOP/s; the planner's hidden-layer shape [{E}, {rows}, {w}] x "
         f"[{E}, {w}, {w}] {layer:.0f} GFLOP/s",
-        f"the run's arithmetic: planning {plan_gflop:.4g} GFLOP, fitting {fit_gflop:.4g} GFLOP",
+        f"the run's arithmetic: planning {_gflop(plan_gflop)} GFLOP, fitting {_gflop(fit_gflop)} GFLOP",
         f"floor, matmuls at the square ceiling + SiLU, all else free: {at_ceiling + silu_total / k:.0f} s "
         f"(matmuls {at_ceiling:.0f} s, SiLU {silu_total / k:.0f} s)",
         f"floor, matmuls at their own measured rate + SiLU, all else free: {at_own + silu_total / k:.0f} s",

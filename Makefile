@@ -14,7 +14,7 @@ export MALLOC_MMAP_THRESHOLD_ ?= 33554432
 export MALLOC_TRIM_THRESHOLD_ ?= 4294967296
 export MALLOC_TOP_PAD_ ?= 268435456
 
-.PHONY: setup run test test-fast test-slow test-extended test-learning test-browser gpu-check lint bench clean clean-runs study study-mujoco
+.PHONY: setup run test test-fast test-slow test-extended test-learning test-browser gpu-check lint bench clean clean-runs study study-mujoco study-scaling study-scaling-resume
 
 setup: $(STAMP)
 
@@ -64,6 +64,29 @@ study-mujoco: $(STAMP)
 		--tracking-uri sqlite:///$(CURDIR)/$(STUDY_MUJOCO)/mlflow.db --storage-path $(CURDIR)/$(STUDY_MUJOCO)/tune
 	$(VENV)/bin/tmcl report --experiment mujoco-study --tracking-uri sqlite:///$(CURDIR)/$(STUDY_MUJOCO)/mlflow.db \
 		--out docs/results/mujoco-study
+
+# the HalfCheetah data-scaling study (docs/results/halfcheetah-scaling): T-MCL, PETS and CaDM at 2,000, 8,000
+# and 16,000 training transitions, seeds 0-2 paired, 27 runs and their exact-simulator references (the study's
+# own cache), then the report into docs/results/halfcheetah-scaling. It replaces an earlier study's store.
+# Stopped with Ctrl-C, `make study-scaling-resume` continues it and writes the report. The slow suite runs
+# it smoke-sized: STUDY_SCALING_PRESET=smoke STUDY_SCALING_SEEDS=1 and a store and report of its own.
+STUDY_SCALING ?= results/halfcheetah-scaling
+STUDY_SCALING_OUT ?= docs/results/halfcheetah-scaling
+STUDY_SCALING_PRESET ?= study-scaling
+STUDY_SCALING_SEEDS ?= 3
+STUDY_SCALING_DB = sqlite:///$(abspath $(STUDY_SCALING))/mlflow.db
+study-scaling: $(STAMP)
+	rm -rf $(STUDY_SCALING) && mkdir -p $(STUDY_SCALING)
+	TMCL_CACHE_DIR=$(abspath $(STUDY_SCALING))/cache $(VENV)/bin/tmcl sweep study-scaling --env halfcheetah \
+		--preset $(STUDY_SCALING_PRESET) --seeds $(STUDY_SCALING_SEEDS) --experiment halfcheetah-scaling \
+		--max-concurrent $(STUDY_CONCURRENT) --tracking-uri $(STUDY_SCALING_DB) --storage-path $(abspath $(STUDY_SCALING))/tune
+	$(VENV)/bin/tmcl report --experiment halfcheetah-scaling --tracking-uri $(STUDY_SCALING_DB) --out $(STUDY_SCALING_OUT)
+
+study-scaling-resume: $(STAMP)
+	@d=$$(ls -d $(abspath $(STUDY_SCALING))/tune/study-scaling-* 2>/dev/null | head -n 1); \
+	test -n "$$d" || { echo "no scaling study to continue under $(STUDY_SCALING)/tune: start one with make study-scaling"; exit 2; }; \
+	echo "continuing $$d"; TMCL_CACHE_DIR=$(abspath $(STUDY_SCALING))/cache $(VENV)/bin/tmcl sweep --resume "$$d"
+	$(VENV)/bin/tmcl report --experiment halfcheetah-scaling --tracking-uri $(STUDY_SCALING_DB) --out $(STUDY_SCALING_OUT)
 
 # the slow tests; PostgreSQL (Debian's package, installed when missing) for the MLflow-on-PostgreSQL test
 test-slow: $(STAMP)

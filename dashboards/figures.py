@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import functools
+import re
 import textwrap
 from collections.abc import Mapping, Sequence
 
@@ -117,8 +118,10 @@ def learning_curves(history: pd.DataFrame, metric: str, ylabel: str, title: str,
 
 
 @styled
-def model_errors(history: pd.DataFrame, steps: Sequence[int]) -> Figure:
-    """The k-step model errors vs training env steps (log scale), one row per k and one column per env:
+def model_errors(history: pd.DataFrame, steps: Sequence[int], stat: str = "_median") -> Figure:
+    """The k-step model errors vs training env steps (log scale), one row per k and one column per env,
+    summarized over dimensions by ``stat`` (the metrics' suffix: "_median", or "" for the mean; a run that
+    logged no median shows its mean):
     on the test groups (mean over groups and seeds, band: the seeds' range), on the exact-dynamics
     references' episodes that every method of a seed shares (solid) and on each method's own evaluation
     episodes (dotted), and on the training parameters (dashed), where runs logged them."""
@@ -134,13 +137,15 @@ def model_errors(history: pd.DataFrame, steps: Sequence[int]) -> Figure:
                 for metric, where, line in ((f"test/reference/model_error_{k}", "unseen, shared episodes", {}),
                                             (f"test/model_error_{k}", "unseen, own episodes", {"ls": ":", "lw": 1.0}),
                                             (f"eval_train/model_error_{k}", "training", {"ls": "--", "lw": 1.0})):
+                    if metric + stat in h and h[metric + stat].notna().any():
+                        metric += stat
                     if metric in h and h[metric].notna().any():
                         _curve(ax, h.dropna(subset=[metric]), metric, col[lab], f"{names[lab]}: {where}",
                                final=False, band="range", **line)
             ax.set_yscale("log")
             ax.set_title(f"{env}: {k}-step")
             ax.set_xlabel("training env steps")
-            ax.set_ylabel(f"{k}-step model error")
+            ax.set_ylabel(f"{k}-step model error ({'median' if stat else 'mean'} over dims)")
         axes[r, -1].legend(loc="center left", bbox_to_anchor=(1.02, 0.5), fontsize=7)
     fig.suptitle("Open-loop model error")
     return fig
@@ -275,3 +280,54 @@ def phase_times(times: pd.DataFrame, title: str) -> Figure | None:
 def save(fig: Figure, path) -> None:
     fig.savefig(path, format="png")
     plt.close(fig)
+
+
+@styled
+def scaling(long: pd.DataFrame, env: str, groups: Mapping[int, str] | None = None) -> Figure | None:
+    """One env's data-scaling curve (``tables.scaling``): the final value against the training
+    transitions (log scale), mean and std over seeds per method. Top row: the unseen return per test
+    group and over groups, and the NMI ratio of the assignment (methods with heads); bottom row: the
+    shared-episode model errors (median over dimensions; episodes of MPC with the exact dynamics), per
+    k and test group. ``groups``: a title per test group index. None where the env has no such runs."""
+    e = long[long["env"] == env]
+    if e.empty:
+        return None
+    groups = dict(groups or {})
+    group_ids = sorted({int(m.group(1)) for m in (re.match(r"^test/group(\d+)/return$", x) for x in e["metric"]) if m})
+    steps = sorted({int(m.group(1)) for m in (re.match(r"^test/group\d+/reference/model_error_(\d+)_median$", x)
+                                              for x in e["metric"]) if m})
+
+    def title(g: int) -> str:
+        return groups.get(g, f"group {g}")
+
+    top = [(f"test/group{g}/return", f"unseen return, {title(g)}") for g in group_ids]
+    top += [(tables.METRIC, "unseen return, mean over groups"), ("model/assignment_nmi_ratio", "NMI / NMI max")]
+    bottom = [(f"test/group{g}/reference/model_error_{k}_median", f"{k}-step error (median), {title(g)}")
+              for k in steps for g in group_ids]
+    rows = [r for r in (top, bottom) if any(m in set(e["metric"]) for m, _ in r)]
+    fig, axes = _panels(len(rows), max(len(r) for r in rows))
+    methods = [m for m in COMPARE_METHODS if m in set(e["method"])] + sorted(set(e["method"]) - set(COMPARE_METHODS))
+    col = colors(methods)
+    for i, row in enumerate(rows):
+        for j in range(axes.shape[1]):
+            ax = axes[i, j]
+            if j >= len(row):
+                ax.set_axis_off()
+                continue
+            metric, name = row[j]
+            for m in methods:
+                d = e[(e["method"] == m) & (e["metric"] == metric)].sort_values("env_steps")
+                if d.empty:
+                    continue
+                ax.errorbar(d["env_steps"], d["mean"], yerr=d["std"], fmt="o-", color=col[m], capsize=3, ms=4,
+                            label=f"{tables.method_title(m)} (n={int(d['seeds'].max())})")
+            ax.set_xscale("log")
+            xs = sorted(e["env_steps"].unique())
+            ax.set_xticks(xs, [f"{x:,}" for x in xs], fontsize=7)
+            ax.minorticks_off()
+            ax.set_title(name, fontsize=9)
+            ax.set_xlabel("training transitions")
+    handles, labels = axes[0, 0].get_legend_handles_labels()  # the first panel has every method
+    fig.legend(handles, labels, loc="outside right center", fontsize=8)
+    fig.suptitle(f"{env}: final values against the amount of training data (mean ± std over seeds)")
+    return fig

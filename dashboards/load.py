@@ -26,6 +26,7 @@ import pandas as pd
 
 from dashboards.errors import SelectionError
 from workers.metrics import RANDOM_RETURN, current_name, current_names
+from workers.provenance import COMMIT_TAG, DIRTY_TAG
 
 # the config keys the figures and tables group or compare by
 PARAMS_OF_INTEREST = (
@@ -149,6 +150,8 @@ class RunSet:
                 "seed": int(tags.get("seed", -1)), "variant": tags.get("variant") or tags.get("method"),
                 "preset": tags.get("preset"), "sweep": tags.get("sweep"),
                 "parent_run_id": tags.get("mlflow.parentRunId"),
+                # the code that made it: the commit and whether its checkout had uncommitted changes
+                "commit": tags.get(COMMIT_TAG), "git_dirty": tags.get(DIRTY_TAG),
                 "swept": ",".join(k[len(SWEPT_PREFIX):] for k in sorted(params) if k.startswith(SWEPT_PREFIX)),
             }
             row.update({k: parse_value(params.get(k)) for k in PARAMS_OF_INTEREST})

@@ -30,7 +30,8 @@ FIGURES = {
                     "k-step open-loop prediction error of each iteration's model, heads chosen as the planner "
                     "chooses them: squared error per dimension over the variance of the dimension's one-step "
                     "change in random episodes on the training parameters (1 = a typical step's change; "
-                    "run.error_scale), mean over dimensions and test groups. Solid: on the episodes of MPC with "
+                    "run.error_scale), the median over dimensions (`tmcl report --error-summary mean`: the "
+                    "mean, which a few drifting dimensions dominate), then the mean over test groups. Solid: on the episodes of MPC with "
                     "the exact dynamics, the same for every method of a seed (the model-level comparison); "
                     "dotted: on each method's own evaluation episodes (a better controller visits harder "
                     "states); dashed: on the training parameters. Mean over seeds, band: the seeds' range."),
@@ -54,6 +55,12 @@ FIGURES = {
                     "the loop's own bookkeeping). For one run a bar per iteration, else per env and variant "
                     "(mean over runs and iterations); times.csv and times.md have the numbers, with what a run "
                     "spends once (set-up, references, finish)."),
+    "scaling": ("Against the amount of training data",
+                "Each method's final values against its runs' training transitions (log scale): mean (marker) "
+                "and std (bar) over seeds. Top: the unseen-env return per test group and over groups, and the "
+                "assignment's NMI over the most these heads allow (methods with heads). Bottom: the k-step "
+                "open-loop model error on the shared episodes of MPC with the exact dynamics, median over "
+                "dimensions, per test group (scaling.csv has every number, the means over dimensions too)."),
     "context": ("Context vectors on unseen environments (paper Fig. 6d)",
                 "Member 0's context vector at each step of random-action test-group episodes, embedded in 2-D "
                 "by t-SNE (scikit-learn, seed 0) as in the paper, coloured by the true parameter."),
@@ -80,9 +87,14 @@ def report(
     context_episodes: int = 4,
     echo: Callable[[str], None] = print,
     log_to: str | None = None,
+    error_summary: str = "median",
 ) -> Report:
     """Select the runs, write the report, and log it as artifacts ``report/`` of run ``log_to`` (a run of
-    the same store, checked before anything is made), else of the sweep's parent run when given a sweep."""
+    the same store, checked before anything is made), else of the sweep's parent run when given a sweep.
+    ``error_summary``: the model errors' summary over dimensions drawn and listed first, "median" or
+    "mean" (the tables hold both)."""
+    if error_summary not in ERROR_SUMMARIES:
+        raise ValueError(f"error_summary={error_summary!r}: use one of {', '.join(ERROR_SUMMARIES)}")
     from tmcl.durable import make_output_dir, remove_if_empty
 
     created = make_output_dir(out_dir, "the output directory", "pick another --out")
@@ -94,7 +106,7 @@ def report(
     except BaseException:
         remove_if_empty(created)  # nothing to report: no empty directory left
         raise
-    rep = build(rs, out_dir, context_episodes, echo)
+    rep = build(rs, out_dir, context_episodes, echo, error_summary)
     target = log_to or (rs.parent.info.run_id if rs.parent is not None else None)
     if target is not None:
         echo(f"[report] logging the report to run {target}")
@@ -113,8 +125,13 @@ def check_run(rs: RunSet, run_id: str) -> None:
         raise SelectionError(f"--log-to-run {run_id}: no such run in {masked(rs.tracking_uri)}") from None
 
 
+# the model errors' summaries over dimensions, by the suffix of their metric names: the median is the
+# primary one (a few drifting dimensions dominate the mean), the mean listed beside it
+ERROR_SUMMARIES = {"median": "_median", "mean": ""}
+
+
 def build(rs: RunSet, out_dir: str | Path, context_episodes: int = 4,
-          echo: Callable[[str], None] = print) -> Report:
+          echo: Callable[[str], None] = print, error_summary: str = "median") -> Report:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     n = len(rs.run_ids)
@@ -160,26 +177,44 @@ def build(rs: RunSet, out_dir: str | Path, context_episodes: int = 4,
         else:
             notes.append(f"{FIGURES[kind][0]}: no run logged {metric} (run.eval_episodes = 0?)")
     steps = model_error_steps(history)
+    stats = [ERROR_SUMMARIES[error_summary]] + [v for k, v in ERROR_SUMMARIES.items() if k != error_summary]
     if steps:
-        save("model_error", figures.model_errors(history, steps))
+        save("model_error", figures.model_errors(history, steps, stats[0]))
     else:
         notes.append(f"{FIGURES['model_error'][0]}: no run logged test/model_error_<k> (run.model_error_steps = []?)")
     groups = tables.group_results(runs)
     groups.to_csv(out / "groups.csv", index=False)
     group_md = {env: tables.group_table(groups, env, ["return", "normalized_return",
-                                                       *[f"model_error_{k}" for k in steps]],
+                                                       *[f"model_error_{k}{stat}" for k in steps for stat in stats]],
                                         {"return": 1, "normalized_return": 2})
                 for env in tables.env_order(runs["env"].unique())}
     (out / "groups.md").write_text("".join(f"### {env}\n\n" + tables.markdown(t) + "\n"
                                            for env, t in group_md.items() if not t.empty))
     # the model-level comparison: the errors on the episodes every method of a seed shares
-    shared = [f"{kind}/model_error_{k}{stat}" for kind in ("reference", "random") for k in steps
-              for stat in ("", "_median")]
+    shared = [f"{kind}/model_error_{k}{stat}" for kind in ("reference", "random") for k in steps for stat in stats]
     error_md = {env: tables.group_table(groups, env, shared, {}) for env in tables.env_order(runs["env"].unique())}
     error_md = {env: t for env, t in error_md.items() if not t.empty}
     if error_md:
         (out / "model_errors.md").write_text("".join(f"### {env}\n\n" + tables.markdown(t) + "\n"
                                                      for env, t in error_md.items()))
+    scale = tables.scaling(runs)
+    scaling_md: dict[str, pd.DataFrame] = {}
+    if not scale.empty:
+        scale.to_csv(out / "scaling.csv", index=False)
+        pd.concat([tables.scaling_paired(runs, history, ref) for ref in ("pets", "cadm")]).to_csv(
+            out / "scaling_paired.csv", index=False)
+        envs = tables.scaled_envs(runs)
+        for env in envs:
+            titles = {g: f"g{g} {tuple(p)}" for g, p in enumerate(tenvs.spec(env).test_groups)}
+            fig = figures.scaling(scale, env, titles)
+            if fig is not None:
+                save("scaling", fig, "scaling" if len(envs) == 1 else f"scaling_{env}")
+            scaling_md[env] = tables.scaling_wide(scale, env)
+        (out / "scaling.md").write_text("".join(f"### {env}\n\n" + tables.markdown(t) + "\n"
+                                                for env, t in scaling_md.items() if not t.empty))
+    else:
+        notes.append(f"{FIGURES['scaling'][0]}: needs runs of one method at two or more amounts of training "
+                     "data (the `study-scaling` sweep)")
     scores = tables.assignment_scores(runs)
     if not scores.empty:
         scores.to_csv(out / "assignment_scores.csv")
@@ -239,7 +274,7 @@ def build(rs: RunSet, out_dir: str | Path, context_episodes: int = 4,
 
     path = out / "report.html"
     path.write_text(_html(rs, runs, wide, diff, common, made, notes, normalized, group_md, scores, pairs_wide,
-                          error_md, times))
+                          error_md, times, scaling_md))
     echo(f"[report] wrote {path} ({len(made)} figures)")
     return Report(out, path, [p for _, p in made], long, table_md, notes)
 
@@ -307,7 +342,7 @@ def _html(rs: RunSet, runs: pd.DataFrame, wide: pd.DataFrame, diff: pd.DataFrame
           made: list[tuple[str, Path]], notes: list[str], normalized: pd.DataFrame | None = None,
           groups: dict[str, pd.DataFrame] | None = None, scores: pd.DataFrame | None = None,
           pairs: pd.DataFrame | None = None, errors: dict[str, pd.DataFrame] | None = None,
-          times: pd.DataFrame | None = None) -> str:
+          times: pd.DataFrame | None = None, scaling: dict[str, pd.DataFrame] | None = None) -> str:
     e = html.escape
     what = {"experiment": f"experiment <code>{e(rs.label)}</code>",
             "sweep": f"sweep <code>{e(rs.label)}</code> (parent run <code>{e(rs.parent.info.run_id) if rs.parent else ''}</code>)",
@@ -348,8 +383,17 @@ def _html(rs: RunSet, runs: pd.DataFrame, wide: pd.DataFrame, diff: pd.DataFrame
                   "<p class=\"note\">The model-level comparison: each final model's k-step open-loop error on the "
                   "episodes every method of a seed shares, those of MPC with the exact dynamics "
                   "(<code>reference/</code>: states a good controller visits) and of random actions "
-                  "(<code>random/</code>); mean over dimensions of MSE / scale², and the median over dimensions "
-                  "(<code>_median</code>); mean ± std over seeds (<code>model_errors.md</code>).</p>", _table(table)]
+                  "(<code>random/</code>); the median over dimensions of MSE / scale² (<code>_median</code>) and "
+                  "beside it the mean over dimensions; mean ± std over seeds (<code>model_errors.md</code>).</p>",
+                  _table(table)]
+    for env, table in (scaling or {}).items():
+        if not table.empty:
+            parts += [f"<h3>{e(env)} against the amount of training data</h3>",
+                      "<p class=\"note\">Final values per method and amount of training data (training "
+                      "transitions), mean ± std over seeds: returns and normalized returns per test group, the "
+                      "shared-episode model errors (median over dimensions, then the mean), the NMI ratio "
+                      "(<code>scaling.csv</code>, <code>scaling.md</code>; T-MCL minus PETS and CaDM per seed and "
+                      "iteration: <code>scaling_paired.csv</code>).</p>", _table(table)]
     if times is not None and not times.empty:
         parts += ["<h3>Where the time goes</h3>",
                   "<p class=\"note\">Seconds per iteration and phase (<code>time/&lt;phase&gt;_s</code>), their "

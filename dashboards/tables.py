@@ -371,3 +371,102 @@ def phase_times(history: pd.DataFrame, runs: pd.DataFrame) -> pd.DataFrame:
     labels = runs.set_index("run_id")[["env", "variant"]]
     out = per_run.join(labels).groupby(["env", "variant"], sort=False).mean()
     return out.rename(columns=rename).round(2)
+
+
+# ----- data scaling (the study-scaling sweep: one method at several amounts of training data) ---------
+def _scale_of(runs: pd.DataFrame) -> pd.Series:
+    """Each run's amount of training data: its final ``env_steps`` (training transitions), by run id."""
+    return runs.set_index("run_id")["env_steps"]
+
+
+def scaled_envs(runs: pd.DataFrame) -> list[str]:
+    """The envs where some method ran at two or more amounts of training data (final ``env_steps``)."""
+    n = runs.groupby(["env", "method"])["env_steps"].nunique()
+    return env_order(sorted({env for (env, _), k in n.items() if k >= 2}))
+
+
+def scaling_metrics(runs: pd.DataFrame) -> list[str]:
+    """What the scaling curve reads, of what the runs logged: per test group the return, the normalized
+    return and the shared-episode model errors (median over dimensions first, then the mean), the mean
+    over groups, and the assignment's NMI ratio."""
+    def numbers(pattern: str) -> list[int]:
+        return sorted({int(m.group(1)) for m in (re.match(pattern, c) for c in runs.columns) if m})
+
+    groups = numbers(r"^test/group(\d+)/return$")
+    errors = [f"{kind}/model_error_{k}{stat}" for kind in ("reference", "random")
+              for k in numbers(r"^test/group\d+/reference/model_error_(\d+)(?:_median)?$") for stat in ("_median", "")]
+    keys = [f"test/group{g}/{key}" for g in groups for key in ("return", "normalized_return", *errors)]
+    keys += [TEST_RETURN, "test/normalized_return", "model/assignment_nmi_ratio"]
+    return [k for k in keys if k in runs and runs[k].notna().any()]
+
+
+def scaling(runs: pd.DataFrame) -> pd.DataFrame:
+    """The final value of each ``scaling_metrics`` per env, method and amount of training data (the
+    runs' final env_steps), mean and std over seeds (ddof 0). Long: env, method, env_steps, metric, mean,
+    std, seeds; envs where no method ran at two amounts are left out."""
+    cols = ["env", "method", "env_steps", "metric", "mean", "std", "seeds"]
+    envs = scaled_envs(runs)
+    if not envs:
+        return pd.DataFrame(columns=cols)
+    r = runs[runs["env"].isin(envs)]
+    rank = {m: i for i, m in enumerate(COMPARE_METHODS)}
+    parts = []
+    for metric in scaling_metrics(r):
+        g = r.groupby(["env", "method", "env_steps"])[metric]
+        parts.append(pd.DataFrame({"mean": g.mean(), "std": g.std(ddof=0), "seeds": g.count()})
+                     .reset_index().assign(metric=metric))
+    out = pd.concat(parts, ignore_index=True).dropna(subset=["mean"])
+    out["_e"], out["_m"] = out["env"].map(envs.index), out["method"].map(lambda m: rank.get(m, len(rank)))
+    return out.sort_values(["_e", "_m", "env_steps"], kind="stable")[cols].reset_index(drop=True)
+
+
+def scaling_paired(runs: pd.DataFrame, history: pd.DataFrame, reference: str = "pets") -> pd.DataFrame:
+    """T-MCL minus ``reference`` per env, amount of data, seed and iteration, on every test group's return
+    and on their mean (``test/return``): the paired differences the scaling study's criteria read. Long:
+    env, env_steps, seed, iteration, metric, reference (its method), tmcl, baseline (its value), diff."""
+    cols = ["env", "env_steps", "seed", "iteration", "metric", "reference", "tmcl", "baseline", "diff"]
+    envs = scaled_envs(runs)
+    if not envs or history.empty:
+        return pd.DataFrame(columns=cols)
+    h = history[history["env"].isin(envs) & history["method"].isin(["tmcl", reference])].copy()
+    h["scale"] = h["run_id"].map(_scale_of(runs))
+    metrics = [c for c in h.columns if re.match(r"^test/group\d+/return$", c)] + [TEST_RETURN]
+    rows = []
+    for metric in [m for m in metrics if m in h]:
+        wide = h.pivot_table(index=["env", "scale", "seed", "iteration"], columns="method", values=metric)
+        if "tmcl" not in wide or reference not in wide:
+            continue
+        wide = wide.dropna(subset=["tmcl", reference]).reset_index()
+        rows.append(pd.DataFrame({"env": wide["env"], "env_steps": wide["scale"], "seed": wide["seed"],
+                                  "iteration": wide["iteration"], "metric": metric, "reference": reference,
+                                  "tmcl": wide["tmcl"], "baseline": wide[reference],
+                                  "diff": wide["tmcl"] - wide[reference]}))
+    if not rows:
+        return pd.DataFrame(columns=cols)
+    return pd.concat(rows, ignore_index=True)[cols]
+
+
+def scaling_wide(long: pd.DataFrame, env: str) -> pd.DataFrame:
+    """One env's ``scaling`` in short: rows (method, training transitions), columns per test group the
+    return and the shared-episode (exact-dynamics episodes) median model errors, then the mean return and
+    normalized return over groups and the NMI ratio; cells "mean ± std" (every metric: scaling.csv)."""
+    e = long[long["env"] == env]
+    if e.empty:
+        return pd.DataFrame()
+    shown: dict[str, str] = {}
+    for metric in dict.fromkeys(e["metric"]):
+        m = re.match(r"^test/group(\d+)/(return|reference/model_error_(\d+)_median)$", metric)
+        if m:
+            shown[metric] = f"g{m.group(1)} " + ("return" if m.group(2) == "return" else f"{m.group(3)}-step error")
+    shown.update({k: v for k, v in ((TEST_RETURN, "return"), ("test/normalized_return", "normalized"),
+                                    ("model/assignment_nmi_ratio", "NMI ratio")) if k in set(e["metric"])})
+    e = e[e["metric"].isin(shown)]
+    digits = {k: 1 if k.endswith("return") and "normalized" not in k else 2 for k in shown}
+    rows: dict[tuple[str, int], dict[str, str]] = {}
+    for _, r in e.iterrows():
+        d = digits[r["metric"]]
+        text = f"{r['mean']:.{d}f}" + (f" ± {r['std']:.{d}f}" if r["seeds"] > 1 else "")
+        rows.setdefault((method_title(r["method"]), int(r["env_steps"])), {})[shown[r["metric"]]] = text
+    frame = pd.DataFrame.from_dict(rows, orient="index").reindex(columns=list(shown.values()))
+    frame.index = pd.MultiIndex.from_tuples(frame.index, names=["method", "transitions"])
+    return frame.fillna("–")

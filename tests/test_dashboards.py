@@ -110,6 +110,9 @@ def test_runs_frame_has_final_values_and_params(store, children):
         assert row["random_return"] == pytest.approx(r.data.metrics["ref/random_return"])
         assert row["iterations"] == 2 and row["env_steps"] == 80 and row["status"] == "FINISHED"
         assert row["parent_run_id"] == store["parent"]
+        # the code that made it, in every report's runs.csv
+        assert row["commit"] == r.data.tags["mlflow.source.git.commit"] and len(row["commit"]) == 40
+        assert row["git_dirty"] == r.data.tags["tmcl.git_dirty"]
         for key in PARAMS_OF_INTEREST:  # GrBAL and ReBAL read no model or train section: not logged, <NA>
             assert str(row[key]) == params[key] if key in params else pd.isna(row[key]), key
         if "model.num_heads" in params:
@@ -462,3 +465,49 @@ def test_a_run_logged_under_older_metric_names_is_read_under_todays(tmp_path):
     row = rs.runs.iloc[0]
     assert row["random_return"] == -180.0 and row["ref/group0/random_return"] == -170.0
     assert row["eval_train/model_error_1"] == 1.0
+
+
+def _scaled_runs() -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Runs of T-MCL and PETS at two amounts of data, two seeds, two iterations each (made up)."""
+    runs, hist = [], []
+    for method, base in (("tmcl", 10.0), ("pets", 0.0)):
+        for steps in (100, 400):
+            for seed in (0, 1):
+                rid = f"{method}-{steps}-{seed}"
+                values = {"test/group0/return": base + steps / 100 + seed, "test/group1/return": base - seed,
+                          "test/group1/reference/model_error_1_median": 1.0 / steps}
+                values["test/return"] = (values["test/group0/return"] + values["test/group1/return"]) / 2
+                if method == "tmcl":
+                    values["model/assignment_nmi_ratio"] = steps / 1000
+                runs.append({"run_id": rid, "env": "halfcheetah", "method": method, "variant": method, "seed": seed,
+                             "env_steps": steps, **values})
+                for it in (0, 1):
+                    hist.append({"run_id": rid, "env": "halfcheetah", "method": method, "seed": seed, "iteration": it,
+                                 "env_steps": steps // 2 * (it + 1),
+                                 **{k: v - (1 - it) for k, v in values.items() if k.endswith("return")}})
+    return pd.DataFrame(runs), pd.DataFrame(hist)
+
+
+def test_scaling_table_is_each_methods_final_values_per_amount_of_data():
+    runs, _ = _scaled_runs()
+    long = tables.scaling(runs)
+    cell = long[(long["method"] == "tmcl") & (long["env_steps"] == 400) & (long["metric"] == "test/group0/return")]
+    assert cell[["mean", "std", "seeds"]].values.tolist() == [[14.5, 0.5, 2]]
+    nmi = long[long["metric"] == "model/assignment_nmi_ratio"]
+    assert set(nmi["method"]) == {"tmcl"} and nmi["mean"].tolist() == [0.1, 0.4]
+    assert list(dict.fromkeys(long["method"])) == ["tmcl", "pets"]  # the paper's order
+    wide = tables.scaling_wide(long, "halfcheetah")
+    assert wide.loc[("T-MCL", 400), "g0 return"] == "14.5 ± 0.5"
+    assert wide.loc[("PETS", 100), "g1 1-step error"] == "0.01 ± 0.00"
+    # one amount of data per method: nothing to draw
+    assert tables.scaling(runs[runs["env_steps"] == 100]).empty
+
+
+def test_scaling_pairs_tmcl_with_the_baseline_on_each_seed_and_iteration():
+    runs, hist = _scaled_runs()
+    paired = tables.scaling_paired(runs, hist, "pets")
+    assert len(paired) == 2 * 2 * 2 * 3  # scales x seeds x iterations x (two groups and their mean)
+    row = paired[(paired["env_steps"] == 400) & (paired["seed"] == 1) & (paired["iteration"] == 0)
+                 & (paired["metric"] == "test/group0/return")].iloc[0]
+    assert (row["tmcl"], row["baseline"], row["diff"]) == (14.0, 4.0, 10.0)
+    assert set(paired["reference"]) == {"pets"}

@@ -254,3 +254,33 @@ def test_true_dynamics_mpc_beats_random_actions_on_every_test_group():
         rand = [e.ret for p, s in zip(params, [0, 1], strict=True)
                 for e in collect([gym.make("tmcl/Pendulum-v0", params=(p,))], [s], None)[0]]
         assert np.mean(true) > np.mean(rand) + 100, (group, true, rand)
+
+
+def test_stratified_test_episodes_take_the_groups_parameters_in_turn():
+    """run.test_params=stratified: a test group's episode i runs on its (i mod |group|)-th parameter, the
+    list the references take (a normalized return's denominators on the scored episodes' parameters);
+    uniform: each episode draws its own at reset, the paper's reading."""
+    from tmcl.experiment import stratified, test_params
+    from workers.rollout import RolloutWorker
+
+    cfg = resolve("pendulum", "tmcl", "smoke", overrides={"run.envs_per_worker": 4})
+    heavy = tenvs.spec("pendulum").test_groups[1]
+    assert test_params(cfg, 1, 5) == (heavy[0], heavy[1], heavy[0], heavy[1], heavy[0])
+    assert stratified(heavy, 3) == [heavy[0], heavy[1], heavy[0]]
+    uniform = resolve("pendulum", "tmcl", "smoke", overrides={"run.test_params": "uniform"})
+    assert test_params(uniform, 1, 5) is None
+
+    worker = RolloutWorker(cfg.model_dump(mode="json"), 0, threads=None)
+
+    def params_of(params, seeds):
+        out = worker.sample(split="test", test_group=1, seeds=seeds, params=params, noise_seed=0,
+                            random_actions=True, weights_version=-1, weights=None)
+        return [e["param"] for e in out["episodes"]]
+
+    for first in range(0, 40, 4):
+        seeds = list(range(first, first + 4))
+        assert params_of(list(test_params(cfg, 1, 4)), seeds) == [heavy[0], heavy[1], heavy[0], heavy[1]]
+    # uniform draws: from the group, and not always the stratified list (else the option would do nothing)
+    drawn = [params_of(None, list(range(first, first + 4))) for first in range(0, 40, 4)]
+    assert {p for d in drawn for p in d} == set(heavy)
+    assert any(d != [heavy[0], heavy[1], heavy[0], heavy[1]] for d in drawn)

@@ -20,6 +20,7 @@ import numpy as np
 
 from tmcl import envs as tenvs
 from tmcl.config import ExperimentConfig
+from tmcl.experiment import test_params
 from tmcl.seeding import episode_seeds
 
 from . import checkpoint as ckpt
@@ -356,7 +357,8 @@ class Experiment:
         groups = range(len(self.spec.test_groups) if cfg.run.eval_episodes else 0)
         per_group = self.pool.collect_many([Job(phase="test", split="test", group=g, n=cfg.run.eval_episodes, iteration=it,
                                            random_actions=False, weights_version=it + 1, weights_ref=weights_ref,
-                                           model_error=True) for g in groups])
+                                           model_error=True, params=test_params(cfg, g, cfg.run.eval_episodes))
+                                            for g in groups])
         for g, (teps, tst) in zip(groups, per_group, strict=True):
             if g == 0:
                 self._last_test_episode = teps[0]  # the final model's episode is the run's video
@@ -432,10 +434,13 @@ class Experiment:
         worker = self.pool.actors[0]
         last = self._last_test_episode
         if last is not None:  # the final model's first test episode replayed: no planning again
-            record = lambda: worker.record.remote(0, int(last["seed"]), 0, -2, None, actions=np.asarray(last["act"]))  # noqa: E731
+            record = lambda: worker.record.remote(0, int(last["seed"]), 0, -2, None, actions=np.asarray(last["act"]),  # noqa: E731
+                                                  param=float(last["param"]))
         else:  # a resume after the last iteration: a fresh episode with the final model
             seed = episode_seeds(self.cfg.seed, self.cfg.run.iterations, "test", 0, 1)[0]
-            record = lambda: worker.record.remote(0, seed, seed, -2, self.learner.get_weights.remote())  # noqa: E731
+            first = test_params(self.cfg, 0, 1)
+            record = lambda: worker.record.remote(0, seed, seed, -2, self.learner.get_weights.remote(),  # noqa: E731
+                                                  param=None if first is None else first[0])
         export.video(self.tracker, self.ray, record, self.run_dir)
 
     def shutdown(self) -> None:

@@ -32,7 +32,8 @@ ACTOR_START_TIMEOUT_S = float(os.environ.get("TMCL_ACTOR_START_TIMEOUT", 900))
 class Job:
     """``n`` episodes of one phase of the protocol (``WorkerPool.collect_many``): on ``split`` (test group
     ``group``) at ``iteration``, at random or planned with the weights ``weights_ref`` (version
-    ``weights_version``), with the model's errors on them when ``model_error``."""
+    ``weights_version``), with the model's errors on them when ``model_error``. ``params``: episode i's
+    physical parameter (``tmcl.experiment.test_params``); None: each draws its own at reset."""
 
     phase: str
     split: str
@@ -43,6 +44,7 @@ class Job:
     weights_version: int
     weights_ref: Any = None
     model_error: bool = False
+    params: tuple[float, ...] | None = None
 
 
 class WorkerPool:
@@ -83,10 +85,11 @@ class WorkerPool:
 
         ray, b = self.ray, self.cfg.run.envs_per_worker
         limit = self.cfg.run.chunk_timeout_s
-        chunks: list[tuple[int, int, list[int]]] = []  # (job, chunk index in the job, seeds)
+        chunks: list[tuple[int, int, list[int], list[float] | None]] = []  # (job, chunk index, seeds, params)
         for j, job in enumerate(jobs):
             seeds = episode_seeds(self.cfg.seed, job.iteration, job.phase, job.group or 0, job.n)
-            chunks += [(j, c, seeds[i : i + b]) for c, i in enumerate(range(0, job.n, b))]
+            chunks += [(j, c, seeds[i : i + b], None if job.params is None else list(job.params[i : i + b]))
+                       for c, i in enumerate(range(0, job.n, b))]
         results: list[dict | None] = [None] * len(chunks)
         threads = self.chunk_threads(len(chunks))
         queue, free = list(range(len(chunks))), list(range(len(self.actors)))
@@ -94,10 +97,10 @@ class WorkerPool:
         while queue or pending:
             while queue and free:
                 k, w = queue.pop(0), free.pop(0)
-                j, c, seeds = chunks[k]
+                j, c, seeds, params = chunks[k]
                 job = jobs[j]
                 ref = self.actors[w].sample.remote(
-                    split=job.split, test_group=job.group, seeds=seeds,
+                    split=job.split, test_group=job.group, seeds=seeds, params=params,
                     noise_seed=chunk_seed(self.cfg.seed, job.iteration, job.phase, job.group or 0, c),
                     random_actions=job.random_actions, weights_version=job.weights_version,
                     weights=None if job.random_actions else job.weights_ref, phase=job.phase, iteration=job.iteration,

@@ -22,6 +22,7 @@ from pathlib import Path
 
 LIBRARIES = ("torch", "ray", "mlflow", "gymnasium", "mujoco", "numpy")
 COMMIT_TAG = "mlflow.source.git.commit"
+DIRTY_TAG = "tmcl.git_dirty"
 _HASH = re.compile(r"^[0-9a-f]{40}$")
 
 
@@ -126,12 +127,12 @@ def tags() -> dict[str, str]:
         out[COMMIT_TAG] = sha
         out["tmcl.git_source"] = source
         if source == "TMCL_GIT_COMMIT" and os.environ.get("TMCL_GIT_DIRTY") in ("true", "false"):
-            out["tmcl.git_dirty"] = os.environ["TMCL_GIT_DIRTY"]
+            out[DIRTY_TAG] = os.environ["TMCL_GIT_DIRTY"]
             if os.environ.get("TMCL_GIT_UNTRACKED"):  # uploaded files git does not track
                 out["tmcl.git_untracked"] = os.environ["TMCL_GIT_UNTRACKED"][:5000]
         elif source != "TMCL_GIT_COMMIT":
             state = dirty(source)
             if state is not None:
-                out["tmcl.git_dirty"] = str(state).lower()
+                out[DIRTY_TAG] = str(state).lower()
     out.update({f"versions.{k}": v for k, v in versions().items()})
     return out

@@ -24,6 +24,7 @@ import numpy as np
 
 from tmcl.config import ExperimentConfig
 from tmcl.durable import atomic_save, atomic_write_text
+from tmcl.experiment import stratified, test_params
 from tmcl.planning.model_error import ErrorSums, delta_scale
 from tmcl.seeding import PHASES, chunk_seed, derive_seed, episode_seeds
 
@@ -95,15 +96,17 @@ def compute(cfg: ExperimentConfig, spec, pool: WorkerPool) -> dict[str, Any]:
     groups = range(len(spec.test_groups))
     out: dict[str, Any] = {"random": [], "true_dynamics": [], "true_dynamics_seconds": [],
                            "scale": {"test": [], "train": None}, "episodes": {"random": [], "reference": []}}
+    # the random episodes on the parameters the scored episodes get (``run.test_params``: the group's in
+    # turn, a normalized return's denominators on its own parameters), as the exact-dynamics reference's
     for eps, _ in pool.collect_many([Job(phase="random", split="test", group=g, n=n, iteration=0, random_actions=True,
-                                               weights_version=-1) for g in groups]):
+                                         weights_version=-1, params=test_params(cfg, g, n)) for g in groups]):
         out["random"].append(float(np.mean([float(np.sum(e["reward"])) for e in eps])))
         out["scale"]["test"].append(delta_scale([e["obs"] for e in eps]).tolist())
         out["episodes"]["random"].append([_tensors(e) for e in eps])
     # the training scale from every training parameter in turn: a random draw of few episodes can miss
     # one, and the dimensions only it moves then get a near-zero scale (CrippledAnt's legs)
     train = spec.train_params
-    params = [float(train[i % len(train)]) for i in range(max(n, SCALE_EPISODES_PER_PARAM * len(train)))]
+    params = stratified(train, max(n, SCALE_EPISODES_PER_PARAM * len(train)))
     seeds = episode_seeds(cfg.seed, 0, "reference", 0, len(params))
     eps = pool.on_worker(0, lambda w: w.random_episodes.remote(params, seeds))
     out["scale"]["train"] = delta_scale([e["obs"] for e in eps]).tolist()
@@ -124,7 +127,7 @@ def _true_dynamics(cfg: ExperimentConfig, spec, pool: WorkerPool, groups: list[i
     found, calls = {}, {}
     for g in groups:
         group = spec.test_groups[g]
-        params = [float(group[i % len(group)]) for i in range(max(n, len(group)))]
+        params = stratified(group, max(n, len(group)))
         seeds = episode_seeds(cfg.seed, 1, "reference", g, len(params))
         noise_seed = chunk_seed(cfg.seed, 1, "reference", g, 0)
         plan = cfg.plan.single_particle().model_dump(mode="json")

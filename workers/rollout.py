@@ -73,6 +73,7 @@ class RolloutWorker:
         random_actions: bool,
         weights_version: int,
         weights: dict | None,
+        params: list[float] | None = None,
         phase: str = "",
         iteration: int = -1,
         model_error_steps: tuple[int, ...] = (),
@@ -82,6 +83,7 @@ class RolloutWorker:
 
         ``weights``: the model state (Ray resolves the driver's object ref; the worker loads it once
         per version). ``random_actions``: uniform actions in [-1, 1] (the protocol's iteration 0).
+        ``params``: episode i's physical parameter (the envs pinned to it); None: drawn at each reset.
         ``phase``, ``iteration``: which part of the protocol this is (for the fault point
         ``worker_mid_chunk``, which fires in the training chunks of its iteration).
         ``model_error_steps``: also return the model's k-step prediction errors on these episodes
@@ -92,17 +94,22 @@ class RolloutWorker:
         if threads is not None and threads != self.threads:
             torch.set_num_threads(threads)
         try:
-            return self._sample(split, test_group, seeds, noise_seed, random_actions, weights_version, weights,
-                                phase, iteration, model_error_steps)
+            return self._sample(split, test_group, seeds, params, noise_seed, random_actions, weights_version,
+                                weights, phase, iteration, model_error_steps)
         finally:
             torch.set_num_threads(self.threads)
 
-    def _sample(self, split, test_group, seeds, noise_seed, random_actions, weights_version, weights, phase,
-                iteration, model_error_steps) -> dict:
-        key = (split, test_group)
-        if key not in self._envs:
-            self._envs[key] = make_envs(self.cfg, split, test_group, self.num_envs)
+    def _sample(self, split, test_group, seeds, params, noise_seed, random_actions, weights_version, weights,
+                phase, iteration, model_error_steps) -> dict:
         n = min(len(seeds), self.num_envs)
+        if params is None:
+            key = (split, test_group)
+            if key not in self._envs:
+                self._envs[key] = make_envs(self.cfg, split, test_group, self.num_envs)
+        else:  # env i pinned to params[i] (a stratified test group: a few distinct lists per run)
+            key = (split, test_group, tuple(float(p) for p in params[:n]))
+            if key not in self._envs:
+                self._envs[key] = [tenvs.make(self.cfg.env, params=(p,)) for p in key[2]]
         envs = self._envs[key][:n]
         agent = None
         if not random_actions:
@@ -181,16 +188,18 @@ class RolloutWorker:
 
     def record(
         self, test_group: int, seed: int, noise_seed: int, weights_version: int, weights: dict | None, every: int = 2,
-        size: int = 160, actions: np.ndarray | None = None,
+        size: int = 160, actions: np.ndarray | None = None, param: float | None = None,
     ) -> dict:
         """One test episode planned alone (B = 1), rendered every ``every`` steps as ``size`` x ``size`` RGB
         frames; ``{"frames": uint8 [T, size, size, 3], "return": float}``, or ``{"error": why}`` where
         rendering does not work (MuJoCo needs ``MUJOCO_GL=egl`` and an EGL library). ``actions``: replay an
-        episode already played from reset seed ``seed`` (the env is deterministic) instead of planning one."""
+        episode already played from reset seed ``seed`` (the env is deterministic) instead of planning one.
+        ``param``: the episode's physical parameter (None: drawn from the test group at reset)."""
         self._set_weights(weights_version, weights)
         try:
             kw = dict.fromkeys(tenvs.spec(self.cfg.env).frame_size_keys, size)
-            env = tenvs.make(self.cfg.env, split="test", test_group=test_group, render_mode="rgb_array", **kw)
+            where = {"params": (param,)} if param is not None else {"split": "test", "test_group": test_group}
+            env = tenvs.make(self.cfg.env, render_mode="rgb_array", **where, **kw)
             obs, _ = env.reset(seed=seed)
             frames = [env.render()]
         except Exception as e:  # no GL context, no EGL: a reason, not a failed run

@@ -44,6 +44,11 @@ class RunConfig(BaseModel):
     train_episodes: StrictInt = Field(10, ge=1, le=100_000, description="training-env episodes collected per iteration")
     random_iterations: StrictInt = Field(1, ge=0, le=100_000, description="first iterations acting uniformly at random [C]")
     eval_episodes: StrictInt = Field(10, ge=0, le=10_000, description="episodes per test group after every iteration")
+    # the parameter of each test-group episode: "stratified", the group's parameters in turn (episode i on
+    # the (i mod |group|)-th), the same list the references take, so that a normalized return's
+    # denominators are taken on the scored episodes' own parameters; "uniform": drawn at every reset, as
+    # the paper's protocol and the released code do (same expectation, more variance with few episodes)
+    test_params: Literal["stratified", "uniform"] = Field("stratified", description="test episodes' parameters: stratified or uniform")
     eval_train_episodes: StrictInt = Field(0, ge=0, le=10_000, description="episodes on training envs after every iteration")
     episode_len: StrictInt | None = Field(None, ge=1, le=1_000_000, description="cut episodes to this length; None = the env's")
     # the model's k-step open-loop prediction error on every evaluation episode (test groups, and the

@@ -52,6 +52,19 @@ def load_model(path):
     return model_from_state(state)
 
 
+def stratified(values, n: int) -> list[float]:
+    """``n`` parameters taking ``values`` in turn: episode i gets ``values[i mod len(values)]``."""
+    return [float(values[i % len(values)]) for i in range(n)]
+
+
+def test_params(cfg: ExperimentConfig, group: int, n: int) -> tuple[float, ...] | None:
+    """The parameters of ``n`` episodes on test group ``group`` (``run.test_params``): the group's in turn,
+    or None where each episode draws its own at reset ("uniform")."""
+    if cfg.run.test_params == "uniform":
+        return None
+    return tuple(stratified(tenvs.spec(cfg.env).test_groups[group], n))
+
+
 def make_envs(cfg: ExperimentConfig, split: str, test_group: int | None, n: int) -> list[gym.Env]:
     return [tenvs.make(cfg.env, split=split, test_group=test_group) for _ in range(n)]
 

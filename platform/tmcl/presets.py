@@ -9,6 +9,8 @@
 - ``quick``: the main job (``make run``), minutes on 2 cores, and still learns.
 - ``study``: the three-seed CPU study (``tmcl sweep study``), sized to run whole in under 90 minutes.
 - ``study-mujoco``: the three-seed MuJoCo study (sweep `study-mujoco`), the four MuJoCo envs on 2 cores.
+- ``study-scaling``: the HalfCheetah data-scaling study (sweep `study-scaling`): the MuJoCo study's
+  networks and planner on 200-step episodes, 10 iterations; the sweep sets the episodes per iteration.
 - ``smoke``: seconds, for tests.
 
 A preset changes sizes and budgets, never what a method is; methods are applied after presets. Every
@@ -223,6 +225,41 @@ PRESETS: dict[str, Preset] = {
         ),
     ]
 }
+
+
+# the MuJoCo study's networks and planner (study-mujoco), the sizes the scaling study keeps at every scale
+_MUJOCO_STUDY_SIZES = {
+    "model.hidden_sizes": [64, 64, 64],
+    "model.hidden_decays": [2.5e-5, 5e-5, 7.5e-5],
+    "plan.candidates": 48,
+    "plan.elites": 10,
+    "plan.iterations": 3,
+    "plan.horizon": 10,
+    "plan.particles_per_member": 1,
+}
+PRESETS["study-scaling"] = _preset(
+    "study-scaling",
+    "the HalfCheetah data-scaling study (sweep `study-scaling`): the MuJoCo study's networks and planner, "
+    "200-step episodes, 10 iterations (3 warm-up); the sweep sets run.train_episodes",
+    {
+        **_MUJOCO_STUDY_SIZES,
+        # the released code's schedule of 10 iterations, the first 3 training every head on every sample
+        # (`ie_itrs`); the MuJoCo study's 20 epochs per fit (the released code's 50 would take the study
+        # past 3 hours on 2 cores: a tmcl fit of 16,000 transitions takes ~9 s an epoch on one core)
+        "train.epochs": 20,
+        "train.warmup_iterations": 3,
+        "run.iterations": 10,
+        "run.train_episodes": 8,
+        "run.eval_episodes": 4,
+        "run.reference_episodes": 4,
+        "run.episode_len": 200,
+        # a scale's training episodes planned in one batch (the planner's cost per call barely grows with
+        # the batch at these sizes); a test group's 4 episodes are one chunk
+        "run.envs_per_worker": 8,
+    },
+    notes=("the sweep `study-scaling` sets run.train_episodes to 1, 4 and 8 (2,000, 8,000 and 16,000 "
+           "training transitions); alone, the preset runs the largest scale",),
+)
 
 
 def get(name: str) -> Preset:

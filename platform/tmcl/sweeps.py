@@ -13,6 +13,10 @@ COMPARE_METHODS = ("tmcl", "pets", "mh_pets", "mcl", "cadm", "tmcl_no_context", 
 STUDY_METHODS = ("tmcl", "pets", "mh_pets", "tmcl_non_adaptive", "tmcl_no_context")
 # the three-seed MuJoCo study (docs/results/mujoco-study): T-MCL against PETS and CaDM, the paper's headline pair
 MUJOCO_STUDY_METHODS = ("tmcl", "pets", "cadm")
+# the HalfCheetah data-scaling study (docs/results/halfcheetah-scaling): those three at several amounts of
+# data, set by the training episodes per iteration (10 iterations of 200-step episodes: 2,000 to 16,000
+# transitions), everything else the same at every scale
+SCALING_EPISODES = (1, 4, 8)
 ABLATION_VALUES = {
     "model.num_heads": (2, 3, 4, 5, 8),  # paper Fig. 7a
     "train.segment_len": (1, 5, 10, 20, 30),  # Fig. 7b
@@ -22,7 +26,8 @@ ABLATION_VALUES = {
 
 # the paper's symbols for the swept keys, in run names (tmcl-H5-pendulum-s0; the dtype by its name alone:
 # tmcl-bfloat16-pendulum-s0)
-SYMBOLS = {"model.num_heads": "H", "train.segment_len": "M", "plan.selection_len": "N", "plan.dtype": ""}
+SYMBOLS = {"model.num_heads": "H", "train.segment_len": "M", "plan.selection_len": "N", "plan.dtype": "",
+           "run.train_episodes": "E"}
 # the planner's precisions on paired seeds, float32 (the presets' default, the paired runs' reference) first
 DTYPES = ("float32", "bfloat16")
 
@@ -116,6 +121,9 @@ SWEEPS: dict[str, Sweep] = {
               "context (with --preset study --env pendulum,cartpole_swingup)", tuple(Variant(m) for m in STUDY_METHODS)),
         Sweep("study-mujoco", "the three-seed MuJoCo study: T-MCL, PETS and CaDM (with --preset study-mujoco "
               "--env halfcheetah,crippled_ant,hopper,slim_humanoid)", tuple(Variant(m) for m in MUJOCO_STUDY_METHODS)),
+        Sweep("study-scaling", "the HalfCheetah data-scaling study: T-MCL, PETS and CaDM at 1, 4 and 8 training "
+              "episodes per iteration (with --preset study-scaling --env halfcheetah)",
+              tuple(Variant(m, (("run.train_episodes", e),)) for m in MUJOCO_STUDY_METHODS for e in SCALING_EPISODES)),
         Sweep("paper", "every figure's runs: the methods and the three ablations", _paper),
         Sweep("dtype", "T-MCL planning in float32 and in bfloat16 on the same seeds (bfloat16 needs a CPU "
               "or GPU with bf16 matmul kernels)", tuple(Variant("tmcl", (("plan.dtype", d),)) for d in DTYPES)),

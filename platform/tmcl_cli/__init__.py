@@ -135,9 +135,15 @@ def _summary(summary) -> None:
     if steps:  # the run's own test episodes, then the episodes every method of the seed shares
         kinds = [(kind, name) for kind, name in (("", "own"), ("random/", "random"), ("reference/", "reference"))
                  if f"test/{kind}model_error_{steps[0]}" in summary.final]
-        line += (f"\nmodel error on unseen dynamics ({' / '.join(n for _, n in kinds)} episodes): " + ", ".join(
-            f"{k}-step " + " / ".join(f"{summary.final[f'test/{kind}model_error_{k}']:.3g}" for kind, _ in kinds)
-            for k in steps))
+        def err(kind: str, k: int) -> str:  # the median over dimensions, the mean beside it
+            f = summary.final
+            median = f.get(f"test/{kind}model_error_{k}_median")
+            mean = f"{f[f'test/{kind}model_error_{k}']:.3g}"
+            return mean if median is None else f"{median:.3g} ({mean})"
+
+        line += (f"\nmodel error on unseen dynamics ({' / '.join(n for _, n in kinds)} episodes; median over "
+                 "dimensions, mean in brackets): " + ", ".join(
+                     f"{k}-step " + " / ".join(err(kind, k) for kind, _ in kinds) for k in steps))
     print(line)
     print(f"run dir: {summary.run_dir}   MLflow run: {summary.run_id}")
     from workers.tracking import browse_hint, experiment_of, masked
@@ -245,7 +251,8 @@ def cmd_report(args: argparse.Namespace) -> int:
     from dashboards import report  # MLflow, pandas and matplotlib only for this command
 
     run_ids = args.runs.split(",") if args.runs is not None else None
-    rep = report.report(args.out, args.tracking_uri, args.experiment, args.sweep, run_ids, log_to=args.log_to_run)
+    rep = report.report(args.out, args.tracking_uri, args.experiment, args.sweep, run_ids, log_to=args.log_to_run,
+                        error_summary=args.error_summary)
     print()
     print(rep.results_markdown)
     for note in rep.notes:
@@ -331,6 +338,9 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--log-to-run", metavar="RUN_ID", default=None,
                     help="also log the report as artifacts report/ of this MLflow run (of the same store; a sweep's "
                          "report goes to its parent run without it)")
+    rp.add_argument("--error-summary", choices=("median", "mean"), default="median",
+                    help="the model errors' summary over dimensions drawn and listed first (default median: the "
+                         "mean is dominated by a few drifting dimensions; the tables keep both)")
     rp.set_defaults(func=cmd_report)
 
     r = sub.add_parser("resume", help="continue an interrupted run from its last completed iteration",

@@ -53,6 +53,10 @@ def _preset(name, summary, common, per_env=None, notes=()) -> Preset:
 _PAPER_PER_ENV = {"pendulum": {"train.epochs": 5}} | {
     env: {"run.exact_reference": False} for env in ("hopper", "slim_humanoid", "halfcheetah", "crippled_ant")}
 
+# the paper's protocol where this repository's default departs from both [P] and [C]: each test episode's
+# parameter drawn uniformly at reset (the default takes a group's parameters in turn, docs/paper-and-code.md §1)
+_PAPER_PROTOCOL = {"run.test_params": "uniform"}
+
 # where the paper's text [P] and the released code [C] differ (docs/paper-and-code.md), the defaults are [C]'s;
 # these keys give [P]'s readings
 PAPER_TEXT = {
@@ -80,14 +84,15 @@ _CARTPOLE_NOTE = (
 PRESETS: dict[str, Preset] = {
     p.name: p
     for p in [
-        _preset("paper", "the paper's exact configuration (GPU clusters)", {}, _PAPER_PER_ENV,
+        _preset("paper", "the paper's exact configuration (GPU clusters)", _PAPER_PROTOCOL, _PAPER_PER_ENV,
                 notes=(_READING_NOTE, _CARTPOLE_NOTE)),
         _preset("paper-text", "the paper's configuration with the paper text's readings where it and the "
-                "released code differ (GPU clusters)", PAPER_TEXT, _PAPER_PER_ENV, notes=(_CARTPOLE_NOTE,)),
+                "released code differ (GPU clusters)", {**_PAPER_PROTOCOL, **PAPER_TEXT}, _PAPER_PER_ENV,
+                notes=(_CARTPOLE_NOTE,)),
         # the paper's Fig. 3 dotted lines ("performance at convergence") give no length: 10x the protocol's
         # 10 iterations, the paper's configuration otherwise (GPU clusters)
         _preset("converge", "the paper's configuration run 10x longer (100 iterations): performance at convergence",
-                {"run.iterations": 100}, _PAPER_PER_ENV, notes=(_READING_NOTE, _CARTPOLE_NOTE)),
+                {**_PAPER_PROTOCOL, "run.iterations": 100}, _PAPER_PER_ENV, notes=(_READING_NOTE, _CARTPOLE_NOTE)),
         _preset(
             "cpu",
             "reduced planner and budgets: a Pendulum/CartPoleSwingUp run in about an hour on 2 cores",

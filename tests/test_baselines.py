@@ -10,7 +10,7 @@ import torch
 from test_planning import PerEnvNoise
 
 from tmcl import config
-from tmcl.baselines.common import EarlyStop, split_episodes
+from tmcl.baselines.common import EarlyStop, HeldOut, split_episodes
 from tmcl.baselines.config import GrBALConfig, ReBALConfig
 from tmcl.baselines.grbal import GrBALAdaptation, GrBALModel, GrBALTrainer
 from tmcl.baselines.grbal import make_agent as grbal_agent
@@ -104,6 +104,47 @@ def test_grbal_stops_early_by_default_as_l_holding_out_a_tenth_of_the_episodes()
     assert fit.losses["epochs_run"] < 200 and "valid_pre_adaptation" in fit.losses  # stopped early
     off = cfg.model_copy(update={"early_stop": False, "epochs": 3})
     assert GrBALTrainer(GrBALModel(LINEAR, 1, off, seed=0), off, seed=0).fit(store, 0).losses["epochs_run"] == 3
+
+
+def test_the_held_out_episodes_stay_out_of_training_for_good_as_l_keeps_them():
+    """early_stop_split=persistent ([L]'s rnn_dynamics.py / meta_mlp_dynamics.py): each fit's new episodes are
+    split once (of n new, n - floor(0.9 n) held out) and a held-out episode never trains at a later fit;
+    "redraw" draws 10 % of all episodes afresh at every fit."""
+    assert GrBALConfig().early_stop_split == ReBALConfig().early_stop_split == "persistent"
+    gen, held = torch.Generator().manual_seed(0), HeldOut()
+    train, valid = held.split(torch.ones(10, dtype=torch.bool), gen)
+    first = set(torch.nonzero(valid).flatten().tolist())
+    assert len(first) == 1 and not (train & valid).any() and bool((train | valid).all())
+    for total, n_held in ((14, 2), (24, 3), (25, 3)):  # 4 new: 1 more; 10 new: 1 more; a lone new one trains
+        train, valid = held.split(torch.ones(total, dtype=torch.bool), gen)
+        now = set(torch.nonzero(valid).flatten().tolist())
+        assert first <= now and len(now) == n_held and not (train & valid).any()
+        first = now
+    # ineligible episodes (GrBAL: shorter than M + K) are neither trained on nor held out
+    eligible = torch.ones(30, dtype=torch.bool)
+    eligible[25:] = False
+    train, valid = held.split(eligible, gen)
+    assert not (train | valid)[25:].any() and set(torch.nonzero(valid).flatten().tolist()) == first
+    # a lone first episode trains ([L] would hold it out and leave nothing to fit)
+    train, valid = HeldOut().split(torch.ones(1, dtype=torch.bool), gen)
+    assert bool(train[0]) and valid is None
+    # the split travels with the trainer (a resumed run keeps it); a trainer saved before it starts afresh
+    store = linear_store([1.0, 2.0], episodes_per_gain=10)
+    cfg = GrBALConfig(hidden_sizes=(16,), past_len=4, future_len=4, epochs=3)
+    trainer = GrBALTrainer(GrBALModel(LINEAR, 1, cfg, seed=0), cfg, seed=0)
+    trainer.fit(store, 0)
+    assert int(trainer.held_out.mask.sum()) == 2 and len(trainer.held_out.mask) == 20
+    again = GrBALTrainer(GrBALModel(LINEAR, 1, cfg, seed=0), cfg, seed=0)
+    state = trainer.state_dict()
+    again.load_state_dict(state)
+    assert torch.equal(again.held_out.mask, trainer.held_out.mask)
+    state.pop("held_out")
+    again.load_state_dict(state)
+    assert len(again.held_out.mask) == 0
+    redraw = cfg.model_copy(update={"early_stop_split": "redraw"})
+    other = GrBALTrainer(GrBALModel(LINEAR, 1, redraw, seed=0), redraw, seed=0)
+    other.fit(store, 0)
+    assert len(other.held_out.mask) == 0  # nothing kept between fits
 
 
 def test_grbal_batched_inner_step_equals_a_loop_of_single_copies():

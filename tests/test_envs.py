@@ -120,11 +120,11 @@ def test_env_reward_and_termination_are_the_specs(slug, split):
         assert np.array_equal(s.termination(*f32).numpy(), terminated) and terminated.any()
 
 
-def test_cartpole_cos_variant_pays_the_packages_v0_reward_on_the_same_physics():
-    """cartpole_swingup_cos: gym-cartpole-swingup's CartPoleSwingUp-v0 reward cos theta'; the default
-    cartpole_swingup pays its -v1, (1 + cos theta') / 2. Same physics, parameters and termination."""
-    assert "cartpole_swingup_cos" not in SPECS  # the paper's six stay six; the variant is resolvable
-    v0, v1 = spec("cartpole_swingup_cos"), spec("cartpole_swingup")
+def test_cartpole_v1_variant_pays_the_packages_v1_reward_on_the_same_physics():
+    """cartpole_swingup pays gym-cartpole-swingup's CartPoleSwingUp-v0 reward cos theta'; the variant
+    cartpole_swingup_v1 its -v1, (1 + cos theta') / 2. Same physics, parameters and termination."""
+    assert "cartpole_swingup_v1" not in SPECS  # the paper's six stay six; the variant is resolvable
+    v0, v1 = spec("cartpole_swingup"), spec("cartpole_swingup_v1")
     assert (v0.train_params, v0.test_groups, v0.episode_len) == (v1.train_params, v1.test_groups, v1.episode_len)
 
     def episode(slug, action, seed=3):
@@ -139,17 +139,17 @@ def test_cartpole_cos_variant_pays_the_packages_v0_reward_on_the_same_physics():
         return np.array(rews), np.array(nexts), terminated
 
     for action in (0.0, 1.0):
-        r0, n0, t0 = episode("cartpole_swingup_cos", action)
-        r1, n1, t1 = episode("cartpole_swingup", action)
+        r0, n0, t0 = episode("cartpole_swingup", action)
+        r1, n1, t1 = episode("cartpole_swingup_v1", action)
         np.testing.assert_array_equal(n0, n1)  # the same trajectory
         assert t0 == t1 == (action == 1.0)  # full force leaves the track; hanging still never does
         np.testing.assert_allclose(r0, n0[:, 2])
         np.testing.assert_allclose(r1, (1 + n1[:, 2]) / 2)
     # termination and the reward interact: under cos theta' a step with the pole hanging pays about -1, so
     # pushing the cart off the track at once scores far above hanging all episode; under (1+cos)/2 no step pays < 0
-    hang, push = episode("cartpole_swingup_cos", 0.0)[0], episode("cartpole_swingup_cos", 1.0)[0]
+    hang, push = episode("cartpole_swingup", 0.0)[0], episode("cartpole_swingup", 1.0)[0]
     assert len(push) < 200 and push.sum() > hang.sum() + 250
-    assert (episode("cartpole_swingup", 0.0)[0] >= 0).all() and (episode("cartpole_swingup", 1.0)[0] >= 0).all()
+    assert (episode("cartpole_swingup_v1", 0.0)[0] >= 0).all() and (episode("cartpole_swingup_v1", 1.0)[0] >= 0).all()
 
 
 @pytest.mark.parametrize("slug", SLUGS)
@@ -248,6 +248,8 @@ def expected_obs(slug, env, x_before):
     if slug == "halfcheetah":
         return np.concatenate([[(qpos[0] - x_before) / env.dt], qpos[1:], qvel])
     if slug == "hopper":
+        return np.concatenate([[(qpos[0] - x_before) / env.dt], qpos[1:], np.clip(qvel, -10, 10)])
+    if slug == "hopper_clipped_velocity":
         return np.concatenate([qpos[1:], np.clip(qvel, -10, 10)])
     if slug == "slim_humanoid":
         return np.concatenate([qpos[2:], qvel])
@@ -257,7 +259,7 @@ def expected_obs(slug, env, x_before):
     return np.concatenate([qpos, qvel, rot, qpos[:3]])
 
 
-@pytest.mark.parametrize("slug", MUJOCO)
+@pytest.mark.parametrize("slug", [*MUJOCO, "hopper_clipped_velocity"])
 def test_mujoco_observation_layout(slug):
     env = new(slug)
     obs, _ = env.reset(seed=0)
@@ -368,10 +370,10 @@ def test_actions_outside_the_box_act_as_clipped(slug):
     assert results[0][1] == results[1][1]
 
 
-@pytest.mark.parametrize("slug", ["pendulum", "cartpole_swingup", "cartpole_swingup_cos"])
+@pytest.mark.parametrize("slug", ["pendulum", "cartpole_swingup", "cartpole_swingup_v1"])
 def test_the_classic_envs_and_their_variants_render_at_the_size_their_spec_names(slug):
     """The episode video asks each env for its frame size by the keywords its spec names (the reward
-    variant cartpole_swingup_cos once got MuJoCo's width/height and its run had no video)."""
+    variant of cartpole_swingup once got MuJoCo's width/height and its run had no video)."""
     s = spec(slug)
     assert s.frame_size_keys == ("size",)
     env = make(slug, split="test", test_group=0, render_mode="rgb_array", **dict.fromkeys(s.frame_size_keys, 48))
@@ -383,3 +385,60 @@ def test_the_classic_envs_and_their_variants_render_at_the_size_their_spec_names
 def test_the_mujoco_envs_name_mujocos_frame_size_keys():
     for slug in ("halfcheetah", "hopper", "slim_humanoid", "crippled_ant"):
         assert SPECS[slug].frame_size_keys == ("width", "height")
+
+
+@pytest.mark.parametrize("slug", ["hopper", "hopper_clipped_velocity", "slim_humanoid", "slim_humanoid_next_velocity"])
+def test_hopper_and_slim_humanoid_pay_the_released_codes_reward_by_default(slug):
+    """The released code's env rewards (hopper_env.py, slim_humanoid_env.py), written out from the simulator
+    state: Hopper the root's displacement over the step over dt, SlimHumanoid the root x velocity before
+    the step; the variants keep this repository's earlier reading (the velocity after the step)."""
+    env = new(slug, params=[1.0])
+    env.reset(seed=1)
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        a = rng.uniform(-1, 1, env.action_space.shape)
+        x_before, v_before = float(env.data.qpos[0]), float(env.data.qvel[0])
+        _, r, *_ = env.step(a.astype(np.float32))
+        x_after, v_after, height = float(env.data.qpos[0]), float(env.data.qvel[0]), float(env.data.qpos[2])
+        if slug.startswith("hopper"):
+            velocity = (x_after - x_before) / env.dt if slug == "hopper" else float(np.clip(v_after, -10, 10))
+            expected = velocity + 1.0 - 1e-3 * float(np.sum(np.clip(a, -1, 1) ** 2))
+        else:
+            velocity = v_before if slug == "slim_humanoid" else v_after
+            ctrl = 0.4 * np.clip(a, -1, 1)
+            expected = 0.25 / 0.015 * velocity - 0.1 * float(np.sum(ctrl**2)) + 5.0 * (1.0 < height < 2.0)
+        assert r == pytest.approx(expected, rel=1e-6, abs=1e-9)
+
+
+def test_crippled_ant_geoms_variant_shrinks_only_the_crippled_leg():
+    """crippled_ant_geoms: learning_to_adapt's crippling, the leg's two geoms at half radius and half-length
+    and the lower one moved to the upper one's centre; each reset's leg starts from the compiled geometry."""
+    from tmcl.envs.crippled_ant import LEG_GEOMS
+
+    plain, shrunk = new("crippled_ant", params=[1.0]), new("crippled_ant_geoms", params=[1.0])
+    for env in (plain, shrunk):
+        env.reset(seed=0)
+    ids = {leg: [shrunk.model.geom(n).id for n in names] for leg, names in LEG_GEOMS.items()}
+    upper, lower = ids[1]
+    np.testing.assert_allclose(shrunk.model.geom_size[[upper, lower], :2], plain.model.geom_size[[upper, lower], :2] / 2)
+    np.testing.assert_array_equal(shrunk.model.geom_pos[lower], plain.model.geom_pos[upper])
+    others = [i for leg in (0, 2, 3) for i in ids[leg]]
+    np.testing.assert_array_equal(shrunk.model.geom_size[others], plain.model.geom_size[others])
+    # the next episode on another leg: leg 1 whole again, leg 3 shrunk
+    env = new("crippled_ant_geoms", params=[1.0, 3.0])
+    seen = set()
+    for seed in range(20):
+        env.reset(seed=seed)
+        leg = int(env.unwrapped.param)
+        seen.add(leg)
+        for other, (u, lo) in ids.items():
+            expect = plain.model.geom_size[[u, lo], :2] / (2 if other == leg else 1)
+            np.testing.assert_allclose(env.unwrapped.model.geom_size[[u, lo], :2], expect)
+    assert seen == {1, 3}
+    # the shrunk leg changes the physics: the same actions from the same state move the ant differently
+    a = np.full(8, 0.5, dtype=np.float32)
+    for env in (plain, shrunk):
+        env.reset(seed=0)
+    for _ in range(30):
+        o_plain, o_shrunk = plain.step(a)[0], shrunk.step(a)[0]
+    assert not np.allclose(o_plain, o_shrunk)

@@ -73,12 +73,14 @@ _READING_NOTE = (
 )
 
 # MPC with the exact physics (the runs' reference planner) at the paper's CEM, one 500-step episode per mass
-# 0.1-3.0: `python -m bench.cartpole_horizon --horizons 30 60` (bench/RESULTS.md, 2026-12-18)
+# 0.1-3.0: `python -m bench.cartpole_horizon --horizons 30 60` (bench/RESULTS.md, 2026-12-18), measured on
+# the (1 + cos) / 2 reward, now `cartpole_swingup_v1`
 _CARTPOLE_NOTE = (
     "cartpole_swingup: at the paper's horizon of 30 steps even MPC with the exact physics does not swing the "
-    "pole up: the cart left the track in 7 of 8 episodes (masses 0.1-3.0; returns 2-154 of 500, the pole "
-    "near upright for at most 87 steps); at horizon 60 the masses 0.1-0.5 score 376-477 and 1.5-3.0 only "
-    "16-240. The preset keeps the paper's 30 (`--set plan.horizon=60` to swing up; docs/paper-and-code.md §5)"
+    "pole up: the cart left the track in 7 of 8 episodes (masses 0.1-3.0, measured with the (1 + cos) / 2 "
+    "reward of cartpole_swingup_v1: returns 2-154 of 500, the pole near upright for at most 87 steps); at "
+    "horizon 60 the masses 0.1-0.5 score 376-477 and 1.5-3.0 only 16-240. The preset keeps the paper's 30 "
+    "(`--set plan.horizon=60` to swing up; docs/paper-and-code.md §5)"
 )
 
 PRESETS: dict[str, Preset] = {

@@ -123,7 +123,7 @@ def glorot_(w: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
 def split_episodes(store: TrajectoryStore, eligible: torch.Tensor, early_stop: bool,
                    generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Training and (with ``early_stop``, 10 % of the eligible episodes, at least one, where two or more
-    are eligible) validation masks over the store's episodes."""
+    are eligible) validation masks over the store's episodes, drawn afresh (``early_stop_split=redraw``)."""
     train = eligible.clone()
     if not early_stop or int(eligible.sum()) < 2:
         return train, None
@@ -134,6 +134,46 @@ def split_episodes(store: TrajectoryStore, eligible: torch.Tensor, early_stop: b
     valid[perm[:n_val]] = True
     train[perm[:n_val]] = False
     return train, valid
+
+
+class HeldOut:
+    """[L]'s validation split (``early_stop_split=persistent``): the episodes a store gained since the last
+    fit are split once, and the held-out ones never train. Of n >= 2 new eligible episodes, n - floor(0.9 n)
+    are held out ([L]'s ``train_test_split`` with ``valid_split_ratio`` 0.1: one of 2-10). [L] would hold
+    out a lone new episode too, which, one episode per iteration, would keep every later episode from
+    training: here a lone new episode trains. ``mask``: per episode seen so far, whether it is held out
+    (saved with the trainer, so that a resumed run keeps its split)."""
+
+    RATIO = 0.1
+
+    def __init__(self, mask: torch.Tensor | None = None):
+        self.mask = torch.zeros(0, dtype=torch.bool) if mask is None else mask.to(torch.bool).cpu()
+
+    def split(self, eligible: torch.Tensor, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Training and validation masks over the store's episodes (``eligible`` [num_episodes]); the
+        validation mask is None where nothing is held out."""
+        seen, total = len(self.mask), len(eligible)
+        if total < seen:
+            raise ValueError(f"the store has {total} episodes, fewer than the {seen} the validation split has seen")
+        mask = torch.cat([self.mask, torch.zeros(total - seen, dtype=torch.bool)]).to(eligible.device)
+        new = seen + torch.nonzero(eligible[seen:]).flatten()
+        if len(new) >= 2:
+            k = len(new) - int(len(new) * (1.0 - self.RATIO) + 1e-9)
+            mask[new[torch.randperm(len(new), generator=generator, device=new.device)[:k]]] = True
+        self.mask = mask.cpu()
+        valid = eligible & mask
+        return eligible & ~mask, (valid if bool(valid.any()) else None)
+
+
+def validation_split(trainer, store: TrajectoryStore, eligible: torch.Tensor, early_stop: bool, how: str,
+                     generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The fit's training and validation masks: none held out without ``early_stop``; else [L]'s
+    persistent split (``trainer.held_out``, a HeldOut) or a fresh 10 % of all eligible episodes ("redraw")."""
+    if not early_stop:
+        return eligible.clone(), None
+    if how == "persistent":
+        return trainer.held_out.split(eligible, generator)
+    return split_episodes(store, eligible, early_stop, generator)
 
 
 class EarlyStop:
@@ -159,15 +199,19 @@ class BaselineTrainer:
         self.model = model.to(self.device)
         self.generator = torch.Generator(device=self.device).manual_seed(seed)
         self.optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=lr)
+        self.held_out = HeldOut()  # the episodes kept out of training for early stopping ([L]'s split)
 
     def state_dict(self) -> dict[str, Any]:
         return to_cpu({"model": self.model.get_state(), "optimizer": self.optimizer.state_dict(),
-                       "generator": self.generator.get_state(), "generator_device": self.device.type})
+                       "generator": self.generator.get_state(), "generator_device": self.device.type,
+                       "held_out": self.held_out.mask.clone()})
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.model.load_state_dict(state["model"]["state_dict"])
         self.optimizer.load_state_dict(state["optimizer"])
         restore_generator(self.generator, state["generator"], state.get("generator_device", "cpu"), self.device.type)
+        # a trainer saved before the split was kept: every episode is new to it at the next fit
+        self.held_out = HeldOut(state.get("held_out"))
 
 
 def zero_std(step, mean: torch.Tensor) -> torch.Tensor:

@@ -32,6 +32,9 @@ class GrBALConfig(BaseModel):
     # [L] stops on a 10 % validation split when the rolling average (persistence 0.99) of the pre-adaptation
     # loss rises; False runs every epoch on all the data (the protocol's reading for the ensemble methods)
     early_stop: bool = Field(True, description="hold out 10 % of the episodes and stop when their loss rises [L]; False: every epoch, all data")
+    # [L] splits each iteration's new data once and keeps its held-out part out of training for good
+    # ("persistent"); "redraw" holds out a fresh 10 % of all episodes at every fit
+    early_stop_split: Literal["persistent", "redraw"] = Field("persistent", description="validation episodes: each iteration's new ones split once [L], or redrawn at every fit")
     # [L] adapts on the window that ends one transition before the newest (and so starts once M + 2
     # observations exist); False adapts on the newest M transitions
     skip_newest: bool = Field(True, description="leave the newest real transition out of the adaptation window [L]")
@@ -55,6 +58,9 @@ class ReBALConfig(BaseModel):
     # [L]'s RNN model holds out 10 % of its data and stops on the same rolling average as GrBAL's; on by
     # default as there (measured on the quick Pendulum run both ways: docs/baselines.md, "Early stopping")
     early_stop: bool = Field(True, description="hold out 10 % of the episodes and stop when their loss rises [L]; False: every epoch, all data")
+    # [L] splits each iteration's new data once and keeps its held-out part out of training for good
+    # ("persistent"); "redraw" holds out a fresh 10 % of all episodes at every fit
+    early_stop_split: Literal["persistent", "redraw"] = Field("persistent", description="validation episodes: each iteration's new ones split once [L], or redrawn at every fit")
     # [L] carries the state along the whole episode; [G] phrases it as "consume the past M, predict the
     # future": window = M re-runs the LSTM from a zero state over the last M real transitions at every step
     window: StrictInt = Field(0, ge=0, le=100_000, description="0: the state of the whole episode so far [L]; M > 0: of its last M transitions [G]")

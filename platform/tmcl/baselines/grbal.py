@@ -39,7 +39,7 @@ from .common import (
     PointDynamics,
     SavedModel,
     glorot_,
-    split_episodes,
+    validation_split,
     zero_std,
 )
 from .config import GrBALConfig
@@ -144,7 +144,7 @@ class GrBALTrainer(BaselineTrainer):
         model.fit_normalizer(f["obs"], f["act"], f["next_obs"])
         with torch.no_grad():
             x, y = model.features(f["obs"], f["act"]), model.target(f["obs"], f["next_obs"])
-        train, valid = split_episodes(store, eligible, cfg.early_stop, gen)
+        train, valid = validation_split(self, store, eligible, cfg.early_stop, cfg.early_stop_split, gen)
         steps = math.ceil(len(store) / (cfg.meta_batch * (m + k)))
         stop, epoch_losses, last = EarlyStop(), [], {}
         for _ in range(cfg.epochs):

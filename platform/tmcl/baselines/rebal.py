@@ -34,7 +34,7 @@ from .common import (
     PointDynamics,
     SavedModel,
     glorot_,
-    split_episodes,
+    validation_split,
     zero_std,
 )
 from .config import ReBALConfig
@@ -158,7 +158,8 @@ class ReBALTrainer(BaselineTrainer):
         pad_idx = (f["ep_start"][:, None] + steps).clamp_max(len(store) - 1)  # [num_episodes, T]
         pad_mask = steps < f["ep_len"][:, None]
         xs, ys = x[pad_idx], y[pad_idx]
-        train, valid = split_episodes(store, torch.ones_like(pad_mask[:, 0]), cfg.early_stop, gen)
+        train, valid = validation_split(self, store, torch.ones_like(pad_mask[:, 0]), cfg.early_stop,
+                                        cfg.early_stop_split, gen)
         train_ids = torch.nonzero(train).flatten()
         stop, epoch_losses, last = EarlyStop(), [], {}
         for _ in range(cfg.epochs):

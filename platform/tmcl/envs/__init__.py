@@ -27,11 +27,27 @@ SPECS: dict[str, EnvSpec] = {slug: mod.SPEC for slug, (mod, _) in _ENVS.items()}
 # slug -> (spec, module, env class name, what differs). They run like any env (`--env SLUG`); SPECS stays
 # the paper's six
 _VARIANTS = {
-    "cartpole_swingup_cos": (
-        cartpole_swingup.SPEC_COS, cartpole_swingup, "CartPoleSwingUpCosEnv",
-        "cartpole_swingup with reward cos theta' (gym-cartpole-swingup's CartPoleSwingUp-v0); the default "
-        "cartpole_swingup pays (1 + cos theta') / 2 (its -v1). Both end when |x| > 2.4: with cos theta', "
-        "leaving the track while hanging avoids negative reward",
+    "cartpole_swingup_v1": (
+        cartpole_swingup.SPEC_V1, cartpole_swingup, "CartPoleSwingUpV1Env",
+        "cartpole_swingup with reward (1 + cos theta') / 2 (gym-cartpole-swingup's CartPoleSwingUp-v1, from "
+        "its 0.0.5 of 2020-05-01 on); the default cartpole_swingup pays cos theta' (its -v0). Both end when "
+        "|x| > 2.4: with cos theta', leaving the track while hanging avoids negative reward",
+    ),
+    "hopper_clipped_velocity": (
+        hopper.SPEC_CLIPPED_VELOCITY, hopper, "HopperClippedVelocityEnv",
+        "hopper observed as [qpos[1:], clip(qvel)] (11 entries) and paid the clipped root x velocity after the "
+        "step; the default pays the displacement over the step, (x' - x) / dt, as the released code's env "
+        "does (hopper_env.py), and observes it as its first entry",
+    ),
+    "slim_humanoid_next_velocity": (
+        slim_humanoid.SPEC_NEXT_VELOCITY, slim_humanoid, "SlimHumanoidNextVelocityEnv",
+        "slim_humanoid paid the root x velocity after the step; the default pays the velocity before it, as "
+        "the released code's env does (slim_humanoid_env.py: old_obs[22])",
+    ),
+    "crippled_ant_geoms": (
+        crippled_ant.SPEC_GEOMS, crippled_ant, "CrippledAntGeomsEnv",
+        "crippled_ant with learning_to_adapt's crippling (the paper cites it): the leg's actuators off and its "
+        "two geoms halved in radius and length; the default, as the released code, only turns the actuators off",
     ),
 }
 VARIANTS: dict[str, EnvSpec] = {slug: v[0] for slug, v in _VARIANTS.items()}

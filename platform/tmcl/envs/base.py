@@ -176,3 +176,23 @@ class RandomizedMujocoEnv(RandomizedParam, MujocoEnv):
         next_obs = self._obs()
         terminated = self._terminated(obs, act, next_obs)
         return next_obs, self._reward(obs, act, next_obs), terminated, False, {"param": self.param}
+
+
+class StepVelocity:
+    """Mixin for a MuJoCo env whose observation starts with the forward velocity over the last step,
+    (x - x_prev) / dt from the root's x position qpos[0] (0 at reset): what the released code's rewards pay
+    where they difference positions (HalfCheetah, Hopper). The env's ``observe_states`` reads it from
+    ``prev_qpos``, qpos one step earlier; its spec predicts the entry as it is and never takes it as input."""
+
+    def set_state(self, qpos, qvel):
+        super().set_state(qpos, qvel)
+        self._x_prev = float(self.data.qpos[0])
+
+    def do_simulation(self, ctrl, n_frames):
+        self._x_prev = float(self.data.qpos[0])
+        super().do_simulation(ctrl, n_frames)
+
+    def _prev_qpos(self) -> np.ndarray:
+        prev = self.data.qpos.copy()
+        prev[0] = self._x_prev
+        return prev

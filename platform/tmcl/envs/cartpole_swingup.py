@@ -2,11 +2,12 @@
 
 The package (gym-cartpole-swingup 0.1.4) registers two rewards over the same physics, 500-step episodes:
 ``CartPoleSwingUp-v0`` pays cos theta' (-1 hanging down, 1 upright) and ``-v1`` (1 + cos theta') / 2 (0 to
-1). The paper does not say which it used. ``cartpole_swingup`` (the default) takes v1's;
-``cartpole_swingup_cos`` is the same env with v0's. Both end the episode when the cart leaves the track
-(|x| > 2.4), and that interacts with the reward: under v1 every step pays >= 0, so leaving early only
-loses reward; under v0 a step with the pole below the horizontal pays < 0, so leaving the track early
-while hanging *avoids* negative reward, and a planner may learn to do just that.
+1). The paper does not say which it used. v0's is the only one the package had until 0.0.5 (2020-05-01,
+five weeks before the paper's submission), and the one its README's example names: ``cartpole_swingup``
+(the default) takes it. ``cartpole_swingup_v1`` is the same env with v1's. Both end the episode when the
+cart leaves the track (|x| > 2.4), and that interacts with the reward: under v1 every step pays >= 0, so
+leaving early only loses reward; under v0 a step with the pole below the horizontal pays < 0, so leaving
+the track early while hanging *avoids* negative reward, and a planner may learn to do just that.
 """
 
 from __future__ import annotations
@@ -25,13 +26,13 @@ DT, G, FRICTION, POLE_LEN, FORCE_MAG, X_LIMIT = 0.01, 9.82, 0.1, 0.6, 10.0, 2.4
 
 
 def reward(obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
-    """(1 + cos theta') / 2: 1 upright, 0 hanging down (the package's CartPoleSwingUp-v1)."""
-    return (1.0 + next_obs[..., 2]) / 2.0
-
-
-def reward_cos(obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
     """cos theta': 1 upright, -1 hanging down (the package's CartPoleSwingUp-v0)."""
     return next_obs[..., 2]
+
+
+def reward_v1(obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
+    """(1 + cos theta') / 2: 1 upright, 0 hanging down (the package's CartPoleSwingUp-v1)."""
+    return (1.0 + next_obs[..., 2]) / 2.0
 
 
 def termination(obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
@@ -74,9 +75,9 @@ SPEC = EnvSpec(
     true_dynamics=dynamics,
     frame_size_keys=("size",),
 )
-# the same env with the package's v0 reward (a variant: `tmcl train --env cartpole_swingup_cos`)
-SPEC_COS = dataclasses.replace(SPEC, slug="cartpole_swingup_cos", gym_id="tmcl/CartPoleSwingUpCos-v0",
-                               title="CartPoleSwingUp (cos reward)", reward=reward_cos)
+# the same env with the package's v1 reward (a variant: `tmcl train --env cartpole_swingup_v1`)
+SPEC_V1 = dataclasses.replace(SPEC, slug="cartpole_swingup_v1", gym_id="tmcl/CartPoleSwingUpV1-v0",
+                              title="CartPoleSwingUp ((1 + cos) / 2 reward)", reward=reward_v1)
 
 
 class CartPoleSwingUpEnv(RandomizedParam, gym.Env):
@@ -138,7 +139,7 @@ class CartPoleSwingUpEnv(RandomizedParam, gym.Env):
         return np.asarray(img)
 
 
-class CartPoleSwingUpCosEnv(CartPoleSwingUpEnv):
-    """CartPoleSwingUp with reward cos theta' (the package's CartPoleSwingUp-v0)."""
+class CartPoleSwingUpV1Env(CartPoleSwingUpEnv):
+    """CartPoleSwingUp with reward (1 + cos theta') / 2 (the package's CartPoleSwingUp-v1)."""
 
-    spec_data = SPEC_COS
+    spec_data = SPEC_V1

@@ -6,6 +6,8 @@ gymnasium's ant.xml is the rllab-style ant of [C]: RK4, timestep 0.01, gear 150,
 
 from __future__ import annotations
 
+import dataclasses
+
 import mujoco
 import numpy as np
 import torch
@@ -16,6 +18,10 @@ from .spec import EnvSpec, ModelTransforms
 DT, SURVIVE_BONUS, RESET_QPOS_NOISE, RESET_QVEL_STD = 0.05, 0.05, 0.1, 0.1
 # crippled leg -> its two actuators, whose commands are multiplied by 0 ([C]: no geometry change)
 LEG_ACTUATORS = {0: (2, 3), 1: (4, 5), 2: (6, 7), 3: (0, 1)}
+# crippled leg -> its upper and lower geoms (the bodies of those actuators' hip and ankle joints), which
+# learning_to_adapt's ant (envs/ant_env.py, reset_task) also shrinks
+LEG_GEOMS = {0: ("left_leg_geom", "left_ankle_geom"), 1: ("right_leg_geom", "right_ankle_geom"),
+             2: ("back_leg_geom", "third_ankle_geom"), 3: ("rightback_leg_geom", "fourth_ankle_geom")}
 TORSO_X = 38  # obs index of the torso's x position
 
 
@@ -38,6 +44,11 @@ SPEC = EnvSpec(
     termination=None,
     transforms=ModelTransforms(obs_dim=41),
 )
+
+
+# learning_to_adapt's reading (a variant: `--env crippled_ant_geoms`), which the paper cites for this env
+SPEC_GEOMS = dataclasses.replace(SPEC, slug="crippled_ant_geoms", gym_id="tmcl/CrippledAntGeoms-v0",
+                                 title="CrippledAnt (crippled leg shrunk)")
 
 
 def quat_to_mat(quat: np.ndarray) -> np.ndarray:
@@ -90,3 +101,21 @@ class CrippledAntEnv(RandomizedMujocoEnv):
             self.init_qpos + rng.uniform(-RESET_QPOS_NOISE, RESET_QPOS_NOISE, self.model.nq),
             self.init_qvel + RESET_QVEL_STD * rng.standard_normal(self.model.nv),
         )
+
+
+class CrippledAntGeomsEnv(CrippledAntEnv):
+    """CrippledAnt as learning_to_adapt cripples a leg (envs/ant_env.py, ``reset_task``): its actuators off,
+    and its two geoms at half their radius and half-length, the lower one moved to the upper one's centre
+    (so the leg no longer reaches the floor as it did). Masses and inertias stay as compiled, as there."""
+
+    spec_data = SPEC_GEOMS
+
+    def _apply_param(self) -> None:
+        super()._apply_param()
+        if not hasattr(self, "_geom_size"):  # the compiled geometry, restored before each leg's change
+            self._geom_size, self._geom_pos = self.model.geom_size.copy(), self.model.geom_pos.copy()
+        size, pos = self._geom_size.copy(), self._geom_pos.copy()
+        upper, lower = (self.model.geom(name).id for name in LEG_GEOMS[int(self.param)])
+        size[[upper, lower], :2] /= 2
+        pos[lower] = pos[upper]
+        self.model.geom_size[:], self.model.geom_pos[:] = size, pos

@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 import torch
 
-from .base import RandomizedMujocoEnv
+from .base import RandomizedMujocoEnv, StepVelocity
 from .spec import EnvSpec, ModelTransforms
 
 DT, CTRL_COST, RESET_STD = 0.05, 0.1, 0.001
@@ -37,7 +37,7 @@ SPEC = EnvSpec(
 )
 
 
-class HalfCheetahEnv(RandomizedMujocoEnv):
+class HalfCheetahEnv(StepVelocity, RandomizedMujocoEnv):
     """obs = [(x - x_prev) / dt, qpos[1:] (8), qvel (9)]; the first entry is 0 at reset."""
 
     spec_data = SPEC
@@ -60,19 +60,6 @@ class HalfCheetahEnv(RandomizedMujocoEnv):
         data = mujoco.MjData(model)
         mujoco.mj_setConst(model, data)
         return model, data
-
-    def set_state(self, qpos, qvel):
-        super().set_state(qpos, qvel)
-        self._x_prev = float(self.data.qpos[0])
-
-    def do_simulation(self, ctrl, n_frames):
-        self._x_prev = float(self.data.qpos[0])
-        super().do_simulation(ctrl, n_frames)
-
-    def _prev_qpos(self) -> np.ndarray:
-        prev = self.data.qpos.copy()
-        prev[0] = self._x_prev
-        return prev
 
     def observe_states(self, qpos, qvel, prev_qpos):
         return np.concatenate([(qpos[..., :1] - prev_qpos[..., :1]) / self.dt, qpos[..., 1:], qvel], axis=-1)

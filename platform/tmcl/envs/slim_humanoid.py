@@ -5,6 +5,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import torch
 
@@ -16,15 +18,25 @@ VEL_WEIGHT = 0.25 / DT
 HEALTHY_HEIGHT = (1.0, 2.0)
 
 
-def reward(obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
-    """(0.25 / dt) qvel[0]' - 0.1 |ctrl|^2 + 5 [1 < torso height' < 2]; ctrl = 0.4 a in actuator units.
-
-    next_obs[..., 22] is the root x velocity qvel[0] and next_obs[..., 0] the torso height qpos[2].
-    """
+def _reward(velocity: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
     ctrl = CTRL_RANGE * act.clamp(-1.0, 1.0)
     height = next_obs[..., 0]
     healthy = ((height > HEALTHY_HEIGHT[0]) & (height < HEALTHY_HEIGHT[1])).to(next_obs.dtype)
-    return VEL_WEIGHT * next_obs[..., 22] - CTRL_COST * (ctrl**2).sum(-1) + ALIVE_BONUS * healthy
+    return VEL_WEIGHT * velocity - CTRL_COST * (ctrl**2).sum(-1) + ALIVE_BONUS * healthy
+
+
+def reward(obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
+    """(0.25 / dt) qvel[0] - 0.1 |ctrl|^2 + 5 [1 < torso height' < 2]; ctrl = 0.4 a in actuator units.
+
+    The released code's env reward (``slim_humanoid_env.py``): the root x velocity before the step
+    (obs[..., 22] is qvel[0]), the torso height after it (next_obs[..., 0] is qpos[2]).
+    """
+    return _reward(obs[..., 22], act, next_obs)
+
+
+def reward_next_velocity(obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
+    """As ``reward``, with the root x velocity after the step, next_obs[..., 22] (``slim_humanoid_next_velocity``)."""
+    return _reward(next_obs[..., 22], act, next_obs)
 
 
 SPEC = EnvSpec(
@@ -41,6 +53,12 @@ SPEC = EnvSpec(
     termination=None,
     transforms=ModelTransforms(obs_dim=45),
 )
+
+
+# the reward on the velocity after the step (a variant: `--env slim_humanoid_next_velocity`)
+SPEC_NEXT_VELOCITY = dataclasses.replace(SPEC, slug="slim_humanoid_next_velocity",
+                                         gym_id="tmcl/SlimHumanoidNextVelocity-v0",
+                                         title="SlimHumanoid (velocity after the step)", reward=reward_next_velocity)
 
 
 class SlimHumanoidEnv(RandomizedMujocoEnv):
@@ -66,3 +84,9 @@ class SlimHumanoidEnv(RandomizedMujocoEnv):
             self.init_qpos + rng.uniform(-RESET_NOISE, RESET_NOISE, self.model.nq),
             self.init_qvel + rng.uniform(-RESET_NOISE, RESET_NOISE, self.model.nv),
         )
+
+
+class SlimHumanoidNextVelocityEnv(SlimHumanoidEnv):
+    """SlimHumanoid paid the root x velocity after the step (this repository's reading before 2026-12-23)."""
+
+    spec_data = SPEC_NEXT_VELOCITY

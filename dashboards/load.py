@@ -78,7 +78,9 @@ class RunSet:
     def client(self):
         import mlflow
 
-        return mlflow.MlflowClient(self.tracking_uri)
+        from workers.tracking import mlflow_uri
+
+        return mlflow.MlflowClient(mlflow_uri(self.tracking_uri))
 
     @property
     def run_ids(self) -> list[str]:
@@ -206,8 +208,10 @@ class RunSet:
         # a file under a run's MLflow model ("model/...") is looked up through the *default* tracking store
         # (MLflow 3.18's logged-model artifact repository): made this store for the download, or a sweep's
         # report, after the sweep's own mlflow server ended, waited minutes on that server's retries
+        from workers.tracking import mlflow_uri
+
         default = mlflow.get_tracking_uri()
-        mlflow.set_tracking_uri(self.tracking_uri)
+        mlflow.set_tracking_uri(mlflow_uri(self.tracking_uri))
         try:
             return self.client.download_artifacts(run_id, path, dst)
         finally:
@@ -222,16 +226,18 @@ class RunSet:
         """The MLflow UI page of a run on an http(s) server; None for a local store."""
         if not self.tracking_uri.startswith(("http://", "https://")):
             return None
-        from workers.tracking import runs_page
+        from workers.tracking import runs_page, without_userinfo
 
-        return runs_page(self.tracking_uri, self.run(run_id).info.experiment_id, run_id)
+        return runs_page(without_userinfo(self.tracking_uri), self.run(run_id).info.experiment_id, run_id)
 
     @property
     def ui_command(self) -> str | None:
         """How to browse a local store; None for a server (its pages are linked instead)."""
         if self.tracking_uri.startswith(("http://", "https://")):
             return None
-        return f"mlflow ui --backend-store-uri {self.tracking_uri}"
+        from workers.tracking import masked
+
+        return f"mlflow ui --backend-store-uri {masked(self.tracking_uri)}"
 
     def log_report(self, folder: str | Path, run_id: str, artifact_path: str = "report") -> None:
         """Every file in ``folder`` as artifacts of run ``run_id`` of this store (through the client: there
@@ -266,13 +272,14 @@ def select(
     import mlflow
     from mlflow.exceptions import MlflowException
 
-    from workers.tracking import resolve_uri
+    from workers.tracking import masked, mlflow_uri, resolve_uri
 
     if sum(x is not None for x in (experiment, sweep, run_ids)) != 1:
         raise SelectionError("select the runs one way: an experiment name, a sweep's parent run id, or run ids")
     uri = resolve_uri(tracking_uri)
     _check_store(uri)
-    client = mlflow.MlflowClient(uri)
+    client = mlflow.MlflowClient(mlflow_uri(uri))
+    shown = masked(uri)
 
     def get_run(run_id: str):
         try:
@@ -280,7 +287,7 @@ def select(
         except MlflowException:
             run = None
         if run is None or run.info.lifecycle_stage != "active":
-            raise SelectionError(f"no run with id {run_id!r} in {uri}") from None
+            raise SelectionError(f"no run with id {run_id!r} in {shown}") from None
         return run
 
     parent = None
@@ -288,7 +295,7 @@ def select(
         exp = client.get_experiment_by_name(experiment)
         if exp is None:
             names = ", ".join(e.name for e in client.search_experiments()) or "none"
-            raise SelectionError(f"no MLflow experiment named {experiment!r} in {uri} (experiments there: {names})")
+            raise SelectionError(f"no MLflow experiment named {experiment!r} in {shown} (experiments there: {names})")
         found, label = _search(client, [exp.experiment_id]), experiment
         where = f"experiment {experiment!r}"
     elif sweep is not None:
@@ -314,7 +321,7 @@ def select(
     runs.sort(key=lambda r: (r.data.tags.get("env", ""), r.data.tags.get("method", ""), r.info.run_name))
     if not runs:
         extra = f"; not finished: {', '.join(skipped)}" if skipped else ""
-        raise SelectionError(f"{where} in {uri} has no finished tmcl runs{extra}")
+        raise SelectionError(f"{where} in {shown} has no finished tmcl runs{extra}")
     rs = RunSet(uri, label, "experiment" if experiment else "sweep" if sweep else "runs", runs, parent, skipped)
     empty = [r.info.run_name for r in runs if "iteration" not in r.data.metrics]
     if empty:
@@ -334,12 +341,12 @@ def _search(client, experiment_ids: list[str], filter_string: str = "") -> list:
 
 def _check_store(uri: str) -> None:
     """Reading must not create: MLflow makes a new, empty SQLite store at a path that has none."""
-    from workers.tracking import TrackingError, check_reachable
+    from workers.tracking import TrackingError, check_reachable, masked
 
     if uri.startswith("sqlite:///"):
         path = Path(uri[len("sqlite:///"):])
         if not path.is_file():
-            raise TrackingError(f"no MLflow store at {path} (from --tracking-uri {uri}): pass the store "
+            raise TrackingError(f"no MLflow store at {path} (from --tracking-uri {masked(uri)}): pass the store "
                                 "the runs were tracked in")
     else:
         check_reachable(uri)

@@ -5,6 +5,7 @@ beside it every figure (PNG) and table (CSV, markdown); a sweep's report is also
 from __future__ import annotations
 
 import base64
+import dataclasses
 import html
 import time
 from collections.abc import Callable, Sequence
@@ -106,12 +107,23 @@ def report(
     except BaseException:
         remove_if_empty(created)  # nothing to report: no empty directory left
         raise
-    rep = build(rs, out_dir, context_episodes, echo, error_summary)
-    target = log_to or (rs.parent.info.run_id if rs.parent is not None else None)
-    if target is not None:
-        echo(f"[report] logging the report to run {target}")
-        rs.log_report(rep.out_dir, target)
-        rep.logged_to = target
+    import shutil
+    import tempfile
+
+    # made in a folder of its own, then copied into out_dir: what is logged to MLflow is the report's own
+    # files, never anything else that out_dir holds
+    with tempfile.TemporaryDirectory(prefix="tmcl-report-") as tmp:
+        made = build(rs, tmp, context_episodes, echo, error_summary)
+        out = Path(out_dir)
+        for f in sorted(Path(tmp).iterdir()):
+            shutil.copy2(f, out / f.name)
+        target = log_to or (rs.parent.info.run_id if rs.parent is not None else None)
+        if target is not None:
+            echo(f"[report] logging the report to run {target}")
+            rs.log_report(tmp, target)
+    rep = dataclasses.replace(made, out_dir=out, html=out / made.html.name,
+                              figures=[out / f.name for f in made.figures], logged_to=target)
+    echo(f"[report] in {out}")
     return rep
 
 
@@ -275,7 +287,7 @@ def build(rs: RunSet, out_dir: str | Path, context_episodes: int = 4,
     path = out / "report.html"
     path.write_text(_html(rs, runs, wide, diff, common, made, notes, normalized, group_md, scores, pairs_wide,
                           error_md, times, scaling_md))
-    echo(f"[report] wrote {path} ({len(made)} figures)")
+    echo(f"[report] wrote report.html ({len(made)} figures)")
     return Report(out, path, [p for _, p in made], long, table_md, notes)
 
 

@@ -29,6 +29,7 @@ from workers import checkpoint as ckpt
 from workers import faults, provenance
 from workers import resources as res
 from workers.metrics import TEST_RETURN
+from workers.pool import actor_start_timeout
 from workers.tracking import (
     Tracker,
     TrackingError,
@@ -242,13 +243,15 @@ def one_writer(uri: str) -> Iterator[str]:
         return
     import mlflow
 
+    from workers.tracking import mlflow_uri
+
     from .tracking_server import serve
 
     try:
         with serve(uri, Path.cwd() / "mlruns") as url:
             yield url
     finally:  # the sweep's Tracker made the server MLflow's default store: it is gone now, the store is not
-        mlflow.set_tracking_uri(uri)
+        mlflow.set_tracking_uri(mlflow_uri(uri))
 
 
 def run_sweep(
@@ -268,6 +271,7 @@ def run_sweep(
     """Run a registered sweep from scratch. ``resource_wait_s``: how long to wait for a joined cluster's
     nodes to hold the trials (``workers.resources.wait_seconds``)."""
     faults.active()  # a malformed TMCL_FAULT is refused before anything starts
+    actor_start_timeout()  # and a malformed TMCL_ACTOR_START_TIMEOUT
     wait_s = res.wait_seconds(resource_wait_s)
     provenance.tags()  # while the working directory exists (see there)
     if max_concurrent < 0:
@@ -381,7 +385,7 @@ def resume_sweep(path: str | os.PathLike, max_failures: int = 2, tracking_uri: s
     from ray import tune
 
     wait_s = res.wait_seconds(resource_wait_s)
-
+    actor_start_timeout()  # a malformed TMCL_ACTOR_START_TIMEOUT refused before anything starts
     provenance.tags()  # while the working directory exists
     path = str(path) if "://" in str(path) else str(Path(path).resolve())
     if "://" not in path and Path(path).is_dir():

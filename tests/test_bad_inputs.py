@@ -56,7 +56,17 @@ CASES = [
     ("above the range", [*SMOKE, "--set", "model.num_heads=1000000"], {}, None,
      "model.num_heads: Input should be less than or equal to 64 (got 1000000)"),
     ("a float for an integer", [*SMOKE, "--set", "plan.horizon=1e9"], {}, None,
-     "plan.horizon: Input should be a valid integer (got '1e9')"),
+     "plan.horizon: Input should be a valid integer (got 1000000000.0)"),
+    ("a date for an integer", [*SMOKE, "--set", "run.iterations=2024-02-30"], {}, None,
+     "run.iterations: Input should be a valid integer (got '2024-02-30')"),
+    ("a time for an integer", [*SMOKE, "--set", "run.iterations=1:30"], {}, None,
+     "run.iterations: Input should be a valid integer (got '1:30')"),
+    ("a boolean tag on a word", [*SMOKE, "--set", "train.lr=!!bool maybe"], {}, None,
+     "--set train.lr: cannot parse the value '!!bool maybe'"),
+    ("an integer of 5000 digits", [*SMOKE, "--set", "run.iterations=" + "9" * 5000], {}, None,
+     "--set run.iterations: cannot parse the value"),
+    ("a Python object", [*SMOKE, "--set", "run.iterations=!!python/object/apply:os.system [true]"], {}, None,
+     "could not determine a constructor for the tag"),
     ("a huge iteration count", [*SMOKE, "--set", "run.iterations=100000000"], {}, None,
      "run.iterations: Input should be less than or equal to"),
     ("a bool for an integer", [*SMOKE, "--set", "plan.horizon=true"], {}, None,
@@ -90,6 +100,12 @@ CASES = [
     # tracking
     ("an unsupported scheme", [*SMOKE, "--tracking-uri", "ftp://x"], {}, None,
      "--tracking-uri ftp://x: the scheme ftp:// is not supported; use one of http://, https://"),
+    ("a URI that does not parse", [*SMOKE, "--tracking-uri", "http://[::1"], {}, None,
+     "--tracking-uri http://***: not a valid URI (Invalid IPv6 URL)"),
+    ("a port that is no number", [*SMOKE, "--tracking-uri", "http://alice:s3cretPW@h:x5000"], {}, None,
+     "--tracking-uri http://alice:***@h:x5000: not a valid URI (Port could not be cast"),
+    ("a password in a URI's query", [*SMOKE, "--tracking-uri", "postgresql://a@127.0.0.1:1/m?password=s3cretPW"],
+     {}, None, "postgresql://a@127.0.0.1:1/m?password=***"),
     ("no server there", [*SMOKE, "--tracking-uri", "http://127.0.0.1:9"], {}, None,
      "cannot reach the MLflow tracking server at http://127.0.0.1:9"),
     ("a password in an HTTP URI", [*SMOKE, "--tracking-uri", "http://alice:s3cretPW@127.0.0.1:1"], {}, None,
@@ -127,6 +143,12 @@ CASES = [
      "TMCL_FAULT='nowhere:1': expected <point>:<iteration>[:<action>]"),
     ("no Ray cluster at RAY_ADDRESS", SMOKE, {"RAY_ADDRESS": "127.0.0.1:1"}, None,
      "no Ray cluster answers at RAY_ADDRESS=127.0.0.1:1"),
+    ("no Ray client server at a ray:// RAY_ADDRESS", SMOKE, {"RAY_ADDRESS": "ray://127.0.0.1:1"}, None,
+     "no Ray cluster answers at RAY_ADDRESS=ray://127.0.0.1:1"),
+    ("an actor start timeout that is no number", SMOKE, {"TMCL_ACTOR_START_TIMEOUT": "abc"}, None,
+     "TMCL_ACTOR_START_TIMEOUT='abc': give seconds between 1 and 604800"),
+    ("a resource wait that is no number", SMOKE, {"TMCL_RESOURCE_WAIT_S": "soon"}, None,
+     "TMCL_RESOURCE_WAIT_S='soon': give seconds between 0 and 604800"),
     # resume
     ("resume of nothing", ["resume", "nowhere"], {}, None, "nowhere is not a run directory (no run.json / config.yaml)"),
     ("resume of a file", ["resume", "a-file"], {}, _file("a-file"), "a-file is not a run directory"),
@@ -177,7 +199,7 @@ def test_bad_input_is_refused_before_anything_starts(what, args, env, setup, mes
 
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("TMCL_CACHE_DIR", str(tmp_path / "cache"))
-    for k in ("RAY_ADDRESS", "TMCL_FAULT", "MLFLOW_TRACKING_URI"):
+    for k in ("RAY_ADDRESS", "TMCL_FAULT", "MLFLOW_TRACKING_URI", "TMCL_ACTOR_START_TIMEOUT", "TMCL_RESOURCE_WAIT_S"):
         monkeypatch.delenv(k, raising=False)
     for k, v in env.items():
         monkeypatch.setenv(k, v)
@@ -212,7 +234,11 @@ def test_the_table_in_the_docs_is_this_one():
 
 def table_command(case) -> str:
     _, args, env, _, _ = case
-    return " ".join([*(f"{k}={v}" for k, v in env.items()), "tmcl", *(a if a else "''" for a in args)])
+
+    def shown(a: str) -> str:  # an argument of thousands of characters, shortened in the table
+        return a if len(a) <= 80 else f"{a[:30]}...({len(a)} characters)"
+
+    return " ".join([*(f"{k}={v}" for k, v in env.items()), "tmcl", *(shown(a) if a else "''" for a in args)])
 
 
 @pytest.mark.parametrize("args", [

@@ -153,3 +153,17 @@ def test_seeds_beyond_32_bits_are_refused():
     with pytest.raises(config.ConfigError, match=r"seed=18446744073709551616 must be an integer in \[0, 4294967295\]"):
         config.resolve("pendulum", "tmcl", "smoke", seed=2**64)
     assert config.resolve("pendulum", "tmcl", "smoke", seed=2**32 - 1).seed == 2**32 - 1
+
+
+def test_set_values_are_read_as_yaml_1_2():
+    """--set reads YAML 1.2's core schema: 1e-3 is a float, 010 is ten, yes and 1:30 stay words, only true
+    and false are booleans; PyYAML's 1.1 read 1e-3 as a string, 010 as 8 and 1:30 as 90."""
+    from tmcl.config import parse_overrides
+
+    got = parse_overrides(["train.lr=1e-3", "run.iterations=010", "plan.horizon=0x1f", "run.device=yes",
+                           "train.bootstrap=false", "model.hidden_sizes=[64, 64]", "run.episode_len=null"])
+    assert got == {"train.lr": 0.001, "run.iterations": 10, "plan.horizon": 31, "run.device": "yes",
+                   "train.bootstrap": False, "model.hidden_sizes": [64, 64], "run.episode_len": None}
+    assert parse_overrides(["plan.horizon=1:30"]) == {"plan.horizon": "1:30"}
+    cfg = config.resolve("pendulum", "tmcl", "smoke", overrides=["train.lr=1e-3", "run.iterations=010"])
+    assert cfg.train.lr == 0.001 and cfg.run.iterations == 10

@@ -120,3 +120,89 @@ def test_the_compose_tracking_servers_authentication_works_with_the_platform(tmp
         denied = requests.get(f"{url}/api/2.0/mlflow/experiments/get", params={"experiment_id": exp.experiment_id},
                               auth=("bob", "bob-s3cret-pw"), timeout=10)
         assert denied.status_code == 403, denied.text
+
+
+def test_every_shown_uri_is_redacted_and_a_bad_one_refused():
+    from workers.tracking import masked, resolve_uri, without_userinfo
+
+    assert masked("http://alice:PW@h:5000/x") == "http://alice:***@h:5000/x"
+    assert masked("postgresql://u@db/mlflow?password=PW&sslmode=require") == \
+        "postgresql://u@db/mlflow?password=***&sslmode=require"
+    assert masked("https://h/x?X-Amz-Signature=abc&token=t&a=1") == "https://h/x?X-Amz-Signature=***&token=***&a=1"
+    assert masked("sqlite:////tmp/m.db") == "sqlite:////tmp/m.db"
+    assert "PW" not in masked("http://alice:PW@[::1") and without_userinfo("http://a:b@h:1/p") == "http://h:1/p"
+    for bad in ("http://[::1", "http://h:notaport", "http://h:99999"):
+        with pytest.raises(TrackingError, match="not a valid URI"):
+            resolve_uri(bad)
+
+
+def test_a_servers_password_goes_to_mlflows_variables_not_its_uri(monkeypatch):
+    from workers.tracking import mlflow_uri
+
+    for name in ("MLFLOW_TRACKING_USERNAME", "MLFLOW_TRACKING_PASSWORD"):
+        monkeypatch.delenv(name, raising=False)
+    assert mlflow_uri("http://alice:p%40ss@127.0.0.1:5000") == "http://127.0.0.1:5000"
+    import os
+
+    assert (os.environ["MLFLOW_TRACKING_USERNAME"], os.environ["MLFLOW_TRACKING_PASSWORD"]) == ("alice", "p@ss")
+    # a database's driver reads its password from the URI itself
+    assert mlflow_uri("postgresql://u:pw@db/mlflow") == "postgresql://u:pw@db/mlflow"
+
+
+def test_credentials_are_not_sent_to_the_host_a_server_redirects_to():
+    """The reachability check follows a redirect, but its Authorization header only to the same host: urllib's
+    own handler forwards it to wherever the server points."""
+    import http.server
+    import threading
+
+    from workers.tracking import check_reachable
+
+    seen: list[str | None] = []
+
+    class Target(http.server.BaseHTTPRequestHandler):
+        def do_GET(self):  # noqa: N802 - http.server's name
+            seen.append(self.headers.get("Authorization"))
+            self.send_response(200)
+            self.end_headers()
+            self.wfile.write(b"{}")
+
+        def log_message(self, *a):
+            pass
+
+    target = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Target)
+
+    class Redirect(Target):
+        def do_GET(self):  # noqa: N802
+            seen.append(self.headers.get("Authorization"))
+            self.send_response(302)
+            self.send_header("Location", f"http://127.0.0.1:{target.server_port}{self.path}")
+            self.end_headers()
+
+    source = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Redirect)
+    for srv in (target, source):
+        threading.Thread(target=srv.serve_forever, daemon=True).start()
+    try:
+        check_reachable(f"http://alice:s3cret@127.0.0.1:{source.server_port}")
+    finally:
+        for srv in (target, source):
+            srv.shutdown()
+    assert seen[0] is not None and seen[0].startswith("Basic ")  # the server asked for gets them
+    assert seen[1:] == [None]  # the one it redirected to does not
+
+
+def test_no_password_in_a_runs_output_or_its_report(tmp_path, server, monkeypatch):
+    """`tmcl train` against a server given as http://user:password@host: nothing it prints (MLflow's own
+    "View run at" line included) holds the password, nor does `tmcl report`'s report.html or its links."""
+    for name in ("MLFLOW_TRACKING_USERNAME", "MLFLOW_TRACKING_PASSWORD"):
+        monkeypatch.delenv(name, raising=False)
+    uri = f"http://alice:s3cretPW@127.0.0.1:{server}"
+    out = tmcl("train", "--env", "pendulum", "--preset", "smoke", "--no-progress", "--tracking-uri", uri,
+               "--run-dir", "run", cwd=tmp_path, timeout=300)
+    assert out.returncode == 0, (out.stdout + out.stderr)[-3000:]
+    assert "s3cretPW" not in out.stdout + out.stderr
+    run_id = next(line.split("MLflow run: ")[1].split()[0] for line in out.stdout.splitlines() if "MLflow run: " in line)
+    rep = tmcl("report", "--runs", run_id, "--tracking-uri", uri, "--out", "rep", cwd=tmp_path, timeout=300)
+    assert rep.returncode == 0, (rep.stdout + rep.stderr)[-3000:]
+    html = (tmp_path / "rep" / "report.html").read_text()
+    assert "s3cretPW" not in html + rep.stdout + rep.stderr
+    assert f"http://127.0.0.1:{server}/#/experiments/" in html  # the run's link, to the bare server

@@ -17,6 +17,7 @@ from . import checkpoint as ckpt
 from . import faults
 from . import resources as res
 from .driver import Experiment, Summary
+from .pool import actor_start_timeout
 from .ray_session import init_ray
 from .tracking import Tracker, outage_error, unreachable
 
@@ -44,6 +45,7 @@ def train(
     from .tracking import check_reachable, resolve_uri
 
     faults.active()  # a malformed TMCL_FAULT is refused before anything starts
+    actor_start_timeout()  # and a malformed TMCL_ACTOR_START_TIMEOUT
     wait_s = res.wait_seconds(resource_wait_s)
     from . import provenance
 
@@ -145,6 +147,7 @@ def resume(run_dir: str | os.PathLike, progress: bool = True, tracking_uri: str 
     from .tracking import check_reachable, with_password
 
     faults.active()
+    actor_start_timeout()
     res.wait_seconds(resource_wait_s)  # a bad value refused before anything starts
     run_dir = Path(run_dir)
     meta_path, cfg_path = run_dir / "run.json", run_dir / "config.yaml"
@@ -158,11 +161,16 @@ def resume(run_dir: str | os.PathLike, progress: bool = True, tracking_uri: str 
     if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///"):]).is_file():
         raise RunDirError(f"{meta_path} names the MLflow store {uri}, which does not exist: restore that file, or "
                           "start a new run with `tmcl train`")
-    tracker = Tracker(uri, meta["experiment"])
+    import mlflow
+
+    # the checks read the store through a client of their own: the run's Tracker (which gives MLflow its
+    # URI, and a server's password, through this process's environment) comes once Ray has started, so
+    # that none of Ray's processes inherits them
+    client = mlflow.MlflowClient(uri)
     if meta["run_id"] is None:  # killed between run.json and its MLflow run, or before run.json had its id
-        return _resume_unopened(run_dir, meta, cfg, tracker, progress, resource_wait_s)
+        return _resume_unopened(run_dir, meta, cfg, uri, client, progress, resource_wait_s)
     try:
-        status = tracker.client.get_run(meta["run_id"]).info.status
+        status = client.get_run(meta["run_id"]).info.status
     except Exception as e:  # noqa: BLE001 - MLflow raises its own kinds for a missing run
         raise ckpt.CheckpointError(f"{run_dir} belongs to MLflow run {meta['run_id']}, which "
                                    f"{meta['tracking_uri']} does not have ({type(e).__name__})") from None
@@ -187,24 +195,26 @@ def resume(run_dir: str | os.PathLike, progress: bool = True, tracking_uri: str 
     init_ray()
     resources = res.plan(cfg.run, res.ready_cluster(cfg.run, seconds=res.wait_seconds(resource_wait_s)))
     check_plan_dtype_here([cfg], resources)
+    tracker = Tracker(uri, meta["experiment"])
     tracker.start(cfg.run_name, {}, {}, "", run_id=meta["run_id"])
     return _drive(cfg, run_dir, tracker, state, progress, resources, reopened=True,
                   register_model=meta.get("register_model"))
 
 
-def _resume_unopened(run_dir: Path, meta: dict[str, Any], cfg: ExperimentConfig, tracker: Tracker,
+def _resume_unopened(run_dir: Path, meta: dict[str, Any], cfg: ExperimentConfig, uri: str, client,
                      progress: bool, resource_wait_s: float | None = None) -> Summary:
     """A run whose MLflow run was never recorded in run.json: adopt the run tagged with its identity (a
     kill came after its creation), else create it as ``train`` would have; then run it from scratch (no
     checkpoint can exist before the MLflow run)."""
     import json
 
-    exp = tracker.client.get_experiment_by_name(meta["experiment"])
-    found = [] if exp is None else tracker.client.search_runs(
+    exp = client.get_experiment_by_name(meta["experiment"])
+    found = [] if exp is None else client.search_runs(
         [exp.experiment_id], f"tags.`{IDENTITY_TAG}` = '{meta['identity']}'", max_results=2)
     init_ray()
     resources = res.plan(cfg.run, res.ready_cluster(cfg.run, seconds=res.wait_seconds(resource_wait_s)))
     check_plan_dtype_here([cfg], resources)
+    tracker = Tracker(uri, meta["experiment"])
     if found:
         meta["run_id"] = found[0].info.run_id
         ckpt.atomic_write_text(run_dir / "run.json", json.dumps(meta, indent=2))

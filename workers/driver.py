@@ -28,7 +28,7 @@ from . import export, faults, references
 from . import metrics as names
 from . import resources as res
 from .metrics import assignment_scores, error_metrics, normalized_return
-from .pool import ACTOR_START_TIMEOUT_S, MAX_WORKER_RESTARTS, Job, WorkerPool
+from .pool import MAX_WORKER_RESTARTS, Job, WorkerPool, actor_start_timeout
 from .ray_session import job_env_vars
 from .tracking import Tracker
 
@@ -163,14 +163,14 @@ class Experiment:
 
         from tmcl.experiment import DeviceError
 
-        r = self.resources
+        r, timeout = self.resources, actor_start_timeout()
         try:
             learner, *workers = self.ray.get(
-                [self.learner.info.remote()] + [w.ping.remote() for w in self.pool.actors], timeout=ACTOR_START_TIMEOUT_S
+                [self.learner.info.remote()] + [w.ping.remote() for w in self.pool.actors], timeout=timeout
             )
         except GetTimeoutError:
             raise res.ResourceError(
-                f"the learner and rollout workers were not all scheduled within {ACTOR_START_TIMEOUT_S:g} s "
+                f"the learner and rollout workers were not all scheduled within {timeout:g} s "
                 f"({r.learner_cpus:g} CPU + {r.learner_gpus:g} GPU for the learner, {r.worker_cpus:g} CPU + "
                 f"{r.worker_gpus:g} GPU for each of {len(self.pool)} workers): free those resources, lower "
                 "run.*_cpus / run.*_gpus, or raise TMCL_ACTOR_START_TIMEOUT"

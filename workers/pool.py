@@ -14,7 +14,6 @@ the planner's results do not depend on it (tests/test_devices.py checks a chunk 
 
 from __future__ import annotations
 
-import os
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -25,7 +24,15 @@ from tmcl.seeding import chunk_seed, episode_seeds
 
 MAX_WORKER_RESTARTS = 5
 # how long the actors may wait to be scheduled (an autoscaling cluster starts nodes on demand)
-ACTOR_START_TIMEOUT_S = float(os.environ.get("TMCL_ACTOR_START_TIMEOUT", 900))
+ACTOR_START_ENV = "TMCL_ACTOR_START_TIMEOUT"
+
+
+def actor_start_timeout() -> float:
+    """``TMCL_ACTOR_START_TIMEOUT`` seconds (default 900), read when used; a bad value is refused naming it
+    (the commands read it once before Ray starts)."""
+    from .resources import env_seconds
+
+    return env_seconds(ACTOR_START_ENV, 900.0, 1.0, 7 * 86400.0)
 
 
 @dataclass(frozen=True, kw_only=True)  # built by name: a job is eight fields, several of them flags
@@ -159,7 +166,7 @@ class WorkerPool:
         (``TMCL_ACTOR_START_TIMEOUT``, 900 s) rather than a restart's few seconds."""
         from ray.exceptions import ActorUnavailableError, GetTimeoutError
 
-        timeout = ACTOR_START_TIMEOUT_S if timeout is None else timeout
+        timeout = actor_start_timeout() if timeout is None else timeout
         deadline = time.monotonic() + timeout
         while True:
             try:

@@ -71,13 +71,29 @@ def _ray_log_level() -> int:
 
 
 def check_ray_address(address: str, timeout: float = 10.0) -> None:
-    """Fail within ``timeout`` when no Ray GCS answers at ``address`` (``host:port``; other forms, such as
-    ``auto`` or ``ray://``, are left to Ray)."""
+    """Fail within ``timeout`` when nothing answers at ``address``: a Ray GCS at ``host:port``, or the Ray
+    client server of ``ray://host:port``; ``auto`` and ``local`` are left to Ray, another form is refused."""
     import socket
+    import urllib.parse
 
-    host, sep, port = address.rpartition(":")
-    if not sep or not port.isdigit() or "://" in address:
+    if address in ("auto", "local"):
         return
+    if "://" in address:
+        try:
+            parts = urllib.parse.urlsplit(address)
+            host, port = parts.hostname, parts.port
+        except ValueError as e:
+            raise ClusterError(f"RAY_ADDRESS={address}: not an address ({e}); use host:port, ray://host:port or "
+                               "auto") from None
+        if parts.scheme != "ray" or not host or port is None:
+            raise ClusterError(f"RAY_ADDRESS={address}: use host:port (a cluster's GCS), ray://host:port (its Ray "
+                               "client server) or auto")
+        host, port = host, str(port)
+    else:
+        host, sep, port = address.rpartition(":")
+        if not sep or not port.isdigit():
+            raise ClusterError(f"RAY_ADDRESS={address}: use host:port (a cluster's GCS), ray://host:port (its Ray "
+                               "client server) or auto")
     try:
         with socket.create_connection((host or "127.0.0.1", int(port)), timeout=timeout):
             return

@@ -163,24 +163,33 @@ def packs(bundles: list[dict[str, float]], per_node: tuple[tuple[float, float], 
     return total
 
 
+def env_seconds(name: str, default: float, low: float, high: float) -> float:
+    """Seconds from the environment variable ``name`` (``default`` where it is unset), read when used;
+    a value that is not a number in [low, high] is refused (ConfigError) naming the variable."""
+    raw = os.environ.get(name)
+    if raw is None or not raw.strip():
+        return float(default)
+    try:
+        value = float(raw)
+    except ValueError:
+        value = math.nan
+    if not (low <= value <= high):
+        from tmcl.config import ConfigError
+
+        raise ConfigError(f"{name}={raw[:40]!r}: give seconds between {low:g} and {high:g}, or unset it "
+                          f"({default:g} s)")
+    return value
+
+
 def wait_seconds(given: float | None = None) -> float:
     """How long a command waits for the cluster to hold what it needs: ``given`` (``--wait-for-resources``),
     else ``TMCL_RESOURCE_WAIT_S``, else 900 s on a joined cluster (``RAY_ADDRESS``) and 0 on its own."""
     if given is None:
-        raw = os.environ.get(WAIT_ENV)
-        if raw is None:
-            return JOINED_WAIT_S if os.environ.get("RAY_ADDRESS") else 0.0
-        try:
-            given = float(raw)
-        except ValueError:
-            given = math.nan
-        what = f"{WAIT_ENV}={raw}"
-    else:
-        what = f"--wait-for-resources {given:g}"
+        return env_seconds(WAIT_ENV, JOINED_WAIT_S if os.environ.get("RAY_ADDRESS") else 0.0, 0, 7 * 86400)
     if not (0 <= given <= 7 * 86400):
         from tmcl.config import ConfigError
 
-        raise ConfigError(f"{what}: give seconds between 0 and 604800 (a week)")
+        raise ConfigError(f"--wait-for-resources {given:g}: give seconds between 0 and 604800 (a week)")
     return float(given)
 
 

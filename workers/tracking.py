@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import io
 import os
+import re
 import urllib.error
 import urllib.parse
 import urllib.request
@@ -37,8 +38,11 @@ def quiet_mlflow() -> None:
 
 def resolve_uri(uri: str | None) -> str:
     """``--tracking-uri``, else ``MLFLOW_TRACKING_URI``, else ``sqlite:///mlflow.db`` in the working
-    directory (made absolute so that a later ``tmcl resume`` from elsewhere writes the same store)."""
+    directory (made absolute so that a later ``tmcl resume`` from elsewhere writes the same store). A URI
+    that cannot be parsed is refused (TrackingError), shown redacted."""
+    where = "--tracking-uri" if uri else "MLFLOW_TRACKING_URI"
     uri = uri or os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_URI
+    check_uri(uri, where)
     if uri.startswith("sqlite:///") and not uri.startswith("sqlite:////"):
         uri = "sqlite:///" + str(Path(uri[len("sqlite:///") :]).resolve())
     return uri
@@ -49,14 +53,69 @@ DATABASE_PORTS = {"postgresql": 5432, "mysql": 3306, "mssql": 1433}
 SUPPORTED = "http://, https://, sqlite:///, file: (with MLFLOW_ALLOW_FILE_STORE=true), postgresql://, mysql://, mssql://"
 
 
+def check_uri(uri: str, where: str = "--tracking-uri") -> None:
+    """Refuse a URI that does not parse (``http://[::1``, a port that is not a number) with one line."""
+    try:
+        parts = urllib.parse.urlsplit(uri)
+        parts.port  # noqa: B018 - parses the port: ValueError for one out of range or not a number
+    except ValueError as e:
+        raise TrackingError(f"{where} {masked(uri)}: not a valid URI ({e}); e.g. {DEFAULT_URI} or "
+                            "http://127.0.0.1:5000") from None
+
+
+# query parameters whose values are secrets (a database URI's ?password=, a presigned URL's signature)
+SECRET_PARAMS = re.compile(r"pass|pwd|secret|token|key|auth|credential|signature|sig$", re.I)
+
+
 def masked(uri: str) -> str:
-    """``uri`` with the password of its user info replaced by ``***`` (for every message and summary)."""
+    """``uri`` as every message, tag, summary and report shows it: the password of its user info and the
+    values of secret-looking query parameters (``SECRET_PARAMS``) replaced by ``***``. A string that does
+    not parse as a URI shows its scheme alone."""
+    try:
+        parts = urllib.parse.urlsplit(uri)
+    except ValueError:
+        return uri.split("://", 1)[0] + "://***" if "://" in uri else "***"
+    netloc = parts.netloc
+    if "@" in netloc:
+        userinfo, _, host = netloc.rpartition("@")
+        user, sep, _ = userinfo.partition(":")
+        netloc = f"{user}{':***' if sep else ''}@{host}"
+    query = parts.query
+    if query:
+        pairs = urllib.parse.parse_qsl(query, keep_blank_values=True)
+        if any(SECRET_PARAMS.search(k) for k, _ in pairs):
+            query = "&".join(f"{k}=***" if SECRET_PARAMS.search(k) else f"{k}={v}" for k, v in pairs)
+    out = uri  # edited in place: urlunsplit would drop the empty host of sqlite:///...
+    if netloc != parts.netloc:
+        out = out.replace(parts.netloc, netloc, 1)
+    if query != parts.query:
+        out = out.replace("?" + parts.query, "?" + query, 1)
+    return out
+
+
+def without_userinfo(uri: str) -> str:
+    """``uri`` without its user info (``http://alice:pw@host`` -> ``http://host``): what links point at."""
     parts = urllib.parse.urlsplit(uri)
     if "@" not in parts.netloc:
         return uri
-    userinfo, _, host = parts.netloc.rpartition("@")
-    user, sep, _ = userinfo.partition(":")
-    return urllib.parse.urlunsplit(parts._replace(netloc=f"{user}{':***' if sep else ''}@{host}"))
+    return uri.replace(parts.netloc, parts.netloc.rpartition("@")[2], 1)
+
+
+def mlflow_uri(uri: str) -> str:
+    """The URI MLflow is given for ``uri``: an HTTP(S) server's user info moves into MLflow's own credential
+    variables (MLFLOW_TRACKING_USERNAME / MLFLOW_TRACKING_PASSWORD, in this process), so that nothing MLflow
+    prints or records ("View run at ...") holds the password; other URIs as they are (a database's driver
+    reads its password from the URI). Called once Ray has started: Ray's processes never inherit them."""
+    if not uri.startswith(("http://", "https://")):
+        return uri
+    parts = urllib.parse.urlsplit(uri)
+    if parts.username is None and parts.password is None:
+        return uri
+    if parts.username is not None:
+        os.environ["MLFLOW_TRACKING_USERNAME"] = urllib.parse.unquote(parts.username)
+    if parts.password is not None:
+        os.environ["MLFLOW_TRACKING_PASSWORD"] = urllib.parse.unquote(parts.password)
+    return without_userinfo(uri)
 
 
 def without_password(uri: str) -> str:
@@ -167,6 +226,19 @@ def outage_error(uri: str, run_dir, resume: str, what: str = "run") -> TrackingE
         f"once the server answers again, `{resume}` completes it ({runs} RUNNING until then)")
 
 
+class _SameHostRedirects(urllib.request.HTTPRedirectHandler):
+    """Redirects followed as urllib does, but the credentials (``Authorization``) only to the same host and
+    port: urllib's own handler sends them on to wherever the server points."""
+
+    def redirect_request(self, req, fp, code, msg, headers, newurl):
+        new = super().redirect_request(req, fp, code, msg, headers, newurl)
+        if new is not None and urllib.parse.urlsplit(newurl).netloc != urllib.parse.urlsplit(req.full_url).netloc:
+            for key in [k for k in new.headers if k.lower() == "authorization"]:
+                del new.headers[key]
+            new.unredirected_hdrs.pop("Authorization", None)
+        return new
+
+
 def check_reachable(uri: str, timeout: float = 5.0) -> None:
     """Fail fast, before any compute, when the store cannot be reached or written: an HTTP(S) server that does
     not answer an API call, a database server that accepts no connection within ``timeout``, an SQLite or
@@ -177,15 +249,15 @@ def check_reachable(uri: str, timeout: float = 5.0) -> None:
     if uri.startswith(("http://", "https://")):
         # an API call, not /health: MLflow exempts /health from its host check, so only a real endpoint
         # shows a server that would answer every logging call with 403 Invalid Host header
-        parts = urllib.parse.urlsplit(uri)
-        # user info in the URI: sent as basic auth, never as part of the host
-        bare = urllib.parse.urlunsplit(parts._replace(netloc=parts.netloc.rpartition("@")[2]))
+        # user info in the URI: sent as basic auth, never as part of the host, and never to another host
+        # that the server redirects to
+        bare = without_userinfo(uri)
         request = urllib.request.Request(bare.rstrip("/") + "/api/2.0/mlflow/experiments/search?max_results=1")
         auth = basic_auth(uri)
         if auth is not None:
             request.add_header("Authorization", auth)
         try:
-            with urllib.request.urlopen(request, timeout=timeout) as resp:
+            with urllib.request.build_opener(_SameHostRedirects).open(request, timeout=timeout) as resp:
                 resp.read()
         except urllib.error.HTTPError as e:
             body = e.read().decode(errors="replace")[:300].strip()
@@ -264,9 +336,7 @@ def browse_hint(uri: str, experiment_id: str) -> str:
     """How to browse a store: ``mlflow ui`` for a local one, then the runs page (MLflow's default port);
     a server's runs page directly."""
     if uri.startswith(("http://", "https://")):
-        parts = urllib.parse.urlsplit(uri)
-        bare = urllib.parse.urlunsplit(parts._replace(netloc=parts.netloc.rpartition("@")[2]))
-        return f"browse it: {runs_page(bare, experiment_id)}"
+        return f"browse it: {runs_page(without_userinfo(uri), experiment_id)}"
     return (f"browse it: mlflow ui --backend-store-uri {masked(uri)}\n"
             f"  then open {runs_page('http://127.0.0.1:5000', experiment_id)}")
 
@@ -275,7 +345,7 @@ def experiment_of(uri: str, run_id: str) -> str:
     """The experiment id of run ``run_id`` in the store ``uri``."""
     import mlflow
 
-    return mlflow.MlflowClient(uri).get_run(run_id).info.experiment_id
+    return mlflow.MlflowClient(mlflow_uri(uri)).get_run(run_id).info.experiment_id
 
 
 def describe(client, run_id: str, text: str) -> None:
@@ -294,8 +364,9 @@ class Tracker:
         quiet_mlflow()
         self.mlflow = mlflow
         self.uri, self.experiment = uri, experiment
-        mlflow.set_tracking_uri(uri)
-        self.client = mlflow.MlflowClient(uri)
+        bare = mlflow_uri(uri)  # a server's password in MLflow's variables, never in what MLflow shows
+        mlflow.set_tracking_uri(bare)
+        self.client = mlflow.MlflowClient(bare)
         self.run_id: str | None = None
 
     def start(

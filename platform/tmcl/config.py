@@ -9,6 +9,7 @@ user's ``--set key=value``. Every key and value is checked before anything start
 from __future__ import annotations
 
 import difflib
+import re
 from collections.abc import Iterable, Mapping
 from typing import Annotated, Any, Literal
 
@@ -243,8 +244,59 @@ def check_key(key: str) -> None:
     raise ConfigError(f"unknown config key {key!r}.{hint} Allowed: {listing}")
 
 
+class _Yaml12Loader(yaml.SafeLoader):
+    """PyYAML's safe loader with YAML 1.2's core schema for plain scalars: true/false only as booleans,
+    decimal integers (``010`` is 10; ``0o``/``0x`` prefixes), floats with or without a dot (``1e-3``),
+    and no 1.1 extras (``yes``, ``1:30`` sexagesimals, timestamps: strings)."""
+
+    yaml_implicit_resolvers: dict = {}
+
+
+_RESOLVERS = [
+    ("tag:yaml.org,2002:bool", r"^(?:true|True|TRUE|false|False|FALSE)$", "tTfF"),
+    ("tag:yaml.org,2002:int", r"^(?:[-+]?[0-9]+|0o[0-7]+|0x[0-9a-fA-F]+)$", "-+0123456789"),
+    ("tag:yaml.org,2002:float",
+     r"^(?:[-+]?(?:\.[0-9]+|[0-9]+(?:\.[0-9]*)?)(?:[eE][-+]?[0-9]+)?|[-+]?\.(?:inf|Inf|INF)|\.(?:nan|NaN|NAN))$",
+     "-+.0123456789"),
+    ("tag:yaml.org,2002:null", r"^(?:~|null|Null|NULL|)$", ["~", "n", "N", ""]),
+]
+for _tag, _pattern, _first in _RESOLVERS:
+    _Yaml12Loader.add_implicit_resolver(_tag, re.compile(_pattern), list(_first))
+
+
+def _int12(loader, node) -> int:
+    text = loader.construct_scalar(node)
+    if text.startswith(("0o", "0x")):
+        return int(text[2:], 8 if text[1] == "o" else 16)
+    return int(text, 10)
+
+
+def _float12(loader, node) -> float:
+    text = loader.construct_scalar(node).lower()
+    return float(text.replace(".inf", "inf").replace(".nan", "nan"))
+
+
+_Yaml12Loader.add_constructor("tag:yaml.org,2002:int", _int12)
+_Yaml12Loader.add_constructor("tag:yaml.org,2002:float", _float12)
+
+
+def parse_value(raw: str) -> Any:
+    """A ``--set`` value as YAML 1.2 reads it (a scalar, or a flow list such as ``[64, 64]``); an empty value is
+    the empty string. Whatever fails to parse raises ValueError with YAML's reason, in one line."""
+    if not raw.strip():
+        return raw
+    try:
+        return yaml.load(raw, Loader=_Yaml12Loader)  # noqa: S506 - a safe loader (SafeLoader's subclass)
+    except Exception as e:  # noqa: BLE001 - YAMLError, and the ValueError / KeyError PyYAML's constructors raise
+        reason = " ".join(str(e).split())
+        if not isinstance(e, yaml.YAMLError):
+            reason = f"{type(e).__name__}: {reason}"
+        raise ValueError(reason[:300]) from None
+
+
 def parse_overrides(items: Iterable[str]) -> dict[str, Any]:
-    """``["model.num_heads=5", ...]`` -> ``{"model.num_heads": 5}``; values are YAML scalars/lists."""
+    """``["model.num_heads=5", ...]`` -> ``{"model.num_heads": 5}``; values are YAML 1.2 scalars/lists
+    (``parse_value``)."""
     out: dict[str, Any] = {}
     for item in items:
         key, sep, raw = item.partition("=")
@@ -253,9 +305,9 @@ def parse_overrides(items: Iterable[str]) -> dict[str, Any]:
             raise ConfigError(f"--set {item!r} is not of the form key=value (e.g. model.num_heads=5)")
         check_key(key)
         try:
-            out[key] = yaml.safe_load(raw) if raw.strip() else raw
-        except yaml.YAMLError as e:
-            raise ConfigError(f"--set {key}: cannot parse the value {raw!r}: {e}") from None
+            out[key] = parse_value(raw)
+        except ValueError as e:
+            raise ConfigError(f"--set {key}: cannot parse the value {raw[:80]!r}: {e}") from None
     return out
 
 

@@ -315,6 +315,7 @@ def run_sweep(
         tracker.describe(f"Sweep **{name}** on `{', '.join(envs)}`, preset `{preset}`, {seeds} seed(s): "
                          f"{len(trials)} trials, running; its results and report here when it ends.", run_id=parent)
         write_state(path, meta)
+        owner = _claim(path)  # this process drives the sweep until it ends; a resume waits for that
         # the sweep driver's provenance: a trial's process runs in Tune's trial directory
         tracking = {"uri": writer, "experiment": experiment, "sweep": name, "parent_run_id": parent,
                     "tags": provenance.tags()}
@@ -338,7 +339,20 @@ def run_sweep(
                 verbose=1,
             ),
         )
-        return _finish(tuner, path, meta, tracker, trials)
+        try:
+            return _finish(tuner, path, meta, tracker, trials)
+        finally:
+            if owner is not None:
+                owner.release()
+
+
+def _claim(path: str):
+    """This process's ownership of a local sweep directory (``tmcl.durable.claim``); None for a URI."""
+    if "://" in path:
+        return None
+    from tmcl.durable import claim
+
+    return claim(path, "sweep")
 
 
 def _fault_callbacks() -> list:
@@ -393,6 +407,19 @@ def resume_sweep(path: str | os.PathLike, max_failures: int = 2, tracking_uri: s
     meta = read_state(path)
     if meta is None or not tune.Tuner.can_restore(path):
         raise ConfigError(f"{path} is not a sweep directory that can be resumed (no {STATE_FILE} / Tune state)")
+    owner = _claim(path)  # refused while the sweep's own driver (or another resume) still runs
+    try:
+        return _resume_owned(path, meta, max_failures, tracking_uri, wait_s)
+    finally:
+        if owner is not None:
+            owner.release()
+
+
+def _resume_owned(path: str, meta: dict[str, Any], max_failures: int, tracking_uri: str | None,
+                  wait_s: float) -> SweepResult:
+    """``resume_sweep`` from the point where this process owns the sweep's directory."""
+    from ray import tune
+
     uri = meta["tracking_uri"] = with_password(meta["tracking_uri"], bool(meta.get("tracking_password")), tracking_uri)
     check_reachable(uri)
     from workers.ray_session import init_ray

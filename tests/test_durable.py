@@ -87,3 +87,37 @@ def test_atomic_files_follow_the_umask_and_create_their_directories(tmp_path):
     (tmp_path / "x" / "keep").write_text("")
     remove_if_empty(created)  # the empty ones go, innermost first, up to one that is not empty
     assert not (tmp_path / "x" / "y").exists() and (tmp_path / "x").is_dir()
+
+
+def test_one_owner_per_directory_until_its_process_ends(tmp_path):
+    """``claim``: a second process is refused with the owner's PID while the owner lives, and takes the
+    directory once the owner is gone (killed: the OS releases the lock)."""
+    from tmcl.durable import LOCK_FILE, claim
+    from tmcl.errors import InUseError
+
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys; from tmcl.durable import claim; claim(sys.argv[1]); print('owned', "
+         "flush=True); sys.stdin.read()", str(tmp_path)],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "owned"
+        with pytest.raises(InUseError, match=f"run in use by PID {holder.pid}: "):
+            claim(tmp_path)
+        assert (tmp_path / LOCK_FILE).read_text().strip() == str(holder.pid)
+    finally:
+        holder.kill()
+        holder.wait(timeout=60)
+    mine = claim(tmp_path)  # the dead owner's lock is free
+    assert (tmp_path / LOCK_FILE).read_text().strip() == str(__import__("os").getpid())
+    with pytest.raises(InUseError):  # one owner, even within one process
+        claim(tmp_path)
+    mine.release()
+    claim(tmp_path).release()
+
+
+def test_default_names_give_two_directories_to_two_runs_of_one_second(tmp_path):
+    from tmcl.durable import make_unique_dir
+
+    a, _ = make_unique_dir(tmp_path / "runs" / "tmcl-pendulum-s0-20261223-101010")
+    b, _ = make_unique_dir(tmp_path / "runs" / "tmcl-pendulum-s0-20261223-101010")
+    assert a != b and a.is_dir() and b.is_dir() and b.name == "tmcl-pendulum-s0-20261223-101010-2"

@@ -217,3 +217,62 @@ def test_diverging_loss_fails_the_run_clearly(tmp_path, ray_cluster):  # on the 
     _, run = only_run(tmp_path)
     assert run.info.status == "FAILED"
     assert not (tmp_path / "run" / "checkpoints" / "final.pt").exists()
+
+
+def test_a_run_has_one_driver_resume_waits_for_the_live_one(tmp_path):
+    """`tmcl resume` of a run whose driver still runs: refused with that driver's PID, one line, before Ray,
+    and the live driver's temp files left alone; the driver then finishes as if nothing had happened, and
+    its finished run directory holds no lock."""
+    import os
+    import signal
+
+    from runs import end_session, start
+
+    flag, stale = tmp_path / "paused", tmp_path / "run" / ".config.yaml.l1ve.tmp"
+    proc = start("train", *SMOKE, "--run-dir", "run", cwd=tmp_path,
+                 env={"TMCL_FAULT": "after_fit:0:pause", "TMCL_FAULT_PAUSE": str(flag)})
+    try:
+        for line in proc.stdout:  # the driver is paused at its fault point, the run directory in use
+            if "fault point after_fit:0" in line:
+                break
+        while not flag.exists():  # written just after that line
+            os.sched_yield()
+        stale.write_text("a live writer's temp file")
+        code, _, err = refused("resume", "run", cwd=tmp_path)
+        assert code == 2 and f"run in use by PID {proc.pid}: " in err and len(err.strip().splitlines()) == 1, err
+        assert stale.exists()
+        # a second train there is refused too: the directory holds the live run
+        code, _, err = refused("train", *SMOKE, "--run-dir", "run", cwd=tmp_path)
+        assert code == 2 and "already holds a run" in err, err
+        stale.unlink()
+        flag.unlink()  # the driver goes on
+        out, _ = proc.communicate(timeout=300)
+        assert proc.returncode == 0, out[-3000:]
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGKILL)
+        end_session(proc.pid)
+    assert not (tmp_path / "run" / ".tmcl.lock").exists()
+
+
+def test_two_runs_started_at_once_on_a_fresh_store_both_finish(tmp_path):
+    """Two `tmcl train` with default run names, started together on one SQLite store that does not exist
+    yet: each gets a directory of its own and both finish (the store's schema is made once, under a lock;
+    WAL keeps the two writers from failing each other)."""
+    import sqlite3
+
+    from runs import end_session, runs_of, start
+
+    procs = [start("train", *SMOKE, cwd=tmp_path) for _ in range(2)]
+    try:
+        outs = [p.communicate(timeout=600)[0] for p in procs]
+    finally:
+        for p in procs:
+            end_session(p.pid)
+    assert [p.returncode for p in procs] == [0, 0], [o[-2000:] for o in outs]
+    dirs = sorted(p.name for p in (tmp_path / "runs").iterdir())
+    assert len(dirs) == 2 and all(d.startswith("tmcl-pendulum-s0-") for d in dirs), dirs
+    _, runs = runs_of(tmp_path, "tmcl")
+    assert sorted(r.info.status for r in runs) == ["FINISHED", "FINISHED"]
+    with sqlite3.connect(tmp_path / "mlflow.db") as con:
+        assert con.execute("PRAGMA journal_mode").fetchone()[0] == "wal"

@@ -263,3 +263,29 @@ def _signal_then_resume(tmp_path: Path, tmp: Path, env: dict, sig: int, resume: 
 def ours(tmp: Path) -> list[Path]:
     """What the platform left in the temp directory (torch's compile cache and MLflow's lock files stay)."""
     return [p for p in tmp.iterdir() if p.name.startswith("tmcl")]
+
+
+def test_a_sweep_has_one_driver_its_resume_is_refused_while_it_runs(tmp_path):
+    """`tmcl sweep --resume` of a sweep directory another process owns (the sweep's own driver, still
+    running): refused with its PID, one line, before Ray starts."""
+    import json
+    import subprocess
+    import sys
+
+    from runs import refused
+
+    d = tmp_path / "sweep"
+    d.mkdir()
+    (d / "tuner.pkl").write_bytes(b"not read: the refusal comes first")
+    (d / "tmcl_sweep.json").write_text(json.dumps({"sweep": "compare", "tracking_uri": "sqlite:///x.db"}))
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys; from tmcl.durable import claim; claim(sys.argv[1], 'sweep'); "
+         "print('owned', flush=True); sys.stdin.read()", str(d)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+        text=True)
+    try:
+        assert holder.stdout.readline().strip() == "owned"
+        code, _, err = refused("sweep", "--resume", str(d), cwd=tmp_path)
+    finally:
+        holder.kill()
+        holder.wait(timeout=60)
+    assert code == 2 and f"sweep in use by PID {holder.pid}: " in err and len(err.strip().splitlines()) == 1, err

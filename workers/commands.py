@@ -39,9 +39,8 @@ def train(
 ) -> Summary:
     """Run one experiment from scratch in a new run directory, tracked in a new MLflow run;
     ``register_model``: register the final model in MLflow's model registry under this name;
-    ``resource_wait_s``: how long to wait for a joined cluster's nodes (``resources.wait_seconds``)."""
-    import json
-
+    ``resource_wait_s``: how long to wait for a joined cluster's nodes (``resources.wait_seconds``). This
+    process owns the run directory while it runs (``tmcl.durable.claim``)."""
     from .tracking import check_reachable, resolve_uri
 
     faults.active()  # a malformed TMCL_FAULT is refused before anything starts
@@ -52,23 +51,73 @@ def train(
     provenance.tags()  # read while the working directory exists
     uri = resolve_uri(tracking_uri)
     check_reachable(uri)
-    run_dir = Path(run_dir) if run_dir else default_run_dir(cfg)
-    if (ckpt.checkpoint_dir(run_dir) / ckpt.LATEST).exists() or (run_dir / "run.json").exists():
-        raise RunDirError(f"{run_dir} already holds a run: continue it with `tmcl resume {run_dir}` or pick another --run-dir")
-    from tmcl.durable import make_output_dir, remove_if_empty
+    from tmcl.durable import claim, make_output_dir, make_unique_dir, remove_if_empty
 
     from .tracking import check_names
 
     check_names(experiment, register_model)
-    # every output directory exists before anything starts (a run dir that cannot be made is one line)
-    created = make_output_dir(run_dir, "the run directory", "pick another --run-dir")
+    if run_dir is not None:
+        run_dir = Path(run_dir)
+        check_new_run_dir(run_dir)
+        # every output directory exists before anything starts (a run dir that cannot be made is one line)
+        created = make_output_dir(run_dir, "the run directory", "pick another --run-dir")
+    else:  # a default name: a directory of its own, even beside a run started in the same second
+        try:
+            run_dir, created = make_unique_dir(default_run_dir(cfg))
+        except OSError as e:
+            from tmcl.errors import OutputPathError
+
+            raise OutputPathError(f"cannot create the run directory under runs/: {e.strerror or e}; pass "
+                                  "--run-dir") from None
     try:
+        owner = claim(run_dir)  # this process drives the run until it returns (a probe write too)
+    except BaseException:
+        remove_if_empty(created)
+        raise
+    try:
+        return _train_owned(cfg, run_dir, owner, created, uri, experiment, progress, parent_run_id, extra_tags,
+                            register_model, wait_s)
+    finally:
+        owner.release()
+
+
+def check_new_run_dir(run_dir: Path) -> None:
+    """A directory a new run may use: missing, empty, or holding only an owner lock; one that holds a run
+    (continued with ``tmcl resume``) or anything else (a user's own files) is refused."""
+    from tmcl.durable import LOCK_FILE
+
+    if (ckpt.checkpoint_dir(run_dir) / ckpt.LATEST).exists() or (run_dir / "run.json").exists():
+        raise RunDirError(f"{run_dir} already holds a run: continue it with `tmcl resume {run_dir}` or pick another --run-dir")
+    if run_dir.exists() and not run_dir.is_dir():
+        return  # make_output_dir names it
+    try:
+        others = sorted(p.name for p in run_dir.iterdir() if p.name != LOCK_FILE) if run_dir.is_dir() else []
+    except OSError as e:
+        raise RunDirError(f"cannot read the run directory {run_dir}: {e.strerror or e}; pick another --run-dir") from None
+    if others:
+        shown = ", ".join(others[:3]) + (f" and {len(others) - 3} more" if len(others) > 3 else "")
+        raise RunDirError(f"{run_dir} holds files that are not a tmcl run ({shown}): pick an empty or new --run-dir")
+
+
+def _train_owned(cfg: ExperimentConfig, run_dir: Path, owner, created: list[Path], uri: str, experiment: str,
+                 progress: bool, parent_run_id: str | None, extra_tags: dict[str, str] | None,
+                 register_model: str | None, wait_s: float) -> Summary:
+    """``train`` from the point where this process owns the (new or empty) run directory."""
+    import json
+
+    from tmcl.durable import remove_if_empty
+
+    from . import provenance
+
+    try:
+        check_new_run_dir(run_dir)  # again, under the lock: a run another process started here in between
         created += ensure_cache_dir()
         init_ray()
         # refuses GPUs the cluster lacks (once the wait for joining nodes is over): no run yet
         resources = res.plan(cfg.run, res.ready_cluster(cfg.run, seconds=wait_s))
         check_plan_dtype_here([cfg], resources)
     except BaseException:
+        owner.release()  # its lock file gone: the directory removed where it is empty
         remove_if_empty(created)  # refused before anything was written: no run directory left
         raise
     tracker = Tracker(uri, experiment)
@@ -143,9 +192,8 @@ def resume(run_dir: str | os.PathLike, progress: bool = True, tracking_uri: str 
     """Continue an interrupted run from its last completed iteration, in the same MLflow run. What it cannot
     honour (an unreadable run.json or config.yaml, a config.yaml edited since the checkpoint, a finished run)
     is refused before anything starts, the MLflow run untouched. ``tracking_uri``: the run's store with its
-    password, which run.json does not hold (else from the environment: ``tracking.with_password``)."""
-    from .tracking import check_reachable, with_password
-
+    password, which run.json does not hold (else from the environment: ``tracking.with_password``). Refused
+    while another process drives the run (``tmcl.durable.claim``)."""
     faults.active()
     actor_start_timeout()
     res.wait_seconds(resource_wait_s)  # a bad value refused before anything starts
@@ -153,7 +201,22 @@ def resume(run_dir: str | os.PathLike, progress: bool = True, tracking_uri: str 
     meta_path, cfg_path = run_dir / "run.json", run_dir / "config.yaml"
     if not meta_path.is_file() or not cfg_path.is_file():
         raise RunDirError(f"{run_dir} is not a run directory (no run.json / config.yaml): start a run with `tmcl train`")
-    ckpt.clean(run_dir)  # temp files of writes a kill interrupted
+    from tmcl.durable import claim
+
+    owner = claim(run_dir)  # refused while another process drives it (its PID named)
+    try:
+        return _resume_owned(run_dir, progress, tracking_uri, resource_wait_s)
+    finally:
+        owner.release()
+
+
+def _resume_owned(run_dir: Path, progress: bool, tracking_uri: str | None,
+                  resource_wait_s: float | None) -> Summary:
+    """``resume`` from the point where this process owns the run directory."""
+    from .tracking import check_reachable, with_password
+
+    meta_path, cfg_path = run_dir / "run.json", run_dir / "config.yaml"
+    ckpt.clean(run_dir)  # temp files of writes a kill interrupted: the dead owner's, as this process holds the lock
     meta, cfg = _run_identity(meta_path), _run_config(cfg_path)
     d = ckpt.checkpoint_dir(run_dir)
     uri = with_password(meta["tracking_uri"], bool(meta.get("tracking_password")), tracking_uri)

@@ -6,6 +6,7 @@ learner return plain data.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import os
 import re
@@ -355,6 +356,32 @@ def describe(client, run_id: str, text: str) -> None:
     client.set_tag(run_id, MLFLOW_RUN_NOTE, text)
 
 
+def open_client(uri: str):
+    """An MlflowClient of ``uri``. A SQLite store is opened under a lock beside it (``<db>.tmcl-init.lock``),
+    so that the first process to reach a new store creates its schema while others wait (two runs started
+    at once on a fresh store would both try, and one fail), and in WAL mode, in which its readers and its
+    one writer do not block each other."""
+    import mlflow
+
+    if not uri.startswith("sqlite:///"):
+        return mlflow.MlflowClient(uri)
+    import fcntl
+    import sqlite3
+
+    db = Path(uri[len("sqlite:///"):])
+    fd = os.open(f"{db}.tmcl-init.lock", os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)  # held for the schema's creation (seconds), never for a run
+        client = mlflow.MlflowClient(uri)
+        client.search_experiments(max_results=1)  # the store (and its schema) made now, under the lock
+        with contextlib.closing(sqlite3.connect(db, timeout=30)) as con:
+            if con.execute("PRAGMA journal_mode").fetchone()[0].lower() != "wal":
+                con.execute("PRAGMA journal_mode=WAL")
+    finally:
+        os.close(fd)
+    return client
+
+
 class Tracker:
     """One MLflow run: params, tags, metrics, artifacts, status."""
 
@@ -366,7 +393,7 @@ class Tracker:
         self.uri, self.experiment = uri, experiment
         bare = mlflow_uri(uri)  # a server's password in MLflow's variables, never in what MLflow shows
         mlflow.set_tracking_uri(bare)
-        self.client = mlflow.MlflowClient(bare)
+        self.client = open_client(bare)
         self.run_id: str | None = None
 
     def start(

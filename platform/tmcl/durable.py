@@ -17,9 +17,10 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
 
-from tmcl.errors import DiskFullError, OutputPathError
+from tmcl.errors import DiskFullError, InUseError, OutputPathError
 
 TEMP_SUFFIX = ".tmp"
+LOCK_FILE = ".tmcl.lock"  # in a run's or a sweep's directory: its owner's advisory lock and PID
 
 
 def atomic_write(
@@ -186,3 +187,72 @@ def remove_stale_temps(directory: str | os.PathLike) -> list[Path]:
         with contextlib.suppress(FileNotFoundError):
             p.unlink()
     return stale
+
+
+class Owner:
+    """This process's claim on a run's or a sweep's directory: an advisory lock (``fcntl.flock``) on
+    ``<dir>/.tmcl.lock``, which holds the owner's PID. The OS releases it when the process ends, however it
+    ends (a kill included), so a directory whose lock is free has no live owner. ``release`` removes the
+    file (while still holding it) and gives the lock up. The descriptor is not inherited by child processes."""
+
+    def __init__(self, path: Path, fd: int):
+        self.path, self._fd = path, fd
+
+    def release(self) -> None:
+        if self._fd is not None:
+            with contextlib.suppress(FileNotFoundError):
+                self.path.unlink()
+            os.close(self._fd)  # closing the descriptor releases the lock
+            self._fd = None
+
+
+def claim(directory: str | os.PathLike, what: str = "run") -> Owner:
+    """Take ownership of ``directory`` (which exists) for this process, or raise InUseError naming the PID
+    that holds it ("run in use by PID n"): two processes never drive one run or sweep. Creating the lock
+    file is also the directory's probe write: one that cannot be written is refused here."""
+    import fcntl
+
+    directory = Path(directory)
+    path = directory / LOCK_FILE
+    while True:
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644 & ~_umask())
+        except OSError as e:
+            raise OutputPathError(f"cannot write in {directory} (its {what}'s lock {LOCK_FILE}: "
+                                  f"{e.strerror or e}); pick another directory") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            try:
+                holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+            finally:
+                os.close(fd)
+            raise InUseError(f"{what} in use by PID {holder}: {directory} is driven by another process; wait for "
+                             "it to end (or stop it), then try again") from None
+        try:  # the file locked is still the one at the path (not one an ending owner removed meanwhile)
+            same = os.fstat(fd).st_ino == os.stat(path).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    return Owner(path, fd)
+
+
+def make_unique_dir(path: str | os.PathLike) -> tuple[Path, list[Path]]:
+    """A new directory at ``path``, or at ``path-2``, ``path-3`` ... where one exists already: created with
+    an exclusive ``mkdir``, so two processes that pick the same name (two runs started in the same second)
+    get two directories. Returns it and the directories created (``make_dirs``)."""
+    path = Path(path)
+    created = make_dirs(path.parent)
+    for n in range(1, 10_000):
+        candidate = path if n == 1 else path.with_name(f"{path.name}-{n}")
+        try:
+            candidate.mkdir()
+        except FileExistsError:
+            continue
+        fsync_dir(candidate.parent)
+        return candidate, [*created, candidate.absolute()]
+    raise OutputPathError(f"cannot create a new directory beside {path}: 10,000 of that name exist")

@@ -17,3 +17,7 @@ class OutputPathError(OSError):
 
 class DiskFullError(OutputPathError):
     """A write met a full disk (or quota); the file it would have replaced is untouched."""
+
+
+class InUseError(OutputPathError):
+    """A run or sweep directory whose owner (another process) is still running."""

@@ -142,7 +142,9 @@ def run_trial(param: dict[str, Any], plan: dict[str, dict[str, Any]], tracking: 
         tracker.end("KILLED")
         raise
     except BaseException as e:
-        if not unreachable(e):  # a run whose server does not answer cannot be marked: it stays RUNNING
+        if unreachable(e):  # a run whose server does not answer cannot be marked: it stays RUNNING
+            tracker.detach()
+        else:
             tracker.end("FAILED")
         raise
     finally:
@@ -487,7 +489,8 @@ def _finish(tuner, path: str, meta: dict[str, Any], tracker: Tracker, trials: li
             raise KeyboardInterrupt
 
     main_thread = threading_is_main()
-    previous = signal.signal(signal.SIGTERM, on_term) if main_thread else None
+    # SIGTERM and SIGHUP (a closed terminal or ssh connection) end the sweep as Ctrl-C does
+    previous = {sig: signal.signal(sig, on_term) for sig in (signal.SIGTERM, signal.SIGHUP)} if main_thread else {}
     plan = {t["key"]: t for t in trials}
     try:
         results = tuner.fit()
@@ -500,8 +503,8 @@ def _finish(tuner, path: str, meta: dict[str, Any], tracker: Tracker, trials: li
     except KeyboardInterrupt:
         results, interrupted = None, True
     finally:
-        if main_thread:
-            signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
         remove_trial_dirs(meta["parent_run_id"])
     try:
         if interrupted:
@@ -510,6 +513,7 @@ def _finish(tuner, path: str, meta: dict[str, Any], tracker: Tracker, trials: li
     except Exception as e:
         if tracker.uri.startswith(("http://", "https://")) and unreachable(e):
             # the server gone for longer than MLflow's retries (the trials' own retries spent too)
+            tracker.detach()
             raise outage_error(tracker.uri, path, f"tmcl sweep --resume {path}", what="sweep") from None
         raise
 

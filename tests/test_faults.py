@@ -293,11 +293,13 @@ def test_divergence_after_a_good_checkpoint_leaves_it_byte_identical(tmp_path, r
 
 
 # SIGINT in the slow suite: the default suite's 20 minutes are nearly spent
-@pytest.mark.parametrize("sig", [signal.SIGTERM, pytest.param(signal.SIGINT, marks=pytest.mark.slow)],
-                         ids=["SIGTERM", "SIGINT"])
+@pytest.mark.parametrize("sig", [signal.SIGTERM, pytest.param(signal.SIGINT, marks=pytest.mark.slow),
+                                 pytest.param(signal.SIGHUP, marks=pytest.mark.slow)],
+                         ids=["SIGTERM", "SIGINT", "SIGHUP"])
 def test_a_signal_ends_a_run_promptly_and_cleanly_and_it_resumes(tmp_path, reference, ray_cluster, sig):
-    """SIGTERM (a scheduler's stop) and SIGINT (Ctrl-C) at a named point: exit 128 + signal with one line and
-    no traceback, the run KILLED, nothing left running, and the resumed run is the uninterrupted one."""
+    """SIGTERM (a scheduler's stop), SIGINT (Ctrl-C) and SIGHUP (its terminal or ssh connection closed) at a
+    named point: exit 128 + signal with one line and no traceback, the run KILLED, nothing left running, and
+    the resumed run is the uninterrupted one."""
     proc = start("train", *RUN, cwd=tmp_path, env={faults.ENV: "after_collect:0:hang"})
     # the driver hangs inside iteration 0; nothing left running: it stopped its Ray cluster on the way out
     rest = signal_at(proc, "fault point after_collect:0: hang", sig)
@@ -488,14 +490,15 @@ BRIEF_RETRIES = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "1", "MLFLOW_HTTP_REQUEST_BA
                  "MLFLOW_HTTP_REQUEST_TIMEOUT": "10"}
 
 
-def _paused_before_logging(tmp_path: Path, server: Server, env: dict):
+def _paused_before_logging(tmp_path: Path, server: Server, env: dict, also: str = ""):
     """``tmcl train`` against ``server``, paused once iteration 1 is checkpointed and nothing of it logged:
-    the process and the pause flag (remove it to let the run go on)."""
+    the process and the pause flag (remove it to let the run go on). ``also``: another fault, at its point."""
     import time
 
     flag = tmp_path / "paused"
     proc = start("train", *RUN, "--tracking-uri", server.url, cwd=tmp_path,
-                 env={**env, faults.ENV: "after_checkpoint:1:pause", faults.PAUSE_ENV: str(flag)})
+                 env={**env, faults.ENV: ",".join(["after_checkpoint:1:pause", *filter(None, [also])]),
+                      faults.PAUSE_ENV: str(flag)})
     deadline = time.monotonic() + 300
     while not flag.exists():
         assert proc.poll() is None and time.monotonic() < deadline, proc.stdout.read()[-3000:]
@@ -544,6 +547,39 @@ def test_a_tracking_outage_past_the_clients_retries_stops_the_run_and_resume_com
     try:
         server.serve()
         resumed(tmp_path, ray_cluster)  # the store from run.json
+    finally:
+        server.stop()
+    assert_same_run(reference, tmp_path)
+
+
+@pytest.mark.slow  # two short runs
+def test_a_server_back_before_the_stopped_run_exits_leaves_it_resumable(tmp_path, reference, ray_cluster):
+    """The outage above, with the server answering again between the run's decision to stop and its
+    process's exit (fault point after_outage): MLflow's exit hook would end the active run FINISHED then, and
+    a FINISHED run was refused by `tmcl resume`. The run stays RUNNING, and the resume completes it as the
+    uninterrupted one."""
+    import time
+
+    server = Server(tmp_path)
+    server.serve()
+    proc, flag = _paused_before_logging(tmp_path, server, {**ray_cluster, **BRIEF_RETRIES},
+                                        also="after_outage:0:pause")
+    try:
+        server.down_under(proc, flag)
+        deadline = time.monotonic() + 300
+        while not flag.exists():  # paused again, at the exit the outage leads to
+            assert proc.poll() is None and time.monotonic() < deadline, proc.stdout.read()[-3000:]
+            time.sleep(0.1)
+        server.serve()  # back before the process exits
+        flag.unlink()
+        out, _ = proc.communicate(timeout=300)
+    finally:
+        end_session(proc.pid)
+    assert proc.returncode == 2, out[-3000:]
+    _, run = only_run(tmp_path)
+    assert run.info.status == "RUNNING"
+    try:
+        resumed(tmp_path, ray_cluster)
     finally:
         server.stop()
     assert_same_run(reference, tmp_path)

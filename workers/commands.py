@@ -245,7 +245,9 @@ def _resume_owned(run_dir: Path, progress: bool, tracking_uri: str | None,
                 f"checkpoint of run {state['mlflow_run_id']} in {run_dir}, which belongs to run {meta['run_id']}"
             )
         _same_config(state["config"], cfg, cfg_path)
-    if status == "FINISHED":
+    # a run is over when its last checkpoint says so, whatever MLflow's status (an outage's run that a
+    # server back too soon recorded FINISHED still resumes)
+    if status == "FINISHED" and (state is None or state["iteration"] >= cfg.run.iterations - 1):
         what = ("its checkpoints were removed" if state is None else
                 f"all {state['iteration'] + 1} of its iterations are done")
         raise ckpt.CheckpointError(
@@ -352,7 +354,10 @@ def _drive(cfg, run_dir, tracker, state, progress, resources, reopened: bool = F
         raise
     except BaseException as e:
         if tracker.uri.startswith(("http://", "https://")) and unreachable(e):
-            # the server gone for longer than MLflow's retries: the run cannot be marked, it is resumed
+            # the server gone for longer than MLflow's retries: the run cannot be marked, it is resumed;
+            # never ended at this process's exit either (a server back by then would record FINISHED)
+            tracker.detach()
+            faults.hit("after_outage", 0)
             raise outage_error(tracker.uri, run_dir, f"tmcl resume {run_dir}") from None
         tracker.end("FAILED")
         raise

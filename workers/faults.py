@@ -1,7 +1,8 @@
 """Named fault points: a process kills itself, hangs or diverges at a chosen moment (for developers'
 tests of the runtime's recovery; off unless ``TMCL_FAULT`` is set).
 
-``TMCL_FAULT="<point>:<iteration>[:<action>]"``, e.g. ``after_fit:1`` or ``worker_mid_chunk:1:hang``.
+``TMCL_FAULT="<point>:<iteration>[:<action>]"``, e.g. ``after_fit:1`` or ``worker_mid_chunk:1:hang``; several,
+comma separated, each fire at their own point (``after_checkpoint:1:pause,after_outage:0:pause``).
 Actions: ``kill`` (SIGKILL, the default: nothing is cleaned up, as after a power cut or the OOM killer),
 ``hang`` (sleep until killed; a signal still ends it), ``diverge`` (``learner_fit`` only: the fit of that
 iteration runs with a learning rate of 1e12 and diverges for real), ``fill`` (fill the filesystem that holds
@@ -43,6 +44,7 @@ POINTS = {
     "worker_mid_chunk": "rollout worker: halfway through a chunk of the iteration's training episodes",
     "learner_fit": "learner: in the fit of the iteration (action diverge)",
     "sweep_after_trial": "sweep driver: the trial numbered <iteration> (from 0, in completion order) has ended",
+    "after_outage": "driver: a tracking outage stopped the run, its process about to exit (iteration 0 always)",
 }
 # the points of one experiment's iteration (the resume matrix kills at each)
 ITERATION_POINTS = ("after_collect", "after_fit", "mid_checkpoint", "after_checkpoint", "after_metrics",
@@ -77,8 +79,14 @@ def parse(text: str) -> Fault:
 
 
 def active() -> Fault | None:
+    """The first fault ``TMCL_FAULT`` names (several, comma separated, fire each at its own point), or None."""
+    found = all_active()
+    return found[0] if found else None
+
+
+def all_active() -> tuple[Fault, ...]:
     text = os.environ.get(ENV)
-    return parse(text) if text else None
+    return tuple(parse(part) for part in text.split(",")) if text else ()
 
 
 def env_vars(environ: Mapping[str, str] | None = None) -> dict[str, str]:
@@ -95,8 +103,8 @@ def set_config(flat: dict) -> None:
 
 def due(point: str, iteration: int) -> Fault | None:
     """The fault to act on at ``point`` of ``iteration`` (claiming ``TMCL_FAULT_ONCE``), or None."""
-    fault = active()
-    if fault is None or fault.point != point or fault.iteration != iteration:
+    fault = next((f for f in all_active() if f.point == point and f.iteration == iteration), None)
+    if fault is None:
         return None
     where = os.environ.get(WHERE_ENV)
     if where:

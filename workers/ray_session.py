@@ -1,9 +1,10 @@
 """Ray for one command: joining a cluster or starting a local one, the job's runtime env (what every
-process of the job must see as the command does), and SIGTERM ended as Ctrl-C is."""
+process of the job must see as the command does), and SIGTERM and SIGHUP ended as Ctrl-C is."""
 
 from __future__ import annotations
 
 import os
+import signal
 from collections.abc import Mapping
 
 from tmcl import families
@@ -16,19 +17,23 @@ MLFLOW_CLIENT_WAIT = ("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "MLFLOW_HTTP_REQUEST_BA
                       "MLFLOW_HTTP_REQUEST_BACKOFF_JITTER", "MLFLOW_HTTP_REQUEST_TIMEOUT")
 
 
+# the signals that end a command as Ctrl-C does (its MLflow run marked KILLED): SIGTERM, and SIGHUP (the
+# terminal or ssh connection it ran in closed)
+END_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
+
+
 def init_ray(num_cpus: int | None = None) -> None:
     """Join the cluster at ``RAY_ADDRESS`` if it is set (refused with ClusterError when nothing answers
     there), else start a new local cluster of this process's own (``address="local"``: never a leftover
-    one that an earlier ``ray start`` left behind, alive or dead). SIGTERM ends the command like Ctrl-C
-    does, from before Ray starts, so its MLflow run is marked KILLED rather than left RUNNING."""
-    import signal
-
+    one that an earlier ``ray start`` left behind, alive or dead). SIGTERM and SIGHUP end the command like
+    Ctrl-C does, from before Ray starts, so its MLflow run is marked KILLED rather than left RUNNING."""
     import ray
 
     if ray.is_initialized():
         return
     if threading_is_main():
-        signal.signal(signal.SIGTERM, _terminate)
+        for sig in END_SIGNALS:
+            signal.signal(sig, _terminate)
     address = os.environ.get("RAY_ADDRESS")
     passed = job_env_vars()
     job = {"runtime_env": {"env_vars": passed}} if passed else {}
@@ -39,7 +44,8 @@ def init_ray(num_cpus: int | None = None) -> None:
         ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, log_to_driver=True,
                  logging_level=_ray_log_level(), **job)
     if threading_is_main():  # Ray installs its own SIGTERM handler on init
-        signal.signal(signal.SIGTERM, _terminate)
+        for sig in END_SIGNALS:
+            signal.signal(sig, _terminate)
 
 
 def job_env_vars(environ: Mapping[str, str] | None = None) -> dict[str, str]:

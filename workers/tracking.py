@@ -530,6 +530,22 @@ class Tracker:
         if self.mlflow.active_run() is not None:
             self.mlflow.end_run(status=status)
 
+    def detach(self) -> None:
+        """Forget the active run without a word to the server (which does not answer): MLflow ends whatever
+        run is active at the interpreter's exit as FINISHED, and a server back by then would take that
+        for the run's end. The run stays RUNNING, for ``tmcl resume`` to complete. Its system-metrics
+        thread is stopped without the flush that would wait on the server. (MLflow's own API has no
+        call for this: the fluent run stack is reached here, the one place that does.)"""
+        from mlflow.tracking import fluent
+
+        stack = fluent._active_run_stack.get()
+        if not stack:
+            return
+        run = stack.pop()
+        monitor = fluent.run_id_to_system_metrics_monitor.pop(run.info.run_id, None)
+        if monitor is not None:
+            monitor._shutdown_event.set()
+
 
 # what loading a run's model imports: tmcl's own dependencies (tmcl itself is installed from this project)
 MODEL_REQUIREMENTS = ("torch", "numpy", "pydantic", "gymnasium", "mujoco")

@@ -43,6 +43,7 @@ from workers.tracking import (
 )
 
 STATE_FILE = "tmcl_sweep.json"
+MAX_SEEDS = 1000  # seeds per configuration of one sweep
 METRIC = TEST_RETURN  # what Tune ranks trials by
 
 
@@ -64,8 +65,11 @@ def plan_trials(
     sweep: Sweep, envs: list[str], preset: str, seeds: int, overrides: list[str]
 ) -> list[dict[str, Any]]:
     """Every trial's fully resolved config, validated now (before Ray starts)."""
-    if seeds < 1:
-        raise ConfigError(f"--seeds={seeds} must be >= 1")
+    if not 1 <= seeds <= MAX_SEEDS:
+        raise ConfigError(f"--seeds={seeds} must be >= 1 and at most {MAX_SEEDS}")
+    twice = sorted({e for e in envs if envs.count(e) > 1})
+    if twice:
+        raise ConfigError(f"--env {','.join(envs)}: {', '.join(twice)} given more than once; give each env once")
     user = tconfig.parse_overrides(overrides)
     clash = set(user) & set(sweep.swept_keys)
     if clash:
@@ -283,9 +287,10 @@ def run_sweep(
     uri = resolve_uri(tracking_uri)
     check_reachable(uri)
     experiment = experiment or f"sweep-{name}"
-    from workers.tracking import check_names
+    from workers.tracking import check_names, check_not_deleted
 
     check_names(experiment)
+    check_not_deleted(uri, experiment=experiment)
     root = storage_root(storage_path)
     tune_name = f"{name}-{'_'.join(envs)}-{preset}-{time.strftime('%Y%m%d-%H%M%S')}"
     path = _join(root, tune_name)
@@ -424,6 +429,12 @@ def _resume_owned(path: str, meta: dict[str, Any], max_failures: int, tracking_u
 
     uri = meta["tracking_uri"] = with_password(meta["tracking_uri"], bool(meta.get("tracking_password")), tracking_uri)
     check_reachable(uri)
+    from workers.tracking import check_not_deleted, sqlite_path
+
+    if uri.startswith("sqlite:///") and not sqlite_path(uri).is_file():
+        raise ConfigError(f"{path}'s sweep was tracked in {uri}, which does not exist: restore that file (or pass "
+                          "--tracking-uri with the store it moved to)")
+    check_not_deleted(uri, experiment=meta["experiment"], run_id=meta["parent_run_id"])
     from workers.ray_session import init_ray
 
     init_ray()

@@ -35,6 +35,28 @@ def _file(name: str, text: str = "x"):
     return lambda d: (d / name).write_text(text)
 
 
+def _fifo(name: str):
+    import os
+
+    return lambda d: os.mkfifo(d / name)
+
+
+def _own_files(d: Path) -> None:
+    (d / "mine").mkdir()
+    (d / "mine" / "config.yaml").write_text("a user's own config: not a run's\n")
+
+
+def _deleted_experiment(d: Path) -> None:
+    import logging
+
+    import mlflow
+
+    logging.getLogger("mlflow").setLevel(logging.WARNING)  # the store's creation says nothing on stderr
+    c = mlflow.MlflowClient(f"sqlite:///{d / 'm.db'}")
+    c.delete_experiment(c.create_experiment("gone"))
+    c._tracking_client.store.engine.dispose()  # no connection left open over the case
+
+
 def _world_writable_sweep(d: Path) -> None:
     (d / "sweep").mkdir()
     (d / "sweep" / "tuner.pkl").write_text("x")
@@ -88,6 +110,14 @@ CASES = [
      "plan.dtype: Input should be 'float32' or 'bfloat16' (got 'float16')"),
     ("no rollout worker", [*SMOKE, "--set", "run.num_workers=0"], {}, None,
      "run.num_workers: Input should be greater than or equal to 1 (got 0)"),
+    ("a CPU share too small for Ray", [*SMOKE, "--set", "run.worker_cpus=0.00001"], {}, None,
+     "run.worker_cpus: Input should be greater than or equal to 0.01 (got 1e-05)"),
+    ("a GPU share too small for Ray", [*SMOKE, "--set", "run.learner_gpus=0.00001"], {}, None,
+     "run.learner_gpus=1e-05: give 0 (no GPU) or a share of at least 0.01"),
+    ("a chunk timeout under a second", [*SMOKE, "--set", "run.chunk_timeout_s=0.001"], {}, None,
+     "run.chunk_timeout_s: Input should be greater than or equal to 1 (got 0.001)"),
+    ("a network of 100 layers", [*SMOKE, "--set", "model.hidden_sizes=[" + ",".join(["8"] * 100) + "]"], {}, None,
+     "model.hidden_sizes: Tuple should have at most 64 items after validation, not 100"),
     ("a seed beyond 2^32", [*SMOKE, "--seed", "18446744073709551616"], {}, None,
      "seed=18446744073709551616 must be an integer in [0, 4294967295]"),
     ("a negative seed", [*SMOKE, "--seed", "-1"], {}, None, "seed=-1 must be an integer in [0, 4294967295]"),
@@ -116,6 +146,12 @@ CASES = [
      "no mysql server answers at 127.0.0.1:1"),
     ("a store in a directory that cannot exist", [*SMOKE, "--tracking-uri", "sqlite:////proc/nope/m.db"], {}, None,
      "cannot write the MLflow store sqlite:////proc/nope/m.db: /proc/nope is not a writable directory"),
+    ("a text file as the SQLite store", [*SMOKE, "--tracking-uri", "sqlite:///notes.txt"], {},
+     _file("notes.txt", "my notes\n"), "notes.txt is not a SQLite database ("),
+    ("a FIFO as the SQLite store", [*SMOKE, "--tracking-uri", "sqlite:///pipe.db"], {}, _fifo("pipe.db"),
+     "pipe.db is a FIFO: a SQLite store is a database file"),
+    ("a deleted experiment", [*SMOKE, "--tracking-uri", "sqlite:///m.db", "--experiment", "gone"], {},
+     _deleted_experiment, "the MLflow experiment 'gone' is deleted (in MLflow's trash): restore it"),
     ("a file store", [*SMOKE, "--tracking-uri", "file:///tmp/tmcl-no-file-store"], {"MLFLOW_ALLOW_FILE_STORE": ""},
      None, "is a file store, which MLflow 3 refuses by default"),
     ("an empty experiment name", [*SMOKE, "--experiment", ""], {}, None, "--experiment '': Invalid experiment name"),
@@ -127,6 +163,12 @@ CASES = [
     ("a run dir under a file", [*SMOKE, "--run-dir", "a-file/run"], {}, _file("a-file"),
      "cannot create the run directory a-file/run: Not a directory"),
     ("a run dir that holds a run", [*SMOKE, "--run-dir", "run"], {}, _run_dir(), "run already holds a run"),
+    ("a run dir holding a user's own files", [*SMOKE, "--run-dir", "mine"], {}, _own_files,
+     "mine holds files that are not a tmcl run (config.yaml): pick an empty or new --run-dir"),
+    ("a run dir in /sys", [*SMOKE, "--run-dir", "/sys/kernel"], {}, None,
+     "/sys/kernel holds files that are not a tmcl run"),
+    ("a report --out that takes no file", ["report", "--experiment", "x", "--out", "/sys/kernel"], {}, None,
+     "cannot write in the output directory /sys/kernel"),
     ("a cache that cannot be made", SMOKE, {"TMCL_CACHE_DIR": "/proc/nope/cache"}, None,
      "cannot create the reference cache /proc/nope/cache/references: No such file or directory"),
     ("a report --out under /proc", ["report", "--experiment", "x", "--out", "/proc/nope"], {}, None,
@@ -170,6 +212,13 @@ CASES = [
      "sweeps that key itself"),
     ("an unknown env in a sweep", ["sweep", "ablate-heads", "--env", "pendulum,moon"], {}, None, "unknown env 'moon'"),
     ("no seeds", ["sweep", "compare", "--env", "pendulum", "--seeds", "0"], {}, None, "--seeds=0 must be >= 1"),
+    ("too many seeds", ["sweep", "compare", "--env", "pendulum", "--seeds", "100000"], {}, None,
+     "--seeds=100000 must be >= 1 and at most 1000"),
+    ("an env twice", ["sweep", "compare", "--env", "pendulum,hopper,pendulum"], {}, None,
+     "--env pendulum,hopper,pendulum: pendulum given more than once; give each env once"),
+    ("a storage path that takes no file", ["sweep", "ablate-heads", "--env", "pendulum", "--preset", "smoke",
+                                           "--storage-path", "/sys/kernel"], {}, None,
+     "cannot write in the sweep's storage path /sys/kernel"),
     ("a negative --max-concurrent", ["sweep", "ablate-heads", "--env", "pendulum", "--max-concurrent", "-1"], {}, None,
      "--max-concurrent=-1 must be >= 1"),
     ("an unknown variant", ["sweep", "ablate-heads", "--env", "pendulum", "--only", "tmcl-H7"], {}, None,

@@ -53,9 +53,10 @@ def train(
     check_reachable(uri)
     from tmcl.durable import claim, make_output_dir, make_unique_dir, remove_if_empty
 
-    from .tracking import check_names
+    from .tracking import check_names, check_not_deleted
 
     check_names(experiment, register_model)
+    check_not_deleted(uri, experiment=experiment)
     if run_dir is not None:
         run_dir = Path(run_dir)
         check_new_run_dir(run_dir)
@@ -213,7 +214,7 @@ def resume(run_dir: str | os.PathLike, progress: bool = True, tracking_uri: str 
 def _resume_owned(run_dir: Path, progress: bool, tracking_uri: str | None,
                   resource_wait_s: float | None) -> Summary:
     """``resume`` from the point where this process owns the run directory."""
-    from .tracking import check_reachable, with_password
+    from .tracking import check_not_deleted, check_reachable, sqlite_path, with_password
 
     meta_path, cfg_path = run_dir / "run.json", run_dir / "config.yaml"
     ckpt.clean(run_dir)  # temp files of writes a kill interrupted: the dead owner's, as this process holds the lock
@@ -221,9 +222,10 @@ def _resume_owned(run_dir: Path, progress: bool, tracking_uri: str | None,
     d = ckpt.checkpoint_dir(run_dir)
     uri = with_password(meta["tracking_uri"], bool(meta.get("tracking_password")), tracking_uri)
     check_reachable(uri)
-    if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///"):]).is_file():
+    if uri.startswith("sqlite:///") and not sqlite_path(uri).is_file():
         raise RunDirError(f"{meta_path} names the MLflow store {uri}, which does not exist: restore that file, or "
                           "start a new run with `tmcl train`")
+    check_not_deleted(uri, experiment=meta["experiment"], run_id=meta["run_id"])
     import mlflow
 
     # the checks read the store through a client of their own: the run's Tracker (which gives MLflow its

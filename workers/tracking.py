@@ -227,6 +227,61 @@ def outage_error(uri: str, run_dir, resume: str, what: str = "run") -> TrackingE
         f"once the server answers again, `{resume}` completes it ({runs} RUNNING until then)")
 
 
+def sqlite_path(uri: str) -> Path:
+    """The database file of a ``sqlite:///`` URI (its query, if any, left out)."""
+    return Path(uri[len("sqlite:///"):].split("?", 1)[0])
+
+
+SQLITE_HEADER = b"SQLite format 3\x00"
+
+
+def check_sqlite_file(path: Path, shown: str) -> None:
+    """A SQLite store is a regular file holding a database (or an empty file, which SQLite makes one), or
+    does not exist yet: anything else (a text file, a FIFO, a directory) is refused without opening it."""
+    import stat
+
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return
+    except OSError as e:
+        raise TrackingError(f"cannot read the MLflow store {shown}: {e.strerror or e}") from None
+    if not stat.S_ISREG(st.st_mode):
+        kind = "a directory" if stat.S_ISDIR(st.st_mode) else "a FIFO" if stat.S_ISFIFO(st.st_mode) else "not a regular file"
+        raise TrackingError(f"the MLflow store {shown} is {kind}: a SQLite store is a database file; pass another "
+                            "--tracking-uri")
+    if st.st_size:
+        with open(path, "rb") as f:
+            head = f.read(len(SQLITE_HEADER))
+        if head != SQLITE_HEADER:
+            raise TrackingError(f"the MLflow store {shown} is not a SQLite database ({path} starts with {head[:8]!r}): "
+                                "pass the store's database file, or a path where a new one can be made")
+
+
+def check_not_deleted(uri: str, experiment: str | None = None, run_id: str | None = None) -> None:
+    """Refuse an experiment or run that is in MLflow's trash (deleted, not yet purged), before anything
+    starts: MLflow would only refuse it when the run starts. A store that does not exist yet holds none."""
+    import mlflow
+
+    if uri.startswith("sqlite:///") and not sqlite_path(uri).is_file():
+        return
+    client = mlflow.MlflowClient(uri)  # only reads (no lock file, no journal mode set: nothing written)
+    if experiment is not None:
+        exp = client.get_experiment_by_name(experiment)
+        if exp is not None and exp.lifecycle_stage == "deleted":
+            raise TrackingError(f"the MLflow experiment {experiment!r} is deleted (in MLflow's trash): restore it "
+                                f"(`mlflow experiments restore --experiment-id {exp.experiment_id}`) or pick another "
+                                "--experiment")
+    if run_id is not None:
+        try:
+            run = client.get_run(run_id)
+        except Exception:  # noqa: BLE001 - a missing run: the caller says what it needs
+            return
+        if run.info.lifecycle_stage == "deleted":
+            raise TrackingError(f"MLflow run {run_id} is deleted (in MLflow's trash): restore it (`mlflow runs "
+                                f"restore --run-id {run_id}`) to resume it")
+
+
 class _SameHostRedirects(urllib.request.HTTPRedirectHandler):
     """Redirects followed as urllib does, but the credentials (``Authorization``) only to the same host and
     port: urllib's own handler sends them on to wherever the server points."""
@@ -282,9 +337,11 @@ def check_reachable(uri: str, timeout: float = 5.0) -> None:
                 f"(e.g. {DEFAULT_URI} for a local store)"
             ) from None
     elif uri.startswith("sqlite:///"):
-        parent = Path(uri[len("sqlite:///") :]).parent
+        path = sqlite_path(uri)
+        parent = path.parent
         if not parent.is_dir() or not os.access(parent, os.W_OK):
-            raise TrackingError(f"cannot write the MLflow store {uri}: {parent} is not a writable directory")
+            raise TrackingError(f"cannot write the MLflow store {shown}: {parent} is not a writable directory")
+        check_sqlite_file(path, shown)
     elif scheme in DATABASE_PORTS:
         import socket
 

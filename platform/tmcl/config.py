@@ -54,7 +54,7 @@ class RunConfig(BaseModel):
     episode_len: StrictInt | None = Field(None, ge=1, le=1_000_000, description="cut episodes to this length; None = the env's")
     # the model's k-step open-loop prediction error on every evaluation episode (test groups, and the
     # training parameters' eval_train episodes), heads chosen as the planner chooses them
-    model_error_steps: tuple[Annotated[StrictInt, Field(ge=1, le=1000)], ...] = Field((1, 10), description="k of the logged k-step model errors; () = none")
+    model_error_steps: tuple[Annotated[StrictInt, Field(ge=1, le=1000)], ...] = Field((1, 10), max_length=32, description="k of the logged k-step model errors; () = none")
     # the error's per-dimension scale (docs/diagnostics.md): the std of the one-step change in random
     # episodes on the training parameters ("train": one unit for every group, robust to dimensions that a
     # test parameter keeps still, e.g. CrippledAnt's crippled leg), or on the group's own ("group")
@@ -73,19 +73,25 @@ class RunConfig(BaseModel):
     # per experiment shared by its learner and workers: collection and fitting never overlap)
     learner_gpus: StrictFloat | None = Field(None, ge=0.0, le=64.0, description="GPU share of the learner; None = derived")
     worker_gpus: StrictFloat | None = Field(None, ge=0.0, le=64.0, description="GPU share of each rollout worker; None = derived")
-    learner_cpus: StrictFloat | None = Field(None, gt=0.0, le=1024.0, description="CPUs of the learner; None = derived")
-    worker_cpus: StrictFloat | None = Field(None, gt=0.0, le=1024.0, description="CPUs of each rollout worker; None = derived")
+    # at least 0.01: Ray refuses shares below 0.0001, and a smaller one starves the actor of its core
+    learner_cpus: StrictFloat | None = Field(None, ge=0.01, le=1024.0, description="CPUs of the learner; None = derived")
+    worker_cpus: StrictFloat | None = Field(None, ge=0.01, le=1024.0, description="CPUs of each rollout worker; None = derived")
     torch_threads: StrictInt = Field(0, ge=0, le=1024, description="torch threads per process; 0 = from the CPUs Ray reserved")
     checkpoint_every: StrictInt = Field(1, ge=1, le=100_000, description="iterations between checkpoints (the last is always saved)")
     # a rollout worker that has not answered a chunk in this time is killed, restarted by Ray, and the chunk
     # collected again from the same seeds; None waits forever
-    chunk_timeout_s: StrictFloat | None = Field(3600.0, gt=0.0, le=10000000.0, description="seconds a chunk may take; None = no limit")
+    chunk_timeout_s: StrictFloat | None = Field(3600.0, ge=1.0, le=10000000.0, description="seconds a chunk may take (>= 1); None = no limit")
 
     @model_validator(mode="after")
     def _resources(self) -> RunConfig:
         bad = [k for k in self.model_error_steps if k < 1]
         if bad:
             raise ValueError(f"run.model_error_steps={list(self.model_error_steps)}: every k must be >= 1")
+        for key in ("learner_gpus", "worker_gpus"):
+            v = getattr(self, key)
+            if v is not None and 0 < v < 0.01:
+                raise ValueError(f"run.{key}={v}: give 0 (no GPU) or a share of at least 0.01 (Ray refuses less "
+                                 "than 0.0001)")
         for key in ("learner_gpus", "worker_gpus", "learner_cpus", "worker_cpus"):
             v = getattr(self, key)
             if v is not None and v > 1 and v != int(v):

@@ -123,11 +123,19 @@ def make_output_dir(path: str | os.PathLike, what: str, fix: str) -> list[Path]:
     """``make_dirs`` for an output the platform is about to write, with any OSError as one line naming
     ``what`` (e.g. "the run directory"), the path, the reason and ``fix`` (OutputPathError)."""
     try:
-        return make_dirs(path)
+        created = make_dirs(path)
     except OSError as e:
         reason = e.strerror or str(e)
         where = f" ({e.filename})" if getattr(e, "filename", None) and str(e.filename) != str(path) else ""
         raise OutputPathError(f"cannot create {what} {path}: {reason}{where}; {fix}") from None
+    try:  # a directory that exists but takes no file (/sys/..., read-only, another user's) fails here, not later
+        fd, probe = tempfile.mkstemp(dir=path, prefix=".tmcl-probe-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        remove_if_empty(created)
+        raise OutputPathError(f"cannot write in {what} {path}: {e.strerror or e}; {fix}") from None
+    return created
 
 
 

@@ -10,6 +10,8 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt
 
+from tmcl.models.config import MAX_LAYERS
+
 
 class GrBALConfig(BaseModel):
     """GrBAL: a deterministic MLP meta-trained so that one gradient step on the last M real transitions
@@ -17,7 +19,7 @@ class GrBALConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
-    hidden_sizes: tuple[Annotated[StrictInt, Field(ge=1, le=8192)], ...] = Field((512, 512, 512), min_length=1, description="ReLU layers of the MLP [L]")
+    hidden_sizes: tuple[Annotated[StrictInt, Field(ge=1, le=8192)], ...] = Field((512, 512, 512), min_length=1, max_length=MAX_LAYERS, description="ReLU layers of the MLP [L]")
     past_len: StrictInt = Field(16, ge=1, le=1000, description="M: real transitions the inner step adapts on [L]")
     future_len: StrictInt = Field(16, ge=1, le=1000, description="K: transitions the adapted model is scored on in meta-training [L]")
     meta_batch: StrictInt = Field(10, ge=1, le=10_000, description="segments (tasks) per outer step [L]")
@@ -79,8 +81,8 @@ class PEARLConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     latent_dim: StrictInt = Field(5, ge=1, le=1024, description="z's dimension [O]")
-    encoder_hidden: tuple[Annotated[StrictInt, Field(ge=1, le=8192)], ...] = Field((200, 200, 200), min_length=1, description="encoder MLP [O]")
-    hidden: tuple[Annotated[StrictInt, Field(ge=1, le=8192)], ...] = Field((300, 300, 300), min_length=1, description="Q, V and policy MLPs [O]")
+    encoder_hidden: tuple[Annotated[StrictInt, Field(ge=1, le=8192)], ...] = Field((200, 200, 200), min_length=1, max_length=MAX_LAYERS, description="encoder MLP [O]")
+    hidden: tuple[Annotated[StrictInt, Field(ge=1, le=8192)], ...] = Field((300, 300, 300), min_length=1, max_length=MAX_LAYERS, description="Q, V and policy MLPs [O]")
     reward_scale: StrictFloat = Field(5.0, gt=0.0, le=10000.0, description="rewards times this in the Q target: SAC's temperature [O]")
     discount: StrictFloat = Field(0.99, gt=0.0, le=1.0)
     tau: StrictFloat = Field(0.005, gt=0.0, le=1.0, description="Polyak rate of the target V")

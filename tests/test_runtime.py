@@ -4,6 +4,7 @@ fault points: tests/test_faults.py.)"""
 
 from __future__ import annotations
 
+import json
 import shutil
 
 import numpy as np
@@ -188,18 +189,39 @@ def test_resume_refuses_what_it_cannot_honour_and_leaves_the_mlflow_run_alone(tm
         ("config.yaml", config_text.replace("horizon: 5", "horizon: 0"),
          "config.yaml is not a valid configuration (invalid configuration: plan.horizon: Input should be greater"),
         ("config.yaml", ": [", "config.yaml cannot be read (ParserError)"),
+        ("config.yaml", config_text.replace("horizon: 5", "horizon: 6"),
+         "differs from the configuration its checkpoint was made with: plan.horizon (5 in the checkpoint, 6 in "
+         "config.yaml)"),
         ("config.yaml", config_text.replace("method: tmcl", "method: pets").replace("num_heads: 3", "num_heads: 1"),
-         "differs from the configuration its checkpoint was made with: method ('tmcl' in the checkpoint, 'pets' "
-         "in config.yaml), model.num_heads (3 in the checkpoint, 1 in config.yaml)"),
+         "config.yaml is not a configuration this version runs (model.context_at='heads' contradicts method 'pets'"),
         (None, None, "finished (all 2 of its iterations are done): nothing to resume; for a longer run start a new "
                      "one (`tmcl train --env pendulum --method tmcl --preset smoke --seed 0 --set run.iterations=N`)"),
+        # run.json's fields, its identity against the MLflow run's, config.yaml against what the run logged
+        ("run.json", json.dumps({**json.loads(meta_text), "register_model": "a/b"}), "Invalid model name 'a/b'"),
+        ("run.json", meta_text.replace(json.loads(meta_text)["run_id"], "not-a-run-id"),
+         "run_id 'not-a-run-id' is not an MLflow run id (32 hex digits)"),
+        ("run.json", meta_text.replace(json.loads(meta_text)["identity"], "0" * 32),
+         f"whose identity tag {json.loads(meta_text)['identity']} is not run.json's {'0' * 32}: the run directory and "
+         "the MLflow run are of two runs"),
+        ("config.yaml", config_text.replace("method: tmcl", "method: tmlc"),
+         "config.yaml is not a configuration this version runs (unknown method 'tmlc'"),
+        # the checkpoint made by other code: refused, and with --allow-code-change the finished run's own
+        # refusal comes next (the code check passed)
+        ("checkpoints/latest.pt", "other code", "checkpoint was made by other code than this (commit 0000000000"),
+        ("checkpoints/latest.pt", "other code, allowed", "finished (all 2 of its iterations are done)"),
     ]
     for i, (name, text, message) in enumerate(cases):
         d = tmp_path / f"case{i}"
         shutil.copytree(smoke[0] / "run", d)
-        if name:
+        allow = []
+        if name == "checkpoints/latest.pt":
+            state = torch.load(d / name, weights_only=True)
+            state["code"] = {**state["code"], "commit": "0" * 40}
+            torch.save(state, d / name)
+            allow = ["--allow-code-change"] if "allowed" in text else []
+        elif name:
             (d / name).write_text(text)
-        code, out, err = refused("resume", str(d), cwd=smoke[0])
+        code, out, err = refused("resume", str(d), *allow, cwd=smoke[0])
         assert code == 2, (name, out[-2000:], err[-2000:])
         assert message in err, (message, err)
         assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err

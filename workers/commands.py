@@ -14,9 +14,10 @@ from tmcl.config import ExperimentConfig
 from workers.errors import RunDirError
 
 from . import checkpoint as ckpt
-from . import faults
+from . import faults, provenance
 from . import resources as res
 from .driver import Experiment, Summary
+from .errors import TrackingError
 from .pool import actor_start_timeout
 from .ray_session import init_ray
 from .tracking import Tracker, outage_error, unreachable
@@ -46,8 +47,6 @@ def train(
     faults.active()  # a malformed TMCL_FAULT is refused before anything starts
     actor_start_timeout()  # and a malformed TMCL_ACTOR_START_TIMEOUT
     wait_s = res.wait_seconds(resource_wait_s)
-    from . import provenance
-
     provenance.tags()  # read while the working directory exists
     uri = resolve_uri(tracking_uri)
     check_reachable(uri)
@@ -107,8 +106,6 @@ def _train_owned(cfg: ExperimentConfig, run_dir: Path, owner, created: list[Path
     import json
 
     from tmcl.durable import remove_if_empty
-
-    from . import provenance
 
     try:
         check_new_run_dir(run_dir)  # again, under the lock: a run another process started here in between
@@ -189,12 +186,14 @@ def ensure_cache_dir() -> list[Path]:
 
 
 def resume(run_dir: str | os.PathLike, progress: bool = True, tracking_uri: str | None = None,
-           resource_wait_s: float | None = None) -> Summary:
+           resource_wait_s: float | None = None, allow_code_change: bool = False) -> Summary:
     """Continue an interrupted run from its last completed iteration, in the same MLflow run. What it cannot
     honour (an unreadable run.json or config.yaml, a config.yaml edited since the checkpoint, a finished run)
     is refused before anything starts, the MLflow run untouched. ``tracking_uri``: the run's store with its
     password, which run.json does not hold (else from the environment: ``tracking.with_password``). Refused
-    while another process drives the run (``tmcl.durable.claim``)."""
+    while another process drives the run (``tmcl.durable.claim``), and where the code (its commit, the
+    libraries' versions) differs from the checkpoint's unless ``allow_code_change``, which then tags the
+    run with the resuming commit too."""
     faults.active()
     actor_start_timeout()
     res.wait_seconds(resource_wait_s)  # a bad value refused before anything starts
@@ -206,13 +205,16 @@ def resume(run_dir: str | os.PathLike, progress: bool = True, tracking_uri: str 
 
     owner = claim(run_dir)  # refused while another process drives it (its PID named)
     try:
-        return _resume_owned(run_dir, progress, tracking_uri, resource_wait_s)
+        return _resume_owned(run_dir, progress, tracking_uri, resource_wait_s, allow_code_change)
     finally:
         owner.release()
 
 
+RESUMED_COMMITS_TAG = "tmcl.resumed_commits"  # the commits that resumed a run with other code than its own
+
+
 def _resume_owned(run_dir: Path, progress: bool, tracking_uri: str | None,
-                  resource_wait_s: float | None) -> Summary:
+                  resource_wait_s: float | None, allow_code_change: bool = False) -> Summary:
     """``resume`` from the point where this process owns the run directory."""
     from .tracking import check_not_deleted, check_reachable, sqlite_path, with_password
 
@@ -235,10 +237,11 @@ def _resume_owned(run_dir: Path, progress: bool, tracking_uri: str | None,
     if meta["run_id"] is None:  # killed between run.json and its MLflow run, or before run.json had its id
         return _resume_unopened(run_dir, meta, cfg, uri, client, progress, resource_wait_s)
     try:
-        status = client.get_run(meta["run_id"]).info.status
+        run = client.get_run(meta["run_id"])
     except Exception as e:  # noqa: BLE001 - MLflow raises its own kinds for a missing run
         raise ckpt.CheckpointError(f"{run_dir} belongs to MLflow run {meta['run_id']}, which "
                                    f"{meta['tracking_uri']} does not have ({type(e).__name__})") from None
+    status = run.info.status
     state = None
     if (d / ckpt.LATEST).exists() or (d / ckpt.FINAL).exists():
         state = ckpt.load(d / ckpt.LATEST)
@@ -247,6 +250,13 @@ def _resume_owned(run_dir: Path, progress: bool, tracking_uri: str | None,
                 f"checkpoint of run {state['mlflow_run_id']} in {run_dir}, which belongs to run {meta['run_id']}"
             )
         _same_config(state["config"], cfg, cfg_path)
+        changes = provenance.code_changes(state.get("code"))
+        if changes and not allow_code_change:
+            raise ckpt.CheckpointError(
+                f"{run_dir}'s checkpoint was made by other code than this ({'; '.join(changes)}): half a run on "
+                f"each would be neither; resume with that code, or pass --allow-code-change (the run is then "
+                f"tagged {RESUMED_COMMITS_TAG} with this commit)")
+    _same_run(run, meta, cfg, meta_path)
     # a run is over when its last checkpoint says so, whatever MLflow's status (an outage's run that a
     # server back too soon recorded FINISHED still resumes)
     if status == "FINISHED" and (state is None or state["iteration"] >= cfg.run.iterations - 1):
@@ -264,8 +274,29 @@ def _resume_owned(run_dir: Path, progress: bool, tracking_uri: str | None,
     check_plan_dtype_here([cfg], resources)
     tracker = Tracker(uri, meta["experiment"])
     tracker.start(cfg.run_name, {}, {}, "", run_id=meta["run_id"])
+    if state is not None and provenance.code_changes(state.get("code")):
+        commit = str(provenance.code_identity()["commit"])
+        before = run.data.tags.get(RESUMED_COMMITS_TAG)
+        tracker.tag(RESUMED_COMMITS_TAG, commit if not before else f"{before},{commit}")
     return _drive(cfg, run_dir, tracker, state, progress, resources, reopened=True,
                   register_model=meta.get("register_model"))
+
+
+def _same_run(run, meta: dict[str, Any], cfg: ExperimentConfig, meta_path: Path) -> None:
+    """The MLflow run run.json names is this run directory's: its identity tag (where it has one) is
+    run.json's, and the configuration it logged as params is config.yaml's."""
+    from .tracking import param_text
+
+    tagged = run.data.tags.get(IDENTITY_TAG)
+    if tagged is not None and meta.get("identity") is not None and tagged != meta["identity"]:
+        raise RunDirError(f"{meta_path} names MLflow run {meta['run_id']}, whose identity tag {tagged} is not "
+                          f"run.json's {meta['identity']}: the run directory and the MLflow run are of two runs")
+    logged, now = run.data.params, {k: param_text(v) for k, v in cfg.flat().items()}
+    diff = [k for k in now if k in logged and logged[k] != now[k]]
+    if diff:
+        shown = ", ".join(f"{k} ({logged[k]!r} logged, {now[k]!r} in config.yaml)" for k in diff[:5])
+        raise RunDirError(f"{meta_path.parent / 'config.yaml'} differs from the configuration MLflow run "
+                          f"{meta['run_id']} logged: {shown}; restore the file the run wrote")
 
 
 def _resume_unopened(run_dir: Path, meta: dict[str, Any], cfg: ExperimentConfig, uri: str, client,
@@ -288,6 +319,8 @@ def _resume_unopened(run_dir: Path, meta: dict[str, Any], cfg: ExperimentConfig,
         print(f"[tmcl] {run_dir} was stopped as its MLflow run {meta['run_id']} started: starting it from scratch "
               "in that run")
         tracker.start(cfg.run_name, {}, {}, "", run_id=meta["run_id"])
+        # killed inside its creation: what the creation logs after the run exists may be missing
+        tracker.complete({**meta["tags"], IDENTITY_TAG: meta["identity"]}, cfg.flat(), cfg.to_yaml())
     else:
         print(f"[tmcl] {run_dir} was stopped before its MLflow run existed: starting it from scratch")
         _open_run(tracker, cfg, run_dir, meta)
@@ -308,11 +341,43 @@ def _run_identity(path: Path) -> dict[str, Any]:
                if not isinstance(meta, dict) or not isinstance(meta.get(k), str) or not meta[k]]
     if missing == ["run_id"] and meta.get("run_id") is None and isinstance(meta.get("identity"), str) \
             and isinstance(meta.get("tags"), dict) and meta["identity"]:
+        _check_meta(meta, path)
         return meta  # written before its MLflow run (train): resume finds or creates that run
     if missing:
         raise RunDirError(f"{path} lacks {', '.join(missing)}: the run directory has lost its identity and cannot "
                           "be resumed; start a new run with `tmcl train`")
+    _check_meta(meta, path)
     return meta
+
+
+def _check_meta(meta: dict[str, Any], path: Path) -> None:
+    """run.json's fields as ``train`` writes them, each of its type and form, refused now (one line) rather
+    than where the run first reads them (the model's registration: after the last iteration)."""
+    import re
+
+    from .tracking import check_names, check_uri
+
+    def bad(key: str, why: str) -> RunDirError:
+        return RunDirError(f"{path}: {key} {why}; restore the file the run wrote, or start a new run with `tmcl train`")
+
+    if meta.get("run_id") is not None and not re.fullmatch(r"[0-9a-f]{32}", str(meta["run_id"])):
+        raise bad("run_id", f"{str(meta['run_id'])[:40]!r} is not an MLflow run id (32 hex digits)")
+    for key in ("identity",):
+        if key in meta and not (isinstance(meta[key], str) and re.fullmatch(r"[0-9a-f]{32}", meta[key])):
+            raise bad(key, "is not a run identity (32 hex digits)")
+    if "tags" in meta and not (isinstance(meta["tags"], dict) and all(
+            isinstance(k, str) and isinstance(v, str) for k, v in meta["tags"].items())):
+        raise bad("tags", "is not a mapping of names to strings")
+    for key in ("parent_run_id", "register_model"):
+        if meta.get(key) is not None and not isinstance(meta[key], str):
+            raise bad(key, "is not a string")
+    if not isinstance(meta.get("tracking_password", False), bool):
+        raise bad("tracking_password", "is not true or false")
+    try:
+        check_uri(meta["tracking_uri"], f"{path}'s tracking_uri")
+        check_names(meta["experiment"], meta.get("register_model"))
+    except TrackingError as e:
+        raise RunDirError(f"{path}: {e}") from None
 
 
 def _run_config(path: Path) -> ExperimentConfig:
@@ -320,15 +385,27 @@ def _run_config(path: Path) -> ExperimentConfig:
     import yaml
     from pydantic import ValidationError
 
-    from tmcl.config import explain
+    from tmcl import envs as tenvs
+    from tmcl import methods, presets
+    from tmcl.config import ConfigError, explain
 
     try:
-        return ExperimentConfig.model_validate(yaml.safe_load(path.read_text()))
+        cfg = ExperimentConfig.model_validate(yaml.safe_load(path.read_text()))
     except (OSError, yaml.YAMLError) as e:
         raise RunDirError(f"{path} cannot be read ({type(e).__name__}): restore the file the run wrote") from None
     except ValidationError as e:
         raise RunDirError(f"{path} is not a valid configuration ({explain(e)}): restore the file the run "
                           "wrote") from None
+    # its env, method and preset resolved again as `tmcl train` resolves them: known names, and the
+    # method's fixed keys as the method needs them
+    try:
+        tenvs.spec(cfg.env)
+        presets.get(cfg.preset)
+        methods.get(cfg.method).check(cfg)
+    except (ConfigError, ValueError) as e:
+        raise RunDirError(f"{path} is not a configuration this version runs ({e}): restore the file the run "
+                          "wrote") from None
+    return cfg
 
 
 def _same_config(saved: dict[str, Any], cfg: ExperimentConfig, path: Path) -> None:

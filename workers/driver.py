@@ -24,7 +24,7 @@ from tmcl.experiment import test_params
 from tmcl.seeding import episode_seeds
 
 from . import checkpoint as ckpt
-from . import export, faults, references
+from . import export, faults, provenance, references
 from . import metrics as names
 from . import resources as res
 from .metrics import assignment_scores, error_metrics, normalized_return
@@ -315,6 +315,7 @@ class Experiment:
                     "references": refs,
                     "mlflow_run_id": self.tracker.run_id,
                     "config": cfg.model_dump(mode="json"),
+                    "code": provenance.code_identity(),  # a resume with other code is refused (unless allowed)
                     "learner": self.ray.get(self.learner.get_state.remote()),
                 }
                 ckpt.save(ckpt.checkpoint_dir(self.run_dir) / ckpt.LATEST, state,

@@ -136,3 +136,26 @@ def tags() -> dict[str, str]:
                 out[DIRTY_TAG] = str(state).lower()
     out.update({f"versions.{k}": v for k, v in versions().items()})
     return out
+
+
+def code_identity() -> dict[str, object]:
+    """What a checkpoint records of the code that made it: the commit (None where none is found), whether
+    its checkout had uncommitted changes, and the libraries' versions; ``tmcl resume`` compares it with the
+    code that resumes."""
+    t = tags()
+    return {"commit": t.get(COMMIT_TAG), "dirty": t.get(DIRTY_TAG), "versions": versions()}
+
+
+def code_changes(saved: dict | None) -> list[str]:
+    """How the code now differs from ``saved`` (``code_identity`` of a checkpoint; None for one written
+    before checkpoints recorded it: nothing to compare), one phrase per difference."""
+    if not saved:
+        return []
+    now = code_identity()
+    out = []
+    if saved.get("commit") != now["commit"]:
+        out.append(f"commit {str(saved.get('commit'))[:12]} -> {str(now['commit'])[:12]}")
+    for name, version in (saved.get("versions") or {}).items():
+        if now["versions"].get(name) != version:
+            out.append(f"{name} {version} -> {now['versions'].get(name)}")
+    return out

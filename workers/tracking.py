@@ -476,9 +476,22 @@ class Tracker:
             experiment_id=exp.experiment_id, run_name=run_name, tags=all_tags, log_system_metrics=True
         )
         self.run_id = run.info.run_id
-        mlflow.log_params({k: _param(v) for k, v in params.items()})
+        mlflow.log_params({k: param_text(v) for k, v in params.items()})
         mlflow.log_text(config_yaml, "config.yaml")
         return self.run_id
+
+    def complete(self, tags: Mapping[str, str], params: Mapping[str, Any], config_yaml: str) -> None:
+        """What ``start`` logs on creation, logged where a run adopted on resume lacks it (its creator was
+        killed between the run's creation and its params or config.yaml)."""
+        run = self.client.get_run(self.run_id)
+        missing = {k: param_text(v) for k, v in params.items() if k not in run.data.params}
+        if missing:
+            self.mlflow.log_params(missing)
+        absent = {k: v for k, v in tags.items() if k not in run.data.tags}
+        if absent:
+            self.mlflow.set_tags(absent)
+        if not any(a.path == "config.yaml" for a in self.client.list_artifacts(self.run_id)):
+            self.mlflow.log_text(config_yaml, "config.yaml")
 
     def create_parent(self, name: str, tags: Mapping[str, str], params: Mapping[str, Any]) -> str:
         """A sweep's parent run, through the client (no active run in this process, so nothing leaks
@@ -486,7 +499,7 @@ class Tracker:
         exp = self._experiment()
         run = self.client.create_run(exp.experiment_id, run_name=name, tags=dict(tags))
         for k, v in params.items():
-            self.client.log_param(run.info.run_id, k, _param(v))
+            self.client.log_param(run.info.run_id, k, param_text(v))
         return run.info.run_id
 
     def _experiment(self):
@@ -617,7 +630,8 @@ def model_requirements() -> list[str]:
     return [f"{name}=={version(name).split('+')[0]}" for name in MODEL_REQUIREMENTS]
 
 
-def _param(v: Any) -> str:
+def param_text(v: Any) -> str:
+    """A value as MLflow stores it as a param (a string, cut at MLflow's limit)."""
     s = str(v)
     return s if len(s) <= 6000 else s[:5997] + "..."
 

@@ -180,7 +180,7 @@ def cmd_resume(args: argparse.Namespace) -> int:
     from workers import commands
 
     summary = commands.resume(args.run_dir, progress=not args.no_progress, tracking_uri=args.tracking_uri,
-                              resource_wait_s=args.wait_for_resources)
+                              resource_wait_s=args.wait_for_resources, allow_code_change=args.allow_code_change)
     _summary(summary)
     return 0
 
@@ -349,6 +349,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-progress", action="store_true")
     r.add_argument("--tracking-uri", default=None,
                    help="the run's store with its password, which run.json leaves out (or set TMCL_TRACKING_PASSWORD)")
+    r.add_argument("--allow-code-change", action="store_true",
+                   help="resume with other code (commit, library versions) than the checkpoint's; the run is then "
+                        "tagged tmcl.resumed_commits with this commit")
     wait(r)
     r.set_defaults(func=cmd_resume)
     return p

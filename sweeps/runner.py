@@ -381,22 +381,60 @@ def _fault_callbacks() -> list:
 
 def check_trusted(path: Path) -> None:
     """Resuming unpickles Tune's state from ``path``: refuse a local sweep directory with anything in it
-    that another user wrote or can write (owned by another user than you or root, or writable by every
-    user), naming it and the fix. Group write is accepted (a umask of 002 gives it): share the group only
-    with whom you trust. A remote storage URI's trust is its bucket's access policy (docs/cluster.md)."""
+    that another user wrote or can write (owned by another user than you or root, or writable by its group
+    or by every user), a symlink's target checked as well as the link, naming it and the fix. A remote
+    storage URI's trust is its bucket's access policy (docs/cluster.md)."""
     import stat
 
     uid = os.getuid()
     for p in (path, *path.rglob("*")):
-        st = p.lstat()
-        if st.st_uid not in (uid, 0):
-            raise ConfigError(f"refusing to resume {path}: {p} belongs to uid {st.st_uid}, not to you (uid {uid}); "
-                              "resuming unpickles the sweep's Tune state, so resume only a directory that only you "
-                              "(or root) wrote")
-        if st.st_mode & stat.S_IWOTH and not stat.S_ISLNK(st.st_mode):
-            raise ConfigError(f"refusing to resume {path}: {p} is writable by every user (mode "
-                              f"{stat.filemode(st.st_mode)}); resuming unpickles the sweep's Tune state. If you trust "
-                              f"what is there: chmod -R o-w {path}")
+        for where, st in ((p, p.lstat()), *(((p.resolve(), p.stat()),) if p.is_symlink() else ())):
+            if st.st_uid not in (uid, 0):
+                raise ConfigError(f"refusing to resume {path}: {where} belongs to uid {st.st_uid}, not to you (uid "
+                                  f"{uid}); resuming unpickles the sweep's Tune state, so resume only a directory that "
+                                  "only you (or root) wrote")
+            if st.st_mode & (stat.S_IWOTH | stat.S_IWGRP) and not stat.S_ISLNK(st.st_mode):
+                who = "every user" if st.st_mode & stat.S_IWOTH else "its group"
+                raise ConfigError(f"refusing to resume {path}: {where} is writable by {who} (mode "
+                                  f"{stat.filemode(st.st_mode)}); resuming unpickles the sweep's Tune state. If you "
+                                  f"trust what is there: chmod -R go-w {path}")
+
+
+# Tune's files that Tuner.restore unpickles or reads trial states from (the trials' own checkpoints are
+# loaded as tensors, weights_only)
+TUNE_STATE = ("tuner.pkl", "experiment_state-*.json", "basic-variant-state-*.json")
+
+
+def state_digest(path: str) -> str | None:
+    """A SHA-256 over Tune's state files of a local sweep directory (None for a URI): recorded in the sweep's
+    state file when its driver ends, and compared just before a resume restores that state."""
+    if "://" in path:
+        return None
+    import hashlib
+
+    h = hashlib.sha256()
+    for pattern in TUNE_STATE:
+        for f in sorted(Path(path).glob(pattern)):
+            h.update(f.name.encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def check_state_unchanged(path: str, meta: dict[str, Any]) -> None:
+    """Just before ``Tuner.restore``: the directory still trusted, and Tune's state what the sweep's driver
+    left (``state_sha256``); a sweep whose driver was killed recorded none, and is restored on the
+    ownership check alone (said in one line)."""
+    if "://" in path:
+        return
+    check_trusted(Path(path))
+    recorded = meta.get("state_sha256")
+    if recorded is None:
+        print(f"[tmcl] {path}: its driver did not end (no digest of Tune's state recorded); resuming on the "
+              "directory's ownership and modes alone", flush=True)
+        return
+    if state_digest(path) != recorded:
+        raise ConfigError(f"refusing to resume {path}: Tune's state files ({', '.join(TUNE_STATE)}) changed since the "
+                          "sweep's driver ended; resuming unpickles them, so restore what it left or start the sweep "
+                          "again")
 
 
 def resume_sweep(path: str | os.PathLike, max_failures: int = 2, tracking_uri: str | None = None,
@@ -450,6 +488,7 @@ def _resume_owned(path: str, meta: dict[str, Any], max_failures: int, tracking_u
         tracker = Tracker(writer, meta["experiment"])
         tracker.client.update_run(meta["parent_run_id"], "RUNNING")  # an interrupted sweep's parent was KILLED
         try:
+            check_state_unchanged(path, meta)
             tuner = tune.Tuner.restore(path, trainable=_trainable(trials, tracking, group), resume_errored=True)
         except KeyboardInterrupt:  # Ctrl-C before Tune runs: no trial started again
             import signal
@@ -458,6 +497,13 @@ def _resume_owned(path: str, meta: dict[str, Any], max_failures: int, tracking_u
         return _finish(tuner, path, meta, tracker, trials)
 
 
+
+
+def _record_state(path: str, meta: dict[str, Any]) -> None:
+    """The digest of Tune's state as the sweep's driver leaves it, in the sweep's state file."""
+    digest = state_digest(path)
+    if digest is not None:
+        write_state(path, {**meta, "tracking_uri": without_password(meta["tracking_uri"]), "state_sha256": digest})
 
 
 def _end_interrupted(tracker: Tracker, meta: dict[str, Any], path: str, signum: int) -> None:
@@ -517,6 +563,7 @@ def _finish(tuner, path: str, meta: dict[str, Any], tracker: Tracker, trials: li
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         remove_trial_dirs(meta["parent_run_id"])
+        _record_state(path, meta)
     try:
         if interrupted:
             _end_interrupted(tracker, meta, path, received[0] if received else signal.SIGINT)

@@ -63,6 +63,13 @@ def _world_writable_sweep(d: Path) -> None:
     (d / "sweep" / "tuner.pkl").chmod(0o666)
 
 
+def _group_writable_link_target(d: Path) -> None:
+    (d / "sweep").mkdir()
+    (d / "elsewhere.pkl").write_text("x")
+    (d / "elsewhere.pkl").chmod(0o664)
+    (d / "sweep" / "tuner.pkl").symlink_to(d / "elsewhere.pkl")
+
+
 # (what, the command's arguments, environment, setup, the message it must print)
 CASES = [
     # configuration values
@@ -227,6 +234,8 @@ CASES = [
      "is not a sweep directory that can be resumed"),
     ("resume of a sweep others can write", ["sweep", "--resume", "sweep"], {}, _world_writable_sweep,
      "tuner.pkl is writable by every user"),
+    ("resume of a sweep linked to a file its group can write", ["sweep", "--resume", "sweep"], {},
+     _group_writable_link_target, "elsewhere.pkl is writable by its group (mode -rw-rw-r--)"),
 ]
 
 

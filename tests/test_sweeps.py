@@ -50,7 +50,7 @@ def test_registered_sweeps_are_the_papers():
 
 
 def test_resume_refuses_a_sweep_directory_others_could_have_written(tmp_path):
-    """Resuming unpickles Tune's state: a file there writable by every user, or (as root can arrange) owned by
+    """Resuming unpickles Tune's state: a file there writable by its group or every user, or (as root can arrange) owned by
     another user, is refused with the file and the fix; a directory only its owner wrote is accepted.
     (The command-level refusal: tests/test_bad_inputs.py.)"""
     from sweeps.runner import check_trusted
@@ -60,7 +60,10 @@ def test_resume_refuses_a_sweep_directory_others_could_have_written(tmp_path):
     planted = sweep / "trial" / "tuner.pkl"
     planted.write_bytes(b"not read")
     planted.chmod(0o666)
-    with pytest.raises(ConfigError, match=f"{re.escape(str(planted))} is writable by every user.*chmod -R o-w"):
+    with pytest.raises(ConfigError, match=f"{re.escape(str(planted))} is writable by every user.*chmod -R go-w"):
+        check_trusted(sweep)
+    planted.chmod(0o664)  # its group can write it: refused too
+    with pytest.raises(ConfigError, match=f"{re.escape(str(planted))} is writable by its group"):
         check_trusted(sweep)
     planted.chmod(0o644)
     check_trusted(sweep)
@@ -289,3 +292,21 @@ def test_a_sweep_has_one_driver_its_resume_is_refused_while_it_runs(tmp_path):
         holder.kill()
         holder.wait(timeout=60)
     assert code == 2 and f"sweep in use by PID {holder.pid}: " in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_a_resume_refuses_tune_state_changed_since_its_driver_ended(tmp_path, capsys):
+    """The sweep's driver records a digest of Tune's state files as it ends; just before the restore the
+    resume compares it: a changed tuner.pkl is refused, a sweep whose driver was killed (no digest) goes on
+    the ownership check alone and says so."""
+    from sweeps.runner import check_state_unchanged, state_digest
+    from tmcl.config import ConfigError
+
+    (tmp_path / "tuner.pkl").write_bytes(b"the state the driver left")
+    (tmp_path / "experiment_state-2026-12-23_10-00-00.json").write_text("{}")
+    meta = {"state_sha256": state_digest(str(tmp_path))}
+    check_state_unchanged(str(tmp_path), meta)
+    (tmp_path / "tuner.pkl").write_bytes(b"a state someone put there")
+    with pytest.raises(ConfigError, match="Tune's state files .* changed since the sweep's driver ended"):
+        check_state_unchanged(str(tmp_path), meta)
+    check_state_unchanged(str(tmp_path), {})  # no digest recorded: said, not refused
+    assert "its driver did not end" in capsys.readouterr().out

@@ -70,9 +70,10 @@ def resumed(cwd: Path, env: dict) -> str:
     return out.stdout
 
 
-def assert_same_run(ref: Path, cut: Path) -> None:
+def assert_same_run(ref: Path, cut: Path, store: Path | None = None) -> None:
     """The interrupted run ended as the reference did: the same transitions, history and metrics (each
-    logged exactly once per step), every iteration's artifacts, FINISHED, and no temp files."""
+    logged exactly once per step), every iteration's artifacts, FINISHED, and no temp files. ``store``: the
+    folder of the interrupted run's mlflow.db (default: ``cut``)."""
     a = torch.load(ref / "run" / "checkpoints" / "final.pt", weights_only=True)
     b = torch.load(cut / "run" / "checkpoints" / "final.pt", weights_only=True)
     for k, v in a["learner"]["store"].items():
@@ -84,7 +85,7 @@ def assert_same_run(ref: Path, cut: Path) -> None:
         assert {k: v for k, v in rb.items() if of_fit(k)} == \
                pytest.approx({k: v for k, v in ra.items() if of_fit(k)}, rel=FIT_REL, nan_ok=True)
     ca, run_a = only_run(ref)
-    cb, run_b = only_run(cut)
+    cb, run_b = only_run(store or cut)
     assert run_b.info.status == "FINISHED"
     keys = {k for k in run_a.data.metrics if not k.startswith("system/")}
     assert {k for k in run_b.data.metrics if not k.startswith("system/")} == keys
@@ -432,6 +433,69 @@ def test_a_full_disk_stops_the_run_with_its_path_and_resume_ends_it_as_the_unint
         assert_same_run(reference, tmp_path)
     finally:
         subprocess.run(["umount", "-l", str(run)], capture_output=True)
+
+
+@pytest.mark.slow  # a run, then its resume: ~1 minute
+def test_a_store_locked_by_another_process_stops_the_run_and_resume_completes_it(tmp_path, reference, ray_cluster):
+    """Another process holds the run's SQLite store (an exclusive transaction) as the run is about to log
+    iteration 1: past SQLite's wait the run stops with one line naming the store and the resume, exit 2, no
+    traceback, its MLflow run RUNNING; once the store is let go, `tmcl resume` ends the run as the
+    uninterrupted one."""
+    import sqlite3
+    import time
+
+    flag = tmp_path / "paused"
+    proc = start("train", *RUN, cwd=tmp_path,
+                 env={**ray_cluster, faults.ENV: "after_checkpoint:1:pause", faults.PAUSE_ENV: str(flag)})
+    holder = None
+    try:
+        deadline = time.monotonic() + 300
+        while not flag.exists():
+            assert proc.poll() is None and time.monotonic() < deadline, proc.stdout.read()[-3000:]
+            time.sleep(0.1)
+        holder = sqlite3.connect(tmp_path / "mlflow.db", timeout=30, isolation_level=None)
+        holder.execute("BEGIN EXCLUSIVE")  # every writer now waits, then gives up
+        flag.unlink()
+        out, _ = proc.communicate(timeout=300)
+    finally:
+        if holder is not None:
+            holder.execute("ROLLBACK")
+            holder.close()
+        end_session(proc.pid)
+    assert proc.returncode == 2, out[-3000:]
+    assert "stayed locked by another process past SQLite's wait" in out and "`tmcl resume run` completes it" in out
+    assert "Traceback" not in out, out[-3000:]
+    _, run = only_run(tmp_path)
+    assert run.info.status == "RUNNING"
+    resumed(tmp_path, ray_cluster)
+    assert_same_run(reference, tmp_path)
+
+
+@pytest.mark.slow  # a run, then its resume: ~1 minute
+def test_a_full_disk_under_the_store_stops_the_run_and_resume_completes_it(tmp_path, reference, ray_cluster):
+    """The run's SQLite store on a small tmpfs, filled to the last byte after iteration 1's fit: the next
+    write of the store fails; the run stops with one line, exit 2, its checkpoints intact; once space is
+    free, `tmcl resume` ends the run as the uninterrupted one."""
+    import subprocess
+
+    store = tmp_path / "store"
+    store.mkdir()
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64m", "tmpfs", str(store)], capture_output=True,
+                             text=True)
+    if mounted.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here (needs root): {mounted.stderr.strip()}")
+    try:
+        filler = store / "filler"
+        out = tmcl("train", *RUN, "--tracking-uri", f"sqlite:///{store / 'mlflow.db'}", cwd=tmp_path, timeout=300,
+                   env={**ray_cluster, faults.ENV: "after_fit:1:fill", faults.FILL_ENV: str(filler)})
+        assert out.returncode == 2, (out.stdout + out.stderr)[-3000:]
+        assert "no space left for the MLflow store" in out.stderr and "Traceback" not in out.stderr, out.stderr[-3000:]
+        assert len(out.stderr.strip().splitlines()) == 1, out.stderr
+        filler.unlink()  # space again
+        resumed(tmp_path, ray_cluster)
+        assert_same_run(reference, tmp_path, store=store)
+    finally:
+        subprocess.run(["umount", "-l", str(store)], capture_output=True)
 
 
 class Server:

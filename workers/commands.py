@@ -20,7 +20,7 @@ from .driver import Experiment, Summary
 from .errors import TrackingError
 from .pool import actor_start_timeout
 from .ray_session import init_ray
-from .tracking import Tracker, outage_error, unreachable
+from .tracking import Tracker, outage_error, store_fault, store_fault_error, unreachable
 
 
 def default_run_dir(cfg: ExperimentConfig) -> Path:
@@ -438,6 +438,10 @@ def _drive(cfg, run_dir, tracker, state, progress, resources, reopened: bool = F
             tracker.detach()
             faults.hit("after_outage", 0)
             raise outage_error(tracker.uri, run_dir, f"tmcl resume {run_dir}") from None
+        fault = store_fault(e)
+        if fault is not None:  # the store itself failed (locked, full): nothing can be marked; it is resumed
+            tracker.detach()
+            raise store_fault_error(fault, tracker.uri, run_dir, f"tmcl resume {run_dir}") from None
         tracker.end("FAILED")
         raise
     finally:

@@ -28,11 +28,14 @@ def quiet() -> bool:
 
 
 def quiet_mlflow() -> None:
-    """MLflow's INFO lines (system metrics monitor, run URLs) only with ``tmcl --verbose``."""
+    """MLflow's INFO lines (system metrics monitor, run URLs) only with ``tmcl --verbose``; so is the
+    traceback its SQLAlchemy store logs for a database error it then raises (a locked or full SQLite
+    store), which the command reports in one line (``store_fault``)."""
     if quiet():
         import logging
 
         logging.getLogger("mlflow").setLevel(logging.WARNING)
+        logging.getLogger("mlflow.store.db.utils").setLevel(logging.CRITICAL)
 
 
 
@@ -210,6 +213,40 @@ def unreachable(e: BaseException | None) -> bool:
             return True
         e = e.__cause__ or e.__context__
     return False
+
+
+def store_fault(e: BaseException | None) -> str | None:
+    """What went wrong with a local store under a run, found through the exception's chain: "locked" (SQLite:
+    another process held the database past the wait), "full" (no space for the database or the artifacts),
+    "io" (a disk I/O error); None for anything else."""
+    import errno
+
+    seen: set[int] = set()
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        text = str(e).lower()
+        if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT):
+            return "full"
+        if type(e).__name__ == "OperationalError" or "sqlite" in type(e).__module__:
+            if "database is locked" in text:
+                return "locked"
+            if "database or disk is full" in text:
+                return "full"
+            if "disk i/o error" in text:
+                return "io"
+        e = e.__cause__ or e.__context__
+    return None
+
+
+def store_fault_error(kind: str, uri: str, run_dir, resume: str) -> TrackingError:
+    """The one line a run that its store failed under stops with: the cause, what is kept, how to go on."""
+    why = {"locked": (f"the MLflow store {masked(uri)} stayed locked by another process past SQLite's wait",
+                      "the other process lets go of it (or, for runs at once, serve the store with `mlflow server`)"),
+           "full": (f"no space left for the MLflow store {masked(uri)} (its database or artifacts)",
+                    "space is free there again"),
+           "io": (f"a disk I/O error under the MLflow store {masked(uri)}", "the disk is sound again")}[kind]
+    return TrackingError(f"{why[0]}; the run stopped, its last checkpoint in {run_dir} and the MLflow run RUNNING: "
+                         f"once {why[1]}, `{resume}` completes it")
 
 
 def outage_error(uri: str, run_dir, resume: str, what: str = "run") -> TrackingError:

@@ -24,7 +24,8 @@ def test_the_password_is_left_out_and_put_back(monkeypatch):
     for name in ("TMCL_TRACKING_PASSWORD", "PGPASSWORD", "MLFLOW_TRACKING_PASSWORD"):
         monkeypatch.delenv(name, raising=False)
     stored = without_password(uri)
-    with pytest.raises(TrackingError, match="needs its password.*set TMCL_TRACKING_PASSWORD or PGPASSWORD"):
+    with pytest.raises(TrackingError, match="needs its password.*set TMCL_TRACKING_PASSWORD_FILE to a file holding it "
+                                            r"\(or TMCL_TRACKING_PASSWORD or PGPASSWORD\)"):
         with_password(stored, True)
     monkeypatch.setenv("PGPASSWORD", "p@ss")
     assert with_password(stored, True) == uri
@@ -206,3 +207,28 @@ def test_no_password_in_a_runs_output_or_its_report(tmp_path, server, monkeypatc
     html = (tmp_path / "rep" / "report.html").read_text()
     assert "s3cretPW" not in html + rep.stdout + rep.stderr
     assert f"http://127.0.0.1:{server}/#/experiments/" in html  # the run's link, to the bare server
+
+
+def test_a_password_from_a_file_reaches_no_uri_argv_or_file(tmp_path, monkeypatch):
+    """TMCL_TRACKING_PASSWORD_FILE: a URI that names a user and no password takes it from the file (in memory);
+    a resume takes it too; a file others can read, or an empty one, is refused."""
+    from workers.tracking import resolve_uri
+
+    secret = tmp_path / "pw"
+    secret.write_text("fr0m-a-f1le\n")
+    secret.chmod(0o600)
+    for name in ("TMCL_TRACKING_PASSWORD", "PGPASSWORD"):
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setenv("TMCL_TRACKING_PASSWORD_FILE", str(secret))
+    assert resolve_uri("postgresql://alice@db.example/mlflow") == "postgresql://alice:fr0m-a-f1le@db.example/mlflow"
+    assert resolve_uri("postgresql://alice:given@db.example/mlflow").endswith(":given@db.example/mlflow")
+    assert resolve_uri("sqlite:////tmp/m.db") == "sqlite:////tmp/m.db"
+    assert with_password("postgresql://alice@db.example/mlflow", True) == \
+        "postgresql://alice:fr0m-a-f1le@db.example/mlflow"
+    secret.chmod(0o644)
+    with pytest.raises(TrackingError, match="others can read it .*chmod 600"):
+        resolve_uri("postgresql://alice@db.example/mlflow")
+    secret.chmod(0o600)
+    secret.write_text("\n")
+    with pytest.raises(TrackingError, match="its first line is empty"):
+        resolve_uri("postgresql://alice@db.example/mlflow")

@@ -47,6 +47,7 @@ def resolve_uri(uri: str | None) -> str:
     where = "--tracking-uri" if uri else "MLFLOW_TRACKING_URI"
     uri = uri or os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_URI
     check_uri(uri, where)
+    uri = with_password_file(uri)
     if uri.startswith("sqlite:///") and not uri.startswith("sqlite:////"):
         uri = "sqlite:///" + str(Path(uri[len("sqlite:///") :]).resolve())
     return uri
@@ -142,6 +143,46 @@ PASSWORD_ENV = {"http": "MLFLOW_TRACKING_PASSWORD", "https": "MLFLOW_TRACKING_PA
 ANY_PASSWORD_ENV = "TMCL_TRACKING_PASSWORD"
 
 
+PASSWORD_FILE_ENV = "TMCL_TRACKING_PASSWORD_FILE"
+
+
+def password_from_file() -> str | None:
+    """The tracking password in the file ``TMCL_TRACKING_PASSWORD_FILE`` names (its first line), or None
+    where it is unset. The recommended way to give one: it is in no argv, no shell history and no URI. A file
+    that cannot be read, or that its group or other users can read, is refused."""
+    import stat
+
+    name = os.environ.get(PASSWORD_FILE_ENV)
+    if not name:
+        return None
+    try:
+        st = os.stat(name)
+        with open(name) as f:
+            password = f.readline().rstrip("\r\n")
+    except OSError as e:
+        raise TrackingError(f"{PASSWORD_FILE_ENV}={name}: cannot read it ({e.strerror or e})") from None
+    if st.st_mode & (stat.S_IRGRP | stat.S_IROTH):
+        raise TrackingError(f"{PASSWORD_FILE_ENV}={name}: others can read it (mode {stat.filemode(st.st_mode)}); "
+                            f"chmod 600 {name}")
+    if not password:
+        raise TrackingError(f"{PASSWORD_FILE_ENV}={name}: its first line is empty")
+    return password
+
+
+def with_password_file(uri: str) -> str:
+    """``uri`` with the password of ``TMCL_TRACKING_PASSWORD_FILE`` put into its user info, in memory only,
+    where it names a user and no password (``http://alice@host``, ``postgresql://alice@db/mlflow``); an
+    HTTP(S) URI's goes on to MLflow's credential variables (``mlflow_uri``), never to a file or a message."""
+    if PASSWORD_FILE_ENV not in os.environ:
+        return uri
+    parts = urllib.parse.urlsplit(uri)
+    if parts.username is None or parts.password is not None:
+        return uri
+    password = password_from_file()
+    host = parts.netloc.rpartition("@")[2]
+    return uri.replace(parts.netloc, f"{parts.username}:{urllib.parse.quote(password, safe='')}@{host}", 1)
+
+
 def with_password(stored: str, needed: bool, given: str | None = None) -> str:
     """The URI to use for a store written to a file as ``stored`` (``without_password``); ``needed``: it had
     a password. ``given`` (``--tracking-uri`` on resume) must name the same store and is used as is; else
@@ -157,10 +198,11 @@ def with_password(stored: str, needed: bool, given: str | None = None) -> str:
         return stored
     scheme = stored.split("://", 1)[0].split("+", 1)[0].lower()
     names = [ANY_PASSWORD_ENV, *([PASSWORD_ENV[scheme]] if scheme in PASSWORD_ENV else [])]
-    password = next((os.environ[n] for n in names if os.environ.get(n)), None)
+    password = password_from_file() or next((os.environ[n] for n in names if os.environ.get(n)), None)
     if password is None:
         raise TrackingError(f"the tracking store {stored} needs its password, which the platform does not write "
-                            f"to files: set {' or '.join(names)}, or pass --tracking-uri with the whole URI")
+                            f"to files: set {PASSWORD_FILE_ENV} to a file holding it (or {' or '.join(names)}), or "
+                            "pass --tracking-uri with the whole URI")
     parts = urllib.parse.urlsplit(stored)
     user, _, host = parts.netloc.rpartition("@")
     return urllib.parse.urlunsplit(parts._replace(netloc=f"{user}:{urllib.parse.quote(password, safe='')}@{host}"))

@@ -36,7 +36,8 @@ def ray_cluster():
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
     env.pop("RAY_ADDRESS", None)
     try:
-        ray_start(["--head", "--node-ip-address", "127.0.0.1", *flags(ports), "--include-dashboard=false",
+        # no GPUs on any machine (Ray would count a GPU machine's): the tests of a cluster without them
+        ray_start(["--head", "--node-ip-address", "127.0.0.1", *flags(ports), "--num-gpus", "0", "--include-dashboard=false",
                    "--disable-usage-stats", f"--temp-dir={tmp}"], env)
         # no node ever joins it: a refusal is immediate, not after the wait for joining nodes a command
         # on a joined cluster makes by default (workers/resources.py, ready_cluster)

@@ -103,8 +103,8 @@ def test_a_checkpoint_state_restores_into_a_new_learner_and_fits_the_same():
     assert a.fit(1)["losses"] == b.fit(1)["losses"]
 
 
-def test_device_resolution_without_a_gpu():
-    assert torch.cuda.is_available() is False  # this suite runs on CPU-only machines
+def test_device_resolution_without_a_gpu(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)  # as torch sees a CPU-only machine
     assert resolve_device("auto", None).type == "cpu"
     assert resolve_device("auto", True).type == "cpu"  # a (logical) GPU share, but torch sees none
     assert resolve_device("cpu", True).type == "cpu"
@@ -220,6 +220,10 @@ def test_logical_gpus_reserved_per_actor_while_computing_on_the_cpu(tmp_path, mo
     # the Tracker's mlflow.set_tracking_uri exports MLFLOW_TRACKING_URI: restored after the test, so that
     # later tests' subprocesses don't inherit this store
     monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    # logical GPUs that torch cannot use, on any machine: two device ids no machine has (a GPU machine's real
+    # one hidden), which Ray then leaves to the actors as they are: a CPU build of torch, as they can tell
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "998,999")
+    monkeypatch.setenv("RAY_EXPERIMENTAL_NOSET_CUDA_VISIBLE_DEVICES", "1")
     ray.init(address="local", num_cpus=2, num_gpus=2, include_dashboard=False)
     try:
         cluster = res.cluster_info()

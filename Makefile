@@ -1,6 +1,8 @@
 # The two commands of the README: `make run` and `make test`. Both set up .venv when needed and skip
-# set-up when nothing changed. torch 2.13.0 comes from pip's default index unless TORCH_INDEX names
-# another: on Linux x86-64 PyPI's wheel is the CUDA build (GPU machines), so on a CPU-only machine use
+# set-up when nothing changed. Every distribution the cluster image installs is installed here at the
+# image's version (docker/constraints.txt): the client's Ray and MLflow are the cluster's. torch 2.13.0
+# comes from pip's default index unless TORCH_INDEX names another: on Linux x86-64 PyPI's wheel is the
+# CUDA build (GPU machines), so on a CPU-only machine use
 #   make setup TORCH_INDEX=https://download.pytorch.org/whl/cpu
 # (where pip is configured with a local CPU wheel, as on this project's CI machines, the default is it).
 PYTHON ?= python3
@@ -18,12 +20,12 @@ export MALLOC_TOP_PAD_ ?= 268435456
 
 setup: $(STAMP)
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml docker/constraints.txt
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q torch==2.13.0 $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
 	@$(PY) -c "import torch; print('torch', torch.__version__, '(CUDA build)' if torch.version.cuda else '(CPU build)')"
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q -c docker/constraints.txt -e '.[dev]'
 	@touch $(STAMP)
 
 # the main job: T-MCL on Pendulum, quick preset (minutes on 2 cores), tracked in ./mlflow.db

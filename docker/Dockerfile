@@ -1,6 +1,7 @@
-# Ray node image for tmcl-platform: head and workers of a Ray cluster, and the MLflow server.
-#   CPU:  docker build -f docker/Dockerfile -t tmcl-platform:cpu .
-#   GPU:  docker build -f docker/Dockerfile --build-arg VARIANT=-gpu -t tmcl-platform:gpu .
+# Ray node image for tmcl-platform: the head (CPU) and the workers (GPU) of a Ray cluster. Built for the
+# nodes' platform whatever the machine that builds it (docs/cluster.md: build on an EC2 instance in the region):
+#   CPU:  docker build --platform linux/amd64 -f docker/Dockerfile -t tmcl-platform:cpu .
+#   GPU:  docker build --platform linux/amd64 -f docker/Dockerfile --build-arg VARIANT=-gpu -t tmcl-platform:gpu .
 # The versions below must match pyproject.toml and the Makefile (tests/test_docker.py checks them); every
 # other Python distribution is pinned by docker/constraints.txt (regenerate it: docker/README.md).
 ARG RAY_VERSION=2.61.0
@@ -46,17 +47,21 @@ COPY --chown=ray:users sweeps ./sweeps
 COPY --chown=ray:users dashboards ./dashboards
 COPY --chown=ray:users docker/mlflow-auth.ini ./docker/mlflow-auth.ini
 # the project and its test extra, the PostgreSQL driver (psycopg 3: SQLAlchemy 2.1 takes it for
-# postgresql:// URIs) for the MLflow server's backend store, MLflow's auth extra (its basic-auth app), every
+# postgresql:// URIs) for the MLflow server's backend store, MLflow's auth extra (its basic-auth app), boto3
+# (Ray's AWS provider on the head; cluster.yaml states every set-up command, so Ray installs none), every
 # version from the constraints; then the build fails unless the image holds the Ray it was named for and a
 # CUDA build of torch exactly when VARIANT=-gpu
-RUN pip install --no-cache-dir -c docker/constraints.txt ".[test]" "psycopg[binary]" "mlflow[auth]" \
+RUN pip install --no-cache-dir -c docker/constraints.txt ".[test]" "psycopg[binary]" "mlflow[auth]" "boto3" \
     && python -c "import os, ray, torch, tmcl, mlflow, mujoco, flask_wtf, psycopg; \
 gpu = os.environ['VARIANT'] == '-gpu'; \
 assert ray.__version__ == os.environ['RAY_VERSION'], ('ray', ray.__version__); \
 assert torch.__version__.split('+')[0] == os.environ['TORCH_VERSION'], ('torch', torch.__version__); \
 assert (torch.version.cuda is not None) == gpu, ('VARIANT=' + os.environ['VARIANT'], 'torch', torch.__version__, 'CUDA', torch.version.cuda)"
 
+# the NVIDIA container runtime exposes what these name: CUDA (compute, utility) and the EGL that MuJoCo
+# renders the episode videos with (graphics)
 ENV MUJOCO_GL=egl \
+    NVIDIA_DRIVER_CAPABILITIES=compute,utility,graphics \
     MALLOC_MMAP_THRESHOLD_=33554432 \
     MALLOC_TRIM_THRESHOLD_=4294967296 \
     MALLOC_TOP_PAD_=268435456

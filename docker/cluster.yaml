@@ -1,9 +1,11 @@
-# A Ray cluster on AWS for a paper reproduction: a CPU head and two GPU workers kept up for the sweep.
-# docs/cluster.md walks through it from zero. Edit the places marked EDIT (each value starting with
-# REPLACE_ME must go), then check the file before `ray up`:
-#   python -m workers.cluster_file docker/cluster.yaml        # refuses what is left to edit
+# A Ray cluster on AWS for a paper reproduction: a CPU head that also serves the MLflow tracking server,
+# two GPU workers kept up for the sweep, and spot GPU workers the autoscaler adds on demand.
+# docs/cluster.md walks through it from zero. `docker/aws/setup.sh` creates what this file names (the
+# security group, the database, the secrets, the roles, the registry) and prints the values to put at the
+# places marked EDIT (each value starting with REPLACE_ME must go). Then check the file before `ray up`:
+#   python -m sweeps.cluster_file docker/cluster.yaml        # refuses what is left to edit, and a mismatch
 #   ray up docker/cluster.yaml
-# The client needs boto3 for Ray's AWS provider: pip install -e '.[aws]'.
+# The client needs boto3 for Ray's AWS provider (`make setup` installs it, at the image's version).
 cluster_name: tmcl
 # at most this many workers in all; the GPU workers below are kept up from `ray up` to `ray down`
 max_workers: 4
@@ -12,16 +14,20 @@ idle_timeout_minutes: 10
 
 provider:
   type: aws
-  region: us-west-2  # EDIT: your region (the AMI below is per region)
+  # EDIT: your region, written here only (the nodes read theirs from the instance metadata; the checker
+  # refuses a registry or an AMI of another region)
+  region: us-west-2
   cache_stopped_nodes: false
 
 auth:
   ssh_user: ubuntu
 
 docker:
-  # EDIT: the GPU image of this checkout (docker/Dockerfile, VARIANT=-gpu), pushed to your registry, by
-  # tag or digest, e.g. 123456789012.dkr.ecr.us-west-2.amazonaws.com/tmcl-platform:0.1.0-gpu
-  image: REPLACE_ME_REGISTRY/tmcl-platform:0.1.0-gpu
+  # EDIT: the images of this checkout (docker/Dockerfile) in your registry, by tag or digest: the CPU one
+  # for the head (no trial runs there), the GPU one (VARIANT=-gpu) for the workers, e.g.
+  # 123456789012.dkr.ecr.us-west-2.amazonaws.com/tmcl-platform:0.1.0-cpu
+  head_image: REPLACE_ME_REGISTRY/tmcl-platform:0.1.0-cpu
+  worker_image: REPLACE_ME_REGISTRY/tmcl-platform:0.1.0-gpu
   container_name: tmcl
   pull_before_run: true
   run_options:
@@ -30,16 +36,24 @@ docker:
   # Ray sizes /dev/shm for its object store from each host's memory, and starts the container with the
   # NVIDIA runtime where the host has it (the AMI below does)
 
-# a private registry: each node logs in before pulling (the instance profiles below may read ECR).
-# EDIT: the registry host (drop this for a public image)
+# Every set-up command is stated (none for the container: the images hold everything, pinned), so that
+# Ray adds none of its defaults (an unpinned boto3 on the head, a nightly Ray where `ray` is missing).
+# On each host, before its container starts: log in to the registry, in the node's own region (from the
+# instance metadata, IMDSv2). EDIT: the registry host
 initialization_commands:
   - >-
-    aws ecr get-login-password --region us-west-2 |
+    TOKEN=$(curl -sfX PUT http://169.254.169.254/latest/api/token -H "X-aws-ec2-metadata-token-ttl-seconds: 300")
+    && REGION=$(curl -sf -H "X-aws-ec2-metadata-token: $TOKEN" http://169.254.169.254/latest/meta-data/placement/region)
+    && aws ecr get-login-password --region "$REGION" |
     docker login --username AWS --password-stdin REPLACE_ME_REGISTRY
+setup_commands: []
+head_setup_commands: []
+worker_setup_commands: []
 
 available_node_types:
   head:
-    # the head runs the job's driver and the sweep's orchestration, no trial: CPU 0 keeps trials off it
+    # the head runs the job's driver, the sweep's orchestration and the tracking server, no trial: CPU 0
+    # keeps trials off it
     resources: {"CPU": 0}
     node_config:
       InstanceType: m6i.xlarge
@@ -50,6 +64,24 @@ available_node_types:
       # EDIT: your account id
       IamInstanceProfile:
         Arn: arn:aws:iam::REPLACE_ME_ACCOUNT_ID:instance-profile/tmcl-head
+      # EDIT: the group setup.sh made (SSH from your address only, the nodes to each other, nothing else)
+      SecurityGroupIds: [REPLACE_ME_SECURITY_GROUP]
+      # IMDSv2 only (a session token for every metadata read); 2 hops: the containers reach it too
+      MetadataOptions: {HttpTokens: required, HttpEndpoint: enabled, HttpPutResponseHopLimit: 2}
+      BlockDeviceMappings:
+        - DeviceName: /dev/sda1
+          Ebs: {VolumeSize: 60, VolumeType: gp3}
+      # the tracking server, started once at the head's first boot, beside Ray's container: MLflow's own
+      # slim image (docker/mlflow.Dockerfile) over the database and the bucket setup.sh made, its secrets
+      # read from SSM Parameter Store with the head's role (docs/cluster.md, "The tracking server")
+      # EDIT: the bucket (setup.sh put docker/aws/start-mlflow.sh there)
+      UserData: |
+        #!/bin/bash
+        set -euo pipefail
+        exec > /var/log/tmcl-mlflow.log 2>&1
+        install -d -m 700 /opt/tmcl
+        aws s3 cp s3://REPLACE_ME_BUCKET/setup/start-mlflow.sh /opt/tmcl/start-mlflow.sh
+        bash /opt/tmcl/start-mlflow.sh
   gpu-worker:
     # one trial per node: its learner and rollout workers share the GPU (run.learner_gpus / run.worker_gpus).
     # min_workers: the nodes start with the cluster and stay up, so a submitted sweep finds them (it also
@@ -63,9 +95,30 @@ available_node_types:
       # trials write their checkpoints to the bucket (--storage-path s3://...) from here
       IamInstanceProfile:
         Arn: arn:aws:iam::REPLACE_ME_ACCOUNT_ID:instance-profile/tmcl-worker  # EDIT: your account id
+      SecurityGroupIds: [REPLACE_ME_SECURITY_GROUP]  # EDIT: the same group as the head
+      MetadataOptions: {HttpTokens: required, HttpEndpoint: enabled, HttpPutResponseHopLimit: 2}
       BlockDeviceMappings:
         - DeviceName: /dev/sda1
           Ebs: {VolumeSize: 100, VolumeType: gp3}  # the GPU image is ~10 GB; Ray's logs and spill
+  gpu-spot:
+    # the same node at the spot price (about a third of on-demand): none kept up, added by the autoscaler
+    # when the sweep asks for more trials at once than the kept-up workers hold. AWS may reclaim one at
+    # two minutes' notice: its trial is retried from its last checkpoint (tmcl sweep's max_failures), on
+    # another node; docs/cluster.md, "Spot nodes and reclaims"
+    min_workers: 0
+    max_workers: 2
+    resources: {"CPU": 4, "GPU": 1}
+    node_config:
+      InstanceType: g5.xlarge
+      ImageId: REPLACE_ME_AMI_ID  # EDIT: the same AMI as the head
+      IamInstanceProfile:
+        Arn: arn:aws:iam::REPLACE_ME_ACCOUNT_ID:instance-profile/tmcl-worker  # EDIT: your account id
+      SecurityGroupIds: [REPLACE_ME_SECURITY_GROUP]  # EDIT: the same group as the head
+      MetadataOptions: {HttpTokens: required, HttpEndpoint: enabled, HttpPutResponseHopLimit: 2}
+      InstanceMarketOptions: {MarketType: spot}
+      BlockDeviceMappings:
+        - DeviceName: /dev/sda1
+          Ebs: {VolumeSize: 100, VolumeType: gp3}
 
 head_node_type: head
 

@@ -17,8 +17,10 @@ from packaging.utils import canonicalize_name
 from packaging.version import Version
 
 PROJECT = "tmcl-platform"
-# what the Dockerfile's pip install names: the project with its test extra, and the MLflow server's extras
-ROOTS = (f"{PROJECT}[test]", "psycopg[binary]", "mlflow[auth]")
+# what the Dockerfile's pip install names: the project with its test extra, the MLflow server's extras, and
+# boto3 (the autoscaler's AWS provider on the head, and S3 artifacts), pinned here so that `ray up` never
+# installs an unpinned one
+ROOTS = (f"{PROJECT}[test]", "psycopg[binary]", "mlflow[auth]", "boto3")
 
 
 def closure(roots=ROOTS) -> dict[str, metadata.Distribution]:

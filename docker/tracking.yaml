@@ -26,10 +26,11 @@ services:
       retries: 10
 
   mlflow:
-    image: tmcl-platform:cpu
+    # the slim MLflow image (no Ray, no torch): docker/mlflow.Dockerfile
+    image: tmcl-mlflow:3.18.2
     build:
       context: ..
-      dockerfile: docker/Dockerfile
+      dockerfile: docker/mlflow.Dockerfile
     restart: unless-stopped
     depends_on:
       postgres:
@@ -41,7 +42,7 @@ services:
     # included (a client of http://10.0.1.5:5000 sends "10.0.1.5:5000"); any other gets 403. It replaces
     # MLflow's default list (localhost and the private IP ranges), so name every way clients reach it.
     environment:
-      MLFLOW_AUTH_CONFIG_PATH: /home/ray/tmcl-platform/docker/mlflow-auth.ini
+      MLFLOW_AUTH_CONFIG_PATH: /opt/mlflow/mlflow-auth.ini
       MLFLOW_SERVER_ALLOWED_HOSTS: ${TMCL_MLFLOW_ALLOWED_HOSTS:?set TMCL_MLFLOW_ALLOWED_HOSTS in the env file (docker/README.md)}
     secrets: [postgres_password, mlflow_admin_password, mlflow_flask_secret]
     entrypoint:

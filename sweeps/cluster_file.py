@@ -95,17 +95,60 @@ def check(path: str | Path, sweep: str = "paper", envs: list[str] | None = None,
         if cfg.get("provider", {}).get("type") == "aws" and image in ("", "latest_dlami"):
             problems.append(f"{path}: available_node_types.{name}.node_config.ImageId is {image or 'unset'}: in "
                             "this Ray version that is an old Ubuntu 18.04 / CUDA 11 image; set a current AMI ID")
+    gpu_types = [w for w in workers if w.gpus]
+    if gpu_types and not any(w.min_workers >= 1 for w in gpu_types):
+        names = ", ".join(f"available_node_types.{w.name}.min_workers" for w in gpu_types)
+        problems.append(f"{path}: {names} is 0: some GPU workers must be kept up (min_workers >= 1) for the sweep "
+                        "to find them (a spot type beside them may keep none)")
+    problems += _versions_and_region(cfg, path)
     for w in workers:
         t = cfg["available_node_types"][w.name]
-        if w.gpus and w.min_workers < 1:
-            problems.append(f"{path}: available_node_types.{w.name}.min_workers is {w.min_workers}: GPU workers must be "
-                            "kept up (min_workers >= 1) for the sweep to find them")
         if cfg.get("provider", {}).get("type") == "aws" and "IamInstanceProfile" not in (t.get("node_config") or {}):
             problems.append(f"{path}: available_node_types.{w.name}.node_config has no IamInstanceProfile: its trials "
                             "could not write an s3:// --storage-path (only the head gets Ray's default role)")
     lines, plan_problems = _plan(head, workers, sweep, envs or ["halfcheetah"], preset, max_concurrent,
                                  list(overrides or []))
     return Report(problems + [f"{path}: {p}" for p in plan_problems], lines)
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def image_ray_version() -> str | None:
+    """The Ray the cluster's image installs (docker/Dockerfile's RAY_VERSION)."""
+    import re
+
+    found = re.search(r"^ARG RAY_VERSION=(\S+)", (ROOT / "docker" / "Dockerfile").read_text(), re.M)
+    return found.group(1) if found else None
+
+
+def _versions_and_region(cfg: dict[str, Any], path: Path) -> list[str]:
+    """The client's Ray is the image's (Ray's client and cluster must match), and the registry the nodes
+    log in to and pull from is of the provider's region (the region is written once, in provider.region)."""
+    import re
+
+    import ray
+
+    problems = []
+    image = image_ray_version()
+    if image and ray.__version__ != image:
+        problems.append(f"{path}: this client has Ray {ray.__version__}, the cluster's image {image}: install the "
+                        "client with `make setup` (docker/constraints.txt pins the image's versions)")
+    region = str((cfg.get("provider") or {}).get("region", ""))
+    docker = cfg.get("docker") or {}
+    texts = [str(docker.get(k, "")) for k in ("image", "head_image", "worker_image")]
+    texts += [str(c) for c in cfg.get("initialization_commands") or []]
+    for text in texts:
+        for host_region in re.findall(r"\.dkr\.ecr\.([a-z0-9-]+)\.amazonaws\.com", text):
+            if region and host_region != region:
+                problems.append(f"{path}: the registry {host_region} is not provider.region {region}: use the "
+                                "registry of the cluster's region (or move the cluster)")
+                return problems
+    for text in cfg.get("initialization_commands") or []:
+        if re.search(r"--region\s+[a-z]{2}-[a-z]+-\d", str(text)):
+            problems.append(f"{path}: initialization_commands name a region: read the node's own from the instance "
+                            "metadata (as the committed file does), so that provider.region is the only one")
+    return problems
 
 
 def _schema(cfg: dict[str, Any], path: Path) -> list[str]:

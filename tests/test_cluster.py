@@ -147,13 +147,39 @@ def test_runtime_env_uploads_the_packages_and_names_the_commit():
     assert out.returncode == 0, out.stderr
     env = json.loads(out.stdout)
     assert "working_dir" not in env  # the packages only: no tests, docs, stores or secrets of the checkout
+    # the CLI too: the entrypoint's `tmcl` imports the submitted tmcl_cli, not the image's
     assert [Path(m).relative_to(ROOT).as_posix() for m in env["py_modules"]] == [
-        "platform/tmcl", "workers", "sweeps", "dashboards"]
+        "platform/tmcl", "platform/tmcl_cli", "workers", "sweeps", "dashboards"]
     assert {".git", ".env", ".env.*", "*.env", "*.pem", "*.key", "mlflow.db", "results"} <= set(env["excludes"])
     head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True)
     if head.returncode == 0:
         assert env["env_vars"]["TMCL_GIT_COMMIT"] == head.stdout.strip()
         assert env["env_vars"]["TMCL_GIT_DIRTY"] in ("true", "false")
+
+
+def test_the_dirty_flag_counts_only_what_the_job_uploads(tmp_path):
+    """A change to a file the job does not upload (bench/RESULTS.md, which `make gpu-check` appends to; a
+    doc) leaves the runs clean; a change in an uploaded package makes them dirty."""
+    import shutil
+
+    from workers import runtime_env
+
+    repo = tmp_path / "repo"
+    for part in ("platform/tmcl", "platform/tmcl_cli", "workers", "sweeps", "dashboards"):
+        (repo / part).mkdir(parents=True)
+        (repo / part / "__init__.py").write_text("")
+    (repo / "bench").mkdir()
+    (repo / "bench" / "RESULTS.md").write_text("results\n")
+    git = lambda *a: subprocess.run(["git", "-C", str(repo), *a], capture_output=True, text=True, check=True)  # noqa: E731
+    git("init", "-q")
+    git("-c", "user.email=t@t", "-c", "user.name=t", "add", ".")
+    git("-c", "user.email=t@t", "-c", "user.name=t", "commit", "-qm", "x")
+    assert runtime_env.runtime_env(repo)["env_vars"]["TMCL_GIT_DIRTY"] == "false"
+    (repo / "bench" / "RESULTS.md").write_text("results\nmore\n")
+    assert runtime_env.runtime_env(repo)["env_vars"]["TMCL_GIT_DIRTY"] == "false"
+    (repo / "workers" / "__init__.py").write_text("changed = True\n")
+    assert runtime_env.runtime_env(repo)["env_vars"]["TMCL_GIT_DIRTY"] == "true"
+    shutil.rmtree(repo)
 
 
 @pytest.fixture

@@ -6,6 +6,7 @@ that holds files git does not track."""
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -28,7 +29,8 @@ from runs import start, tmcl
 ROOT = Path(__file__).resolve().parents[1]
 CLUSTER_YAML = ROOT / "docker" / "cluster.yaml"
 FILLED = {"REPLACE_ME_REGISTRY": "123456789012.dkr.ecr.us-west-2.amazonaws.com",
-          "REPLACE_ME_AMI_ID": "ami-0123456789abcdef0", "REPLACE_ME_ACCOUNT_ID": "123456789012"}
+          "REPLACE_ME_AMI_ID": "ami-0123456789abcdef0", "REPLACE_ME_ACCOUNT_ID": "123456789012",
+          "REPLACE_ME_SECURITY_GROUP": "sg-0123456789abcdef0", "REPLACE_ME_BUCKET": "my-tmcl"}
 
 
 def edited(tmp_path: Path, change=None) -> Path:
@@ -47,14 +49,14 @@ def edited(tmp_path: Path, change=None) -> Path:
 def test_the_committed_cluster_file_names_every_place_left_to_edit():
     report = cluster_file.check(CLUSTER_YAML)
     where = sorted(p.split(": ")[1].split(" is still")[0] for p in report.problems)
+    node = [f"available_node_types.{t}.node_config.{k}" for t in ("head", "gpu-worker", "gpu-spot")
+            for k in ("ImageId", "IamInstanceProfile.Arn", "SecurityGroupIds[0]")]
     assert where == sorted([
-        "docker.image", "initialization_commands[0]",
-        "available_node_types.head.node_config.ImageId", "available_node_types.head.node_config.IamInstanceProfile.Arn",
-        "available_node_types.gpu-worker.node_config.ImageId",
-        "available_node_types.gpu-worker.node_config.IamInstanceProfile.Arn"]), report.problems
+        "docker.head_image", "docker.worker_image", "initialization_commands[0]",
+        "available_node_types.head.node_config.UserData", *node]), report.problems
     out = subprocess.run([sys.executable, "-m", "sweeps.cluster_file", str(CLUSTER_YAML)], cwd=ROOT,
                          capture_output=True, text=True, timeout=120)
-    assert out.returncode == 2 and "6 problem(s): fix them before `ray up`" in out.stderr, out.stderr
+    assert out.returncode == 2 and f"{len(where)} problem(s): fix them before `ray up`" in out.stderr, out.stderr
     assert "Traceback" not in out.stderr
 
 
@@ -81,13 +83,16 @@ def test_the_edited_cluster_file_passes_rays_schema_and_holds_the_paper_sweep(tm
 @pytest.mark.parametrize("change, problem", [
     (lambda c: c["available_node_types"]["gpu-worker"]["node_config"].update(ImageId="latest_dlami"),
      "ImageId is latest_dlami"),
-    (lambda c: c["available_node_types"]["gpu-worker"].update(min_workers=0), "GPU workers must be kept up"),
+    (lambda c: c["available_node_types"]["gpu-worker"].update(min_workers=0), "some GPU workers must be kept up"),
+    (lambda c: c["provider"].update(region="eu-west-1"), "the registry us-west-2 is not provider.region eu-west-1"),
+    (lambda c: c.update(initialization_commands=["aws ecr get-login-password --region us-west-2 | docker login x"]),
+     "initialization_commands name a region"),
     (lambda c: c["available_node_types"]["gpu-worker"]["node_config"].pop("IamInstanceProfile"),
      "could not write an s3:// --storage-path"),
     (lambda c: c["available_node_types"]["gpu-worker"].update(resources={"CPU": 1, "GPU": 1}),
      "the sweep is refused"),
     (lambda c: c.update(max_worker=4), "Ray's cluster schema refuses"),
-], ids=["old-ami", "no-kept-gpu-workers", "no-worker-role", "too-small", "schema"])
+], ids=["old-ami", "no-kept-gpu-workers", "other-region", "region-twice", "no-worker-role", "too-small", "schema"])
 def test_a_cluster_file_that_cannot_work_is_refused(tmp_path, change, problem):
     report = cluster_file.check(edited(tmp_path, change))
     assert any(problem in p for p in report.problems), report.problems
@@ -112,7 +117,7 @@ def test_how_long_a_command_waits_for_nodes(monkeypatch):
     assert res.wait_seconds() == 120
     for bad in ("nan", "-1", "inf", "soon"):
         monkeypatch.setenv(res.WAIT_ENV, bad)
-        with pytest.raises(ConfigError, match=f"{res.WAIT_ENV}={bad}: give seconds between 0 and 604800"):
+        with pytest.raises(ConfigError, match=f"{res.WAIT_ENV}='{bad}': give seconds between 0 and 604800"):
             res.wait_seconds()
     with pytest.raises(ConfigError, match="--wait-for-resources -5"):
         res.wait_seconds(-5)
@@ -132,7 +137,7 @@ def test_the_upload_is_the_packages_tracked_files_and_nothing_secret():
 
 def test_untracked_files_in_the_upload_tag_the_run_dirty_and_secrets_stay_behind(tmp_path):
     root = tmp_path / "checkout"
-    for pkg in ("platform/tmcl", "workers", "sweeps", "dashboards"):
+    for pkg in ("platform/tmcl", "platform/tmcl_cli", "workers", "sweeps", "dashboards"):
         (root / pkg).mkdir(parents=True)
         (root / pkg / "__init__.py").write_text("")
     git = ["git", "-C", str(root), "-c", "user.name=t", "-c", "user.email=t@t"]
@@ -203,18 +208,23 @@ def test_a_sweep_on_a_fresh_cluster_waits_for_its_workers_then_runs(tmp_path):
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def test_tracking_credentials_reach_the_job_only_when_asked():
+def test_the_job_gets_where_its_password_is_never_the_password():
+    """Ray's job table shows the runtime environment in plain text to anyone holding the cluster's token: the
+    job gets the name of the SSM parameter (or a file on the nodes) its processes read the password from,
+    and the old flag that copied this shell's password there is refused with what to use instead."""
     env = runtime_env.runtime_env()
     assert not set(runtime_env.CREDENTIALS) & set(env["env_vars"])  # never by default
-    with pytest.raises(ValueError, match="set MLFLOW_TRACKING_PASSWORD first"):
-        runtime_env.with_tracking_credentials(env, {"MLFLOW_TRACKING_USERNAME": "alice"})
-    runtime_env.with_tracking_credentials(env, {"MLFLOW_TRACKING_USERNAME": "alice", "MLFLOW_TRACKING_PASSWORD": "pw"})
-    assert env["env_vars"]["MLFLOW_TRACKING_USERNAME"] == "alice" and env["env_vars"]["MLFLOW_TRACKING_PASSWORD"] == "pw"
+    runtime_env.with_password_reference(env, ssm="/tmcl/mlflow/job-password")
+    assert env["env_vars"]["TMCL_TRACKING_PASSWORD_SSM"] == "/tmcl/mlflow/job-password"
+    clean = {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_TRACKING_")}
+    out = subprocess.run([sys.executable, "-m", "workers.runtime_env", "--tracking-password-ssm", "/tmcl/mlflow/job-password"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120,
+                         env={**clean, "MLFLOW_TRACKING_PASSWORD": "s3cretPW"})
+    assert out.returncode == 0 and "s3cretPW" not in out.stdout, out.stderr
+    assert json.loads(out.stdout)["env_vars"]["TMCL_TRACKING_PASSWORD_SSM"] == "/tmcl/mlflow/job-password"
     out = subprocess.run([sys.executable, "-m", "workers.runtime_env", "--with-tracking-credentials"], cwd=ROOT,
-                         capture_output=True, text=True, timeout=120,
-                         env={k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_TRACKING_")})
-    assert out.returncode == 2 and "set MLFLOW_TRACKING_USERNAME and MLFLOW_TRACKING_PASSWORD first" in out.stderr
-    assert not out.stdout
+                         capture_output=True, text=True, timeout=120, env={**clean, "MLFLOW_TRACKING_PASSWORD": "s3cretPW"})
+    assert out.returncode == 2 and "--tracking-password-ssm" in out.stderr and not out.stdout
 
 
 def test_the_node_roles_are_the_ones_the_cluster_file_names():
@@ -225,7 +235,7 @@ def test_the_node_roles_are_the_ones_the_cluster_file_names():
     cfg = yaml.safe_load(CLUSTER_YAML.read_text())
     profiles = {name: t["node_config"]["IamInstanceProfile"]["Arn"].rsplit("/", 1)[1]
                 for name, t in cfg["available_node_types"].items()}
-    assert profiles == {"head": "tmcl-head", "gpu-worker": "tmcl-worker"}
+    assert profiles == {"head": "tmcl-head", "gpu-worker": "tmcl-worker", "gpu-spot": "tmcl-worker"}
     policies = {r: json.loads((ROOT / "docker" / "aws" / f"{r}-policy.json").read_text()) for r in ("head", "worker")}
     json.loads((ROOT / "docker" / "aws" / "trust.json").read_text())
 

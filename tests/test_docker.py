@@ -182,6 +182,24 @@ def test_dockerfile_passes_hadolint():
     assert out.returncode == 0, out.stdout + out.stderr
 
 
+def test_the_tracking_servers_slim_image_passes_hadolint_and_installs_pinned():
+    """docker/mlflow.Dockerfile: MLflow's server alone (no Ray, no torch), every version from the constraints,
+    MLflow's the tested one; the compose file's tracking server and the cloud head run it."""
+    out = subprocess.run([tool("hadolint"), "--no-color", "docker/mlflow.Dockerfile"], cwd=ROOT, capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 0, out.stdout + out.stderr
+    text = (DOCKER / "mlflow.Dockerfile").read_text()
+    installs = re.findall(r"pip install [^\n]*", text)
+    assert installs and all("-c constraints.txt" in i for i in installs)
+    assert "ray" not in " ".join(installs) and "torch" not in " ".join(installs)
+    assert re.search(r"^FROM python:3\.11-slim$", text, re.M)
+    copied = {c for line in re.findall(r"^COPY (.+) \S+$", text, re.M) for c in line.split()}
+    ignore = (ROOT / ".dockerignore").read_text().split()
+    assert all(f"!{c}" in ignore for c in copied), copied  # the build context sends what it copies
+    version = constraints()["mlflow"]
+    assert f"tmcl-mlflow:{version}" in (DOCKER / "tracking.yaml").read_text()
+
+
 def test_stage_declares_the_args_it_uses():
     # an ARG set before FROM is visible to FROM only (Dockerfile reference, "Understand how ARG and FROM
     # interact"): a RUN using it must declare it again inside the stage
@@ -252,7 +270,7 @@ def test_compose_has_the_cluster_services(local):
     assert "--artifacts-destination /mlflow/artifacts" in server
     for name in ("mlflow", "ray-head", "ray-worker"):
         assert "/mlflow/artifacts" in {v["target"] for v in services[name]["volumes"] if v["source"] == "mlflow-artifacts"}
-        assert services[name]["image"] == "tmcl-platform:cpu"
+        assert services[name]["image"] == ("tmcl-platform:cpu" if name != "mlflow" else f"tmcl-mlflow:{constraints()['mlflow']}")
     assert "--head" in ray_start(services["ray-head"])
     assert option(ray_start(services["ray-worker"]), "--address") == "ray-head:6379"
     gpu = services["ray-gpu-worker"]

@@ -12,7 +12,6 @@ those files). From the repository root:
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 import tempfile
@@ -33,7 +32,9 @@ def runtime_env(root: Path = ROOT) -> dict:
     commit = _git(root, "rev-parse", "HEAD")
     if commit:
         env["env_vars"]["TMCL_GIT_COMMIT"] = commit
-        changed = _git(root, "status", "--porcelain", "--untracked-files=no")
+        # changes that reach the job: the uploaded packages' (a changed benchmark result or doc does not)
+        changed = _git(root, "status", "--porcelain", "--untracked-files=no", "--",
+                       *(str(Path(m).relative_to(root)) for m in env["py_modules"]))
         untracked = untracked_uploads(env, root)
         env["env_vars"]["TMCL_GIT_DIRTY"] = "true" if changed or untracked else "false"
         if untracked:
@@ -83,19 +84,18 @@ def _git(root: Path, *args: str) -> str | None:
     return out.stdout.strip() if out.returncode == 0 else None
 
 
-CREDENTIALS = ("MLFLOW_TRACKING_USERNAME", "MLFLOW_TRACKING_PASSWORD")
+CREDENTIALS = ("MLFLOW_TRACKING_USERNAME", "MLFLOW_TRACKING_PASSWORD")  # never in a job's runtime env
 
 
-def with_tracking_credentials(env: dict, environ=None) -> dict:
-    """``env`` with this shell's MLflow credentials (``MLFLOW_TRACKING_USERNAME`` / ``_PASSWORD``) added to
-    its ``env_vars``, so the job's processes on every node log as that user; refused (ValueError) when they
-    are not set. Anyone who holds the cluster's Ray token can read a job's runtime environment (the
-    dashboard shows it), as they can run code on it: the same trust."""
-    environ = os.environ if environ is None else environ
-    missing = [k for k in CREDENTIALS if not environ.get(k)]
-    if missing:
-        raise ValueError(f"--with-tracking-credentials: set {' and '.join(missing)} first (the tracking server's user)")
-    env["env_vars"].update({k: environ[k] for k in CREDENTIALS})
+def with_password_reference(env: dict, ssm: str | None = None, file: str | None = None) -> dict:
+    """``env`` with where the job's processes find the tracking password: an SSM Parameter Store name, read
+    on each node with its instance role (``TMCL_TRACKING_PASSWORD_SSM``), or a file on the nodes
+    (``TMCL_TRACKING_PASSWORD_FILE``). Only that reference reaches Ray's job table, which anyone holding the
+    cluster's token reads in plain text, with the rest of the runtime environment and the entrypoint."""
+    if ssm:
+        env["env_vars"]["TMCL_TRACKING_PASSWORD_SSM"] = ssm
+    if file:
+        env["env_vars"]["TMCL_TRACKING_PASSWORD_FILE"] = file
     return env
 
 
@@ -103,16 +103,20 @@ def main(argv: list[str] | None = None) -> int:
     import argparse
 
     p = argparse.ArgumentParser(prog="python -m workers.runtime_env", description=__doc__.split("\n\n")[0])
-    p.add_argument("--with-tracking-credentials", action="store_true",
-                   help="add MLFLOW_TRACKING_USERNAME / MLFLOW_TRACKING_PASSWORD from this shell to the job's env_vars")
+    p.add_argument("--tracking-password-ssm", metavar="PARAMETER",
+                   help="the SSM parameter the job's processes read the tracking password from (a cloud cluster: "
+                        "setup.py made /tmcl/mlflow/job-password)")
+    p.add_argument("--tracking-password-file", metavar="PATH",
+                   help="a file on every node holding the tracking password (mode 600)")
+    p.add_argument("--with-tracking-credentials", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
-    env = runtime_env()
     if args.with_tracking_credentials:
-        try:
-            with_tracking_credentials(env)
-        except ValueError as e:
-            print(f"python -m workers.runtime_env: {e}", file=sys.stderr)
-            return 2
+        print("python -m workers.runtime_env: --with-tracking-credentials put the password in Ray's job table, "
+              "which anyone holding the cluster's token reads: give --tracking-password-ssm PARAMETER (or "
+              "--tracking-password-file PATH) and the user in the tracking URI (http://tmcl-job@HEAD:5000)",
+              file=sys.stderr)
+        return 2
+    env = with_password_reference(runtime_env(), args.tracking_password_ssm, args.tracking_password_file)
     if "TMCL_GIT_COMMIT" not in env["env_vars"]:
         print(f"[tmcl] {ROOT} is not a git checkout (or git is missing): the job's runs get no commit tag",
               file=sys.stderr)

@@ -144,6 +144,7 @@ ANY_PASSWORD_ENV = "TMCL_TRACKING_PASSWORD"
 
 
 PASSWORD_FILE_ENV = "TMCL_TRACKING_PASSWORD_FILE"
+PASSWORD_SSM_ENV = "TMCL_TRACKING_PASSWORD_SSM"  # an SSM Parameter Store name (a cloud cluster's jobs)
 
 
 def password_from_file() -> str | None:
@@ -154,7 +155,7 @@ def password_from_file() -> str | None:
 
     name = os.environ.get(PASSWORD_FILE_ENV)
     if not name:
-        return None
+        return password_from_ssm()
     try:
         st = os.stat(name)
         with open(name) as f:
@@ -169,11 +170,28 @@ def password_from_file() -> str | None:
     return password
 
 
+def password_from_ssm() -> str | None:
+    """The tracking password in the SSM Parameter Store parameter ``TMCL_TRACKING_PASSWORD_SSM`` names (a
+    SecureString, read with this machine's role: a cluster node's instance profile), or None where it is
+    unset. The job's runtime environment then carries the parameter's name, never the password."""
+    name = os.environ.get(PASSWORD_SSM_ENV)
+    if not name:
+        return None
+    try:
+        import boto3
+
+        return boto3.client("ssm").get_parameter(Name=name, WithDecryption=True)["Parameter"]["Value"]
+    except Exception as e:  # noqa: BLE001 - no boto3, no role, no region, no such parameter: one line
+        raise TrackingError(f"{PASSWORD_SSM_ENV}={name}: cannot read it ({type(e).__name__}: "
+                            f"{str(e).splitlines()[0][:200] if str(e) else ''}); the node's role needs "
+                            "ssm:GetParameter on it (docker/aws/*-policy.json)") from None
+
+
 def with_password_file(uri: str) -> str:
     """``uri`` with the password of ``TMCL_TRACKING_PASSWORD_FILE`` put into its user info, in memory only,
     where it names a user and no password (``http://alice@host``, ``postgresql://alice@db/mlflow``); an
     HTTP(S) URI's goes on to MLflow's credential variables (``mlflow_uri``), never to a file or a message."""
-    if PASSWORD_FILE_ENV not in os.environ:
+    if PASSWORD_FILE_ENV not in os.environ and PASSWORD_SSM_ENV not in os.environ:
         return uri
     parts = urllib.parse.urlsplit(uri)
     if parts.username is None or parts.password is not None:

@@ -1,0 +1,152 @@
+"""The cloud path against a local AWS endpoint: moto's server (``moto[server]``) on 127.0.0.1, which speaks
+S3, EC2, IAM, SSM, RDS and ECR as AWS does, reached through ``AWS_ENDPOINT_URL`` (boto3, pyarrow and MLflow
+all honour it). Here: the set-up script (docker/aws/setup.py) makes and removes what a cluster needs; a job
+reads its tracking password from SSM Parameter Store; the tracking server keeps artifacts on ``s3://``
+through its own credentials; and a sweep whose Tune storage is ``s3://`` is killed and resumed from there."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+from procs import free_port, mlflow_server
+
+ROOT = Path(__file__).resolve().parents[1]
+SETUP = ROOT / "docker" / "aws" / "setup.py"
+REGION = "us-west-2"
+
+
+@pytest.fixture
+def aws(monkeypatch, tmp_path):
+    """moto's server on a free port, and this process's (and its children's) AWS settings pointed at it."""
+    port = free_port()
+    proc = subprocess.Popen([str(Path(sys.executable).parent / "moto_server"), "-H", "127.0.0.1", "-p", str(port)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            urllib.request.urlopen(f"{url}/moto-api/", timeout=2)
+            break
+        except OSError:
+            assert time.monotonic() < deadline and proc.poll() is None, "moto's server did not start"
+            time.sleep(0.2)
+    env = {"AWS_ENDPOINT_URL": url, "AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing",
+           "AWS_DEFAULT_REGION": REGION, "AWS_REGION": REGION, "MLFLOW_S3_ENDPOINT_URL": url}
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    monkeypatch.delenv("AWS_PROFILE", raising=False)
+    try:
+        yield env
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+
+
+def setup(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(SETUP), *args, "--region", REGION], capture_output=True, text=True,
+                          timeout=300)
+
+
+def test_the_setup_script_makes_what_the_cluster_file_names_and_removes_it(aws):
+    import boto3
+
+    out = setup("up", "--bucket", "my-tmcl", "--ssh-cidr", "203.0.113.7/32")
+    assert out.returncode == 0, out.stdout + out.stderr
+    edits = json.loads(out.stdout.strip().splitlines()[-1])
+    assert set(edits) == {"REPLACE_ME_REGISTRY", "REPLACE_ME_ACCOUNT_ID", "REPLACE_ME_SECURITY_GROUP",
+                          "REPLACE_ME_BUCKET"}
+    assert edits["REPLACE_ME_REGISTRY"].endswith(f".dkr.ecr.{REGION}.amazonaws.com")
+    ec2, iam, s3, ssm, rds = (boto3.client(s, region_name=REGION) for s in ("ec2", "iam", "s3", "ssm", "rds"))
+    groups = {g["GroupName"]: g for g in ec2.describe_security_groups()["SecurityGroups"]}
+    cluster = groups["tmcl-cluster"]
+    assert cluster["GroupId"] == edits["REPLACE_ME_SECURITY_GROUP"]
+    ssh = [p for p in cluster["IpPermissions"] if p.get("FromPort") == 22]
+    assert [r["CidrIp"] for p in ssh for r in p["IpRanges"]] == ["203.0.113.7/32"]  # SSH from one address only
+    assert not [r for p in cluster["IpPermissions"] for r in p.get("IpRanges", []) if r["CidrIp"] == "0.0.0.0/0"]
+    db_rules = groups["tmcl-db"]["IpPermissions"]
+    assert [(p["FromPort"], [g["GroupId"] for g in p["UserIdGroupPairs"]]) for p in db_rules] == \
+        [(5432, [cluster["GroupId"]])]
+    for role in ("tmcl-head", "tmcl-worker"):
+        policy = json.loads(json.dumps(iam.get_role_policy(RoleName=role, PolicyName=role)["PolicyDocument"]))
+        assert "REPLACE_ME" not in json.dumps(policy) and "my-tmcl" in json.dumps(policy)
+        assert iam.get_instance_profile(InstanceProfileName=role)["InstanceProfile"]["Roles"][0]["RoleName"] == role
+    head = json.dumps(iam.get_role_policy(RoleName="tmcl-head", PolicyName="tmcl-head")["PolicyDocument"])
+    assert '"ec2:*"' not in head  # scoped to what the autoscaler does
+    db = rds.describe_db_instances(DBInstanceIdentifier="tmcl-mlflow")["DBInstances"][0]
+    assert db["BackupRetentionPeriod"] == 7 and db["DeletionProtection"] and not db["PubliclyAccessible"]
+    names = {p["Name"] for p in ssm.describe_parameters()["Parameters"]}
+    assert names == {f"/tmcl/mlflow/{n}" for n in ("db-password", "admin-password", "flask-secret", "job-password")}
+    script = s3.get_object(Bucket="my-tmcl", Key="setup/start-mlflow.sh")["Body"].read().decode()
+    assert "@" not in "".join(line for line in script.splitlines() if line.startswith(("REGISTRY=", "IMAGE=",
+                                                                                       "BUCKET=", "DB_HOST=")))
+    assert db["Endpoint"]["Address"] in script
+    # again: nothing new, the same values
+    again = setup("up", "--bucket", "my-tmcl", "--ssh-cidr", "203.0.113.7/32")
+    assert again.returncode == 0 and json.loads(again.stdout.strip().splitlines()[-1]) == edits
+    assert "made" not in again.stdout.replace("made;", "")
+    # a snapshot, then down: the cluster's parts go, the data (database, secrets, bucket, groups) stays
+    assert setup("snapshot").returncode == 0
+    assert rds.describe_db_snapshots(DBInstanceIdentifier="tmcl-mlflow")["DBSnapshots"]
+    out = setup("down", "--bucket", "my-tmcl")
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert not [r for r in iam.list_roles()["Roles"] if r["RoleName"].startswith("tmcl-")]
+    assert rds.describe_db_instances(DBInstanceIdentifier="tmcl-mlflow")["DBInstances"]
+    assert "kept: the database tmcl-mlflow" in out.stdout
+    out = setup("down", "--bucket", "my-tmcl", "--delete-data")
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "removed database tmcl-mlflow (its final snapshot: tmcl-mlflow-final)" in out.stdout
+    assert not {"tmcl-cluster", "tmcl-db"} & {g["GroupName"] for g in ec2.describe_security_groups()["SecurityGroups"]}
+    assert not ssm.describe_parameters()["Parameters"]
+    assert "my-tmcl" not in {b["Name"] for b in s3.list_buckets()["Buckets"]}
+
+
+def test_ssh_from_anywhere_is_refused():
+    out = subprocess.run([sys.executable, str(SETUP), "up", "--region", REGION, "--bucket", "b", "--ssh-cidr",
+                          "0.0.0.0/0"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "must not be the whole internet" in out.stderr
+
+
+def test_a_jobs_tracking_password_comes_from_ssm_by_name(aws, monkeypatch):
+    """The job's runtime environment carries the parameter's name; each process reads the password with its
+    role (here: moto's), and a URI that names the user alone gets it, in memory."""
+    import boto3
+
+    from workers.tracking import TrackingError, resolve_uri
+
+    boto3.client("ssm", region_name=REGION).put_parameter(Name="/tmcl/mlflow/job-password", Type="SecureString",
+                                                          Value="fr0m-ssm")
+    monkeypatch.delenv("TMCL_TRACKING_PASSWORD_FILE", raising=False)
+    monkeypatch.setenv("TMCL_TRACKING_PASSWORD_SSM", "/tmcl/mlflow/job-password")
+    assert resolve_uri("http://tmcl-job@10.0.1.5:5000") == "http://tmcl-job:fr0m-ssm@10.0.1.5:5000"
+    monkeypatch.setenv("TMCL_TRACKING_PASSWORD_SSM", "/tmcl/mlflow/nothing-here")
+    with pytest.raises(TrackingError, match="TMCL_TRACKING_PASSWORD_SSM=/tmcl/mlflow/nothing-here: cannot read it"):
+        resolve_uri("http://tmcl-job@10.0.1.5:5000")
+
+
+@pytest.mark.slow  # a smoke run against a tracking server whose artifacts are on S3: ~1 minute
+def test_the_tracking_server_keeps_artifacts_on_s3(aws, tmp_path):
+    """`mlflow server --artifacts-destination s3://...` (as the head runs it): a run's model, checkpoints and
+    tables go to the bucket through the server; the client never holds the bucket's credentials."""
+    import boto3
+
+    from runs import tmcl
+
+    boto3.client("s3", region_name=REGION).create_bucket(Bucket="my-tmcl",
+                                                         CreateBucketConfiguration={"LocationConstraint": REGION})
+    with mlflow_server(tmp_path / "srv.db", "--artifacts-destination", "s3://my-tmcl/mlflow") as url:
+        client_env = {k: "" for k in ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "MLFLOW_S3_ENDPOINT_URL")}
+        out = tmcl("train", "--env", "pendulum", "--preset", "smoke", "--no-progress", "--tracking-uri", url,
+                   "--run-dir", "run", cwd=tmp_path, timeout=300, env=client_env)
+        assert out.returncode == 0, (out.stdout + out.stderr)[-3000:]
+    keys = [o["Key"] for o in boto3.client("s3", region_name=REGION).list_objects_v2(Bucket="my-tmcl")["Contents"]]
+    assert any(k.endswith("model/model.pt") for k in keys) and any(k.endswith("returns.csv") for k in keys), keys
+    assert any("/assignment/iter_000.csv" in k for k in keys)

@@ -98,21 +98,40 @@ def latest(text: str, kind: str, device: str) -> Measured | None:
     return found
 
 
+# Where no GPU figure is measured yet, the GPU basis is these, labelled ASSUMED wherever they are used: the
+# planner at 5 ms per action at B = 10 (~31,760 GFLOP/s at the paper's size) and the learner at 20x the 2-core
+# CPU (700 steps/s). `make gpu-check` (docs/cluster.md, step 6) measures the real ones into bench/RESULTS.md.
+ASSUMED_GPU = {"planner": 31760.0, "fit": 700.0}
+# dollars per node hour of the cluster file's GPU node (g5.xlarge: one A10G), ASSUMED: AWS's on-demand list
+# price in us-east-1, and a typical spot price there; give your region's with --price-on-demand / --price-spot
+PRICE_ON_DEMAND, PRICE_SPOT = 1.006, 0.40
+# the command docs/cluster.md runs: the paper sweep on HalfCheetah
+DOCUMENTED_ENVS = ("halfcheetah",)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seeds", type=int, default=3)
-    p.add_argument("--device", choices=("cuda", "cpu"), help="whose measured throughputs are the defaults")
+    p.add_argument("--device", choices=("cuda", "cpu"), help="whose throughputs are the basis (default cuda: "
+                   "measured where bench/RESULTS.md has them, else ASSUMED)")
     p.add_argument("--planner-gflops", type=float, help="sustained planner GFLOP/s per device")
     p.add_argument("--fit-steps-per-s", type=float, help="Trainer.fit gradient steps per second per device")
+    p.add_argument("--price-on-demand", type=float, default=PRICE_ON_DEMAND,
+                   help=f"dollars per GPU node hour on demand (default {PRICE_ON_DEMAND}, ASSUMED: g5.xlarge, us-east-1)")
+    p.add_argument("--price-spot", type=float, default=PRICE_SPOT,
+                   help=f"dollars per GPU node hour at the spot price (default {PRICE_SPOT}, ASSUMED)")
     args = p.parse_args(argv)
     text = RESULTS.read_text() if RESULTS.is_file() else ""
-    device = args.device or ("cuda" if latest(text, "planner", "cuda") or latest(text, "fit", "cuda") else "cpu")
+    device = args.device or "cuda"
     rates = {}
     for kind, given in (("planner", args.planner_gflops), ("fit", args.fit_steps_per_s)):
         if given is not None:
             rates[kind] = Measured(given, "given on the command line")
         else:
             rates[kind] = latest(text, kind, device)
+            if rates[kind] is None and device == "cuda":
+                rates[kind] = Measured(ASSUMED_GPU[kind], "ASSUMED: no GPU figure in bench/RESULTS.md yet "
+                                                          "(make gpu-check measures one)")
             if rates[kind] is None:
                 flag = "--planner-gflops" if kind == "planner" else "--fit-steps-per-s"
                 p.error(f"bench/RESULTS.md has no {kind} figure measured on {device}: pass {flag}")
@@ -123,25 +142,37 @@ def main(argv=None) -> int:
     print(f"fitting at {fit_rate.value:g} gradient steps/s  ({device}; {fit_rate.source})")
     print()
     cols = f"{'env':17} {'GFLOP/act':>9} {'env steps':>11} {'planned':>11} {'PFLOP':>7} {'grad steps':>12}"
-    print(f"{cols} {'plan h':>8} {'fit h':>8} {'total h':>8}")
+    dollars = device == "cuda"
+    money = f" {'$ on-dem':>9} {'$ spot':>8}" if dollars else ""
+    print(f"{cols} {'plan h':>8} {'fit h':>8} {'total h':>8}{money}")
     keys = ("env_steps", "planned", "flop", "grad_steps")
-    total = dict.fromkeys(keys, 0.0)
+    total, documented = dict.fromkeys(keys, 0.0), dict.fromkeys(keys, 0.0)
 
     def hours(t: dict[str, float]) -> tuple[float, float]:
         return t["flop"] / (plan_rate.value * 1e9) / 3600, t["grad_steps"] / fit_rate.value / 3600
 
     def line(name: str, gflop: str, t: dict[str, float]) -> str:
         ph, fh = hours(t)
+        cost = f" {(ph + fh) * args.price_on_demand:9,.0f} {(ph + fh) * args.price_spot:8,.0f}" if dollars else ""
         return (f"{name:17} {gflop:>9} {t['env_steps']:11,.0f} {t['planned']:11,.0f} {t['flop'] / 1e15:7,.0f} "
-                f"{t['grad_steps']:12,.0f} {ph:8,.1f} {fh:8,.1f} {ph + fh:8,.1f}")
+                f"{t['grad_steps']:12,.0f} {ph:8,.1f} {fh:8,.1f} {ph + fh:8,.1f}{cost}")
 
     for env in SPECS:
         runs = [per_run(env, v.method, dict(v.overrides)) for v in sweep.variants]
         env_total = {k: args.seeds * sum(r[k] for r in runs) for k in keys}
         for k in keys:
             total[k] += env_total[k]
+            if env in DOCUMENTED_ENVS:
+                documented[k] += env_total[k]
         print(line(env, f"{runs[0]['gflop_per_action']:.1f}", env_total))
     print(line("all six", "", total))
+    print()
+    print(line("docs' command", "", documented) + "   (tmcl sweep paper --env halfcheetah: docs/cluster.md)")
+    if dollars:
+        print(f"\ndollars: {device} hours x ${args.price_on_demand:g} per GPU node hour on demand, ${args.price_spot:g} "
+              "spot (one GPU per g5.xlarge node; the head's few dollars a day not counted)"
+              + ("; the prices are ASSUMED (us-east-1): give yours" if (args.price_on_demand, args.price_spot) ==
+                 (PRICE_ON_DEMAND, PRICE_SPOT) else ""))
     return 0
 
 

@@ -4,12 +4,15 @@
 #   2. a `smoke` run with run.device=cuda on a local Ray cluster, tracked in a throw-away MLflow store;
 #   3. both benchmarks at the paper configuration on the GPU: the planner at B = 1 and 10 in float32
 #      (TF32) and bfloat16, and the learner's gradient steps; results appended to bench/RESULTS.md.
-# PY is the interpreter (default: the Makefile's venv); it needs the project's dependencies and a CUDA
-# build of torch. Exits non-zero at the first failing step; where ray or mlflow is missing, the smoke run
+# PY is the interpreter (default: the Makefile's venv; as a job on a cluster, PY=python: docs/cluster.md,
+# step 6); it needs the project's dependencies and a CUDA build of torch. GPU_CHECK_OUT: where to copy
+# bench/RESULTS.md at the end (a path or an s3:// prefix). Exits non-zero at the first failing step; where ray or mlflow is missing, the smoke run
 # is skipped, the rest runs, and the script ends non-zero saying so.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-PY=${PY:-.venv/bin/python}
+if [ -z "${PY:-}" ]; then  # the Makefile's venv where there is one (a job on a node: the image's python)
+    if [ -x .venv/bin/python ]; then PY=.venv/bin/python; else PY=python; fi
+fi
 export PYTHONUNBUFFERED=1
 export PYTHONPATH="$PWD/platform:$PWD${PYTHONPATH:+:$PYTHONPATH}"
 step() { printf '\n=== gpu-check %s: %s\n' "$(date +%H:%M:%S)" "$*"; }
@@ -58,6 +61,20 @@ done
 step "learner benchmark (paper model)"
 "$PY" -m bench.train_step --device cuda > "$work/train.json"
 "$PY" -c "import json,sys; t=open(sys.argv[1]).read(); r=json.loads(t[t.index('{'):]); print('steps/s', {k: round(v, 1) for k, v in r['steps_per_s'].items()})" "$work/train.json"
+
+if [ -n "${GPU_CHECK_OUT:-}" ]; then
+    # as a job on a cluster (workers/runtime_env.py --gpu-check): the results where the user gets them back
+    step "copying bench/RESULTS.md to $GPU_CHECK_OUT"
+    "$PY" - "$GPU_CHECK_OUT" <<'PY'
+import sys
+import pyarrow.fs as pafs
+fs, base = pafs.FileSystem.from_uri(sys.argv[1])
+fs.create_dir(base, recursive=True)
+with open("bench/RESULTS.md", "rb") as src, fs.open_output_stream(f"{base}/RESULTS.md") as dst:
+    dst.write(src.read())
+print(f"written: {sys.argv[1].rstrip('/')}/RESULTS.md")
+PY
+fi
 
 if [ -n "$skipped" ]; then
     step "incomplete: skipped $skipped; the benchmark numbers are appended to bench/RESULTS.md"

@@ -140,6 +140,7 @@ def run_trial(param: dict[str, Any], plan: dict[str, dict[str, Any]], tracking: 
     group = ray.util.get_current_placement_group()
     resources = res.from_bundles(group.bundle_specs, os.cpu_count() or 1)
     exp = Experiment(cfg, run_dir, tracker, resources, progress=False, placement_group=group)
+    exp.checkpoint_artifacts = False  # each iteration's checkpoint goes to Tune's storage only (tune.report)
     try:
         exp.run(state, on_iteration=report)
     except SystemExit:  # tune.report's way of ending a trial that Tune stops (an interrupted sweep)

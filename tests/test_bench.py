@@ -119,9 +119,14 @@ def test_cost_counts_planning_and_fitting_with_the_throughputs_it_names():
     assert p.returncode == 0, p.stderr
     assert "planning at 1000 GFLOP/s" in p.stdout and "fitting at 100 gradient steps/s" in p.stdout
     total = next(line for line in p.stdout.splitlines() if line.startswith("all six")).split()
-    grad_steps, plan_h, fit_h, total_h = (float(x.replace(",", "")) for x in total[-4:])
+    grad_steps, plan_h, fit_h, total_h, on_demand, spot = (float(x.replace(",", "")) for x in total[-6:])
     assert math.isclose(fit_h, grad_steps / 100 / 3600, rel_tol=1e-3)
     assert math.isclose(total_h, plan_h + fit_h, rel_tol=1e-3)
+    assert math.isclose(on_demand, total_h * cost.PRICE_ON_DEMAND, abs_tol=1) and math.isclose(
+        spot, total_h * cost.PRICE_SPOT, abs_tol=1)
+    documented = next(line for line in p.stdout.splitlines() if line.startswith("docs' command")).split()
+    halfcheetah = next(line for line in p.stdout.splitlines() if line.startswith("halfcheetah")).split()
+    assert documented[2:8] == halfcheetah[2:8]  # the command the docs run is the HalfCheetah sweep
 
 
 def test_cost_defaults_name_their_results_entry(tmp_path, monkeypatch):
@@ -148,9 +153,18 @@ def test_cost_defaults_name_their_results_entry(tmp_path, monkeypatch):
     path = tmp_path / "RESULTS.md"
     path.write_text(text)
     monkeypatch.setattr(cost, "RESULTS", path)
-    with pytest.raises(SystemExit):  # cuda planner figure but no cuda fit figure: asks for the flag
-        cost.main([])
     assert cost.main(["--device", "cpu"]) == 0
+    # the GPU basis: the measured cuda planner figure, and the fit figure it lacks ASSUMED, said so
+    import contextlib
+    import io
+
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert cost.main([]) == 0
+    text_out = out.getvalue()
+    assert "planning at 40000 GFLOP/s  (cuda; planner, 2026-01-02" in text_out
+    assert f"fitting at {cost.ASSUMED_GPU['fit']:g} gradient steps/s  (cuda; ASSUMED" in text_out
+    assert "the prices are ASSUMED" in text_out and "docs' command" in text_out
 
 
 def test_peer_benchmark_without_its_venv_says_how_to_make_one(tmp_path):

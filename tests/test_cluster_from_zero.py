@@ -6,6 +6,7 @@ that holds files git does not track."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import shutil
@@ -227,6 +228,27 @@ def test_the_job_gets_where_its_password_is_never_the_password():
     assert out.returncode == 2 and "--tracking-password-ssm" in out.stderr and not out.stdout
 
 
+def test_the_gpu_check_job_ships_the_benchmarks_and_tests_and_says_where_its_results_go():
+    """`python -m workers.runtime_env --gpu-check OUT`: the packages, and a working directory holding what
+    bench/gpu_check.sh runs (the benchmarks, the tests, pytest's settings), as Ray takes it."""
+    from ray.runtime_env import RuntimeEnv
+
+    out = subprocess.run([sys.executable, "-m", "workers.runtime_env", "--gpu-check", "s3://my-tmcl/gpu-check"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    env = json.loads(out.stdout)
+    staged = Path(env["working_dir"])
+    try:
+        assert (staged / "bench" / "gpu_check.sh").is_file() and (staged / "tests" / "conftest.py").is_file()
+        assert (staged / "pyproject.toml").is_file() and not list(staged.rglob("__pycache__"))
+        assert env["env_vars"]["GPU_CHECK_OUT"] == "s3://my-tmcl/gpu-check"
+        RuntimeEnv(**env)  # Ray's own validation
+        guide = (ROOT / "docs" / "cluster.md").read_text()
+        assert "--entrypoint-num-gpus 1" in guide and "--gpu-check s3://$BUCKET/gpu-check" in guide
+    finally:
+        shutil.rmtree(staged, ignore_errors=True)
+
+
 def test_the_node_roles_are_the_ones_the_cluster_file_names():
     """The head hands the workers the role the cluster file gives them (iam:PassRole), both may write the
     bucket and pull the image, and the guide creates exactly these."""
@@ -248,7 +270,12 @@ def test_the_node_roles_are_the_ones_the_cluster_file_names():
     for policy in policies.values():
         assert allowed(policy, "s3:PutObject") == ["arn:aws:s3:::REPLACE_ME_BUCKET/*"]
         assert allowed(policy, "ecr:BatchGetImage")
+    # the guide's set-up script makes exactly these (tests/test_s3.py runs it against moto's server)
     guide = (ROOT / "docs" / "cluster.md").read_text()
-    assert "docker/aws/$r-policy.json" in guide and "--instance-profile-name tmcl-$r" in guide
+    assert "python docker/aws/setup.py up --region $REGION" in guide
+    spec = importlib.util.spec_from_file_location("aws_setup", ROOT / "docker" / "aws" / "setup.py")
+    setup = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(setup)
+    assert set(setup.ROLES) == set(profiles.values())
     # a stopped job gets the time to end its runs (Ray's default is 3 s before SIGKILL)
     assert int(runtime_env.runtime_env()["env_vars"]["RAY_JOB_STOP_WAIT_TIME_S"]) >= 60

@@ -148,6 +148,9 @@ class Experiment:
         self._logged: dict[str, set[int]] = {}
         self._shared_refs: dict[tuple[str, int], Any] = {}  # the references' episodes, in Ray's store
         self._last_test_episode: dict[str, Any] | None = None  # the latest evaluation's first on test group 0
+        # every saved checkpoint also as an artifact of the MLflow run; a sweep's trial leaves them to Tune's
+        # storage (uploaded once), its final checkpoint and model still logged
+        self.checkpoint_artifacts = True
         self.register_model: str | None = None  # a model-registry name for the final model (tmcl train)
         try:
             self.devices = self._started()
@@ -419,7 +422,8 @@ class Experiment:
         metrics["iteration"] = it
         self._metrics(metrics, step=row["env_steps"])
         faults.hit("after_metrics", it)
-        export.iteration_artifacts(self.tracker, self.cfg, self.spec.param_name, row, history, self.run_dir, saved)
+        export.iteration_artifacts(self.tracker, self.cfg, self.spec.param_name, row, history, self.run_dir,
+                                   saved and self.checkpoint_artifacts)
         faults.hit("after_artifacts", it)
 
     def _run_tags(self) -> dict[str, str]:

@@ -22,8 +22,9 @@ from .tracking import Tracker
 def iteration_artifacts(tracker: Tracker, cfg: ExperimentConfig, param_name: str, row: dict[str, Any],
                         history: list[dict[str, Any]], run_dir: Path, saved: bool) -> None:
     """Iteration ``row``'s assignment table (CSV, every member) and member 0's heatmap (a model with heads),
-    the returns so far, and its checkpoint where one was saved. Rewritten whole, so logging an iteration again (on resume)
-    completes what a kill cut short."""
+    the returns so far, and its checkpoint where one was saved (``saved``: False in a sweep's trial, whose
+    checkpoints Tune's storage keeps, so that each is uploaded once). Rewritten whole, so logging an iteration
+    again (on resume) completes what a kill cut short."""
     it, a = row["iteration"], row.get("_assignment")
     if a is not None:  # a model with heads
         table = figures.assignment_frame(a["params"], a["table"], param_name)

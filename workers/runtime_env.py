@@ -99,6 +99,30 @@ def with_password_reference(env: dict, ssm: str | None = None, file: str | None 
     return env
 
 
+# what the GPU check (bench/gpu_check.sh) needs beside the packages: the benchmarks, the tests (conftest and
+# their helpers) and pyproject.toml (pytest's markers and settings)
+GPU_CHECK_FILES = ("bench", "tests", "pyproject.toml")
+
+
+def gpu_check(env: dict, out: str, root: Path = ROOT) -> dict:
+    """``env`` for the GPU check as a job (``ray job submit --entrypoint-num-gpus 1 ... -- bash
+    bench/gpu_check.sh``): a working directory of the benchmarks and the tests (copied to a folder of its
+    own, which the submission uploads), and ``GPU_CHECK_OUT``, where the script copies the results it
+    appended to bench/RESULTS.md (an ``s3://`` prefix the nodes may write, or a path)."""
+    import shutil
+
+    staged = Path(tempfile.mkdtemp(prefix="tmcl-gpu-check-"))
+    for name in GPU_CHECK_FILES:
+        src = root / name
+        if src.is_dir():
+            shutil.copytree(src, staged / name, ignore=shutil.ignore_patterns("__pycache__", "*.pyc", ".pytest_cache"))
+        else:
+            shutil.copy2(src, staged / name)
+    env["working_dir"] = str(staged)
+    env["env_vars"]["GPU_CHECK_OUT"] = out
+    return env
+
+
 def main(argv: list[str] | None = None) -> int:
     import argparse
 
@@ -108,6 +132,8 @@ def main(argv: list[str] | None = None) -> int:
                         "setup.py made /tmcl/mlflow/job-password)")
     p.add_argument("--tracking-password-file", metavar="PATH",
                    help="a file on every node holding the tracking password (mode 600)")
+    p.add_argument("--gpu-check", metavar="OUT",
+                   help="the GPU check's job: ship bench/ and tests/ too, and copy its results to OUT (s3://...)")
     p.add_argument("--with-tracking-credentials", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.with_tracking_credentials:
@@ -117,6 +143,8 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 2
     env = with_password_reference(runtime_env(), args.tracking_password_ssm, args.tracking_password_file)
+    if args.gpu_check:
+        gpu_check(env, args.gpu_check)
     if "TMCL_GIT_COMMIT" not in env["env_vars"]:
         print(f"[tmcl] {ROOT} is not a git checkout (or git is missing): the job's runs get no commit tag",
               file=sys.stderr)

@@ -204,9 +204,11 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                               "or --list, or --resume PATH")
         envs = [e.strip() for e in args.env.split(",") if e.strip()]
         only = [v.strip() for v in args.only.split(",") if v.strip()] if args.only else None
+        if not 0 <= args.max_failures <= 100:
+            raise ConfigError(f"--max-failures={args.max_failures}: give 0 to 100 retries per trial")
         result = runner.run_sweep(args.name, envs, args.preset, args.seeds, args.set or [], args.tracking_uri,
                                   args.experiment, args.max_concurrent, args.storage_path, only=only,
-                                  resource_wait_s=args.wait_for_resources)
+                                  resource_wait_s=args.wait_for_resources, max_failures=args.max_failures)
     print()
     print(format_table(list(result.table.columns), result.table.itertuples(index=False)))
     failed = result.trials[result.trials["error"] != ""]
@@ -321,6 +323,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "store with its password, which the sweep's state leaves out")
     w.add_argument("--experiment", default=None, help="MLflow experiment (default sweep-<name>)")
     w.add_argument("--max-concurrent", type=int, default=0, help="trials at once (default: as resources allow)")
+    w.add_argument("--max-failures", type=int, default=2,
+                   help="retries of a trial from its last checkpoint, each a failure or a reclaimed spot node "
+                        "(default 2; a resumed sweep keeps its own)")
     w.add_argument("--storage-path", default=None, help="Tune storage (default results/sweeps; shared on clusters)")
     w.add_argument("--no-report", action="store_true",
                    help="do not write the sweep's report into its directory and parent run when it ends (about 20 s "

@@ -41,7 +41,7 @@ RUNTIME_TESTS := dashboards faults bench devices credentials runtime families cl
 test-fast: $(STAMP)
 	$(PY) -m pytest $(foreach t,$(RUNTIME_TESTS),--ignore=tests/test_$(t).py)
 
-# the three-seed CPU study (README, "Where T-MCL generalizes"): 30 runs in a store of its own, then its
+# the three-seed CPU study (docs/results/cpu-study): 30 runs in a store of its own, then its
 # report into docs/results/cpu-study (59 min measured on 2 cores). Two trials at a time, each on one
 # core (a trial's small matmuls and per-step Python use a second thread poorly); more cores:
 # STUDY_CONCURRENT=<trials>. It replaces an earlier study's store.

@@ -37,9 +37,11 @@ test: $(STAMP)
 
 # the edit loop: the default suite without the files whose tests start `tmcl` runs, sweeps or clusters
 # (the unit tests: config, refusals, models, training, planning, envs, baselines; under 3 minutes on 2 cores)
-RUNTIME_TESTS := dashboards faults bench devices credentials runtime families cluster browsing
+# the edit loop: the default suite without the tests marked runtime (those that start Ray, an MLflow server
+# or a tmcl run; tests/conftest.py fails an unmarked one that does)
 test-fast: $(STAMP)
-	$(PY) -m pytest $(foreach t,$(RUNTIME_TESTS),--ignore=tests/test_$(t).py)
+	$(PY) -m pytest -m 'not runtime and not slow and not learning and not browser and not extended'
+
 
 # the three-seed CPU study (docs/results/cpu-study): 30 runs in a store of its own, then its
 # report into docs/results/cpu-study (59 min measured on 2 cores). Two trials at a time, each on one

@@ -37,6 +37,7 @@ from torch.profiler import ProfilerActivity, profile
 
 from bench import common
 from bench.planner import matmul_ceiling
+from tmcl import metric_names as names
 
 MATMULS = ("aten::bmm", "aten::baddbmm", "aten::mm", "aten::addmm", "aten::matmul")
 
@@ -151,7 +152,7 @@ def main(argv: list[str] | None = None) -> None:
     at_own = (plan_mm_s * actions + fit_mm_s * fit_units) / k
     history = state.get("history", [])
     phases = {key: sum(r.get(key, 0.0) for r in history) for key in
-              ("time/collect_s", "time/fit_s", "time/evaluate_s", "time/model_error_s", "time/iteration_s")}
+              (*(names.seconds(p) for p in ("collect", "fit", "evaluate", "model_error")), names.ITERATION_S)}
 
     lines = [
         f"run {run_dir} ({cfg.env}, {cfg.method}, preset {cfg.preset}); one thread; floor over {k} cores",

@@ -30,11 +30,11 @@ import numpy as np
 import torch
 
 from bench import common
-from tmcl.baselines.config import PEARLConfig
-from tmcl.baselines.pearl import PEARLAgent, PEARLModel, PEARLTrainer, sample_z
 from tmcl.collect import collect
 from tmcl.data import TrajectoryStore
 from tmcl.envs import pendulum
+from tmcl.families.pearl.config import PEARLConfig
+from tmcl.families.pearl.model import PEARLAgent, PEARLModel, PEARLTrainer, sample_z
 
 
 def evaluate(agent: PEARLAgent, lengths, episodes: int, seed: int) -> float:

@@ -16,6 +16,7 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
+from tmcl import metric_names as mn  # noqa: E402
 from tmcl.sweeps import COMPARE_METHODS  # noqa: E402
 from workers.figures import draw_assignment  # noqa: E402 - one drawing of an assignment table, the run's and the report's
 
@@ -134,9 +135,9 @@ def model_errors(history: pd.DataFrame, steps: Sequence[int], stat: str = "_medi
             ax = axes[r, c]
             for lab in labels:
                 h = history[(history["env"] == env) & (history["variant"] == lab)]
-                for metric, where, line in ((f"test/reference/model_error_{k}", "unseen, shared episodes", {}),
-                                            (f"test/model_error_{k}", "unseen, own episodes", {"ls": ":", "lw": 1.0}),
-                                            (f"eval_train/model_error_{k}", "training", {"ls": "--", "lw": 1.0})):
+                for metric, where, line in ((mn.model_error(k, kind=mn.REFERENCE), "unseen, shared episodes", {}),
+                                            (mn.model_error(k), "unseen, own episodes", {"ls": ":", "lw": 1.0}),
+                                            (mn.model_error(k, mn.EVAL_TRAIN), "training", {"ls": "--", "lw": 1.0})):
                     if metric + stat in h and h[metric + stat].notna().any():
                         metric += stat
                     if metric in h and h[metric].notna().any():
@@ -293,16 +294,16 @@ def scaling(long: pd.DataFrame, env: str, groups: Mapping[int, str] | None = Non
     if e.empty:
         return None
     groups = dict(groups or {})
-    group_ids = sorted({int(m.group(1)) for m in (re.match(r"^test/group(\d+)/return$", x) for x in e["metric"]) if m})
-    steps = sorted({int(m.group(1)) for m in (re.match(r"^test/group\d+/reference/model_error_(\d+)_median$", x)
+    group_ids = sorted({int(m.group(1)) for m in (re.match(mn.group_pattern("return"), x) for x in e["metric"]) if m})
+    steps = sorted({int(m.group(1)) for m in (re.match(mn.model_error_pattern(kind=mn.REFERENCE, median=True, groups=True), x)
                                               for x in e["metric"]) if m})
 
     def title(g: int) -> str:
         return groups.get(g, f"group {g}")
 
-    top = [(f"test/group{g}/return", f"unseen return, {title(g)}") for g in group_ids]
-    top += [(tables.METRIC, "unseen return, mean over groups"), ("model/assignment_nmi_ratio", "NMI / NMI max")]
-    bottom = [(f"test/group{g}/reference/model_error_{k}_median", f"{k}-step error (median), {title(g)}")
+    top = [(mn.group(g, "return"), f"unseen return, {title(g)}") for g in group_ids]
+    top += [(tables.METRIC, "unseen return, mean over groups"), (mn.ASSIGNMENT_NMI_RATIO, "NMI / NMI max")]
+    bottom = [(mn.model_error(k, mn.group(g, ""), mn.REFERENCE, median=True), f"{k}-step error (median), {title(g)}")
               for k in steps for g in group_ids]
     rows = [r for r in (top, bottom) if any(m in set(e["metric"]) for m, _ in r)]
     fig, axes = _panels(len(rows), max(len(r) for r in rows))

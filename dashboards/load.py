@@ -25,7 +25,8 @@ from typing import Any
 import pandas as pd
 
 from dashboards.errors import SelectionError
-from workers.metrics import RANDOM_RETURN, current_name, current_names
+from tmcl import metric_names as mn
+from tmcl.metric_names import RANDOM_RETURN, current_name, current_names
 from workers.provenance import COMMIT_TAG, DIRTY_TAG
 
 # the config keys the figures and tables group or compare by
@@ -42,11 +43,11 @@ NUMERIC_PARAMS = ("model.num_heads", "train.segment_len", "plan.selection_len")
 RUN_KEYS = ("env", "method", "seed")
 SWEPT_PREFIX = "swept."
 # logged once at step 0, not per iteration: renamed ones, and the reference returns (ref/group<i>/...);
-# every key as this version names it (workers.metrics.current_name: older runs' names mapped)
+# every key as this version names it (tmcl.metric_names.current_name: older runs' names mapped)
 ONCE = {RANDOM_RETURN: "random_return"}
-ONCE_PREFIX = "ref/"
+ONCE_PREFIX = mn.REF
 # what a run spends once before its first iteration (workers/driver.py), logged at step 0 under its own name
-ONCE_TIMES = ("time/setup_s", "time/references_s")
+ONCE_TIMES = (mn.SETUP_S, mn.REFERENCES_S)
 
 
 def logged_once(key: str) -> bool:
@@ -169,7 +170,7 @@ class RunSet:
                         if (k.startswith(ONCE_PREFIX) and k not in ONCE) or k in ONCE_TIMES})
             rows.append(row)
         frame = pd.DataFrame(rows)
-        for k in NUMERIC_PARAMS:  # a family without the key (GrBAL has no heads) gets <NA>, never None
+        for k in NUMERIC_PARAMS:  # a family without the key (one without heads) gets <NA>, never None
             if k in frame:
                 frame[k] = pd.to_numeric(frame[k], errors="coerce").astype("Int64")
         return frame

@@ -15,6 +15,7 @@ from pathlib import Path
 import pandas as pd
 
 from tmcl import envs as tenvs
+from tmcl import metric_names as mn
 from workers.tracking import masked
 
 from . import context, figures, tables
@@ -158,8 +159,8 @@ def build(rs: RunSet, out_dir: str | Path, context_episodes: int = 4,
     long.to_csv(out / "results.csv", index=False)
     table_md = tables.markdown(wide)
     normalized = None
-    if "test/normalized_return" in runs and runs["test/normalized_return"].notna().any():
-        norm_long = tables.results(runs, "test/normalized_return")
+    if mn.NORMALIZED_RETURN in runs and runs[mn.NORMALIZED_RETURN].notna().any():
+        norm_long = tables.results(runs, mn.NORMALIZED_RETURN)
         norm_long.to_csv(out / "results_normalized.csv", index=False)
         normalized = tables.results_wide(norm_long, digits=2)
         table_md = tables.markdown(tables.side_by_side(wide, normalized, "normalized"))
@@ -180,8 +181,8 @@ def build(rs: RunSet, out_dir: str | Path, context_episodes: int = 4,
     echo("[report] 3/6 learning curves and model errors")
     refs = tables.references(runs)
     for kind, metric, ylabel, title in (
-        ("unseen_returns", "test/return", "unseen-env return", "Unseen environments (test groups)"),
-        ("train_returns", "train/return", "training return", "Training environments"),
+        ("unseen_returns", mn.TEST_RETURN, "unseen-env return", "Unseen environments (test groups)"),
+        ("train_returns", mn.TRAIN_RETURN, "training return", "Training environments"),
     ):
         if metric in history and history[metric].notna().any():
             save(kind, figures.learning_curves(history, metric, ylabel, title,
@@ -314,7 +315,7 @@ def model_error_steps(history: pd.DataFrame) -> list[int]:
     """The k of every test/model_error_<k> the runs logged."""
     import re
 
-    found = (re.match(r"^test/model_error_(\d+)$", c) for c in history.columns)
+    found = (re.match(mn.model_error_pattern(), c) for c in history.columns)
     return sorted(int(m.group(1)) for m in found if m and history[m.group(0)].notna().any())
 
 
@@ -441,7 +442,7 @@ def _html(rs: RunSet, runs: pd.DataFrame, wide: pd.DataFrame, diff: pd.DataFrame
 def _runs_section(rs: RunSet, runs: pd.DataFrame) -> str:
     e = html.escape
     cols = ["run_name", "run_id", "env", "method", "seed", "variant", *PARAMS_OF_INTEREST, "iterations",
-            "env_steps", "test/return", "train/return"]
+            "env_steps", mn.TEST_RETURN, mn.TRAIN_RETURN]
     shown = runs[[c for c in cols if c in runs.columns]].copy()
     if rs.ui_command is None:
         shown["MLflow"] = [f'<a href="{e(rs.run_url(r))}">open</a>' for r in runs["run_id"]]

@@ -9,10 +9,11 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 import pandas as pd
 
+from tmcl import metric_names as names
 from tmcl.envs import SPECS
-from tmcl.methods import METHODS
+from tmcl.methods import all_methods
+from tmcl.metric_names import TEST_RETURN
 from tmcl.sweeps import ABLATION_VALUES, COMPARE_METHODS, SWEEPS
-from workers.metrics import TEST_RETURN
 
 from .load import RUN_KEYS
 
@@ -27,7 +28,8 @@ METHOD_ABLATIONS = {
 
 
 def method_title(method: str) -> str:
-    return METHODS[method].title if method in METHODS else method
+    known = all_methods()
+    return known[method].title if method in known else method
 
 
 def env_order(envs: Sequence[str]) -> list[str]:
@@ -95,7 +97,7 @@ def results_wide(long: pd.DataFrame, digits: int = 1) -> pd.DataFrame:
     return wide.fillna("–")
 
 
-PLAN_MS = "plan/ms_per_action"
+PLAN_MS = names.PLAN_MS_PER_ACTION
 
 
 def paired(runs: pd.DataFrame, history: pd.DataFrame | None = None, metric: str = METRIC) -> pd.DataFrame:
@@ -254,7 +256,7 @@ def references(runs: pd.DataFrame) -> dict[str, dict[str, float]]:
     """Per env, the reference returns (mean over the test groups, then over runs): uniformly random
     actions and MPC with the true dynamics (where the env has them)."""
     out: dict[str, dict[str, float]] = {}
-    true_cols = [c for c in runs.columns if c.startswith("ref/group") and c.endswith("/true_dynamics_return")]
+    true_cols = [c for c in runs.columns if c.startswith(names.REF_GROUP) and c.endswith("/true_dynamics_return")]
     for env, r in runs.groupby("env", sort=False):
         refs = {}
         if "random_return" in r and r["random_return"].notna().any():
@@ -273,7 +275,7 @@ def group_results(runs: pd.DataFrame) -> pd.DataFrame:
     (mean and std over seeds), and the group's references (mean over seeds). Long: variant, method, env,
     group, metric, mean, std, seeds."""
     rows = []
-    pattern = re.compile(r"^test/group(\d+)/(.+)$")
+    pattern = re.compile(names.group_pattern())
     for col in runs.columns:
         m = pattern.match(col)
         if not m:
@@ -282,9 +284,9 @@ def group_results(runs: pd.DataFrame) -> pd.DataFrame:
         part = results(runs, col).assign(group=g, metric=metric)
         rows.append(part)
     for col in runs.columns:
-        m = re.match(r"^ref/group(\d+)/(.+)$", col)
+        m = re.match(names.ref_group_pattern(), col)
         if m:
-            rows.append(results(runs, col).assign(group=int(m.group(1)), metric=f"ref/{m.group(2)}"))
+            rows.append(results(runs, col).assign(group=int(m.group(1)), metric=names.REF + m.group(2)))
     if not rows:
         return pd.DataFrame(columns=["variant", "method", "env", "group", "metric", "mean", "std", "seeds"])
     out = pd.concat(rows, ignore_index=True).dropna(subset=["mean"])
@@ -305,8 +307,8 @@ def group_table(long: pd.DataFrame, env: str, metrics: Sequence[str], digits: Ma
         if row not in order:
             order.append(row)
         cells.setdefault(row, {})[f"{r['metric']} g{int(r['group'])}"] = text
-    refs = e[e["metric"].str.startswith("ref/")]
-    for name, key in (("random actions", "ref/random_return"), ("true dynamics", "ref/true_dynamics_return")):
+    refs = e[e["metric"].str.startswith(names.REF)]
+    for name, key in (("random actions", names.RANDOM_RETURN), ("true dynamics", names.TRUE_DYNAMICS_RETURN)):
         part = refs[refs["metric"] == key].groupby("group")["mean"].mean()
         if len(part) and "return" in metrics:
             order.append(name)
@@ -317,8 +319,8 @@ def group_table(long: pd.DataFrame, env: str, metrics: Sequence[str], digits: Ma
     return frame.dropna(axis=1, how="all").fillna("–")
 
 
-ASSIGNMENT_SCORES = ("model/assignment_nmi", "model/assignment_nmi_max", "model/assignment_purity",
-                     "model/assignment_purity_max")
+ASSIGNMENT_SCORES = (names.ASSIGNMENT_NMI, names.ASSIGNMENT_NMI_MAX, names.ASSIGNMENT_PURITY,
+                     names.ASSIGNMENT_PURITY_MAX)
 
 
 def assignment_scores(runs: pd.DataFrame) -> pd.DataFrame:
@@ -340,7 +342,7 @@ def assignment_scores(runs: pd.DataFrame) -> pd.DataFrame:
 
 
 # an iteration's phases as workers/driver.py's PhaseClock times them, in the loop's order
-PHASES = ("collect", "fit", "evaluate", "model_error", "scores", "checkpoint", "log")
+PHASES = names.ITERATION_PHASES
 WALL = "iteration (wall)"  # time/iteration_s in the table (its index may be the iteration number)
 
 
@@ -350,22 +352,21 @@ def phase_times(history: pd.DataFrame, runs: pd.DataFrame) -> pd.DataFrame:
     (``time/<phase>_s``), their sum, ``time/iteration_s`` (``WALL``) and the difference (the loop's bookkeeping
     between phases), then what a run spends once: ``setup`` (actors started), ``references`` and
     ``finish`` (final model, export, video). Empty for runs that logged no phases (older runs)."""
-    cols = [f"time/{p}_s" for p in PHASES if f"time/{p}_s" in history]
-    if not cols or "time/iteration_s" not in history:
+    cols = [names.seconds(p) for p in PHASES if names.seconds(p) in history]
+    if not cols or names.ITERATION_S not in history:
         return pd.DataFrame()
     h = history.dropna(subset=cols[:1]).copy()
     h["phases"] = h[cols].fillna(0.0).sum(axis=1)
-    h["difference"] = h["time/iteration_s"] - h["phases"]
-    per_iter = [*cols, "phases", "time/iteration_s", "difference"]
-    once = runs.set_index("run_id")[[c for c in ("time/setup_s", "time/references_s", "time/finish_s")
-                                     if c in runs]]
-    rename = {c: c[len("time/"):-len("_s")] if c.startswith("time/") else c for c in [*per_iter, *once.columns]}
-    rename.update({"phases": "sum of phases", "time/iteration_s": WALL})
+    h["difference"] = h[names.ITERATION_S] - h["phases"]
+    per_iter = [*cols, "phases", names.ITERATION_S, "difference"]
+    once = runs.set_index("run_id")[[c for c in (names.SETUP_S, names.REFERENCES_S, names.FINISH_S) if c in runs]]
+    rename = {c: c[len(names.TIME):-len("_s")] if c.startswith(names.TIME) else c for c in [*per_iter, *once.columns]}
+    rename.update({"phases": "sum of phases", names.ITERATION_S: WALL})
     if h["run_id"].nunique() == 1:
         out = h.set_index("iteration")[per_iter]
         for c in once.columns:
             out[c] = np.nan
-            out.loc[out.index[0] if c != "time/finish_s" else out.index[-1], c] = once[c].iloc[0]
+            out.loc[out.index[0] if c != names.FINISH_S else out.index[-1], c] = once[c].iloc[0]
         return out.rename(columns=rename).round(2)
     per_run = h.groupby("run_id")[per_iter].mean().join(once)
     labels = runs.set_index("run_id")[["env", "variant"]]
@@ -392,11 +393,12 @@ def scaling_metrics(runs: pd.DataFrame) -> list[str]:
     def numbers(pattern: str) -> list[int]:
         return sorted({int(m.group(1)) for m in (re.match(pattern, c) for c in runs.columns) if m})
 
-    groups = numbers(r"^test/group(\d+)/return$")
-    errors = [f"{kind}/model_error_{k}{stat}" for kind in ("reference", "random")
-              for k in numbers(r"^test/group\d+/reference/model_error_(\d+)(?:_median)?$") for stat in ("_median", "")]
-    keys = [f"test/group{g}/{key}" for g in groups for key in ("return", "normalized_return", *errors)]
-    keys += [TEST_RETURN, "test/normalized_return", "model/assignment_nmi_ratio"]
+    groups = numbers(names.group_pattern("return"))
+    errors = [names.model_error(k, "", kind, median) for kind in (names.REFERENCE, names.RANDOM)
+              for k in numbers(names.model_error_pattern(kind=names.REFERENCE, median=None, groups=True))
+              for median in (True, False)]
+    keys = [names.group(g, key) for g in groups for key in ("return", "normalized_return", *errors)]
+    keys += [TEST_RETURN, names.NORMALIZED_RETURN, names.ASSIGNMENT_NMI_RATIO]
     return [k for k in keys if k in runs and runs[k].notna().any()]
 
 
@@ -430,7 +432,7 @@ def scaling_paired(runs: pd.DataFrame, history: pd.DataFrame, reference: str = "
         return pd.DataFrame(columns=cols)
     h = history[history["env"].isin(envs) & history["method"].isin(["tmcl", reference])].copy()
     h["scale"] = h["run_id"].map(_scale_of(runs))
-    metrics = [c for c in h.columns if re.match(r"^test/group\d+/return$", c)] + [TEST_RETURN]
+    metrics = [c for c in h.columns if re.match(names.group_pattern("return"), c)] + [TEST_RETURN]
     rows = []
     for metric in [m for m in metrics if m in h]:
         wide = h.pivot_table(index=["env", "scale", "seed", "iteration"], columns="method", values=metric)
@@ -455,11 +457,11 @@ def scaling_wide(long: pd.DataFrame, env: str) -> pd.DataFrame:
         return pd.DataFrame()
     shown: dict[str, str] = {}
     for metric in dict.fromkeys(e["metric"]):
-        m = re.match(r"^test/group(\d+)/(return|reference/model_error_(\d+)_median)$", metric)
+        m = re.match(names.group_pattern(r"(return|reference/model_error_(\d+)_median)"), metric)
         if m:
             shown[metric] = f"g{m.group(1)} " + ("return" if m.group(2) == "return" else f"{m.group(3)}-step error")
-    shown.update({k: v for k, v in ((TEST_RETURN, "return"), ("test/normalized_return", "normalized"),
-                                    ("model/assignment_nmi_ratio", "NMI ratio")) if k in set(e["metric"])})
+    shown.update({k: v for k, v in ((TEST_RETURN, "return"), (names.NORMALIZED_RETURN, "normalized"),
+                                    (names.ASSIGNMENT_NMI_RATIO, "NMI ratio")) if k in set(e["metric"])})
     e = e[e["metric"].isin(shown)]
     digits = {k: 1 if k.endswith("return") and "normalized" not in k else 2 for k in shown}
     rows: dict[tuple[str, int], dict[str, str]] = {}

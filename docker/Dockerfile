@@ -42,6 +42,7 @@ RUN index="${TORCH_INDEX_URL}"; \
 
 COPY --chown=ray:users pyproject.toml README.md ./
 COPY --chown=ray:users platform ./platform
+COPY --chown=ray:users tmcl_cli ./tmcl_cli
 COPY --chown=ray:users workers ./workers
 COPY --chown=ray:users sweeps ./sweeps
 COPY --chown=ray:users dashboards ./dashboards

@@ -24,11 +24,11 @@ import pandas as pd
 from sweeps.errors import SweepInterrupted
 from tmcl import config as tconfig
 from tmcl.config import ConfigError, ExperimentConfig
+from tmcl.metric_names import REF_GROUP, TEST_RETURN
 from tmcl.sweeps import Sweep, get
 from workers import checkpoint as ckpt
 from workers import faults, provenance
 from workers import resources as res
-from workers.metrics import TEST_RETURN
 from workers.pool import actor_start_timeout
 from workers.tracking import (
     Tracker,
@@ -658,7 +658,7 @@ def sweep_description(meta: dict[str, Any], trials: pd.DataFrame, children: pd.D
             cells = [f"{v} {m:.1f} ± {sd:.1f}" for v, m, sd in zip(g.mean().index, g.mean(), g.std(ddof=0), strict=True)]
             refs = []
             for kind, name in (("random_return", "random actions"), ("true_dynamics_return", "exact physics")):
-                cols = [c for c in runs if c.startswith("ref/group") and c.endswith("/" + kind)]
+                cols = [c for c in runs if c.startswith(REF_GROUP) and c.endswith("/" + kind)]
                 if cols:
                     refs.append(f"{name} {runs[cols].mean(axis=1).mean():.1f}")
             items.append(f"- `{env}`: {', '.join(cells)}" + (f" ({'; '.join(refs)})" if refs else ""))

@@ -3,6 +3,7 @@
 import os
 import secrets
 import shutil
+import subprocess
 import tempfile
 from pathlib import Path
 
@@ -22,6 +23,50 @@ def pytest_configure(config):
     # the reference returns' cache (workers/references.py) of this session's runs, and of the `tmcl`
     # processes and Ray workers they start, in a folder of its own rather than the user's ~/.cache
     os.environ.setdefault("TMCL_CACHE_DIR", tempfile.mkdtemp(prefix="tmcl-test-cache-"))
+
+
+RUNTIME_COMMANDS = ("train", "sweep", "resume")
+
+
+def runtime_process(argv) -> str | None:
+    """What a process started with ``argv`` is, when it is a part of the runtime (a Ray node, an MLflow
+    server, a `tmcl` run); None for anything else."""
+    args = [str(a) for a in ([argv] if isinstance(argv, str | os.PathLike) else argv)]
+    names = [Path(a).name for a in args]
+    if "tmcl_cli" in args or (names and names[0] == "tmcl"):
+        sub = next((a for a in args[args.index("tmcl_cli") + 1 if "tmcl_cli" in args else 1:]
+                    if not a.startswith("-")), "")
+        listing = any(a in ("-h", "--help", "--list") for a in args)  # prints and exits
+        return f"`tmcl {sub}`" if sub in RUNTIME_COMMANDS and not listing else None
+    for i, name in enumerate(names[:3]):
+        if name == "ray" and "start" in args[i + 1:i + 2]:
+            return "a Ray node (`ray start`)"
+        if name in ("raylet", "gcs_server"):
+            return f"a Ray node ({name}: ray.init)"
+        if name == "mlflow" and "server" in args[i + 1:i + 2]:
+            return "an MLflow server"
+    return None
+
+
+@pytest.fixture(autouse=True)
+def _runtime_marked(request, monkeypatch):
+    """A test that starts a part of the runtime (``runtime_process``) must carry the ``runtime`` marker, so
+    that `make test-fast` (``-m 'not runtime'``) leaves it out: an unmarked one fails when it starts it."""
+    if request.node.get_closest_marker("runtime") is not None:
+        return
+    if "ray_cluster" in request.fixturenames:
+        pytest.fail(f"{request.node.nodeid} joins the session's Ray cluster: mark it runtime", pytrace=False)
+    original = subprocess.Popen
+
+    class Guarded(original):
+        def __init__(self, args, *a, **k):
+            what = runtime_process(args)
+            if what is not None:
+                pytest.fail(f"{request.node.nodeid} starts {what}: mark it runtime (@pytest.mark.runtime, or "
+                            "pytestmark in its file), so that `make test-fast` leaves it out", pytrace=False)
+            super().__init__(args, *a, **k)
+
+    monkeypatch.setattr(subprocess, "Popen", Guarded)
 
 
 @pytest.fixture(scope="session")

@@ -303,6 +303,7 @@ def table_command(case) -> str:
     ["--env", "pendulm"],
     ["--env", "pendulum", "--tracking-uri", "postgresql://alice:pw0rd@127.0.0.1:1/mlflow"],
 ])
+@pytest.mark.runtime  # a real `tmcl train`, refused before Ray starts (seconds)
 def test_a_refusal_is_the_same_in_a_real_process(tmp_path, args):
     out = tmcl("train", *args, "--run-dir", "run", cwd=tmp_path, timeout=60)
     assert out.returncode == 2, out.stderr[-2000:]

@@ -1,4 +1,4 @@
-"""GrBAL and ReBAL (tmcl.baselines): the spec's behaviour tests, and the extension point they use."""
+"""GrBAL and ReBAL (tmcl.families.grbal, tmcl.families.rebal): the spec's behaviour tests, and the extension point they use."""
 
 from __future__ import annotations
 
@@ -10,16 +10,17 @@ import torch
 from test_planning import PerEnvNoise
 
 from tmcl import config
-from tmcl.baselines.common import EarlyStop, HeldOut, split_episodes
-from tmcl.baselines.config import GrBALConfig, ReBALConfig
-from tmcl.baselines.grbal import GrBALAdaptation, GrBALModel, GrBALTrainer
-from tmcl.baselines.grbal import make_agent as grbal_agent
-from tmcl.baselines.rebal import ReBALAdaptation, ReBALModel, ReBALTrainer
-from tmcl.baselines.rebal import make_agent as rebal_agent
 from tmcl.data import TrajectoryStore
 from tmcl.envs import pendulum
 from tmcl.envs.spec import EnvSpec, ModelTransforms
 from tmcl.experiment import load_model, make_agent, make_model, make_trainer, model_from_state
+from tmcl.families.common import EarlyStop, HeldOut, split_episodes
+from tmcl.families.grbal.config import GrBALConfig
+from tmcl.families.grbal.model import GrBALAdaptation, GrBALModel, GrBALTrainer
+from tmcl.families.grbal.model import make_agent as grbal_agent
+from tmcl.families.rebal.config import ReBALConfig
+from tmcl.families.rebal.model import ReBALAdaptation, ReBALModel, ReBALTrainer
+from tmcl.families.rebal.model import make_agent as rebal_agent
 from tmcl.planning import Noise, PlanConfig
 from tmcl.planning.agent import History
 from tmcl.planning.model_error import kstep_errors
@@ -49,13 +50,13 @@ def linear_segment(k, n, seed):
 # ----- the extension point -------------------------------------------------------------------------
 def test_the_families_read_their_own_sections_and_log_only_those():
     g = config.resolve("pendulum", "grbal", "paper")
-    assert g.algo == "grbal" and g.grbal == GrBALConfig() and g.plan.candidates == 200
-    assert (g.grbal.hidden_sizes, g.grbal.past_len, g.grbal.future_len, g.grbal.inner_lr) == ((512,) * 3, 16, 16, 1e-3)
+    assert g.algo == "grbal" and g.section("grbal") == GrBALConfig() and g.plan.candidates == 200
+    assert (g.section("grbal").hidden_sizes, g.section("grbal").past_len, g.section("grbal").future_len, g.section("grbal").inner_lr) == ((512,) * 3, 16, 16, 1e-3)
     flat = g.flat()
     assert flat["algo"] == "grbal" and "grbal.past_len" in flat and "plan.horizon" in flat
     assert not [k for k in flat if k.startswith(("model.", "train.", "rebal."))]
     r = config.resolve("pendulum", "rebal", "paper")
-    assert (r.rebal.hidden, r.rebal.lr, r.rebal.bptt_len, r.rebal.batch_episodes) == (256, 1e-2, 100, 10)
+    assert (r.section("rebal").hidden, r.section("rebal").lr, r.section("rebal").bptt_len, r.section("rebal").batch_episodes) == (256, 1e-2, 100, 10)
     assert "grbal.past_len" not in config.resolve("pendulum", "tmcl", "paper").flat()
     assert isinstance(make_model(g), GrBALModel) and isinstance(make_model(r), ReBALModel)
     assert isinstance(make_trainer(r, make_model(r)), ReBALTrainer)
@@ -67,8 +68,8 @@ def test_a_sweep_applies_a_common_set_only_where_it_is_read():
 
     trials = plan_trials(get("compare"), ["pendulum"], "smoke", 1, ["train.epochs=3", "grbal.epochs=4"])
     by = {t["cfg"]["method"]: config.ExperimentConfig.model_validate(t["cfg"]) for t in trials}
-    assert by["tmcl"].train.epochs == 3 and by["grbal"].grbal.epochs == 4
-    assert by["rebal"].rebal.epochs == config.resolve("pendulum", "rebal", "smoke").rebal.epochs
+    assert by["tmcl"].train.epochs == 3 and by["grbal"].section("grbal").epochs == 4
+    assert by["rebal"].section("rebal").epochs == config.resolve("pendulum", "rebal", "smoke").section("rebal").epochs
     with pytest.raises(config.ConfigError, match="no method of sweep 'ablate-heads' reads"):
         plan_trials(get("ablate-heads"), ["pendulum"], "smoke", 1, ["grbal.epochs=4"])
 

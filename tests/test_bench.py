@@ -12,6 +12,8 @@ import pytest
 
 from bench import common
 
+pytestmark = pytest.mark.runtime  # starts Ray, MLflow servers or tmcl runs: not in `make test-fast`
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

@@ -21,6 +21,8 @@ from workers.driver import PhaseClock
 from workers.export import run_description
 from workers.tracking import EXPERIMENT_KIND_TAG, MODEL_TRAINING, Tracker, browse_hint, runs_page
 
+pytestmark = pytest.mark.runtime  # starts Ray, MLflow servers or tmcl runs: not in `make test-fast`
+
 ROOT = Path(__file__).resolve().parent.parent
 
 

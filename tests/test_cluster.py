@@ -22,6 +22,8 @@ from workers.tracking import TrackingError, check_reachable
 
 from runs import tmcl
 
+pytestmark = pytest.mark.runtime  # starts Ray, MLflow servers or tmcl runs: not in `make test-fast`
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -149,7 +151,7 @@ def test_runtime_env_uploads_the_packages_and_names_the_commit():
     assert "working_dir" not in env  # the packages only: no tests, docs, stores or secrets of the checkout
     # the CLI too: the entrypoint's `tmcl` imports the submitted tmcl_cli, not the image's
     assert [Path(m).relative_to(ROOT).as_posix() for m in env["py_modules"]] == [
-        "platform/tmcl", "platform/tmcl_cli", "workers", "sweeps", "dashboards"]
+        "platform/tmcl", "tmcl_cli", "workers", "sweeps", "dashboards"]
     assert {".git", ".env", ".env.*", "*.env", "*.pem", "*.key", "mlflow.db", "results"} <= set(env["excludes"])
     head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True)
     if head.returncode == 0:
@@ -165,7 +167,7 @@ def test_the_dirty_flag_counts_only_what_the_job_uploads(tmp_path):
     from workers import runtime_env
 
     repo = tmp_path / "repo"
-    for part in ("platform/tmcl", "platform/tmcl_cli", "workers", "sweeps", "dashboards"):
+    for part in ("platform/tmcl", "tmcl_cli", "workers", "sweeps", "dashboards"):
         (repo / part).mkdir(parents=True)
         (repo / part / "__init__.py").write_text("")
     (repo / "bench").mkdir()

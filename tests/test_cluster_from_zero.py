@@ -27,6 +27,8 @@ from workers import runtime_env
 from procs import flags, kill_all, mlflow_server, node_ports, ray_start, with_marker
 from runs import start, tmcl
 
+pytestmark = pytest.mark.runtime  # starts Ray, MLflow servers or tmcl runs: not in `make test-fast`
+
 ROOT = Path(__file__).resolve().parents[1]
 CLUSTER_YAML = ROOT / "docker" / "cluster.yaml"
 FILLED = {"REPLACE_ME_REGISTRY": "123456789012.dkr.ecr.us-west-2.amazonaws.com",
@@ -138,7 +140,7 @@ def test_the_upload_is_the_packages_tracked_files_and_nothing_secret():
 
 def test_untracked_files_in_the_upload_tag_the_run_dirty_and_secrets_stay_behind(tmp_path):
     root = tmp_path / "checkout"
-    for pkg in ("platform/tmcl", "platform/tmcl_cli", "workers", "sweeps", "dashboards"):
+    for pkg in ("platform/tmcl", "tmcl_cli", "workers", "sweeps", "dashboards"):
         (root / pkg).mkdir(parents=True)
         (root / pkg / "__init__.py").write_text("")
     git = ["git", "-C", str(root), "-c", "user.name=t", "-c", "user.email=t@t"]

@@ -8,17 +8,17 @@ import pytest
 
 from tmcl import config
 from tmcl.envs import SPECS
-from tmcl.methods import METHODS
+from tmcl.methods import all_methods
 from tmcl.presets import PRESETS
 
 
 @pytest.mark.parametrize("preset", list(PRESETS))
-@pytest.mark.parametrize("method", list(METHODS))
+@pytest.mark.parametrize("method", list(all_methods()))
 def test_every_method_and_preset_resolves_for_every_env(method, preset):
     for env in SPECS:
         cfg = config.resolve(env, method, preset, seed=3)
         assert (cfg.env, cfg.method, cfg.preset, cfg.seed) == (env, method, preset, 3)
-        for key, value in METHODS[method].overrides.items():
+        for key, value in all_methods()[method].overrides.items():
             assert cfg.flat()[key] == value
 
 
@@ -108,7 +108,7 @@ def numeric_keys():
     """Every numeric config key (ints, floats, their optional and tuple forms) with a method that reads it."""
     reader = {"model": "tmcl", "train": "tmcl", "plan": "tmcl", "run": "tmcl", "grbal": "grbal", "rebal": "rebal",
               "pearl": "pearl"}
-    for section, cls in config.SECTIONS.items():
+    for section, cls in config.all_sections().items():  # the shared sections and the families' own
         for name, info in cls.model_fields.items():
             ann = str(info.annotation)
             if "Literal" not in ann and ("int" in ann.lower() or "float" in ann.lower()):

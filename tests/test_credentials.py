@@ -15,6 +15,8 @@ from workers.tracking import TrackingError, has_password, with_password, without
 from procs import mlflow_server
 from runs import end_session, start, tmcl
 
+pytestmark = pytest.mark.runtime  # starts Ray, MLflow servers or tmcl runs: not in `make test-fast`
+
 
 def test_the_password_is_left_out_and_put_back(monkeypatch):
     uri = "postgresql://alice:p%40ss@db.example:5432/mlflow"

@@ -22,6 +22,8 @@ from workers.tracking import TrackingError
 
 from runs import tmcl
 
+pytestmark = pytest.mark.runtime  # starts Ray, MLflow servers or tmcl runs: not in `make test-fast`
+
 SEEDS = 2
 PNG = b"\x89PNG\r\n\x1a\n"
 

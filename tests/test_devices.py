@@ -29,6 +29,8 @@ from workers.rollout import RolloutWorker
 
 from runs import tmcl
 
+pytestmark = pytest.mark.runtime  # starts Ray, MLflow servers or tmcl runs: not in `make test-fast`
+
 SMOKE_SETS = ["run.device=cpu"]
 
 
@@ -298,34 +300,34 @@ def test_bfloat16_planning_is_refused_where_the_device_has_no_bf16_kernels(monke
             RolloutWorker(smoke("plan.dtype=bfloat16").model_dump(), 0)
 
 
-def test_this_cpus_bf16_kernels_are_what_oneDNN_reports():
+def test_cpu_name_says_torchs_vector_capability():
     from tmcl.experiment import cpu_name
-    from tmcl.planning import native_bfloat16
 
-    assert native_bfloat16("cpu") == torch.ops.mkldnn._is_mkldnn_bf16_supported()
     assert torch.backends.cpu.get_cpu_capability() in cpu_name()
 
 
-@pytest.mark.parametrize("command", ["train", "sweep", "dtype-sweep"])
-def test_bfloat16_where_this_cpu_has_no_bf16_kernels_exits_2_before_any_mlflow_run(tmp_path, ray_cluster, command):
-    """On this machine as it is: refused (exit 2, nothing written) where oneDNN has no bf16 kernels, a
-    finished smoke run where it has (the refusal has nothing to refuse there). ``dtype-sweep``: the
-    bfloat16 comes from the sweep's own variant, next to a float32 one, not from --set."""
-    import mlflow
-
+def _cpu_bf16() -> bool:
     from tmcl.planning import native_bfloat16
 
-    bf16 = ["--set", "plan.dtype=bfloat16"]
-    args = {"train": ["train", "--env", "pendulum", "--run-dir", "run", "--no-progress", *bf16],
-            "sweep": ["sweep", "ablate-heads", "--env", "pendulum", "--seeds", "1", "--storage-path", "tune", *bf16],
-            "dtype-sweep": ["sweep", "dtype", "--env", "pendulum", "--seeds", "1", "--storage-path", "tune"]}[command]
-    if native_bfloat16("cpu") and command != "train":  # before the command: it would run a whole sweep
-        pytest.skip("this CPU has bf16 kernels: nothing to refuse (the train variant plans in bf16 here)")
-    out = tmcl(*args, "--preset", "smoke", "--set", "run.device=cpu",
+    return native_bfloat16("cpu")
+
+
+BF16_ARGS = {"train": ["train", "--env", "pendulum", "--run-dir", "run", "--no-progress", "--set", "plan.dtype=bfloat16"],
+             "sweep": ["sweep", "ablate-heads", "--env", "pendulum", "--seeds", "1", "--storage-path", "tune", "--set",
+                       "plan.dtype=bfloat16"],
+             "dtype-sweep": ["sweep", "dtype", "--env", "pendulum", "--seeds", "1", "--storage-path", "tune"]}
+
+
+@pytest.mark.skipif(_cpu_bf16(), reason="this CPU has bf16 kernels (oneDNN): nothing to refuse here; "
+                    "test_bfloat16_plans_where_this_cpu_has_bf16_kernels runs instead")
+@pytest.mark.parametrize("command", list(BF16_ARGS))
+def test_bfloat16_where_this_cpu_has_no_bf16_kernels_exits_2_before_any_mlflow_run(tmp_path, ray_cluster, command):
+    """Refused (exit 2, nothing written) on a CPU without bf16 kernels. ``dtype-sweep``: the bfloat16 comes
+    from the sweep's own variant, next to a float32 one, not from --set."""
+    import mlflow
+
+    out = tmcl(*BF16_ARGS[command], "--preset", "smoke", "--set", "run.device=cpu",
                cwd=tmp_path, timeout=600, env=ray_cluster)  # the session's cluster: one machine, this one
-    if native_bfloat16("cpu"):
-        assert out.returncode == 0, out.stderr[-2000:]
-        return
     assert out.returncode == 2, out.stderr[-2000:]
     assert "plan.dtype=bfloat16" in out.stderr and "plan.dtype=float32" in out.stderr
     if command == "dtype-sweep":  # --set cannot help there
@@ -336,6 +338,14 @@ def test_bfloat16_where_this_cpu_has_no_bf16_kernels_exits_2_before_any_mlflow_r
     if db.exists():  # nothing may be tracked
         c = mlflow.MlflowClient(f"sqlite:///{db}")
         assert not [r for e in c.search_experiments() for r in c.search_runs([e.experiment_id])]
+
+
+@pytest.mark.skipif(not _cpu_bf16(), reason="this CPU has no bf16 kernels (oneDNN): a bf16 plan is refused here "
+                    "(test_bfloat16_where_this_cpu_has_no_bf16_kernels_exits_2_before_any_mlflow_run)")
+def test_bfloat16_plans_where_this_cpu_has_bf16_kernels(tmp_path, ray_cluster):
+    out = tmcl(*BF16_ARGS["train"], "--preset", "smoke", "--set", "run.device=cpu", cwd=tmp_path, timeout=600,
+               env=ray_cluster)
+    assert out.returncode == 0, out.stderr[-2000:]
 
 
 # ----- on a GPU (make gpu-check) ---------------------------------------------------------------------

@@ -15,12 +15,15 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 
 from tmcl import config, families, methods
+from tmcl.experiment import make_model
 from tmcl.families import Family
 from tmcl.families import ensemble as ens
 from tmcl.methods import Method
 from tmcl.planning import Noise
 
 from runs import only_run, refused, tmcl
+
+pytestmark = pytest.mark.runtime  # starts Ray, MLflow servers or tmcl runs: not in `make test-fast`
 
 TOY = "toy_still"
 
@@ -49,16 +52,16 @@ class StillAgent:
 
 # the ensemble's model and trainer (any family's would do), its own agent and config section; no
 # dynamics-model error
+METHOD = Method(TOY, "Still", "a constant action after the random iteration (a test's plug-in)", algo=TOY)
 FAMILY = Family(TOY, ("model", "train", "run"), ens._model, ens._trainer,
                 lambda cfg, model, spec, num_envs, device: StillAgent(num_envs, spec.act_dim, device,
                                                                       cfg.section(TOY).action),
-                ens._model_class, model_errors=None, plans=False, section=ToyConfig)
-METHOD = Method(TOY, "Still", "a constant action after the random iteration (a test's plug-in)", algo=TOY)
+                ens._model_class, model_errors=None, plans=False, section=ToyConfig,
+                preset_sizes={"smoke": {f"{TOY}.action": 0.25}}, methods=(METHOD,))
 
 
 def register() -> None:
     families.register(FAMILY)
-    methods.register(METHOD)
 
 
 # imported as a plug-in (TMCL_FAMILIES=test_families: the `tmcl` command, its Ray actors) it registers the
@@ -71,8 +74,7 @@ if "test_families" in os.environ.get(families.ENV, "").split(","):
 def toy():
     register()
     yield
-    families.FAMILIES.pop(TOY, None)
-    methods.METHODS.pop(TOY, None)
+    families.FAMILIES.pop(TOY, None)  # and with it its methods
 
 
 def test_the_config_reads_the_families_from_the_registry(toy):
@@ -92,7 +94,8 @@ def test_the_config_reads_the_families_from_the_registry(toy):
 def test_a_plug_in_family_brings_its_own_config_section(toy):
     cfg = config.resolve("pendulum", TOY, "smoke", overrides=[f"{TOY}.action=0.5"])
     assert cfg.section(TOY).action == 0.5 and cfg.flat()[f"{TOY}.action"] == 0.5
-    assert config.resolve("pendulum", TOY, "smoke").section(TOY).action == 0.0  # its default
+    assert config.resolve("pendulum", TOY, "smoke").section(TOY).action == 0.25  # its size for the preset
+    assert config.resolve("pendulum", TOY, "quick").section(TOY).action == 0.0  # its default
     assert config.ExperimentConfig.model_validate(cfg.model_dump(mode="json")) == cfg  # config.yaml round trip
     assert "sections" not in config.resolve("pendulum", "tmcl", "smoke").model_dump()  # others dump as before
     with pytest.raises(config.ConfigError, match=f"{TOY}.action: Input should be less than or equal to 1"):
@@ -109,6 +112,34 @@ def test_capabilities_are_declared_not_probed():
     assert [n for n, f in by.items() if f.episode_hooks] == ["pearl"]
     assert [n for n, f in by.items() if f.explores] == ["pearl"]
     assert not by["pearl"].plans and not by["pearl"].has_dynamics_model and by["grbal"].has_dynamics_model
+    assert [n for n, f in by.items() if f.has_heads] == ["ensemble"]
+
+
+def test_each_built_in_family_is_one_package_with_its_methods_section_and_sizes():
+    from tmcl import presets
+
+    by = families.load()
+    assert {m.algo for m in methods.all_methods().values()} == set(by)
+    for name, f in by.items():
+        assert f.make_model.__module__ == f"tmcl.families.{name}"  # its factories in its own package
+        assert all(m.algo == name for m in f.methods) and f.methods
+        for preset, sizes in f.preset_sizes.items():
+            assert preset in presets.PRESETS, (name, preset)
+            assert all(k.partition(".")[0] == name and k in config.allowed_keys() for k in sizes), (name, sizes)
+    assert by["ensemble"].section is None  # its sections are the shared model and train
+    smoke = presets.get("smoke")
+    assert smoke.layer("pendulum")["grbal.epochs"] == 2 and "grbal.epochs" not in smoke.common
+    # a family that adapts declares what planning asks of its adaptation
+    from tmcl.families.grbal.model import GrBALAdaptation
+    from tmcl.families.rebal.model import ReBALAdaptation
+    from tmcl.planning.agent import EnsembleAdaptation
+
+    def rebal(*sets):
+        return make_model(config.resolve("pendulum", "rebal", "smoke", overrides=list(sets)))
+
+    assert ReBALAdaptation(rebal()).has_prefix_context  # the state of the whole episode so far
+    assert not ReBALAdaptation(rebal("rebal.window=4")).has_prefix_context  # of its last 4 transitions
+    assert not GrBALAdaptation.has_prefix_context and not EnsembleAdaptation.has_prefix_context
 
 
 def test_an_unimportable_plug_in_is_refused_with_its_name(tmp_path):

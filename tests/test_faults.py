@@ -25,6 +25,8 @@ from workers import faults
 from procs import flags, kill_all, node_ports, ray_start, with_marker
 from runs import client, end_session, only_run, signal_at, start, steps, tmcl
 
+pytestmark = pytest.mark.runtime  # starts Ray, MLflow servers or tmcl runs: not in `make test-fast`
+
 RUN = ["--env", "pendulum", "--method", "tmcl", "--preset", "smoke", "--no-progress", "--set", "run.iterations=3",
        "--run-dir", "run"]
 STEPS = [40, 80, 120]  # 3 iterations x 2 episodes x 20 steps

@@ -20,7 +20,7 @@ from procs import flags, kill_all, node_ports, ray_start, with_marker
 
 # slow: the two-node cluster and its server take ~40 s to start on 2 cores and the submitted sweep ~100 s,
 # which the default suite's 20 minutes cannot spare
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.runtime]
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent

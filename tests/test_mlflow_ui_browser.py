@@ -24,7 +24,7 @@ from chromium import Browser, require_chromium
 from procs import mlflow_server
 from runs import tmcl
 
-pytestmark = pytest.mark.browser
+pytestmark = [pytest.mark.browser, pytest.mark.runtime]
 
 SHOTS = Path(os.environ.get("TMCL_SCREENSHOTS") or Path(__file__).resolve().parent.parent / "results" / "test-browser")
 VARIANTS = ("tmcl", "pets")

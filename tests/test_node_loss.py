@@ -25,7 +25,7 @@ from procs import flags, kill_all, mlflow_server, node_ports, ray_start, with_ma
 from runs import end_session, only_run, start, tmcl
 from test_faults import FIT_REL, RUN, VARIES, assert_same_run, of_fit, reference  # noqa: F401 - the fixture
 
-pytestmark = pytest.mark.extended  # a head and two worker nodes on 2 cores, past CI's time: `make test-extended`
+pytestmark = [pytest.mark.extended, pytest.mark.runtime]  # a head and two worker nodes on 2 cores, past CI's time: `make test-extended`
 
 
 class Cluster:

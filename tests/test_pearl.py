@@ -1,11 +1,11 @@
-"""PEARL's encoder, posterior and losses (tmcl.baselines.pearl) against their closed forms."""
+"""PEARL's encoder, posterior and losses (tmcl.families.pearl) against their closed forms."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from tmcl.baselines.pearl import (
+from tmcl.families.pearl.model import (
     PEARLConfig,
     PEARLNetworks,
     PEARLUpdate,
@@ -122,11 +122,11 @@ import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 
 from tmcl import config  # noqa: E402
-from tmcl.baselines.pearl import PEARLAgent, PEARLModel, PEARLTrainer, is_prior  # noqa: E402
 from tmcl.collect import collect, collect_explored  # noqa: E402
 from tmcl.data import TrajectoryStore  # noqa: E402
 from tmcl.envs import pendulum  # noqa: E402
 from tmcl.experiment import load_model, make_agent, make_model, make_trainer  # noqa: E402
+from tmcl.families.pearl.model import PEARLAgent, PEARLModel, PEARLTrainer, is_prior  # noqa: E402
 
 PCFG = PEARLConfig(latent_dim=3, encoder_hidden=(16,), hidden=(16, 16), meta_batch=3, batch_size=8,
                    context_batch=5, explore_episodes=2)
@@ -291,15 +291,15 @@ def test_online_evaluation_updates_the_posterior_every_step_from_the_episode_alo
 
 
 def test_pearl_reads_no_planner_and_lists_as_a_method():
-    from tmcl.methods import METHODS
+    from tmcl.methods import get
 
     cfg = config.resolve("pendulum", "pearl", "smoke")
-    assert METHODS["pearl"].algo == "pearl" and cfg.algo == "pearl"
+    assert get("pearl").algo == "pearl" and cfg.algo == "pearl"
     assert not [k for k in cfg.flat() if k.startswith(("plan.", "model.", "train."))]
     with pytest.raises(config.ConfigError, match="does not read the section plan"):
         config.resolve("pendulum", "pearl", "smoke", overrides=["plan.horizon=5"])
     agent = make_agent(cfg, make_model(cfg), 2)
-    assert agent.explore_episodes == cfg.pearl.explore_episodes == 1
+    assert agent.explore_episodes == cfg.section("pearl").explore_episodes == 1
 
 
 

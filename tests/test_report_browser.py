@@ -13,7 +13,7 @@ import pytest
 
 from chromium import Browser, require_chromium
 
-pytestmark = pytest.mark.browser
+pytestmark = [pytest.mark.browser, pytest.mark.runtime]
 
 IMAGES = "Promise.all(Array.from(document.images).map(i => i.decode().then(() => 1, () => 0)))" \
          ".then(() => Array.from(document.images).map(i => [i.alt, i.complete, i.naturalWidth, i.naturalHeight]))"

@@ -17,6 +17,8 @@ from tmcl.models import DynamicsEnsemble
 
 from runs import only_run, refused, steps, tmcl
 
+pytestmark = pytest.mark.runtime  # starts Ray, MLflow servers or tmcl runs: not in `make test-fast`
+
 SMOKE = ["--env", "pendulum", "--method", "tmcl", "--preset", "smoke", "--no-progress"]
 
 

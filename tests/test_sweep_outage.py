@@ -24,7 +24,7 @@ from workers import faults
 from runs import end_session, start, tmcl
 from test_faults import BRIEF_RETRIES, FIT_REL, VARIES, Server, of_fit
 
-pytestmark = pytest.mark.extended  # three sweeps and a minute of outage: `make test-extended`
+pytestmark = [pytest.mark.extended, pytest.mark.runtime]  # three sweeps and a minute of outage: `make test-extended`
 
 SWEEP = ["ablate-heads", "--env", "pendulum", "--preset", "smoke", "--seeds", "1", "--only", "tmcl-H3",
          "--set", "run.iterations=3", "--storage-path", "results"]

@@ -9,7 +9,7 @@ import torch
 
 from tmcl.data import TrajectoryStore
 from tmcl.envs.spec import ModelTransforms
-from tmcl.methods import METHODS
+from tmcl.methods import all_methods
 from tmcl.models import DynamicsEnsemble, ModelConfig
 from tmcl.training import (
     TrainConfig,
@@ -286,10 +286,10 @@ def test_context_predicts_unseen_parameters_better():
 
 
 # ----- the methods, checkpoints, errors ----------------------------------------------------------------------------
-@pytest.mark.parametrize("method", list(METHODS))
+@pytest.mark.parametrize("method", list(all_methods()))
 def test_every_method_is_expressible(method):
     """Each registered method of docs/paper-and-code.md §6 is a set of model/train overrides these configs accept."""
-    overrides = METHODS[method].overrides
+    overrides = all_methods()[method].overrides
 
     def pick(section: str) -> dict:
         return {k.split(".", 1)[1]: v for k, v in overrides.items() if k.startswith(section + ".")}

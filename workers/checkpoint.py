@@ -13,7 +13,14 @@ from typing import Any
 
 import torch
 
-from tmcl.durable import atomic_copy, atomic_save, atomic_write, atomic_write_text, remove_stale_temps  # noqa: F401
+from tmcl.durable import (  # noqa: F401
+    atomic_copy,
+    atomic_save,
+    atomic_write,
+    atomic_write_text,
+    check_format,
+    remove_stale_temps,
+)
 from workers.errors import CheckpointError
 
 FORMAT = "tmcl-checkpoint-1"
@@ -48,6 +55,4 @@ def load(path: Path) -> dict[str, Any]:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises many kinds on a truncated or foreign file
         raise CheckpointError(f"checkpoint {path} is corrupt or not a checkpoint ({type(e).__name__}: {e})") from None
-    if not isinstance(state, dict) or state.get("format") != FORMAT:
-        raise CheckpointError(f"{path} is not a tmcl checkpoint (expected format {FORMAT!r})")
-    return state
+    return check_format(state, FORMAT, f"tmcl checkpoint at {path}", CheckpointError)

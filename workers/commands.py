@@ -75,8 +75,9 @@ def train(
         remove_if_empty(created)
         raise
     try:
-        return _train_owned(cfg, run_dir, owner, created, uri, experiment, progress, parent_run_id, extra_tags,
-                            register_model, wait_s)
+        return _train_owned(cfg=cfg, run_dir=run_dir, owner=owner, created=created, uri=uri,
+                            experiment=experiment, progress=progress, parent_run_id=parent_run_id, extra_tags=extra_tags,
+                            register_model=register_model, wait_s=wait_s)
     finally:
         owner.release()
 
@@ -136,7 +137,8 @@ def _train_owned(cfg: ExperimentConfig, run_dir: Path, owner, created: list[Path
     ckpt.atomic_write_text(run_dir / "run.json", json.dumps(meta, indent=2))
     faults.hit("before_mlflow_run", 0)
     _open_run(tracker, cfg, run_dir, meta)
-    return _drive(cfg, run_dir, tracker, None, progress, resources, register_model=register_model)
+    return _drive(cfg=cfg, run_dir=run_dir, tracker=tracker, state=None, progress=progress, resources=resources,
+                  register_model=register_model)
 
 
 IDENTITY_TAG = "tmcl.identity"
@@ -235,7 +237,8 @@ def _resume_owned(run_dir: Path, progress: bool, tracking_uri: str | None,
     # that none of Ray's processes inherits them
     client = mlflow.MlflowClient(uri)
     if meta["run_id"] is None:  # killed between run.json and its MLflow run, or before run.json had its id
-        return _resume_unopened(run_dir, meta, cfg, uri, client, progress, resource_wait_s)
+        return _resume_unopened(run_dir=run_dir, meta=meta, cfg=cfg, uri=uri, client=client, progress=progress,
+                                resource_wait_s=resource_wait_s)
     try:
         run = client.get_run(meta["run_id"])
     except Exception as e:  # noqa: BLE001 - MLflow raises its own kinds for a missing run
@@ -278,7 +281,8 @@ def _resume_owned(run_dir: Path, progress: bool, tracking_uri: str | None,
         commit = str(provenance.code_identity()["commit"])
         before = run.data.tags.get(RESUMED_COMMITS_TAG)
         tracker.tag(RESUMED_COMMITS_TAG, commit if not before else f"{before},{commit}")
-    return _drive(cfg, run_dir, tracker, state, progress, resources, reopened=True,
+    return _drive(cfg=cfg, run_dir=run_dir, tracker=tracker, state=state, progress=progress,
+                  resources=resources, reopened=True,
                   register_model=meta.get("register_model"))
 
 
@@ -324,7 +328,8 @@ def _resume_unopened(run_dir: Path, meta: dict[str, Any], cfg: ExperimentConfig,
     else:
         print(f"[tmcl] {run_dir} was stopped before its MLflow run existed: starting it from scratch")
         _open_run(tracker, cfg, run_dir, meta)
-    return _drive(cfg, run_dir, tracker, None, progress, resources, reopened=bool(found),
+    return _drive(cfg=cfg, run_dir=run_dir, tracker=tracker, state=None, progress=progress, resources=resources,
+                  reopened=bool(found),
                   register_model=meta.get("register_model"))
 
 

@@ -19,13 +19,14 @@ from typing import Any
 import numpy as np
 
 from tmcl import envs as tenvs
+from tmcl import families
+from tmcl import metric_names as names
 from tmcl.config import ExperimentConfig
 from tmcl.experiment import test_params
 from tmcl.seeding import episode_seeds
 
 from . import checkpoint as ckpt
 from . import export, faults, provenance, references
-from . import metrics as names
 from . import resources as res
 from .metrics import assignment_scores, error_metrics, normalized_return
 from .pool import MAX_WORKER_RESTARTS, Job, WorkerPool, actor_start_timeout
@@ -33,7 +34,7 @@ from .ray_session import job_env_vars
 from .tracking import Tracker
 
 # the times that include logging itself: logged after the rest of an iteration
-LATE_TIMES = ("time/log_s", "time/iteration_s")
+LATE_TIMES = (names.LOG_S, names.ITERATION_S)
 
 
 class PhaseClock:
@@ -59,27 +60,37 @@ class PhaseClock:
 
     def metrics(self) -> dict[str, float]:
         """The phases that have run so far, and the time since the clock started."""
-        return {**{f"time/{k}_s": v for k, v in self.seconds.items() if k in self.ran},
-                "time/iteration_s": time.perf_counter() - self.start}
+        return {**{names.seconds(k): v for k, v in self.seconds.items() if k in self.ran},
+                names.ITERATION_S: time.perf_counter() - self.start}
 
 
 @dataclass
 class Step:
-    """One iteration as its steps fill it in (``Experiment.run``): what collect, fit, evaluate and
-    checkpoint hand on to the next step."""
+    """One iteration as its steps fill it in (``Experiment.run``): what collect, fit, evaluate, checkpoint
+    and log hand on to each other. Each field says which step writes it (->) and which read it (<-);
+    every step also reads ``it`` and times itself on ``clock``.
+
+    - ``it``, ``history``, ``total_steps``, ``weights_ref``, ``bar``: given by the loop (the run so far);
+    - ``_collect``: <- weights_ref; -> episodes, stats, transitions, total_steps;
+    - ``_fit``: -> fit, weights_ref (the fitted weights);
+    - ``_evaluate``: <- fit, stats, episodes, transitions, total_steps, weights_ref; -> row (appended to
+      history);
+    - ``_checkpoint``: <- row, history, total_steps; -> saved (and the row's checkpoint time);
+    - ``_log``: <- row, history, saved (and the row's logging time).
+    """
 
     it: int
-    history: list[dict[str, Any]]
-    total_steps: int  # env steps of the training episodes so far, this iteration's once collected
-    weights_ref: Any  # the learner's weights the episodes are planned with (the fitted ones after fit)
-    bar: Any
-    clock: PhaseClock = field(default_factory=PhaseClock)
-    episodes: list[dict] = field(default_factory=list)
-    stats: dict[str, Any] = field(default_factory=dict)
-    transitions: int = 0
-    fit: dict[str, Any] = field(default_factory=dict)
-    row: dict[str, Any] = field(default_factory=dict)
-    saved: bool = False
+    history: list[dict[str, Any]]  # every iteration's row so far; _evaluate appends this one's
+    total_steps: int  # env steps of the training episodes so far (_collect adds this iteration's)
+    weights_ref: Any  # the learner's weights the episodes are planned with (_fit: the fitted ones)
+    bar: Any  # the progress bar
+    clock: PhaseClock = field(default_factory=PhaseClock)  # each step's seconds (time/<phase>_s)
+    episodes: list[dict] = field(default_factory=list)  # _collect: this iteration's training episodes
+    stats: dict[str, Any] = field(default_factory=dict)  # _collect: their planning seconds, actions, steps
+    transitions: int = 0  # _collect: the learner's store size after them
+    fit: dict[str, Any] = field(default_factory=dict)  # _fit: the learner's fit (losses, assignment)
+    row: dict[str, Any] = field(default_factory=dict)  # _evaluate: the iteration's metrics
+    saved: bool = False  # _checkpoint: whether this iteration wrote a checkpoint
 
 
 @dataclass
@@ -90,6 +101,7 @@ class Summary:
     history: list[dict[str, Any]] = field(default_factory=list)
     random_return: float = float("nan")
     worker_restarts: int = 0
+    has_heads: bool = False  # the family's (``Family.has_heads``): the history has the assignment's scores
 
     @property
     def final(self) -> dict[str, Any]:
@@ -117,6 +129,7 @@ class Experiment:
         faults.set_config(cfg.flat())
         self.progress = progress
         self.spec = tenvs.spec(cfg.env)
+        self.has_heads = families.get(cfg.algo).has_heads
         cfg_dict = cfg.model_dump(mode="json")
         def place(bundle: int) -> dict[str, Any]:
             if placement_group is None:
@@ -224,9 +237,10 @@ class Experiment:
         tic = time.perf_counter()
         # (older checkpoints lack them)
         refs = (start or {}).get("references") or references.compute(self.cfg, self.spec, self.pool)
-        setup = {"time/setup_s": self.setup_seconds, "time/references_s": time.perf_counter() - tic}
+        setup = {names.SETUP_S: self.setup_seconds, names.REFERENCES_S: time.perf_counter() - tic}
         random_return = float(np.mean(refs["random"]))
-        self._metrics({**references.reference_metrics(refs), **(setup if start is None else {})}, step=0)  # once
+        self._metrics({**references.reference_metrics(refs), **(setup if start is None else {})},
+                      step=0)  # once
         if start:
             ray.get(self.learner.set_state.remote(start["learner"]))
             # a kill may have cut the checkpointed iteration's logging short: logged again (each metric once),
@@ -234,7 +248,7 @@ class Experiment:
             last, tic = start["history"][-1], time.perf_counter()
             self._log_iteration(last, start["history"], saved=True, later=LATE_TIMES)
             log_s = time.perf_counter() - tic
-            self._metrics({"time/log_s": log_s, "time/iteration_s": last.get("time/iteration_s", 0.0) + log_s},
+            self._metrics({names.LOG_S: log_s, names.ITERATION_S: last.get(names.ITERATION_S, 0.0) + log_s},
                           step=last["env_steps"])
         weights_ref = self.learner.get_weights.remote()
         bar = _progress(cfg.run.iterations, first, self.progress)
@@ -250,8 +264,9 @@ class Experiment:
         tic = time.perf_counter()
         self._finish(history)
         if history:  # the final model, its video and export: once, after the last iteration
-            self._metrics({"time/finish_s": time.perf_counter() - tic}, step=history[-1]["env_steps"])
-        return Summary(tracker.run_id, self.run_dir, tracker.uri, history, random_return, self.pool.restarts)
+            self._metrics({names.FINISH_S: time.perf_counter() - tic}, step=history[-1]["env_steps"])
+        return Summary(run_id=tracker.run_id, run_dir=self.run_dir, tracking_uri=tracker.uri, history=history,
+                       random_return=random_return, worker_restarts=self.pool.restarts, has_heads=self.has_heads)
 
     # ----- one iteration, step by step (``run``): each step ends at its fault point -------------------
     def _collect(self, step: Step) -> None:
@@ -288,14 +303,14 @@ class Experiment:
         evaluation, plan_s, planned = self.evaluate(step.it, refs, step.weights_ref, step.clock)
         plan_s, planned = plan_s + st["plan_seconds"], planned + st["planned_actions"]
         row.update(evaluation)
-        row.update({f"model/{k}": v for k, v in fit["losses"].items()})
+        row.update({names.model(k): v for k, v in fit["losses"].items()})
         with step.clock.phase("scores"):
-            if "assignment" in fit:
+            if self.has_heads:
                 row.update(assignment_scores(fit["assignment"]))
         if planned:
-            row["plan/ms_per_action"] = 1000.0 * plan_s / planned
-        row["worker/restarts"] = self.pool.restarts
-        if "assignment" in fit:
+            row[names.PLAN_MS_PER_ACTION] = 1000.0 * plan_s / planned
+        row[names.WORKER_RESTARTS] = self.pool.restarts
+        if self.has_heads:
             a = fit["assignment"]
             row["_assignment"] = {"params": a["params"], "table": a["table"], "counts": a["counts"]}
         step.row = row
@@ -338,7 +353,7 @@ class Experiment:
         self._metrics({k: row[k] for k in LATE_TIMES}, step=row["env_steps"])
         if on_iteration is not None:
             on_iteration(row, ckpt.checkpoint_dir(self.run_dir) if step.saved else None)
-        step.bar.set_postfix_str(_postfix(row))
+        step.bar.set_postfix_str(_postfix(row, self.has_heads))
         step.bar.update(1)
 
     def evaluate(self, it: int, refs: dict[str, Any], weights_ref,
@@ -351,7 +366,8 @@ class Experiment:
         with clock.phase("evaluate"):
             row, plan_s, planned = self._evaluate_episodes(it, refs, weights_ref)
         with clock.phase("model_error"):
-            row.update(references.shared_errors(self.cfg, self.pool, refs, self._shared_refs, it, weights_ref))
+            row.update(references.shared_errors(cfg=self.cfg, pool=self.pool, refs=refs, placed=self._shared_refs,
+                                                it=it, weights_ref=weights_ref))
         self._group_means(row)
         return row, plan_s, planned
 
@@ -375,15 +391,16 @@ class Experiment:
             if refs.get("true_dynamics"):
                 row[names.group(g, "normalized_return")] = normalized_return(
                     group_returns[-1], refs["random"][g], refs["true_dynamics"][g])
-        if explored:  # an agent that explores before it is scored (PEARL): not training steps
-            row["test/explore_steps"] = explored
+        if explored:  # a family whose agent explores before it is scored (Family.explores): not training steps
+            row[names.TEST_EXPLORE_STEPS] = explored
         if group_returns:
             row[names.TEST_RETURN] = float(np.mean(group_returns))
         if cfg.run.eval_train_episodes:
-            eteps, etst = self.pool.collect(phase="eval_train", split="train", group=None, n=cfg.run.eval_train_episodes,
+            eteps, etst = self.pool.collect(phase="eval_train", split="train", group=None,
+                                            n=cfg.run.eval_train_episodes,
                                        iteration=it, random_actions=False, weights_version=it + 1,
                                        weights_ref=weights_ref, model_error=True)
-            row[names.EVAL_TRAIN + "return"] = float(np.mean([np.sum(e["reward"]) for e in eteps]))
+            row[names.EVAL_TRAIN_RETURN] = float(np.mean([np.sum(e["reward"]) for e in eteps]))
             if etst["explore_steps"]:
                 row[names.EVAL_TRAIN + "explore_steps"] = etst["explore_steps"]
             row.update(error_metrics(etst["model_error"], references.error_scale(self.cfg, refs, None),
@@ -395,12 +412,12 @@ class Experiment:
         groups = len(self.spec.test_groups) if self.cfg.run.eval_episodes else 0
         if not groups:
             return
-        errors = [f"{kind}model_error_{k}{stat}" for kind in ("", "random/", "reference/")
-                  for k in self.cfg.run.model_error_steps for stat in ("", "_median")]
+        errors = [names.model_error(k, "", kind, median) for kind in names.ERROR_KINDS
+                  for k in self.cfg.run.model_error_steps for median in (False, True)]
         for key in ["normalized_return"] + errors:
             values = [row.get(names.group(g, key)) for g in range(groups)]
             if all(v is not None for v in values):
-                row[f"test/{key}"] = float(np.mean(values))
+                row[names.TEST + key] = float(np.mean(values))
 
     # ----- logging ---------------------------------------------------------------------------------
     def _metrics(self, values: dict[str, float], step: int) -> None:
@@ -422,8 +439,9 @@ class Experiment:
         metrics["iteration"] = it
         self._metrics(metrics, step=row["env_steps"])
         faults.hit("after_metrics", it)
-        export.iteration_artifacts(self.tracker, self.cfg, self.spec.param_name, row, history, self.run_dir,
-                                   saved and self.checkpoint_artifacts)
+        export.iteration_artifacts(tracker=self.tracker, cfg=self.cfg, param_name=self.spec.param_name, row=row,
+                                   history=history, run_dir=self.run_dir,
+                                   saved=saved and self.checkpoint_artifacts)
         faults.hit("after_artifacts", it)
 
     def _run_tags(self) -> dict[str, str]:
@@ -439,8 +457,8 @@ class Experiment:
         worker = self.pool.actors[0]
         last = self._last_test_episode
         if last is not None:  # the final model's first test episode replayed: no planning again
-            record = lambda: worker.record.remote(0, int(last["seed"]), 0, -2, None, actions=np.asarray(last["act"]),  # noqa: E731
-                                                  param=float(last["param"]))
+            record = lambda: worker.record.remote(0, int(last["seed"]), 0, -2, None,  # noqa: E731
+                                                  actions=np.asarray(last["act"]), param=float(last["param"]))
         else:  # a resume after the last iteration: a fresh episode with the final model
             seed = episode_seeds(self.cfg.seed, self.cfg.run.iterations, "test", 0, 1)[0]
             first = test_params(self.cfg, 0, 1)
@@ -453,11 +471,11 @@ class Experiment:
             self.ray.kill(a, no_restart=True)
 
 
-def _postfix(row: dict[str, Any]) -> str:
+def _postfix(row: dict[str, Any], has_heads: bool) -> str:
     parts = [f"train {row[names.TRAIN_RETURN]:.1f}"]
     if names.TEST_RETURN in row:
         parts.append(f"test {row[names.TEST_RETURN]:.1f}")
-    if names.ASSIGNMENT_NMI in row:  # a model with heads
+    if has_heads:
         parts.append(f"nmi {row[names.ASSIGNMENT_NMI]:.2f}")
     return ", ".join(parts)
 

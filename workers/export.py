@@ -10,11 +10,11 @@ from typing import Any
 
 import numpy as np
 
+from tmcl import metric_names as names
 from tmcl.config import ExperimentConfig
 
 from . import checkpoint as ckpt
 from . import figures
-from . import metrics as names
 from .metrics import returns_frame
 from .tracking import Tracker
 
@@ -81,9 +81,10 @@ def video(tracker: Tracker, ray, record, run_dir: Path) -> None:
 def run_description(cfg: ExperimentConfig, row: dict[str, Any], refs: dict[str, Any], tags: dict[str, str]) -> str:
     """What a run is, in a few Markdown lines (its MLflow description, on the run's Overview): method, env,
     preset, seed or sweep, and the unseen-env return after iteration ``row`` next to its references."""
-    from tmcl.methods import METHODS
+    from tmcl.methods import all_methods
 
-    title = METHODS[cfg.method].title if cfg.method in METHODS else cfg.method
+    known = all_methods()
+    title = known[cfg.method].title if cfg.method in known else cfg.method
     where = (f"sweep `{tags['sweep']}`, variant `{tags.get('variant', cfg.method)}`, seed {cfg.seed}"
              if tags.get("sweep") else f"seed {cfg.seed}")
     lines = [f"**{title}** (`{cfg.method}`) on `{cfg.env}`, preset `{cfg.preset}`, {where}."]

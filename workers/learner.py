@@ -11,6 +11,7 @@ import math
 
 import numpy as np
 
+from tmcl import families
 from tmcl.config import ExperimentConfig
 from tmcl.data import TrajectoryStore
 from tmcl.envs import spec as env_spec
@@ -33,6 +34,7 @@ class Learner:
         self.model = make_model(self.cfg)
         self.trainer = make_trainer(self.cfg, self.model, self.device)
         self.store = TrajectoryStore(spec.obs_dim, spec.act_dim)
+        self.has_heads = families.get(self.cfg.algo).has_heads
 
     def info(self) -> dict:
         """Health check: where the learner computes."""
@@ -46,8 +48,8 @@ class Learner:
         return len(self.store)
 
     def fit(self, iteration: int) -> dict:
-        """One fit on everything collected so far: its losses and, for a model with heads, ``assignment``
-        (the assignment table, its counts and clustering scores)."""
+        """One fit on everything collected so far: its losses and, for a family with heads
+        (``Family.has_heads``), ``assignment`` (the assignment table, its counts and clustering scores)."""
         if faults.due("learner_fit", iteration):  # TMCL_FAULT=learner_fit:<i>:diverge, for tests
             for group in self.trainer.optimizer.param_groups:
                 group["lr"] = 1e12
@@ -60,7 +62,7 @@ class Learner:
             )
         out = {"iteration": iteration, "oracle": result.oracle, "losses": dict(result.losses)}
         a = result.assignment
-        if a is not None:  # a model with heads
+        if self.has_heads:
             out["assignment"] = {
                 "params": list(a.params),
                 # per member [E, P, H]: head numbers mean different things in different members

@@ -1,5 +1,6 @@
-"""What a run logs, as numbers and names: the scores of a fit's assignment, the normalized return, the
-model errors' metrics, the returns table (one place for the arithmetic behind the tracked metrics)."""
+"""What a run logs, as numbers: the scores of a fit's assignment, the normalized return, the model errors'
+metrics, the returns table (one place for the arithmetic behind the tracked metrics; their names:
+``tmcl.metric_names``)."""
 
 from __future__ import annotations
 
@@ -8,47 +9,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from tmcl import metric_names as names
 from tmcl.planning.model_error import ErrorSums, scaled_errors
-
-# ----- the tracked metrics' names: the driver logs them, the CLI, the sweep runner and the reports read them
-TEST_RETURN = "test/return"  # the unseen-env return, mean over the test groups: the headline number
-TRAIN_RETURN = "train/return"  # the iteration's training episodes
-EVAL_TRAIN = "eval_train/"  # the fitted model on training parameters (run.eval_train_episodes): return, errors
-RANDOM_RETURN = "ref/random_return"  # uniformly random actions, mean over the test groups (once, at step 0)
-NORMALIZED_RETURN = "test/normalized_return"  # 0 random actions, 1 MPC with the exact dynamics
-ASSIGNMENT_NMI = "model/assignment_nmi"  # how well the heads' windows follow the parameters (models with heads)
-
-
-def group(g: int, key: str) -> str:
-    """A test group's own metric: ``test/group<g>/<key>`` (``return``, ``model_error_1`` ...)."""
-    return f"test/group{g}/{key}"
-
-
-def ref(g: int, key: str) -> str:
-    """A test group's reference, logged once: ``ref/group<g>/<key>`` (``random_return`` ...)."""
-    return f"ref/group{g}/{key}"
-
-
-# what older runs logged under another name (``tmcl report`` reads them under today's): a name, or a prefix
-RENAMED = {"test/random_return": RANDOM_RETURN}
-RENAMED_PREFIXES = {"train/model_error_": EVAL_TRAIN + "model_error_"}
-
-
-def current_name(key: str) -> str:
-    """``key`` as this version names it (an older run's name mapped, any other unchanged)."""
-    if key in RENAMED:
-        return RENAMED[key]
-    for old, new in RENAMED_PREFIXES.items():
-        if key.startswith(old):
-            return new + key[len(old):]
-    return key
-
-
-def current_names(values: dict[str, Any]) -> dict[str, Any]:
-    """A run's metrics under today's names; where a run has both (resumed across versions), today's wins."""
-    out = {current_name(k): v for k, v in values.items() if current_name(k) != k}
-    out.update({k: v for k, v in values.items() if current_name(k) == k})
-    return out
 
 
 def assignment_scores(fit: dict[str, Any]) -> dict[str, float]:
@@ -60,13 +22,13 @@ def assignment_scores(fit: dict[str, Any]) -> dict[str, float]:
     from tmcl.training.metrics import best_nmi, best_purity
 
     counts = torch.as_tensor(fit["counts"], dtype=torch.float64)  # [E, P, H]
-    out = {ASSIGNMENT_NMI: fit["nmi"], "model/assignment_purity": fit["purity"]}
+    out = {names.ASSIGNMENT_NMI: fit["nmi"], names.ASSIGNMENT_PURITY: fit["purity"]}
     if counts.numel() and float(counts.sum()) > 0:
-        out["model/assignment_nmi_max"] = float(np.mean([best_nmi(c) for c in counts]))
-        out["model/assignment_purity_max"] = float(np.mean([best_purity(c) for c in counts]))
-        for key in ("nmi", "purity"):
-            top = out[f"model/assignment_{key}_max"]
-            out[f"model/assignment_{key}_ratio"] = out[f"model/assignment_{key}"] / top if top > 0 else float("nan")
+        out[names.ASSIGNMENT_NMI_MAX] = float(np.mean([best_nmi(c) for c in counts]))
+        out[names.ASSIGNMENT_PURITY_MAX] = float(np.mean([best_purity(c) for c in counts]))
+        for value, top, ratio in ((names.ASSIGNMENT_NMI, names.ASSIGNMENT_NMI_MAX, names.ASSIGNMENT_NMI_RATIO),
+                                  (names.ASSIGNMENT_PURITY, names.ASSIGNMENT_PURITY_MAX, names.ASSIGNMENT_PURITY_RATIO)):
+            out[ratio] = out[value] / out[top] if out[top] > 0 else float("nan")
     return out
 
 
@@ -83,8 +45,8 @@ def error_metrics(sums: ErrorSums, scale: list[float], prefix: str) -> dict[str,
     out = {}
     for k in sorted(sums.sq):
         per_dim = scaled_errors(sums.sq[k], sums.count[k], np.asarray(scale))
-        out[f"{prefix}model_error_{k}"] = float(np.mean(per_dim)) if per_dim.size else float("nan")
-        out[f"{prefix}model_error_{k}_median"] = float(np.median(per_dim)) if per_dim.size else float("nan")
+        out[names.model_error(k, prefix)] = float(np.mean(per_dim)) if per_dim.size else float("nan")
+        out[names.model_error(k, prefix, median=True)] = float(np.median(per_dim)) if per_dim.size else float("nan")
     return out
 
 

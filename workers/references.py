@@ -22,13 +22,13 @@ from typing import Any
 
 import numpy as np
 
+from tmcl import metric_names as names
 from tmcl.config import ExperimentConfig
 from tmcl.durable import atomic_save, atomic_write_text
 from tmcl.experiment import stratified, test_params
 from tmcl.planning.model_error import ErrorSums, delta_scale
 from tmcl.seeding import PHASES, chunk_seed, derive_seed, episode_seeds
 
-from . import metrics as names
 from .metrics import error_metrics
 from .pool import Job, WorkerPool
 
@@ -185,7 +185,7 @@ def shared_errors(cfg: ExperimentConfig, pool: WorkerPool, refs: dict[str, Any],
             sums = pool.ray.get(pending[i])
         except (RayActorError, ActorUnavailableError):  # a dead worker: again on its restarted self
             sums = pool.on_worker(i % len(pool), calls[i])
-        row.update(error_metrics(ErrorSums.from_dict(sums), error_scale(cfg, refs, g), f"test/group{g}/{kind}/"))
+        row.update(error_metrics(ErrorSums.from_dict(sums), error_scale(cfg, refs, g), names.group(g, f"{kind}/")))
     return row
 
 
@@ -204,7 +204,7 @@ def reference_metrics(refs: dict[str, Any]) -> dict[str, float]:
             out[names.ref(g, "true_dynamics_return")] = refs["true_dynamics"][g]
         seconds = (refs.get("true_dynamics_seconds") or [])[g:g + 1]
         if seconds and math.isfinite(seconds[0]):  # what computing it took (where it was, cached or not)
-            out[f"ref/group{g}/true_dynamics_seconds"] = seconds[0]
+            out[names.ref(g, "true_dynamics_seconds")] = seconds[0]
     return out
 
 

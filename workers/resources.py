@@ -135,7 +135,8 @@ def plan(run: RunConfig, cluster: Cluster, trial: bool = False, concurrent: int 
                 f"the learner and {n} rollout workers need {need:g} {unit} in all (run.learner_{kind}s + "
                 f"run.num_workers x run.worker_{kind}s), but the cluster has {have:g}: lower them"
             )
-    resources = _with_threads(driver, learner_cpus, worker_cpus, learner_gpus, worker_gpus, n, cluster.node_cpus)
+    resources = _with_threads(driver=driver, learner_cpus=learner_cpus, worker_cpus=worker_cpus,
+                              learner_gpus=learner_gpus, worker_gpus=worker_gpus, n=n, node_cpus=cluster.node_cpus)
     if trial and cluster.per_node and not packs(resources.bundles(n), cluster.per_node):
         cpus, gpus = pack_size(resources.bundles(n))
         raise ResourceError(
@@ -271,8 +272,8 @@ def from_bundles(bundles: list[dict[str, float]], node_cpus: float) -> Resources
     driver, learner, *workers = bundles
     worker = workers[0] if workers else {}
     return _with_threads(
-        driver.get("CPU", 0.0), learner.get("CPU", 0.0), worker.get("CPU", 0.0), learner.get("GPU", 0.0),
-        worker.get("GPU", 0.0), len(workers), node_cpus,
+        driver=driver.get("CPU", 0.0), learner_cpus=learner.get("CPU", 0.0), worker_cpus=worker.get("CPU", 0.0),
+        learner_gpus=learner.get("GPU", 0.0), worker_gpus=worker.get("GPU", 0.0), n=len(workers), node_cpus=node_cpus,
     )
 
 

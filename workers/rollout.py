@@ -94,8 +94,9 @@ class RolloutWorker:
         if threads is not None and threads != self.threads:
             torch.set_num_threads(threads)
         try:
-            return self._sample(split, test_group, seeds, params, noise_seed, random_actions, weights_version,
-                                weights, phase, iteration, model_error_steps)
+            return self._sample(split=split, test_group=test_group, seeds=seeds, params=params,
+                                noise_seed=noise_seed, random_actions=random_actions, weights_version=weights_version,
+                                weights=weights, phase=phase, iteration=iteration, model_error_steps=model_error_steps)
         finally:
             torch.set_num_threads(self.threads)
 
@@ -129,12 +130,13 @@ class RolloutWorker:
         explored = 0
         hooks = agent is not None and self.family.episode_hooks
         if agent is not None and self.family.explores and phase in ("test", "eval_train"):
-            # an agent that explores before it is scored (PEARL): episodes on the same parameter first
+            # an agent that explores before it is scored (Family.explores): episodes on the same parameter first
             episodes, stats, explored = collect_explored(
                 envs, seeds, agent, agent.explore_episodes, lambda p: tenvs.make(self.cfg.env, params=(p,)),
                 lambda s, j: derive_seed(s, 977, j), episode_len=self.cfg.run.episode_len, episode_hooks=hooks)
         else:
-            episodes, stats = collect(envs, seeds, agent, episode_len=self.cfg.run.episode_len, on_episode=on_episode,
+            episodes, stats = collect(envs, seeds, agent, episode_len=self.cfg.run.episode_len,
+                                      on_episode=on_episode,
                                       episode_hooks=hooks)
         out = {
             "episodes": [ep.to_dict() for ep in episodes],
@@ -228,7 +230,7 @@ class RolloutWorker:
 
 class _FaultAfter:
     """The agent, with the fault point ``worker_mid_chunk`` after its ``n``-th planning call; everything
-    else is the agent's own (its hooks, e.g. PEARL's ``begin_episodes`` / ``set_active``, included)."""
+    else is the agent's own (its episode hooks, ``begin_episodes`` / ``set_active``, included)."""
 
     def __init__(self, agent, n: int, iteration: int):
         self.agent, self.n, self.iteration, self.calls = agent, n, iteration, 0

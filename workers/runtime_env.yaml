@@ -10,7 +10,7 @@
 # local stores).
 py_modules:
   - platform/tmcl
-  - platform/tmcl_cli
+  - tmcl_cli
   - workers
   - sweeps
   - dashboards

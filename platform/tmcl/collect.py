@@ -90,7 +90,7 @@ def collect(
     ``episode_len`` cuts episodes shorter than the env's own time limit. ``episode_hooks``: the agent is
     told each round's episode seeds and reset infos (``agent.begin_episodes(seeds, infos)``) and, before
     each ``observe``, which of its rows are real transitions (``agent.set_active(mask)``); a family
-    declares it (``tmcl.families.Family.episode_hooks``: PEARL).
+    declares it (``tmcl.families.Family.episode_hooks``).
     """
     if agent is not None and agent.num_envs != len(envs):
         raise ValueError(f"the agent plans for {agent.num_envs} envs but {len(envs)} were given")
@@ -118,7 +118,7 @@ def _round(envs, seeds, agent, episode_len, stats: CollectStats, episode_hooks: 
     terminated = np.zeros(n, dtype=bool)
     if agent is not None:
         agent.reset()
-        if episode_hooks:  # an agent that reads each episode's seed and reset info (PEARL)
+        if episode_hooks:  # an agent that reads each episode's seed and reset info
             agent.begin_episodes(list(seeds), [info for _, info in first])
         padded = np.zeros((agent.num_envs, obs.shape[1]), dtype=np.float32)
     t = 0
@@ -179,7 +179,7 @@ def collect_explored(
     episode_len: int | None = None,
     episode_hooks: bool = False,
 ) -> tuple[list[Episode], CollectStats, int]:
-    """Evaluation episodes of an agent that explores first (PEARL): for each seed, the parameter p it
+    """Evaluation episodes of an agent that explores first (``Family.explores``): for each seed, the parameter p it
     draws on its env, then ``explore_episodes`` episodes on ``pinned_env(p)`` from seeds
     ``explore_seed(seed, j)`` (``agent.start_exploration``: their transitions are its context), then the
     scored episode on the env itself from ``seed`` (``agent.exploit``), so its parameter and initial state

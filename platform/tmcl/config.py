@@ -26,7 +26,6 @@ from pydantic import (
     model_validator,
 )
 
-from tmcl.baselines.config import GrBALConfig, PEARLConfig, ReBALConfig
 from tmcl.errors import ConfigError  # re-exported: tmcl.config.ConfigError is the same class
 from tmcl.models.config import ModelConfig
 from tmcl.planning.config import PlanConfig
@@ -117,50 +116,68 @@ class ExperimentConfig(BaseModel):
     model: ModelConfig = ModelConfig()
     train: TrainConfig = TrainConfig()
     plan: PlanConfig = PlanConfig()
-    grbal: GrBALConfig = GrBALConfig()
-    rebal: ReBALConfig = ReBALConfig()
-    pearl: PEARLConfig = PEARLConfig()
     run: RunConfig = RunConfig()
-    # the sections of plug-in families (tmcl.families: ``Family.section``), by family name, each validated by
-    # the family's own model; set as ``--set <family>.<key>=...``, read as ``cfg.section(<family>)``
+    # the families' own sections (tmcl.families: ``Family.section``), by family name, each validated by the
+    # family's model: the run's family's (with its defaults), set as ``--set <family>.<key>=...`` and read
+    # as ``cfg.section(<family>)``; dumped at the top level under the family's name (config.yaml, checkpoints)
     sections: dict[str, dict[str, Any]] = Field(default_factory=dict)
 
     @model_validator(mode="before")
     @classmethod
-    def _plug_in_sections(cls, data: Any) -> Any:
-        """A plug-in family's section given at the top (as ``--set`` and the presets give every section)
-        moves into ``sections``; the run's own family's section gets its defaults; each is validated."""
+    def _family_sections(cls, data: Any) -> Any:
+        """A family's section given at the top (as config.yaml, a checkpoint, ``--set`` and the presets give
+        it) moves into ``sections``, and is validated; the run's own family's gets its defaults. A section
+        of a family the run does not read is dropped (a preset sizes every family; a configuration written
+        before the families had their own packages lists every section)."""
         if not isinstance(data, dict):
             return data
-        own = plug_in_sections()
+        own = family_sections()
         data = dict(data)
         sections = dict(data.get("sections") or {})
-        for name in [k for k in data if k in own and k not in cls.model_fields]:
+        for name in [k for k in data if k not in cls.model_fields]:
+            if name not in own:
+                continue  # extra="forbid" names it
             sections[name] = data.pop(name)
-        if data.get("algo") in own:
-            sections.setdefault(data["algo"], {})
+        reads = _reads_or_none(data.get("algo", "ensemble"))
+        if data.get("algo", "ensemble") in own:
+            sections.setdefault(data.get("algo", "ensemble"), {})
+        out = {}
         for name, values in sections.items():
             if name not in own:
                 raise ValueError(f"unknown config section {name!r}: no registered family declares it")
+            if reads is not None and name not in reads:
+                continue
             try:
-                sections[name] = own[name].model_validate(values).model_dump(mode="json")
+                out[name] = own[name].model_validate(values).model_dump(mode="json")
             except ValidationError as e:
                 first = e.errors()[0]
                 raise ValueError(f"{name}.{'.'.join(str(p) for p in first['loc'])}: {first['msg']}") from None
-        data["sections"] = sections
+        data["sections"] = out
         return data
 
     @model_serializer(mode="wrap")
-    def _without_empty_sections(self, handler) -> dict[str, Any]:
-        """A run without plug-in sections dumps as before they existed (config.yaml, checkpoints)."""
+    def _sections_at_the_top(self, handler) -> dict[str, Any]:
+        """The families' sections dump at the top level under their names, after ``plan`` (config.yaml,
+        checkpoints: as they were written when the built-in ones were fields)."""
         out = handler(self)
-        if isinstance(out, dict) and not out.get("sections"):
-            out.pop("sections", None)
-        return out
+        if not isinstance(out, dict) or "sections" not in out:
+            return out
+        sections = out.pop("sections") or {}
+        ordered: dict[str, Any] = {}
+        for k, v in out.items():
+            if k == "run":
+                ordered.update(sections)
+            ordered[k] = v
+        for k, v in sections.items():
+            ordered.setdefault(k, v)
+        return ordered
 
     def section(self, name: str) -> BaseModel:
-        """The plug-in family ``name``'s section, as its model (defaults where the run set nothing)."""
-        return plug_in_sections()[name].model_validate(self.sections.get(name, {}))
+        """The family ``name``'s section, as its model (defaults where the run set nothing)."""
+        sections = family_sections()
+        if name not in sections:
+            raise KeyError(f"no registered family declares a config section {name!r}")
+        return sections[name].model_validate(self.sections.get(name, {}))
 
     @field_validator("algo")
     @classmethod
@@ -179,27 +196,24 @@ class ExperimentConfig(BaseModel):
         """Every leaf the run reads as ``section.key -> value`` (the MLflow params): the top keys and the
         sections of its algorithm family (``family_reads``)."""
         reads = family_reads(self.algo)
-        dumped = self.model_dump(mode="json")
-        dumped.update(dumped.pop("sections", {}))  # a plug-in's section under its own name, as --set names it
+        dumped = self.model_dump(mode="json")  # a family's section under its own name, as --set names it
         return {k: v for k, v in _flatten(dumped) if "." not in k or k.partition(".")[0] in reads}
 
     def to_yaml(self) -> str:
         return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
 
 
+# the shared sections (the ensemble family's model and train, every planning family's plan, every run's run)
 SECTIONS: dict[str, type[BaseModel]] = {
     "model": ModelConfig,
     "train": TrainConfig,
     "plan": PlanConfig,
-    "grbal": GrBALConfig,
-    "rebal": ReBALConfig,
-    "pearl": PEARLConfig,
     "run": RunConfig,
 }
 TOP_KEYS = ("env", "method", "preset", "seed", "algo")
 
 
-def plug_in_sections() -> dict[str, type[BaseModel]]:
+def family_sections() -> dict[str, type[BaseModel]]:
     """The config sections that registered families declare (``Family.section``), by family name."""
     from tmcl import families
 
@@ -207,8 +221,15 @@ def plug_in_sections() -> dict[str, type[BaseModel]]:
 
 
 def all_sections() -> dict[str, type[BaseModel]]:
-    """Every config section: the built-in ones and the plug-in families' own."""
-    return {**SECTIONS, **plug_in_sections()}
+    """Every config section: the shared ones and the families' own."""
+    return {**SECTIONS, **family_sections()}
+
+
+def _reads_or_none(algo: Any) -> tuple[str, ...] | None:
+    """``family_reads(algo)``, or None for a name no family has (the field's own check names it)."""
+    from tmcl import families
+
+    return family_reads(algo) if isinstance(algo, str) and algo in families.load() else None
 
 
 def family_reads(algo: str) -> tuple[str, ...]:

@@ -23,6 +23,15 @@ TEMP_SUFFIX = ".tmp"
 LOCK_FILE = ".tmcl.lock"  # in a run's or a sweep's directory: its owner's advisory lock and PID
 
 
+def check_format(state: Any, expected: str, what: str, error: type[Exception] = ValueError) -> dict[str, Any]:
+    """``state`` if it is a dict whose ``"format"`` is ``expected``; else ``error`` naming ``what`` it is not,
+    the format found and the one expected (every saved state's first check: models, stores, checkpoints)."""
+    if isinstance(state, dict) and state.get("format") == expected:
+        return state
+    found = state.get("format") if isinstance(state, dict) else type(state).__name__
+    raise error(f"not a {what} (format {found!r}, expected {expected!r})")
+
+
 def atomic_write(
     path: str | os.PathLike, write: Callable[[IO[bytes]], Any], before_rename: Callable[[Path], Any] | None = None
 ) -> None:

@@ -27,7 +27,7 @@ def make_trainer(cfg: ExperimentConfig, model, device: torch.device | str = "cpu
 
 def model_errors(cfg: ExperimentConfig, model, episodes, steps, noise, device: torch.device | str = "cpu"):
     """The k-step model errors (``tmcl.planning.model_error``) of the family's model on real episodes,
-    adapted at every start as its agent adapts; none for a family without a dynamics model (PEARL)."""
+    adapted at every start as its agent adapts; none for a family without a dynamics model (``Family.model_errors`` None)."""
     family = families.get(cfg.algo)
     if not family.has_dynamics_model:
         return ErrorSums()

@@ -1,153 +1,60 @@
-"""The methods of docs/paper-and-code.md §6 as registered data: an algorithm family and config overrides.
-
-Within the ``ensemble`` family a method is not a code path: the trainer and the planner read only the
-configuration, so a method there is exactly the keys it changes. GrBAL, ReBAL and PEARL are families of their
-own (``algo``, docs/baselines.md), with their own model, trainer and agent. ``check`` refuses an override that would turn a method into
-something else (e.g. ``model.num_heads=3`` on PETS), so a run's method tag can be trusted.
+"""The methods of docs/paper-and-code.md §6: each an algorithm family and config overrides, declared by its
+family (``tmcl.families``: ``Family.methods``; T-MCL, PETS, CaDM and the other ensemble methods, and one
+method of each baseline family). This module is where the rest of the code looks them up.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from dataclasses import dataclass, field
-from types import MappingProxyType
-from typing import TYPE_CHECKING, Any
+from tmcl.families import Method, method
 
-if TYPE_CHECKING:
-    from tmcl.config import ExperimentConfig
+__all__ = ["Method", "all_methods", "built_in", "built_in_names", "get", "method", "register"]
+
+_EXTRA: dict[str, Method] = {}  # methods registered one by one (a plug-in family's, with ``register``)
 
 
-@dataclass(frozen=True)
-class Method:
-    name: str
-    title: str
-    summary: str
-    overrides: Mapping[str, Any] = field(default_factory=dict)
-    # keys whose value defines the method: an explicit --set may not change them
-    fixed: tuple[str, ...] = ()
-    # the algorithm family (ExperimentConfig.algo): the model, trainer and agent tmcl.experiment builds
-    algo: str = "ensemble"
-
-    def check(self, cfg: ExperimentConfig) -> None:
-        from tmcl.errors import ConfigError
-
-        flat = cfg.flat()
-        if cfg.algo != self.algo:
-            raise ConfigError(f"algo={cfg.algo!r} contradicts method {self.name!r}, which is of the {self.algo!r} family")
-        for key in self.fixed:
-            if flat[key] != self.overrides[key]:
-                raise ConfigError(
-                    f"{key}={flat[key]!r} contradicts method {self.name!r}, which needs "
-                    f"{key}={self.overrides[key]!r}; pick another method (see `tmcl methods`)"
-                )
-
-
-def _method(name, title, summary, overrides, fixed=None, algo="ensemble") -> Method:
-    return Method(name, title, summary, MappingProxyType(dict(overrides)), tuple(fixed or overrides), algo)
-
-
-METHODS: dict[str, Method] = {
-    m.name: m
-    for m in [
-        _method(
-            "tmcl",
-            "T-MCL",
-            "multi-headed ensemble + context, trajectory-wise oracle loss, adaptive head selection",
-            {},
-        ),
-        _method(
-            "pets",
-            "PETS",
-            "ensemble of single-head probabilistic models, no context",
-            {"model.num_heads": 1, "model.context_at": "none", "train.oracle": False, "train.cadm_losses": False},
-        ),
-        _method(
-            "mh_pets",
-            "Multi-headed PETS",
-            "H heads trained on every sample (no oracle), no context, planning averages the heads",
-            {
-                "model.context_at": "none",
-                "train.oracle": False,
-                "train.cadm_losses": False,
-                "plan.head_selection": "average",
-            },
-        ),
-        _method(
-            "mcl",
-            "MCL",
-            "T-MCL with transition-wise assignment (segment length M = 1)",
-            {"train.segment_len": 1},
-        ),
-        _method(
-            "tmcl_no_context",
-            "T-MCL without context",
-            "T-MCL with the context encoder removed",
-            {"model.context_at": "none", "train.cadm_losses": False},
-        ),
-        _method(
-            "tmcl_non_adaptive",
-            "T-MCL non-adaptive",
-            "T-MCL planning with the average of the heads instead of the selected one",
-            {"plan.head_selection": "average"},
-        ),
-        _method(
-            "cadm",
-            "CaDM (+PETS)",
-            "single head, context at the network input, forward and backward multi-step losses",
-            {
-                "model.num_heads": 1,
-                "model.context_at": "input",
-                "train.oracle": False,
-                "train.cadm_losses": True,
-            },
-        ),
-        _method(
-            "grbal",
-            "GrBAL",
-            "MLP meta-trained (MAML) to adapt by one gradient step on the last M transitions; CEM planning",
-            {},
-            algo="grbal",
-        ),
-        _method(
-            "rebal",
-            "ReBAL",
-            "LSTM dynamics model whose state, carried along the episode, adapts it; CEM planning",
-            {},
-            algo="rebal",
-        ),
-        _method(
-            "pearl",
-            "PEARL",
-            "model-free meta-RL: a probabilistic context encoder infers z, SAC conditioned on z acts",
-            {},
-            algo="pearl",
-        ),
-    ]
-}
-
-
-def register(method: Method) -> Method:
-    """Add a method (of a family registered with ``tmcl.families.register``): a plug-in family's module
-    calls this for each of its methods."""
-    if method.name in METHODS and METHODS[method.name] != method:
-        raise ValueError(f"a method named {method.name!r} is registered already")
-    METHODS[method.name] = method
-    return method
+def register(m: Method) -> Method:
+    """Add a method of a registered family one by one (a family can also declare them: ``Family.methods``)."""
+    existing = all_methods().get(m.name)
+    if existing is not None and existing != m:
+        raise ValueError(f"a method named {m.name!r} is registered already")
+    _EXTRA[m.name] = m
+    return m
 
 
 def all_methods() -> dict[str, Method]:
-    """Every method, those of the plug-in families (``TMCL_FAMILIES``) included."""
+    """Every method, by name: the families' own, in the registry's order, then those registered one by
+    one (the plug-in families of ``TMCL_FAMILIES`` included)."""
     from tmcl import families
 
-    families.load()
-    return METHODS
+    out: dict[str, Method] = {}
+    for f in families.load().values():
+        for m in f.methods:
+            if m.name in out and out[m.name] != m:
+                raise ValueError(f"a method named {m.name!r} is declared by two families")
+            out[m.name] = m
+    for name, m in _EXTRA.items():
+        if out.setdefault(name, m) != m:
+            raise ValueError(f"a method named {name!r} is registered already")
+    return out
+
+
+def built_in() -> dict[str, Method]:
+    """The built-in families' methods, in order, without importing any plug-in (the command's help, the
+    registered sweeps)."""
+    from tmcl import families
+
+    return {m.name: m for f in families.built_in().values() for m in f.methods}
+
+
+def built_in_names() -> tuple[str, ...]:
+    return tuple(built_in())
 
 
 def get(name: str) -> Method:
     from tmcl.errors import ConfigError
 
-    all_methods()
+    known = all_methods()
     try:
-        return METHODS[name]
+        return known[name]
     except KeyError:
-        raise ConfigError(f"unknown method {name!r}: use one of {', '.join(METHODS)}") from None
+        raise ConfigError(f"unknown method {name!r}: use one of {', '.join(known)}") from None

@@ -13,9 +13,10 @@
   networks and planner on 200-step episodes, 10 iterations; the sweep sets the episodes per iteration.
 - ``smoke``: seconds, for tests.
 
-A preset changes sizes and budgets, never what a method is; methods are applied after presets. Every
-preset sizes every family (``model``/``train`` for the ensemble, ``grbal``, ``rebal``); a run reads only
-its own family's sections.
+A preset changes sizes and budgets, never what a method is; methods are applied after presets. A preset
+sizes the shared sections here (``model``/``train`` for the ensemble, ``plan``, ``run``); each family with a
+section of its own sizes it per preset in its package (``Family.preset_sizes``, e.g. ``<family>.epochs``),
+and ``layer`` adds those. A run reads only its own family's sections.
 """
 
 from __future__ import annotations
@@ -36,8 +37,17 @@ class Preset:
     notes: tuple[str, ...] = ()
 
     def layer(self, env: str) -> dict[str, Any]:
-        """The dotted-key overrides of this preset for one env."""
-        return {"preset": self.name, **self.common, **self.per_env.get(env, {})}
+        """The dotted-key overrides of this preset for one env: its own, the families' sizes for it."""
+        return {"preset": self.name, **self.sizes(), **self.per_env.get(env, {})}
+
+    def sizes(self) -> dict[str, Any]:
+        """The keys this preset sets on every env: its common keys, then each registered family's sizes."""
+        from tmcl import families
+
+        out = dict(self.common)
+        for f in families.load().values():
+            out.update(f.preset_sizes.get(self.name, {}))
+        return out
 
 
 def _preset(name, summary, common, per_env=None, notes=()) -> Preset:
@@ -105,12 +115,6 @@ PRESETS: dict[str, Preset] = {
                 "plan.horizon": 15,
                 "plan.particles_per_member": 1,
                 "train.epochs": 20,
-                "grbal.epochs": 50,
-                "rebal.epochs": 25,
-                # [O]'s 0.8 updates per env step of 3 x 300 networks on 10 tasks is GPU work: half the tasks,
-                # a quarter of the updates
-                "pearl.meta_batch": 5,
-                "pearl.updates_per_step": 0.2,
                 "run.envs_per_worker": 10,
             },
             {"pendulum": {"train.epochs": 5}},
@@ -128,14 +132,6 @@ PRESETS: dict[str, Preset] = {
                 "plan.particles_per_member": 1,
                 "train.epochs": 25,
                 "train.warmup_iterations": 1,
-                "grbal.hidden_sizes": [128, 128, 128],
-                "grbal.epochs": 50,
-                "rebal.hidden": 128,
-                "pearl.hidden": [128, 128, 128],
-                "pearl.encoder_hidden": [128, 128, 128],
-                "pearl.meta_batch": 4,
-                "pearl.batch_size": 128,
-                "pearl.updates_per_step": 0.25,
                 "run.iterations": 5,
                 "run.train_episodes": 4,
                 "run.eval_episodes": 4,
@@ -161,20 +157,6 @@ PRESETS: dict[str, Preset] = {
                 "plan.particles_per_member": 1,
                 "train.epochs": 1,
                 "train.warmup_iterations": 1,
-                "grbal.hidden_sizes": [32, 32],
-                "grbal.past_len": 4,
-                "grbal.future_len": 4,
-                "grbal.epochs": 2,
-                "rebal.hidden": 16,
-                "rebal.epochs": 2,
-                "rebal.bptt_len": 8,
-                "pearl.hidden": [32, 32],
-                "pearl.encoder_hidden": [32],
-                "pearl.meta_batch": 2,
-                "pearl.batch_size": 16,
-                "pearl.context_batch": 8,
-                "pearl.updates_per_step": 0.25,
-                "pearl.explore_episodes": 1,
                 "run.iterations": 2,
                 "run.train_episodes": 2,
                 "run.eval_episodes": 1,

@@ -92,9 +92,10 @@ _compare = tuple(Variant(m) for m in COMPARE_METHODS)
 
 def _is_a_compared_method(v: Variant) -> bool:
     """T-MCL with these overrides is one of the compared methods (MCL is T-MCL with M = 1)."""
-    from tmcl.methods import METHODS
+    from tmcl.methods import built_in
 
-    return v.method == "tmcl" and any(dict(METHODS[m].overrides) == dict(v.overrides) for m in COMPARE_METHODS)
+    known = built_in()
+    return v.method == "tmcl" and any(dict(known[m].overrides) == dict(v.overrides) for m in COMPARE_METHODS)
 
 
 # every figure's runs: Fig. 3 and 6 (the methods), 4-5 (assignment tables of T-MCL and MCL, in those

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..durable import atomic_save
+from ..durable import atomic_save, check_format
 
 STATE_FORMAT = "tmcl.data.TrajectoryStore/1"
 
@@ -60,7 +60,7 @@ class TrajectoryStore:
         self._episodes: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
         self._params: list[float] = []
         # whether each episode ended by a true termination (not the time limit), and its reset seed (-1:
-        # unknown); methods that learn values (PEARL's critic) read them, the dynamics models do not
+        # unknown); methods that learn values (a critic) read them, the dynamics models do not
         self._terminated: list[bool] = []
         self._seeds: list[int] = []
         self.device = CPU
@@ -266,8 +266,7 @@ class TrajectoryStore:
 
     @classmethod
     def from_state_dict(cls, state: dict[str, Any]) -> TrajectoryStore:
-        if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
-            raise ValueError(f"not a TrajectoryStore state (expected format {STATE_FORMAT!r})")
+        check_format(state, STATE_FORMAT, "TrajectoryStore state")
         store = cls(int(state["obs_dim"]), int(state["act_dim"]))
         lengths = state["length"].tolist()
         obs = torch.split(state["obs"], [T + 1 for T in lengths])

@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..durable import atomic_save
+from ..durable import atomic_save, check_format
 from ..envs.spec import ModelTransforms
 from .config import ModelConfig
 from .ensemble import EnsembleMLP, init_weight_
@@ -287,9 +287,7 @@ class DynamicsEnsemble(nn.Module):
     @classmethod
     def from_state(cls, state: dict[str, Any]) -> DynamicsEnsemble:
         """Rebuild a model from ``get_state()``; raises ValueError if the state is not one."""
-        if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
-            found = state.get("format") if isinstance(state, dict) else type(state).__name__
-            raise ValueError(f"not a DynamicsEnsemble state (format {found!r}, expected {STATE_FORMAT!r})")
+        check_format(state, STATE_FORMAT, "DynamicsEnsemble state")
         t = state["transforms"]
         transforms = ModelTransforms(
             obs_dim=int(t["obs_dim"]),

@@ -8,6 +8,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from ..contracts import Adaptation
 from ..envs.spec import EnvSpec
 from ..models.interface import DynamicsModel
 from .config import PlanConfig
@@ -26,8 +27,8 @@ class History(NamedTuple):
     mask: torch.Tensor
 
 
-class Adaptation:
-    """What planning reads from the real history: each member's context g(tau) from the last K
+class EnsembleAdaptation(Adaptation):
+    """The ensemble's adaptation (a :class:`~tmcl.contracts.Adaptation`): what planning reads from the real history: each member's context g(tau) from the last K
     transitions, and each member's head (eq. 3) from the N - 1 before the newest. The agent applies it to
     its own history; the model-error diagnostics (:mod:`tmcl.planning.model_error`) to any history, so
     both choose heads exactly alike."""
@@ -80,12 +81,6 @@ class Adaptation:
             samples=self.cfg.selection_samples,
         )
 
-    def reset(self, idx) -> None:
-        """Nothing: the ensemble's adaptation is a function of the history alone."""
-
-    def observe(self, obs, act, next_obs) -> None:
-        """Nothing (see ``reset``); a stateful adaptation (ReBAL's) advances here."""
-
 
 class MPCAgent:
     """Plans the next action of B environments in one call.
@@ -114,10 +109,10 @@ class MPCAgent:
         adaptation=None,
         step=None,
     ):
-        """``adaptation`` (default: :class:`Adaptation`) turns the real history into what the planner's
+        """``adaptation`` (a :class:`~tmcl.contracts.Adaptation`; default: :class:`EnsembleAdaptation`) turns the real history into what the planner's
         step binds (context and heads); it may keep state of its own (``reset``, ``observe``). ``step``
-        (default: the fastest for ``model``) is the planner's :class:`~tmcl.planning.rollout.StepModel`.
-        The meta-learning baselines (``tmcl.baselines``) plan through these two."""
+        (default: the fastest for ``model``) is the planner's :class:`~tmcl.contracts.Step`.
+        A family with a model of its own plans through these two."""
         self.model, self.spec = model, spec
         self.cfg = cfg = cfg if cfg is not None else PlanConfig()
         self.num_envs = num_envs
@@ -132,7 +127,7 @@ class MPCAgent:
         self.noise = noise
         self.planner = Planner(model, spec, cfg, num_envs, noise=noise, device=self.device, step=step)
 
-        self.adaptation = adaptation if adaptation is not None else Adaptation(model, cfg, noise)
+        self.adaptation = adaptation if adaptation is not None else EnsembleAdaptation(model, cfg, noise)
         self.history_len = self.adaptation.history_len
         b, h, d, a = num_envs, self.history_len, spec.obs_dim, spec.act_dim
         kw = dict(dtype=torch.float32, device=self.device)

@@ -17,7 +17,7 @@ class PlanConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     # "cem": the paper's (and every method's) optimizer; "random_shooting": the best of `candidates`
-    # uniform sequences, no iterations or warm start ([L]'s GrBAL/ReBAL planner: 500 candidates, horizon 10)
+    # uniform sequences, no iterations or warm start (the meta-learning baselines' released planner, [L]: 500 candidates, horizon 10)
     optimizer: Literal["cem", "random_shooting"] = Field("cem", description="cem, or random_shooting ([L])")
     candidates: StrictInt = Field(200, ge=2, le=100_000, description="action sequences sampled per CEM iteration")
     elites: StrictInt = Field(50, ge=1, le=100_000, description="best candidates whose statistics update the sampler")
@@ -52,6 +52,6 @@ class PlanConfig(BaseModel):
         return self
 
     def single_particle(self) -> PlanConfig:
-        """This planner with one particle per member: a deterministic model (GrBAL's, ReBAL's, the exact
+        """This planner with one particle per member: a deterministic model (a family's own point model, the exact
         dynamics) makes all its particles the same."""
         return self.model_copy(update={"particles_per_member": 1})

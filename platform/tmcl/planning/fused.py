@@ -27,6 +27,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from ..contracts import Step
 from ..envs.spec import EnvSpec
 from ..models.dynamics import DynamicsEnsemble
 
@@ -52,8 +53,8 @@ def fused_step(model, spec: EnvSpec, dtype: torch.dtype, average: str = "samples
     return FusedStep(model, spec, dtype, average)
 
 
-class FusedStep:
-    """A :class:`~tmcl.planning.rollout.StepModel` for a DynamicsEnsemble (see the module docstring)."""
+class FusedStep(Step):
+    """A :class:`~tmcl.contracts.Step` for a DynamicsEnsemble (see the module docstring)."""
 
     def __init__(
         self,

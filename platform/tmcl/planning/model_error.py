@@ -4,7 +4,7 @@ For every start t of an episode (observations s_0 .. s_T, actions a_0 .. a_{T-1}
 the agent had when it planned at t: the real transitions before t (the last ``history_len`` the agent
 keeps, zero-filled before the episode's start). From them follow the context (the last K transitions) and
 each member's head (eq. 3, the N - 1 transitions before the newest), through the agent's own
-:class:`~tmcl.planning.agent.Adaptation`, so the heads are chosen exactly as in planning. From s_t the
+:class:`~tmcl.planning.agent.EnsembleAdaptation`, so the heads are chosen exactly as in planning. From s_t the
 model then predicts s_{t+1} .. s_{t+k} open loop under the real actions, every step sampling the chosen
 head's Gaussian (or the averaged heads, ``plan.head_selection=average``) with the planner's particles:
 ``plan.particles_per_member`` per member, each tied to its member (TS-inf). The error at k is the squared
@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from ..models.interface import DynamicsModel
-from .agent import Adaptation, History
+from .agent import EnsembleAdaptation, History
 from .config import PlanConfig
 from .noise import Noise
 from .rollout import ProtocolStep
@@ -124,20 +124,21 @@ def kstep_errors(
     every k in ``steps``, with the heads, contexts and particles of planning under ``cfg``; starts are
     processed ``batch`` at a time.
 
-    ``adaptation`` and ``step`` are what the family's agent plans with (default: the ensemble's
-    :class:`Adaptation` and :class:`ProtocolStep`): ``adaptation.context(history)`` gives what ``step.bind``
-    takes. An adaptation that is not a function of a bounded history (ReBAL's recurrent state) has
-    ``prefix_context(obs, act, device)``: the context before every step of one episode, leading dim T.
+    ``adaptation`` and ``step`` (:class:`~tmcl.contracts.Adaptation`, :class:`~tmcl.contracts.Step`) are
+    what the family's agent plans with (default: the ensemble's :class:`EnsembleAdaptation` and
+    :class:`ProtocolStep`): ``adaptation.context(history)`` gives what ``step.bind`` takes. An adaptation
+    that declares ``has_prefix_context`` (a recurrent state, not a function of a bounded history) gives the
+    context before every step of one episode instead, ``prefix_context(obs, act, device)``.
     """
     steps = sorted({int(k) for k in steps})
     out = ErrorSums()
     if not steps or not episodes:
         return out
     kmax = steps[-1]
-    adaptation = adaptation if adaptation is not None else Adaptation(model, cfg, noise)
+    adaptation = adaptation if adaptation is not None else EnsembleAdaptation(model, cfg, noise)
     step = step if step is not None else ProtocolStep(model, average=cfg.average_heads)
-    prefix = getattr(adaptation, "prefix_context", None)
-    h = 1 if prefix is not None else adaptation.history_len
+    prefix = adaptation.has_prefix_context
+    h = 1 if prefix else adaptation.history_len
     kept = [(o, a) for o, a in episodes if len(a) > 0]
     parts = [_starts(o, a, h, kmax) for o, a in kept]
     if not parts:
@@ -145,8 +146,8 @@ def kstep_errors(
     start, f_act, f_obs, valid = (torch.cat([p[i] for p in parts]) for i in (0, 2, 3, 4))
     hist = History(*(torch.cat(x) for x in zip(*(p[1] for p in parts), strict=True)))
     contexts = None
-    if prefix is not None:
-        per_episode = [prefix(o, a, device) for o, a in kept]
+    if prefix:
+        per_episode = [adaptation.prefix_context(o, a, device) for o, a in kept]
         contexts = tuple(torch.cat(x) for x in zip(*per_episode, strict=True))
     e, q = model.ensemble_size, cfg.particles_per_member
     d = start.shape[-1]
@@ -161,8 +162,7 @@ def kstep_errors(
             hb = History(*(x[sl].to(device) for x in hist))
             context = adaptation.context(hb)
             step.bind(context, adaptation.heads(hb, context), b, q)
-        if hasattr(step, "begin"):
-            step.begin()
+        step.begin()
         x = start[sl].to(device)[None, :, None, :].expand(e, b, q, d).reshape(e, b * q, d)
         acts, targets, ok = f_act[sl].to(device), f_obs[sl].to(device), valid[sl].to(device)
         for j in range(kmax):

@@ -9,10 +9,10 @@ and view as [E, B, M, Q, ...].
 from __future__ import annotations
 
 import contextlib
-from typing import Protocol
 
 import torch
 
+from ..contracts import Step
 from ..envs.spec import EnvSpec
 from ..models.interface import DynamicsModel
 from .cem import cem, random_shooting
@@ -23,24 +23,7 @@ from .noise import Noise
 NOISE_BYTES = 16 * 2**20
 
 
-class StepModel(Protocol):
-    """One batched model step with the plan's context and heads bound in advance. A step with state of
-    its own (ReBAL's LSTM) also has ``begin()``, called at t = 0 of every rollout."""
-
-    def bind(
-        self, context: torch.Tensor | None, heads: torch.Tensor | None, num_envs: int, rows_per_env: int
-    ) -> None:
-        """Fix the context [E, B, C] and heads [E, B] (None: all heads averaged) for the next rollouts
-        of B = num_envs environments with rows_per_env rows each."""
-        ...
-
-    def mean_std(self, obs: torch.Tensor, act: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """obs [E, N, obs_dim], act [E, N, act_dim] -> (mean, std) of the next observation's Gaussian,
-        raw units, each viewable as [E, B, rows_per_env, obs_dim] (they may be the step's own buffers)."""
-        ...
-
-
-class ProtocolStep:
+class ProtocolStep(Step):
     """Any :class:`DynamicsModel` through its ``predict``. ``heads=None`` averages the heads (the
     non-adaptive ablation): ``average="samples"`` [C] as the mean of one independent sample per head, i.e.
     the heads' mean with variance sum(var_h) / H^2; ``"moments"`` the heads' mean and mean variance."""
@@ -89,7 +72,7 @@ class Rollout:
 
     def __init__(
         self,
-        step: StepModel,
+        step: Step,
         spec: EnvSpec,
         cfg: PlanConfig,
         num_envs: int,
@@ -118,7 +101,6 @@ class Rollout:
         self._eps_steps = list(self.eps)
         self._obs_pairs = [(self.obs[t % 2], self.obs[(t + 1) % 2]) for t in range(2)]
         self._step_fn = torch.compile(self._transition, dynamic=False) if cfg.compile else self._transition
-        self._begin = getattr(step, "begin", None)  # a stateful step (ReBAL's) rewinds at t = 0
 
     def prepare(self, obs: torch.Tensor, context: torch.Tensor | None, heads: torch.Tensor | None) -> None:
         """Bind the plan's start observations [B, obs_dim], context [E, B, C] and heads [E, B]."""
@@ -143,8 +125,7 @@ class Rollout:
         self.obs[0].view(e, b, m * q, -1).copy_(self.start[None, :, None, :].expand(e, b, m * q, -1))
         self.ret.zero_()
         self.alive.fill_(True)
-        if self._begin is not None:
-            self._begin()
+        self.step.begin()  # a step with a state of its own rewinds it
         # [T, E, B, M, Q, A] broadcast view of the candidates' actions
         per_step = cand.permute(2, 0, 1, 3)[:, None, :, :, None, :].expand(-1, e, b, m, q, -1)
         for t in range(cand.shape[2]):
@@ -207,7 +188,7 @@ class Planner:
         num_envs: int = 1,
         noise: Noise | None = None,
         device: torch.device | str | None = None,
-        step: StepModel | None = None,
+        step: Step | None = None,
     ):
         device = model_device(model) if device is None else device
         self.model, self.spec, self.cfg = model, spec, cfg

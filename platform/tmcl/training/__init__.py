@@ -3,11 +3,10 @@
 from .config import TrainConfig
 from .metrics import assignment_counts, normalized_mutual_info, purity
 from .oracle import all_heads_loss, gaussian_nll, head_usage, oracle_loss, segment_heads
-from .trainer import Assignment, FitResult, Trainer
+from .trainer import Assignment, Trainer
 
 __all__ = [
     "Assignment",
-    "FitResult",
     "TrainConfig",
     "Trainer",
     "all_heads_loss",

@@ -30,6 +30,7 @@ from typing import Any
 
 import torch
 
+from ..contracts import FitResult
 from ..data.store import TrajectoryStore
 from ..models.dynamics import DynamicsEnsemble, MultiHeadedEnsemble
 from ..seeding import restore_generator
@@ -64,18 +65,6 @@ class Assignment:
     def purity(self) -> float:
         """Purity of the assignment table, mean over members."""
         return sum(self.purity_per_member) / len(self.purity_per_member)
-
-
-@dataclass(frozen=True)
-class FitResult:
-    """What one fit reports, whatever the family: its losses and, for a model with heads, their
-    assignment (None for a model without heads: GrBAL, ReBAL, PEARL)."""
-
-    iteration: int
-    losses: dict[str, float]  # means over the last epoch: loss, forward, backward, regularizer
-    epoch_losses: tuple[float, ...]  # total loss per epoch
-    oracle: bool = False  # whether the oracle min was used (False in warm-up and with train.oracle off)
-    assignment: Assignment | None = None
 
 
 class Trainer:

@@ -108,7 +108,7 @@ def cmd_presets(args: argparse.Namespace) -> int:
 
     rows = []
     for p in PRESETS.values():
-        rows.append((p.name, "(all envs)", ", ".join(f"{k}={v}" for k, v in p.common.items()) or "(defaults)", p.summary))
+        rows.append((p.name, "(all envs)", ", ".join(f"{k}={v}" for k, v in p.sizes().items()) or "(defaults)", p.summary))
         for env, layer in p.per_env.items():
             rows.append(("", env, ", ".join(f"{k}={v}" for k, v in layer.items()), ""))
     print(format_table(("preset", "env", "config", "what"), rows))
@@ -120,9 +120,11 @@ def cmd_presets(args: argparse.Namespace) -> int:
 
 def _summary(summary) -> None:
     """The table at the end of a run, the random-action floor, and where to browse the run."""
-    from workers import metrics as names
-    keys = ["iteration", "env_steps", names.TRAIN_RETURN, names.TEST_RETURN, names.ASSIGNMENT_NMI, "plan/ms_per_action"]
-    if not any(names.ASSIGNMENT_NMI in r for r in summary.history):  # a model without heads
+    from tmcl import metric_names as names
+
+    keys = ["iteration", "env_steps", names.TRAIN_RETURN, names.TEST_RETURN, names.ASSIGNMENT_NMI,
+            names.PLAN_MS_PER_ACTION]
+    if not summary.has_heads:  # a family without heads (Family.has_heads)
         keys.remove(names.ASSIGNMENT_NMI)
     rows = [[_fmt(r.get(k)) for k in keys] for r in summary.history]
     print()
@@ -131,14 +133,15 @@ def _summary(summary) -> None:
     line = f"\nunseen-env return: {final:.1f} (final iteration)   random actions: {summary.random_return:.1f}"
     if names.NORMALIZED_RETURN in summary.final:  # where the env has a true-dynamics reference
         line += f"   normalized: {summary.final[names.NORMALIZED_RETURN]:.2f} (1 = MPC with the true dynamics)"
-    steps = sorted(int(m.group(1)) for m in (re.match(r"^test/model_error_(\d+)$", k) for k in summary.final) if m)
+    steps = sorted(int(m.group(1)) for m in (re.match(names.model_error_pattern(), k) for k in summary.final) if m)
     if steps:  # the run's own test episodes, then the episodes every method of the seed shares
-        kinds = [(kind, name) for kind, name in (("", "own"), ("random/", "random"), ("reference/", "reference"))
-                 if f"test/{kind}model_error_{steps[0]}" in summary.final]
+        kinds = [(kind, name) for kind, name in zip(names.ERROR_KINDS, ("own", "random", "reference"), strict=True)
+                 if names.model_error(steps[0], kind=kind) in summary.final]
+
         def err(kind: str, k: int) -> str:  # the median over dimensions, the mean beside it
             f = summary.final
-            median = f.get(f"test/{kind}model_error_{k}_median")
-            mean = f"{f[f'test/{kind}model_error_{k}']:.3g}"
+            median = f.get(names.model_error(k, kind=kind, median=True))
+            mean = f"{f[names.model_error(k, kind=kind)]:.3g}"
             return mean if median is None else f"{median:.3g} ({mean})"
 
         line += (f"\nmodel error on unseen dynamics ({' / '.join(n for _, n in kinds)} episodes; median over "
@@ -149,7 +152,7 @@ def _summary(summary) -> None:
     from workers.tracking import browse_hint, experiment_of, masked
 
     print(browse_hint(summary.tracking_uri, experiment_of(summary.tracking_uri, summary.run_id)))
-    print(f"its model:  workers.model_flavor.load_model('runs:/{summary.run_id}/model')  (the ensemble's: model(obs, act, context); GrBAL's, ReBAL's, PEARL's: docs/baselines.md)")
+    print(f"its model:  workers.model_flavor.load_model('runs:/{summary.run_id}/model')  (the ensemble's: model(obs, act, context); the baseline families': docs/baselines.md)")
     print(f"report: tmcl report --runs {summary.run_id} --tracking-uri {masked(summary.tracking_uri)} --out reports/{summary.run_id}")
 
 
@@ -170,7 +173,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     cfg = config.resolve(args.env, args.method, args.preset, args.seed, overrides)
     from workers import commands  # Ray and MLflow are imported only once the config is valid
 
-    summary = commands.train(cfg, args.run_dir, args.tracking_uri, args.experiment, progress=not args.no_progress,
+    summary = commands.train(cfg, args.run_dir, args.tracking_uri, args.experiment,
+                             progress=not args.no_progress,
                            register_model=args.register_model, resource_wait_s=args.wait_for_resources)
     _summary(summary)
     return 0
@@ -206,8 +210,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         only = [v.strip() for v in args.only.split(",") if v.strip()] if args.only else None
         if not 0 <= args.max_failures <= 100:
             raise ConfigError(f"--max-failures={args.max_failures}: give 0 to 100 retries per trial")
-        result = runner.run_sweep(args.name, envs, args.preset, args.seeds, args.set or [], args.tracking_uri,
-                                  args.experiment, args.max_concurrent, args.storage_path, only=only,
+        result = runner.run_sweep(name=args.name, envs=envs, preset=args.preset, seeds=args.seeds,
+                                  overrides=args.set or [], tracking_uri=args.tracking_uri,
+                                  experiment=args.experiment, max_concurrent=args.max_concurrent,
+                                  storage_path=args.storage_path, only=only,
                                   resource_wait_s=args.wait_for_resources, max_failures=args.max_failures)
     print()
     print(format_table(list(result.table.columns), result.table.itertuples(index=False)))
@@ -253,7 +259,8 @@ def cmd_report(args: argparse.Namespace) -> int:
     from dashboards import report  # MLflow, pandas and matplotlib only for this command
 
     run_ids = args.runs.split(",") if args.runs is not None else None
-    rep = report.report(args.out, args.tracking_uri, args.experiment, args.sweep, run_ids, log_to=args.log_to_run,
+    rep = report.report(args.out, args.tracking_uri, args.experiment, args.sweep, run_ids,
+                        log_to=args.log_to_run,
                         error_summary=args.error_summary)
     print()
     print(rep.results_markdown)
@@ -269,10 +276,10 @@ def cmd_report(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     from tmcl import __version__
     from tmcl.envs import SPECS, VARIANTS
-    from tmcl.methods import METHODS
+    from tmcl.methods import built_in_names
     from tmcl.presets import PRESETS
 
-    envs, methods, presets = ", ".join([*SPECS, *VARIANTS]), ", ".join(METHODS), ", ".join(PRESETS)
+    envs, methods, presets = ", ".join([*SPECS, *VARIANTS]), ", ".join(built_in_names()), ", ".join(PRESETS)
     p = argparse.ArgumentParser(prog="tmcl", description="T-MCL: dynamics generalization experiments "
                                 "(Seo et al., NeurIPS 2020) on Ray, tracked in MLflow.")
     p.add_argument("--version", action="version", version=f"tmcl {__version__}")
@@ -295,10 +302,13 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--preset", default="quick", metavar="PRESET",
                    help=f"one of {presets} (see `tmcl presets`; default quick)")
     t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key, e.g. model.num_heads=5")
-    t.add_argument("--tracking-uri", default=None, help="MLflow URI (default $MLFLOW_TRACKING_URI or sqlite:///mlflow.db)")
+    t.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a config key, e.g. model.num_heads=5")
+    t.add_argument("--tracking-uri", default=None,
+                   help="MLflow URI (default $MLFLOW_TRACKING_URI or sqlite:///mlflow.db)")
     t.add_argument("--experiment", default="tmcl", help="MLflow experiment name (default tmcl)")
-    t.add_argument("--run-dir", default=None, help="where checkpoints go (default runs/<method>-<env>-s<seed>-<time>)")
+    t.add_argument("--run-dir", default=None,
+                   help="where checkpoints go (default runs/<method>-<env>-s<seed>-<time>)")
     t.add_argument("--num-workers", type=int, default=None, help="rollout worker actors (run.num_workers)")
     t.add_argument("--no-progress", action="store_true", help="no progress bars")
     t.add_argument("--register-model", metavar="NAME", default=None,
@@ -309,7 +319,8 @@ def build_parser() -> argparse.ArgumentParser:
     from tmcl.sweeps import SWEEPS
 
     w = sub.add_parser("sweep", help="run a registered sweep on Ray Tune (see --list)", parents=[verbose])
-    w.add_argument("name", nargs="?", metavar="NAME", help=f"one of {', '.join(SWEEPS)} (see `tmcl sweep --list`)")
+    w.add_argument("name", nargs="?", metavar="NAME",
+                   help=f"one of {', '.join(SWEEPS)} (see `tmcl sweep --list`)")
     w.add_argument("--list", action="store_true", help="list the sweeps")
     w.add_argument("--resume", metavar="PATH", help="continue an interrupted sweep from its directory")
     w.add_argument("--env", metavar="ENV[,ENV...]", help=f"env(s), comma separated: {envs}")
@@ -326,7 +337,8 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--max-failures", type=int, default=2,
                    help="retries of a trial from its last checkpoint, each a failure or a reclaimed spot node "
                         "(default 2; a resumed sweep keeps its own)")
-    w.add_argument("--storage-path", default=None, help="Tune storage (default results/sweeps; shared on clusters)")
+    w.add_argument("--storage-path", default=None,
+                   help="Tune storage (default results/sweeps; shared on clusters)")
     w.add_argument("--no-report", action="store_true",
                    help="do not write the sweep's report into its directory and parent run when it ends (about 20 s "
                         "on 2 cores; `tmcl report --sweep` makes it later)")
@@ -338,8 +350,10 @@ def build_parser() -> argparse.ArgumentParser:
     which.add_argument("--experiment", help="every finished run of this MLflow experiment")
     which.add_argument("--sweep", metavar="RUN_ID", help="the runs of a sweep, by its parent run id")
     which.add_argument("--runs", metavar="ID,...", help="these run ids, comma separated")
-    rp.add_argument("--tracking-uri", default=None, help="MLflow URI (default $MLFLOW_TRACKING_URI or sqlite:///mlflow.db)")
-    rp.add_argument("--out", required=True, metavar="DIR", help="where report.html and its figures and tables go")
+    rp.add_argument("--tracking-uri", default=None,
+                    help="MLflow URI (default $MLFLOW_TRACKING_URI or sqlite:///mlflow.db)")
+    rp.add_argument("--out", required=True, metavar="DIR",
+                    help="where report.html and its figures and tables go")
     rp.add_argument("--log-to-run", metavar="RUN_ID", default=None,
                     help="also log the report as artifacts report/ of this MLflow run (of the same store; a sweep's "
                          "report goes to its parent run without it)")

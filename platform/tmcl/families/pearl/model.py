@@ -31,12 +31,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..data import TrajectoryStore
-from ..planning.noise import Noise
-from ..seeding import restore_generator
-from ..training.trainer import FitResult, to_cpu
-from .common import StateFile
-from .config import PEARLConfig
+from tmcl.contracts import FitResult
+from tmcl.data import TrajectoryStore
+from tmcl.durable import check_format
+from tmcl.families.common import StateFile
+from tmcl.families.pearl.config import PEARLConfig
+from tmcl.planning.noise import Noise
+from tmcl.seeding import restore_generator
+from tmcl.training.trainer import to_cpu
 
 VAR_FLOOR = 1e-7  # [O]'s clamp of each factor's sigma^2
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # [O]'s clip of the policy's log-std
@@ -246,7 +248,7 @@ def context_rows(f: dict[str, torch.Tensor], idx: torch.Tensor) -> torch.Tensor:
 def is_prior(seed: int, frac: float) -> bool:
     """Whether the training episode of reset seed ``seed`` acts with z ~ prior: a ``frac`` of the seeds,
     label-free and the same wherever it is asked (the worker acting, the learner choosing context)."""
-    from ..seeding import derive_seed
+    from tmcl.seeding import derive_seed
 
     return derive_seed(int(seed), 4_2_4_2) < frac * 2**31
 
@@ -296,9 +298,7 @@ class PEARLModel(StateFile, nn.Module):
 
     @classmethod
     def from_state(cls, state: dict[str, Any]) -> PEARLModel:
-        if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
-            found = state.get("format") if isinstance(state, dict) else type(state).__name__
-            raise ValueError(f"not a PEARLModel state (format {found!r}, expected {STATE_FORMAT!r})")
+        check_format(state, STATE_FORMAT, "PEARLModel state")
         model = cls(int(state["obs_dim"]), int(state["act_dim"]), PEARLConfig.model_validate(state["config"]))
         model.load_state_dict(state["state_dict"], strict=True)
         return model

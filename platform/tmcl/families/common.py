@@ -1,5 +1,6 @@
-"""What the two meta-learning baselines share: saving their models, their trainers' checkpoints, the
-trivial one-head assignment table, the optional early stop, and the normalized data of a fit."""
+"""What the families with a model of their own (GrBAL, ReBAL, PEARL) share: saving their models, their
+trainers' checkpoints, the optional early stop on held-out episodes, the normalized data of a fit, and
+the rows of one CEM call of a deterministic model (their cost)."""
 
 from __future__ import annotations
 
@@ -11,11 +12,11 @@ from typing import Any
 import torch
 from torch import nn
 
-from ..data import TrajectoryStore
-from ..durable import atomic_save
-from ..envs.spec import ModelTransforms
-from ..seeding import restore_generator
-from ..training.trainer import to_cpu
+from tmcl.data import TrajectoryStore
+from tmcl.durable import atomic_save, check_format
+from tmcl.envs.spec import ModelTransforms
+from tmcl.seeding import restore_generator
+from tmcl.training.trainer import to_cpu
 
 
 def transforms_state(t: ModelTransforms) -> dict[str, Any]:
@@ -83,9 +84,7 @@ class SavedModel(StateFile, nn.Module):
 
     @classmethod
     def from_state(cls, state: dict[str, Any]):
-        if not isinstance(state, dict) or state.get("format") != cls.STATE_FORMAT:
-            found = state.get("format") if isinstance(state, dict) else type(state).__name__
-            raise ValueError(f"not a {cls.__name__} state (format {found!r}, expected {cls.STATE_FORMAT!r})")
+        check_format(state, cls.STATE_FORMAT, f"{cls.__name__} state")
         model = cls(transforms_from_state(state["transforms"]), int(state["act_dim"]),
                     cls.CONFIG.model_validate(state["config"]))
         model.load_state_dict(state["state_dict"], strict=True)
@@ -220,3 +219,9 @@ def zero_std(step, mean: torch.Tensor) -> torch.Tensor:
     if z is None or z.shape != mean.shape or z.device != mean.device:
         z = step._zeros = torch.zeros_like(mean)
     return z
+
+
+def cem_rows(cfg, num_envs: int) -> int:
+    """Model rows of one CEM call with one particle (a deterministic model)."""
+    p = cfg.plan
+    return p.iterations * p.horizon * num_envs * p.candidates

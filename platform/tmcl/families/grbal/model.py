@@ -25,15 +25,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..data import TrajectoryStore
-from ..envs.spec import EnvSpec, ModelTransforms
-from ..models.normalizer import Normalizer
-from ..planning.agent import History, MPCAgent
-from ..planning.config import PlanConfig
-from ..planning.model_error import ErrorSums, kstep_errors
-from ..planning.noise import Noise
-from ..training.trainer import FitResult
-from .common import (
+from tmcl.contracts import Adaptation, FitResult, Step
+from tmcl.data import TrajectoryStore
+from tmcl.envs.spec import EnvSpec, ModelTransforms
+from tmcl.families.common import (
     BaselineTrainer,
     EarlyStop,
     PointDynamics,
@@ -42,7 +37,12 @@ from .common import (
     validation_split,
     zero_std,
 )
-from .config import GrBALConfig
+from tmcl.families.grbal.config import GrBALConfig
+from tmcl.models.normalizer import Normalizer
+from tmcl.planning.agent import History, MPCAgent
+from tmcl.planning.config import PlanConfig
+from tmcl.planning.model_error import ErrorSums, kstep_errors
+from tmcl.planning.noise import Noise
 
 Params = list[torch.Tensor]  # [W_0, b_0, W_1, b_1, ...]; replicated: W [S, in, out], b [S, 1, out]
 
@@ -186,7 +186,7 @@ class GrBALTrainer(BaselineTrainer):
         return post, pre
 
 
-class GrBALAdaptation:
+class GrBALAdaptation(Adaptation):
     """theta' of every environment from its history (the agent's, or any start's for the model error):
     the M transitions before the newest (``skip_newest``, [L]) or the newest M. An environment with fewer
     than ``adapt_after`` real transitions in its episode plans with theta."""
@@ -208,14 +208,8 @@ class GrBALAdaptation:
     def heads(self, hist: History, context) -> None:
         return None
 
-    def reset(self, idx) -> None:
-        pass
 
-    def observe(self, obs, act, next_obs) -> None:
-        pass
-
-
-class GrBALStep:
+class GrBALStep(Step):
     """The planner's step with each environment's theta': its rows are contiguous, so each layer is one
     batched matmul over the B environments. Deterministic (std 0)."""
 

@@ -1,9 +1,30 @@
 """The ensemble family: T-MCL and every method that is config overrides on it (PETS, multi-headed PETS,
-MCL, CaDM, ...): multi-headed probabilistic ensembles, the oracle-loss trainer, MPC with CEM."""
+MCL, CaDM, ...): multi-headed probabilistic ensembles (``tmcl.models``), the oracle-loss trainer
+(``tmcl.training``), MPC with CEM (``tmcl.planning``). Its sections are the shared ``model`` and ``train``
+(sized by every preset, ``tmcl.presets``) with ``plan`` and ``run``.
+
+Within this family a method is not a code path: the trainer and the planner read only the configuration,
+so a method is exactly the keys it changes (docs/paper-and-code.md, the methods)."""
 
 from __future__ import annotations
 
-from tmcl.families import Family, register
+from tmcl.families import Family, method, register
+
+METHODS = (
+    method("tmcl", "T-MCL", "multi-headed ensemble + context, trajectory-wise oracle loss, adaptive head selection"),
+    method("pets", "PETS", "ensemble of single-head probabilistic models, no context",
+           {"model.num_heads": 1, "model.context_at": "none", "train.oracle": False, "train.cadm_losses": False}),
+    method("mh_pets", "Multi-headed PETS", "H heads trained on every sample (no oracle), no context, planning averages the heads",
+           {"model.context_at": "none", "train.oracle": False, "train.cadm_losses": False,
+            "plan.head_selection": "average"}),
+    method("mcl", "MCL", "T-MCL with transition-wise assignment (segment length M = 1)", {"train.segment_len": 1}),
+    method("tmcl_no_context", "T-MCL without context", "T-MCL with the context encoder removed",
+           {"model.context_at": "none", "train.cadm_losses": False}),
+    method("tmcl_non_adaptive", "T-MCL non-adaptive", "T-MCL planning with the average of the heads instead of the selected one",
+           {"plan.head_selection": "average"}),
+    method("cadm", "CaDM (+PETS)", "single head, context at the network input, forward and backward multi-step losses",
+           {"model.num_heads": 1, "model.context_at": "input", "train.oracle": False, "train.cadm_losses": True}),
+)
 
 
 def _model(cfg, spec, seed):
@@ -83,6 +104,8 @@ def plan_flops(model, plan, num_envs: int) -> dict[str, float]:
     return {"rollout": rollout, "selection": selection, "context": enc, "total": rollout + selection + enc}
 
 
-FAMILY = register(Family("ensemble", ("model", "train", "plan", "run"), _model, _trainer, _agent, _model_class,
-                         _model_errors, gradient_steps=gradient_steps,
-                         act_flops=lambda cfg, model, b: plan_flops(model, cfg.plan, b)["total"]))
+FAMILY = register(Family(
+    name="ensemble", reads=("model", "train", "plan", "run"), make_model=_model, make_trainer=_trainer,
+    make_agent=_agent, model_class=_model_class, model_errors=_model_errors, methods=METHODS,
+    gradient_steps=gradient_steps, act_flops=lambda cfg, model, b: plan_flops(model, cfg.plan, b)["total"],
+    has_heads=True))

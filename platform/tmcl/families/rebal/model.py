@@ -20,15 +20,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..data import TrajectoryStore
-from ..envs.spec import EnvSpec, ModelTransforms
-from ..models.normalizer import Normalizer
-from ..planning.agent import History, MPCAgent
-from ..planning.config import PlanConfig
-from ..planning.model_error import ErrorSums, kstep_errors
-from ..planning.noise import Noise
-from ..training.trainer import FitResult
-from .common import (
+from tmcl.contracts import Adaptation, FitResult, Step
+from tmcl.data import TrajectoryStore
+from tmcl.envs.spec import EnvSpec, ModelTransforms
+from tmcl.families.common import (
     BaselineTrainer,
     EarlyStop,
     PointDynamics,
@@ -37,7 +32,12 @@ from .common import (
     validation_split,
     zero_std,
 )
-from .config import ReBALConfig
+from tmcl.families.rebal.config import ReBALConfig
+from tmcl.models.normalizer import Normalizer
+from tmcl.planning.agent import History, MPCAgent
+from tmcl.planning.config import PlanConfig
+from tmcl.planning.model_error import ErrorSums, kstep_errors
+from tmcl.planning.noise import Noise
 
 State = tuple[torch.Tensor, torch.Tensor]  # (h, c), each [N, hidden]
 
@@ -209,7 +209,7 @@ class ReBALTrainer(BaselineTrainer):
         return total / n_chunks
 
 
-class ReBALAdaptation:
+class ReBALAdaptation(Adaptation):
     """The real LSTM state of every environment: zeroed by ``reset``, advanced by ``observe`` with the
     real (s_t, a_t). With ``rebal.window = M`` the state is instead re-read from zero over the last M
     real transitions at every plan ([G]'s reading)."""
@@ -218,8 +218,9 @@ class ReBALAdaptation:
         self.model, self.window = model, model.config.window
         self.history_len = max(self.window, 1)
         self.state = model.zero_state(num_envs, device) if num_envs else None
-        # the model-error diagnostics read the state of every prefix of an episode in one pass
-        self.prefix_context = self._prefix_context if self.window == 0 else None
+        # the state of the whole episode so far is no function of a bounded history: the model-error
+        # diagnostics read the state of every prefix of an episode in one pass (prefix_context)
+        self.has_prefix_context = self.window == 0
 
     def context(self, hist: History) -> State:
         if self.window:
@@ -239,7 +240,7 @@ class ReBALAdaptation:
         if self.state is not None and not self.window:
             self.state = self.model.cell(self.model.features(obs, act), self.state)
 
-    def _prefix_context(self, obs: np.ndarray, act: np.ndarray, device) -> State:
+    def prefix_context(self, obs: np.ndarray, act: np.ndarray, device) -> State:
         """The state before each step t of one episode (after reading its first t transitions):
         (h, c) each [T, hidden]."""
         o = torch.as_tensor(np.asarray(obs[:-1], dtype=np.float32), device=device)
@@ -254,7 +255,7 @@ class ReBALAdaptation:
         return torch.cat(out_h), torch.cat(out_c)
 
 
-class ReBALStep:
+class ReBALStep(Step):
     """The planner's step: rows start from their environment's state (``begin``, at t = 0 of every
     rollout) and advance it along the predicted trajectory. Deterministic (std 0)."""
 

@@ -298,3 +298,22 @@ def test_main_job_benchmark_refuses_what_it_cannot_read(tmp_path):
     (tmp_path / "corrupt" / "checkpoints" / "latest.pt").write_bytes(b"not a checkpoint")
     p = run_bench("bench.main_job", str(tmp_path / "corrupt"))
     assert p.returncode != 0 and "not a readable run checkpoint" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_return_noise_reads_a_reference_cache_and_prints_each_groups_standard_error(tmp_path, capsys):
+    from bench import return_noise
+
+    cache = tmp_path / "references"
+    cache.mkdir()
+    # two cached reference records of the heavy group (as workers/references.py writes them), one of another length
+    for i, (returns, length) in enumerate((([200.0, 210.0], 50), ([220.0, 205.0], 50), ([1.0, 2.0], 60))):
+        (cache / f"{i}.json").write_text(json.dumps({"env": "halfcheetah", "episode_len": length,
+                                                     "params": [2.75, 3.0], "returns": returns}))
+    return_noise.main(["--cache", str(cache), "--episode-len", "50", "--random", "3", "--episodes", "4",
+                       "--no-results"])
+    out = capsys.readouterr().out
+    assert "group 0 (0.1, 0.15): fewer than 2 exact-dynamics episodes" in out  # none cached for it
+    line = next(ln for ln in out.splitlines() if ln.startswith("group 1"))
+    assert "exact dynamics 208.8 (sd 8.5, 4 episodes)" in line and "random" in line  # the 60-step record left out
+    ses = [float(x) for x in re.findall(r"N = 0 / 0.5 / 1: ([\d.]+) / ([\d.]+) / ([\d.]+)", out)[0]]
+    assert all(0 < x < 1 for x in ses)

@@ -8,9 +8,12 @@ from __future__ import annotations
 
 import json
 import os
+import re
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 import urllib.request
 from pathlib import Path
@@ -132,6 +135,7 @@ def test_a_jobs_tracking_password_comes_from_ssm_by_name(aws, monkeypatch):
         resolve_uri("http://tmcl-job@10.0.1.5:5000")
 
 
+@pytest.mark.runtime
 @pytest.mark.slow  # a smoke run against a tracking server whose artifacts are on S3: ~1 minute
 def test_the_tracking_server_keeps_artifacts_on_s3(aws, tmp_path):
     """`mlflow server --artifacts-destination s3://...` (as the head runs it): a run's model, checkpoints and
@@ -150,3 +154,50 @@ def test_the_tracking_server_keeps_artifacts_on_s3(aws, tmp_path):
     keys = [o["Key"] for o in boto3.client("s3", region_name=REGION).list_objects_v2(Bucket="my-tmcl")["Contents"]]
     assert any(k.endswith("model/model.pt") for k in keys) and any(k.endswith("returns.csv") for k in keys), keys
     assert any("/assignment/iter_000.csv" in k for k in keys)
+
+
+@pytest.mark.runtime
+@pytest.mark.slow  # two smoke trials, Ctrl-C during the second, the resume: ~3 minutes on 2 cores
+def test_a_sweep_whose_tune_storage_is_s3_is_interrupted_and_resumed_from_there(aws, tmp_path):
+    """`tmcl sweep --storage-path s3://...` (as a cluster's sweep runs): Ctrl-C while its second trial hangs
+    after its first checkpoint; the message names the s3:// sweep directory, `tmcl sweep --resume` of that
+    URI finishes the second trial in its own run from its checkpoint there, and the first is not rerun."""
+    import boto3
+
+    from workers import faults
+
+    from runs import runs_of, signal_at, start, tmcl
+
+    s3 = boto3.client("s3", region_name=REGION)
+    s3.create_bucket(Bucket="my-tmcl", CreateBucketConfiguration={"LocationConstraint": REGION})
+    tmp, ray_tmp = Path(tempfile.mkdtemp(prefix="tmcls-", dir="/tmp")), Path(f"/tmp/tmclq-{os.getpid()}")
+    env = {"TMPDIR": str(tmp), "RAY_TMPDIR": str(ray_tmp)}
+    args = ["--env", "pendulum", "--preset", "smoke", "--seeds", "1", "--set", "run.iterations=3",
+            "--only", "tmcl-H2,tmcl-H3", "--storage-path", "s3://my-tmcl/tune", "--max-concurrent", "1"]
+    try:
+        proc = start("sweep", "ablate-heads", *args, cwd=tmp_path,
+                     env={faults.ENV: "after_collect:1:hang", faults.WHERE_ENV: "model.num_heads=3", **env})
+        out = signal_at(proc, "fault point after_collect:1: hang", signal.SIGINT, timeout=240)
+        assert proc.returncode == 130, out[-4000:]
+        found = re.search(r"continue it with `tmcl sweep --resume (s3://my-tmcl/tune/ablate-heads-\S+)`", out)
+        assert found, out[-4000:]
+        keys = [o["Key"] for o in s3.list_objects_v2(Bucket="my-tmcl", Prefix="tune/")["Contents"]]
+        assert any(k.endswith("tmcl_sweep.json") for k in keys), keys  # the sweep's own state, beside Tune's
+        c, runs = runs_of(tmp_path, "sweep-ablate-heads")
+        stopped = next(r for r in runs if r.data.params.get("swept.model.num_heads") == "3")
+        finished = next(r for r in runs if r.data.params.get("swept.model.num_heads") == "2")
+        assert (stopped.info.status, finished.info.status) == ("KILLED", "FINISHED")
+        out = tmcl("sweep", "--resume", found.group(1), cwd=tmp_path, env=env, timeout=900)
+        assert out.returncode == 0, (out.stdout + out.stderr)[-4000:]
+        c, runs = runs_of(tmp_path, "sweep-ablate-heads")
+        children = [r for r in runs if "mlflow.parentRunId" in r.data.tags]
+        assert sorted(r.data.params["swept.model.num_heads"] for r in children) == ["2", "3"]
+        assert all(r.info.status == "FINISHED" for r in runs)
+        again = next(r for r in children if r.data.params["swept.model.num_heads"] == "3")
+        assert again.info.run_id == stopped.info.run_id  # continued from its checkpoint on S3, in its own run
+        assert sorted(m.step for m in c.get_metric_history(again.info.run_id, "test/return")) == [40, 80, 120]
+        assert c.get_run(finished.info.run_id).info.end_time == finished.info.end_time  # not rerun
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.rmtree(ray_tmp, ignore_errors=True)
+

@@ -253,7 +253,9 @@ def test_every_figure_is_a_real_png(cli_report):
         img = matplotlib.image.imread(out / f"{name}.png")
         assert img.shape[0] > 200 and img.shape[1] > 300 and img.std() > 0.01, name  # drawn, not blank
     assert html.count("data:image/png;base64,") == len(expected)
-    assert "Figures left out" not in html
+    # the one figure this store cannot have: its runs share one amount of training data
+    left_out = html.split("<h2>Figures left out</h2>")[1].split("</ul>")[0]
+    assert left_out.count("<li>") == 1 and "Against the amount of training data: needs runs" in left_out, left_out
 
 
 def test_results_table_equals_mean_and_std_over_seeds(store, children, cli_report):
@@ -443,7 +445,7 @@ def test_context_features_of_test_episodes(store, children):
 def test_a_run_logged_under_older_metric_names_is_read_under_todays(tmp_path):
     """Stores written before the metric names were unified (the random reference as test/random_return,
     the training-parameter errors as train/model_error_<k>) read as today's runs do."""
-    from workers.metrics import RANDOM_RETURN, current_name
+    from tmcl.metric_names import RANDOM_RETURN, current_name
 
     assert current_name("test/random_return") == RANDOM_RETURN == "ref/random_return"
     assert current_name("train/model_error_10_median") == "eval_train/model_error_10_median"

@@ -24,7 +24,7 @@ import yaml
 
 from procs import flags, kill_all, node_ports, ray_start, with_marker
 
-pytestmark = [pytest.mark.slow, pytest.mark.runtime]
+pytestmark = [pytest.mark.extended, pytest.mark.runtime]  # 5-7 minutes on 2 cores: past CI's time, `make test-extended`
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent

@@ -62,7 +62,8 @@ def test_a_config_and_a_checkpoint_written_before_load(method):
         assert type(model).STATE_FORMAT == state["learner"]["trainer"]["model"]["format"]
 
 
-@pytest.mark.parametrize("method", METHODS)
+# the ensemble family's run in the default suite, the three others (~30 s each) in the slow one
+@pytest.mark.parametrize("method", [m if m == "tmcl" else pytest.param(m, marks=pytest.mark.slow) for m in METHODS])
 def test_a_run_killed_before_the_change_resumes_with_this_code(tmp_path, ray_cluster, method):
     store = moved_here(tmp_path)
     run_dir = store / method

@@ -224,7 +224,7 @@ def test_cartpole_horizon_benchmark_plans_one_exact_episode_per_mass(tmp_path):
     assert list(r) == ["3"] and [e["mass"] for e in r["3"]] == [0.5, 3.0]
     for e in r["3"]:  # an episode ends early exactly when the cart left the track
         assert (e["steps"] < 500) == e["left_track"] and 0 <= e["upright_steps"] <= e["steps"]
-        assert 0 <= e["return"] <= e["steps"]  # (1 + cos theta') / 2 per step
+        assert -e["steps"] <= e["return"] <= e["steps"]  # cos theta' per step (the package's v0 reward)
     assert "mean return" in p.stdout
 
 

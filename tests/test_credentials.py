@@ -79,6 +79,7 @@ def test_run_json_holds_no_password_and_resume_asks_for_it(tmp_path, server, mon
     assert "s3cretPW" not in json.dumps([r.to_dictionary() for r in runs])
 
 
+@pytest.mark.slow  # a basic-auth MLflow server and a run against it: ~1 minute, out of the default suite's 20
 def test_the_compose_tracking_servers_authentication_works_with_the_platform(tmp_path, monkeypatch):
     """MLflow's basic-auth app as docker/tracking.yaml runs it, with the repository's docker/mlflow-auth.ini
     (its user store moved from the container's volume into the test's directory): the admin comes from

@@ -279,6 +279,7 @@ def test_a_run_has_one_driver_resume_waits_for_the_live_one(tmp_path):
     assert not (tmp_path / "run" / ".tmcl.lock").exists()
 
 
+@pytest.mark.slow  # two runs side by side: ~1 minute, out of the default suite's 20
 def test_two_runs_started_at_once_on_a_fresh_store_both_finish(tmp_path):
     """Two `tmcl train` with default run names, started together on one SQLite store that does not exist
     yet: each gets a directory of its own and both finish (the store's schema is made once, under a lock;

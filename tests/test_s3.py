@@ -157,7 +157,7 @@ def test_the_tracking_server_keeps_artifacts_on_s3(aws, tmp_path):
 
 
 @pytest.mark.runtime
-@pytest.mark.slow  # two smoke trials, Ctrl-C during the second, the resume: ~3 minutes on 2 cores
+@pytest.mark.extended  # two smoke trials, Ctrl-C during the second, the resume: 3-10 minutes on 2 cores
 def test_a_sweep_whose_tune_storage_is_s3_is_interrupted_and_resumed_from_there(aws, tmp_path):
     """`tmcl sweep --storage-path s3://...` (as a cluster's sweep runs): Ctrl-C while its second trial hangs
     after its first checkpoint; the message names the s3:// sweep directory, `tmcl sweep --resume` of that

@@ -402,6 +402,16 @@ def scaling_metrics(runs: pd.DataFrame) -> list[str]:
     return [k for k in keys if k in runs and runs[k].notna().any()]
 
 
+def _with_heads_only(runs: pd.DataFrame) -> pd.DataFrame:
+    """The NMI ratio kept for models with several heads: runs logged before 2026-12-23 logged a one-head
+    model's as 1 (rounding over rounding), which says nothing of specialization."""
+    if names.ASSIGNMENT_NMI_RATIO not in runs or "model.num_heads" not in runs:
+        return runs
+    out = runs.copy()
+    out.loc[~(pd.to_numeric(out["model.num_heads"], errors="coerce") > 1), names.ASSIGNMENT_NMI_RATIO] = float("nan")
+    return out
+
+
 def scaling(runs: pd.DataFrame) -> pd.DataFrame:
     """The final value of each ``scaling_metrics`` per env, method and amount of training data (the
     runs' final env_steps), mean and std over seeds (ddof 0). Long: env, method, env_steps, metric, mean,
@@ -410,7 +420,7 @@ def scaling(runs: pd.DataFrame) -> pd.DataFrame:
     envs = scaled_envs(runs)
     if not envs:
         return pd.DataFrame(columns=cols)
-    r = runs[runs["env"].isin(envs)]
+    r = _with_heads_only(runs[runs["env"].isin(envs)])
     rank = {m: i for i, m in enumerate(COMPARE_METHODS)}
     parts = []
     for metric in scaling_metrics(r):

@@ -481,10 +481,10 @@ def _scaled_runs() -> tuple[pd.DataFrame, pd.DataFrame]:
                 values = {"test/group0/return": base + steps / 100 + seed, "test/group1/return": base - seed,
                           "test/group1/reference/model_error_1_median": 1.0 / steps}
                 values["test/return"] = (values["test/group0/return"] + values["test/group1/return"]) / 2
-                if method == "tmcl":
-                    values["model/assignment_nmi_ratio"] = steps / 1000
+                # PETS' one head as runs before 2026-12-23 logged it: 1e-16 / 1e-16
+                values["model/assignment_nmi_ratio"] = steps / 1000 if method == "tmcl" else 1.0
                 runs.append({"run_id": rid, "env": "halfcheetah", "method": method, "variant": method, "seed": seed,
-                             "env_steps": steps, **values})
+                             "env_steps": steps, "model.num_heads": 3 if method == "tmcl" else 1, **values})
                 for it in (0, 1):
                     hist.append({"run_id": rid, "env": "halfcheetah", "method": method, "seed": seed, "iteration": it,
                                  "env_steps": steps // 2 * (it + 1),
@@ -498,7 +498,7 @@ def test_scaling_table_is_each_methods_final_values_per_amount_of_data():
     cell = long[(long["method"] == "tmcl") & (long["env_steps"] == 400) & (long["metric"] == "test/group0/return")]
     assert cell[["mean", "std", "seeds"]].values.tolist() == [[14.5, 0.5, 2]]
     nmi = long[long["metric"] == "model/assignment_nmi_ratio"]
-    assert set(nmi["method"]) == {"tmcl"} and nmi["mean"].tolist() == [0.1, 0.4]
+    assert set(nmi["method"]) == {"tmcl"} and nmi["mean"].tolist() == [0.1, 0.4]  # not one head's
     assert list(dict.fromkeys(long["method"])) == ["tmcl", "pets"]  # the paper's order
     wide = tables.scaling_wide(long, "halfcheetah")
     assert wide.loc[("T-MCL", 400), "g0 return"] == "14.5 ± 0.5"

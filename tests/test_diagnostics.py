@@ -19,7 +19,7 @@ from tmcl.planning import MPCAgent, Noise, PlanConfig, ProtocolStep, select_head
 from tmcl.planning.model_error import ErrorSums, delta_scale, kstep_errors, scaled_error
 from tmcl.training.metrics import best_nmi, best_purity, normalized_mutual_info, purity
 from workers import references
-from workers.metrics import normalized_return
+from workers.metrics import assignment_scores, normalized_return
 
 TRUE_ENVS = ("pendulum", "cartpole_swingup")
 
@@ -212,6 +212,18 @@ def test_the_best_nmi_and_purity_of_a_table():
     for _ in range(100):  # no table of those windows scores more than the maxima
         t = torch.rand(4, 3, generator=g) ** 3
         assert normalized_mutual_info(t) <= best_nmi(t) + 1e-9 and purity(t) <= best_purity(t) + 1e-12
+
+
+def test_a_one_head_models_nmi_ratio_is_undefined_not_one():
+    """PETS' assignment table: every window of every parameter to its one head. The NMI and its maximum
+    are 0 up to rounding; their ratio was logged as 1 (found in the HalfCheetah scaling study's PETS runs)."""
+    counts = torch.tensor([[[33.0], [31], [388], [51]]] * 5, dtype=torch.float64)  # [members, parameters, 1 head]
+    nmi = float(np.mean([normalized_mutual_info(c) for c in counts]))
+    s = assignment_scores({"counts": counts, "nmi": nmi, "purity": 1.0})
+    assert abs(s["model/assignment_nmi_max"]) < 1e-9 and np.isnan(s["model/assignment_nmi_ratio"])
+    three = torch.tensor([[[40.0, 0, 0], [0, 38, 0], [0, 0, 41], [0, 0, 39]]] * 5)  # three heads, four masses
+    s = assignment_scores({"counts": three, "nmi": float(normalized_mutual_info(three[0])), "purity": 0.75})
+    assert 0.9 < s["model/assignment_nmi_ratio"] <= 1 + 1e-9  # near the best these heads allow
 
 
 def test_normalized_return_is_zero_at_random_and_one_at_the_true_dynamics():

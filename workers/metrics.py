@@ -13,10 +13,15 @@ from tmcl import metric_names as names
 from tmcl.planning.model_error import ErrorSums, scaled_errors
 
 
+RATIO_FLOOR = 1e-9  # a maximum below this is rounding of 0: no assignment can score at all
+
+
 def assignment_scores(fit: dict[str, Any]) -> dict[str, float]:
     """NMI and purity of a fit's assignment table (``Learner.fit``'s ``assignment``; mean over members), the
     most any assignment of these windows to the heads could reach (``best_nmi``, ``best_purity``: with fewer
-    heads than training parameters a perfect 1 is impossible), and the ratio of the two."""
+    heads than training parameters a perfect 1 is impossible), and the ratio of the two. With one head
+    every window goes to it: the maximum is 0 (up to rounding, ~1e-16) and the ratio undefined (NaN, not
+    1 = 1e-16 / 1e-16)."""
     import torch
 
     from tmcl.training.metrics import best_nmi, best_purity
@@ -28,7 +33,8 @@ def assignment_scores(fit: dict[str, Any]) -> dict[str, float]:
         out[names.ASSIGNMENT_PURITY_MAX] = float(np.mean([best_purity(c) for c in counts]))
         for value, top, ratio in ((names.ASSIGNMENT_NMI, names.ASSIGNMENT_NMI_MAX, names.ASSIGNMENT_NMI_RATIO),
                                   (names.ASSIGNMENT_PURITY, names.ASSIGNMENT_PURITY_MAX, names.ASSIGNMENT_PURITY_RATIO)):
-            out[ratio] = out[value] / out[top] if out[top] > 0 else float("nan")
+            defined = counts.shape[-1] > 1 and out[top] > RATIO_FLOOR
+            out[ratio] = out[value] / out[top] if defined else float("nan")
     return out
 
 

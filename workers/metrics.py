@@ -12,7 +12,6 @@ import pandas as pd
 from tmcl import metric_names as names
 from tmcl.planning.model_error import ErrorSums, scaled_errors
 
-
 RATIO_FLOOR = 1e-9  # a maximum below this is rounding of 0: no assignment can score at all
 
 

@@ -32,6 +32,31 @@ def test_a_failing_writer_leaves_the_old_file_and_no_temp(tmp_path):
     assert leftovers(tmp_path) == []
 
 
+def test_a_full_run_directory_is_told_apart_from_a_full_store(tmp_path):
+    """The run directory's disk full (its own one line, naming that disk) is not the MLflow store's, though
+    its ENOSPC is the context it was raised over; a store's full database or a bare ENOSPC is the store's."""
+    import errno
+    import sqlite3
+
+    from tmcl.durable import DiskFullError
+    from workers.tracking import store_fault
+
+    def no_space(f):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    with pytest.raises(DiskFullError, match=f"no space left on the disk that holds {tmp_path}") as run_dir_full:
+        atomic_write(tmp_path / "latest.pt", no_space)
+    assert store_fault(run_dir_full.value) is None
+    assert store_fault(OSError(errno.ENOSPC, "No space left on device")) == "full"
+    try:
+        try:
+            raise sqlite3.OperationalError("database or disk is full")
+        except sqlite3.OperationalError as e:
+            raise RuntimeError("logging failed") from e
+    except RuntimeError as e:
+        assert store_fault(e) == "full"
+
+
 def test_a_sigkill_mid_write_leaves_the_old_file_and_a_temp_that_is_cleaned(tmp_path):
     path = tmp_path / "run.json"
     atomic_write_text(path, "old")

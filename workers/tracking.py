@@ -30,12 +30,15 @@ def quiet() -> bool:
 def quiet_mlflow() -> None:
     """MLflow's INFO lines (system metrics monitor, run URLs) only with ``tmcl --verbose``; so is the
     traceback its SQLAlchemy store logs for a database error it then raises (a locked or full SQLite
-    store), which the command reports in one line (``store_fault``)."""
+    store), which the command reports in one line (``store_fault``), and the warning of the system-metrics
+    thread that lost the same race to a full or locked store or an unreachable server: the run's own next
+    write reports it in that line (seen as a second line beside it on a loaded machine)."""
     if quiet():
         import logging
 
         logging.getLogger("mlflow").setLevel(logging.WARNING)
         logging.getLogger("mlflow.store.db.utils").setLevel(logging.CRITICAL)
+        logging.getLogger("mlflow.system_metrics").setLevel(logging.ERROR)
 
 
 
@@ -294,7 +297,9 @@ def store_fault(e: BaseException | None) -> str | None:
                 return "full"
             if "disk i/o error" in text:
                 return "io"
-        e = e.__cause__ or e.__context__
+        # the chain as Python shows it: a context raised over `from None` (the run directory's own
+        # DiskFullError over its ENOSPC, which names that disk) is not the store's
+        e = e.__cause__ or (None if e.__suppress_context__ else e.__context__)
     return None
 
 

@@ -124,7 +124,7 @@ def test_mujoco_smoke_run_logs_the_exact_simulator_reference_and_shared_episode_
     out = tmcl("train", "--env", slug, "--preset", "smoke", "--no-progress", "--run-dir", "run", cwd=tmp_path,
                env={**ray_cluster, "TMCL_CACHE_DIR": str(tmp_path / "cache")})
     assert out.returncode == 0, out.stderr[-3000:]
-    assert "normalized:" in out.stdout and "(own / random / reference episodes)" in out.stdout
+    assert "normalized:" in out.stdout and "(own / random / reference episodes; median over" in out.stdout, out.stdout
     c, run = only_run(tmp_path)
     m, groups = run.data.metrics, range(len(tenvs.spec(slug).test_groups))
     for g in groups:

@@ -84,6 +84,7 @@ def test_plan_refuses_bad_values():
 
 @pytest.mark.slow  # 85 s; kept out of the default suite's 20 minutes (the compare sweep of test_dashboards and the
 # job-submitted ablate-heads sweep of test_job_submit stay in it)
+@pytest.mark.runtime
 def test_smoke_ablate_heads_sweep_nests_five_children(tmp_path):
     # two trials at a time on the default SQLite store: through the sweep's own mlflow server
     out = tmcl("sweep", "ablate-heads", *SMOKE, "--storage-path", "results", "--max-concurrent", "2", cwd=tmp_path)
@@ -152,6 +153,7 @@ LONG = ["--env", "pendulum", "--preset", "smoke", "--seeds", "1", "--set", "run.
 
 
 @pytest.mark.slow
+@pytest.mark.runtime
 def test_killed_trial_is_retried_from_its_checkpoint(tmp_path):
     # checkpoints after iterations 1 and 3 only; the first trial to log iteration 2 is SIGKILLed before it
     # reports it to Tune: Tune retries it from iteration 1's checkpoint, so iteration 2 runs again, and
@@ -173,6 +175,7 @@ def test_killed_trial_is_retried_from_its_checkpoint(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.runtime
 def test_interrupted_sweep_resumes_without_rerunning_finished_trials(tmp_path):
     # the sweep driver SIGKILLs itself once its second trial has ended; two rollout workers per trial
     # on half a CPU each (--set that the resumed sweep must keep to schedule its trials)
@@ -214,6 +217,7 @@ def test_interrupted_sweep_resumes_without_rerunning_finished_trials(tmp_path):
 # does is test_interrupted_sweep_resumes_without_rerunning_finished_trials), in `make test-extended`
 @pytest.mark.parametrize("sig", [pytest.param(signal.SIGINT, marks=pytest.mark.extended),
                                  pytest.param(signal.SIGTERM, marks=pytest.mark.slow)], ids=["SIGINT", "SIGTERM"])
+@pytest.mark.runtime
 def test_a_signal_on_a_sweep_kills_its_runs_cleanly_and_resume_finishes_it(tmp_path, sig):
     """A real SIGINT (Ctrl-C) or SIGTERM (a scheduler's stop) while the second of two trials (H=3) hangs
     after its first checkpoint: exit 128 + signal with one line, the parent and that trial's run KILLED, the

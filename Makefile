@@ -72,7 +72,7 @@ study-mujoco: $(STAMP)
 # the HalfCheetah data-scaling study (docs/results/halfcheetah-scaling): T-MCL, PETS and CaDM at 2,000, 8,000
 # and 16,000 training transitions, seeds 0-2 paired, 27 runs and their exact-simulator references (the study's
 # own cache), then the report into docs/results/halfcheetah-scaling. It replaces an earlier study's store.
-# Stopped with Ctrl-C, `make study-scaling-resume` continues it and writes the report. The slow suite runs
+# Stopped with Ctrl-C, `make study-scaling-resume` continues it and writes the report. `make test-extended` runs
 # it smoke-sized: STUDY_SCALING_PRESET=smoke STUDY_SCALING_SEEDS=1 and a store and report of its own.
 STUDY_SCALING ?= results/halfcheetah-scaling
 STUDY_SCALING_OUT ?= docs/results/halfcheetah-scaling

@@ -23,7 +23,8 @@ def make(*args: str, timeout: float = 1200) -> subprocess.CompletedProcess:
                           timeout=timeout, env=cli_env())
 
 
-@pytest.mark.slow
+@pytest.mark.extended  # nine smoke runs and a report: 3-6 minutes on 2 cores, past CI's time (`make test-extended`)
+@pytest.mark.runtime
 def test_the_scaling_study_target_runs_smoke_sized_and_draws_its_curve(tmp_path):
     store, out = tmp_path / "store", tmp_path / "report"
     sizes = [f"STUDY_SCALING={store}", f"STUDY_SCALING_OUT={out}", "STUDY_SCALING_PRESET=smoke",

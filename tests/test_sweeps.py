@@ -174,7 +174,7 @@ def test_killed_trial_is_retried_from_its_checkpoint(tmp_path):
         assert steps == [120, 240, 360, 480], steps  # 2 episodes x 60 steps per iteration; retried from the checkpoint: no iteration twice
 
 
-@pytest.mark.slow
+@pytest.mark.extended  # 3-6 minutes on 2 cores: past CI's time beside the SIGTERM sweep test, `make test-extended`
 @pytest.mark.runtime
 def test_interrupted_sweep_resumes_without_rerunning_finished_trials(tmp_path):
     # the sweep driver SIGKILLs itself once its second trial has ended; two rollout workers per trial

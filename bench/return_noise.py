@@ -28,22 +28,15 @@ import numpy as np
 
 from bench import common
 from tmcl import envs as tenvs
+from tmcl.collect import collect
 
 
 def random_returns(env: str, group: int, n: int, episode_len: int, seed: int) -> list[float]:
-    rng = np.random.default_rng(seed)
-    out = []
-    for i in range(n):
-        e = tenvs.make(env, split="test", test_group=group)
-        e.reset(seed=seed + i)
-        total = 0.0
-        for _ in range(episode_len):
-            _, r, terminated, _, _ = e.step(rng.uniform(-1.0, 1.0, e.action_space.shape))
-            total += float(r)
-            if terminated:
-                break
-        out.append(total)
-    return out
+    """n uniformly random episodes of a test group (``tmcl.collect``, as a run's iteration 0 and its random
+    reference act), their returns."""
+    envs = [tenvs.make(env, split="test", test_group=group) for _ in range(n)]
+    episodes, _ = collect(envs, [seed + i for i in range(n)], None, episode_len=episode_len)
+    return [float(ep.ret) for ep in episodes]
 
 
 def reference_returns(cache: Path, env: str, groups, episode_len: int) -> dict[int, list[float]]:

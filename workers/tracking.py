@@ -269,13 +269,18 @@ def unreachable(e: BaseException | None) -> bool:
 
     lost = (requests.exceptions.ConnectionError, requests.exceptions.Timeout, requests.exceptions.RetryError,
             ConnectionError, TimeoutError)
+    return any(isinstance(x, lost) for x in _chain(e))
+
+
+def _chain(e: BaseException | None):
+    """``e`` and the exceptions behind it, as Python shows the chain: the cause, else the context unless
+    it was raised over with ``from None`` (the run directory's own DiskFullError over its ENOSPC names
+    that disk, not the store's)."""
     seen: set[int] = set()
     while e is not None and id(e) not in seen:
         seen.add(id(e))
-        if isinstance(e, lost):
-            return True
-        e = e.__cause__ or e.__context__
-    return False
+        yield e
+        e = e.__cause__ or (None if e.__suppress_context__ else e.__context__)
 
 
 def store_fault(e: BaseException | None) -> str | None:
@@ -284,22 +289,17 @@ def store_fault(e: BaseException | None) -> str | None:
     "io" (a disk I/O error); None for anything else."""
     import errno
 
-    seen: set[int] = set()
-    while e is not None and id(e) not in seen:
-        seen.add(id(e))
-        text = str(e).lower()
-        if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT):
+    for x in _chain(e):
+        text = str(x).lower()
+        if isinstance(x, OSError) and x.errno in (errno.ENOSPC, errno.EDQUOT):
             return "full"
-        if type(e).__name__ == "OperationalError" or "sqlite" in type(e).__module__:
+        if type(x).__name__ == "OperationalError" or "sqlite" in type(x).__module__:
             if "database is locked" in text:
                 return "locked"
             if "database or disk is full" in text:
                 return "full"
             if "disk i/o error" in text:
                 return "io"
-        # the chain as Python shows it: a context raised over `from None` (the run directory's own
-        # DiskFullError over its ENOSPC, which names that disk) is not the store's
-        e = e.__cause__ or (None if e.__suppress_context__ else e.__context__)
     return None
 
 

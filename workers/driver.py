@@ -28,7 +28,7 @@ from tmcl.seeding import episode_seeds
 from . import checkpoint as ckpt
 from . import export, faults, provenance, references
 from . import resources as res
-from .metrics import assignment_scores, error_metrics, normalized_return
+from .metrics import assignment_scores, error_metrics, head_selection, normalized_return
 from .pool import MAX_WORKER_RESTARTS, Job, WorkerPool, actor_start_timeout
 from .ray_session import job_env_vars
 from .tracking import Tracker
@@ -313,6 +313,8 @@ class Experiment:
         if self.has_heads:
             a = fit["assignment"]
             row["_assignment"] = {"params": a["params"], "table": a["table"], "counts": a["counts"]}
+            if "_selection" in row:
+                row.update(head_selection(row["_selection"], a)[1])
         step.row = row
         step.history.append(row)
 
@@ -379,7 +381,10 @@ class Experiment:
                                            random_actions=False, weights_version=it + 1, weights_ref=weights_ref,
                                            model_error=True, params=test_params(cfg, g, cfg.run.eval_episodes))
                                             for g in groups])
+        selection = []
         for g, (teps, tst) in zip(groups, per_group, strict=True):
+            if self.has_heads:
+                selection += _head_counts(g, teps)
             if g == 0:
                 self._last_test_episode = teps[0]  # the final model's episode is the run's video
             plan_s, planned = plan_s + tst["plan_seconds"], planned + tst["planned_actions"]
@@ -391,6 +396,8 @@ class Experiment:
             if refs.get("true_dynamics"):
                 row[names.group(g, "normalized_return")] = normalized_return(
                     group_returns[-1], refs["random"][g], refs["true_dynamics"][g])
+        if selection:  # which head each member planned with, per test parameter (read against the fit's assignment)
+            row["_selection"] = selection
         if explored:  # a family whose agent explores before it is scored (Family.explores): not training steps
             row[names.TEST_EXPLORE_STEPS] = explored
         if group_returns:
@@ -469,6 +476,20 @@ class Experiment:
     def shutdown(self) -> None:
         for a in [*self.pool.actors, self.learner]:
             self.ray.kill(a, no_restart=True)
+
+
+def _head_counts(g: int, episodes: list[dict]) -> list[dict[str, Any]]:
+    """Test group ``g``'s planning steps per member and head, summed over its episodes of each parameter
+    (``tmcl.collect.Episode.head_counts``); [] where the agent chose no heads (the averaged ablation)."""
+    by_param: dict[float, np.ndarray] = {}
+    for ep in episodes:
+        if ep.get("head_counts") is not None:
+            p = float(ep["param"])
+            by_param[p] = by_param.get(p, 0) + np.asarray(ep["head_counts"])
+    if not by_param:
+        return []
+    params = sorted(by_param)
+    return [{"group": g, "params": params, "counts": [by_param[p].tolist() for p in params]}]
 
 
 def _postfix(row: dict[str, Any], has_heads: bool) -> str:

@@ -15,7 +15,7 @@ from tmcl.config import ExperimentConfig
 
 from . import checkpoint as ckpt
 from . import figures
-from .metrics import returns_frame
+from .metrics import head_selection, returns_frame
 from .tracking import Tracker
 
 
@@ -32,6 +32,8 @@ def iteration_artifacts(tracker: Tracker, cfg: ExperimentConfig, param_name: str
         fig = figures.assignment_heatmap(table, f"{cfg.run_name}: iteration {it}, member 0", param_name)
         tracker.figure(fig, f"assignment/iter_{it:03d}.png")
         figures.close(fig)
+    if a is not None and row.get("_selection"):  # which head planned on the unseen parameters
+        tracker.csv(head_selection(row["_selection"], a)[0], f"selection/iter_{it:03d}.csv")
     tracker.csv(returns_frame(history), "returns.csv")
     latest = ckpt.checkpoint_dir(run_dir) / ckpt.LATEST
     if saved and latest.is_file():

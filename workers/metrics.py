@@ -37,6 +37,41 @@ def assignment_scores(fit: dict[str, Any]) -> dict[str, float]:
     return out
 
 
+def head_selection(groups: list[dict[str, Any]], assignment: dict[str, Any]) -> tuple[pd.DataFrame, dict[str, float]]:
+    """Which head planned on the unseen parameters, against the head the nearest training parameter's
+    windows went to. ``groups``: per test group ``{"group": g, "params": [p], "counts": [[E][H]] per p}``
+    (planning steps of each member with each head, summed over the group's episodes of that parameter);
+    ``assignment``: the same iteration's fit (``Learner.fit``'s, [E, P, H] tables).
+
+    Returns the table (one row per group, test parameter, member and head: its steps and their
+    fraction; the nearest training parameter; ``assigned``: 1 for the head that parameter's windows went
+    to most in this member, and that share) and ``test/group<g>/selection_nearest``: the fraction of the
+    group's (member, planning step) pairs that chose the nearest training parameter's head (and
+    ``test/selection_nearest`` over every group's pairs). Head numbers
+    mean different things in different members, so every comparison is within a member."""
+    train = np.asarray(assignment["params"], dtype=float)
+    table = np.asarray(assignment["table"], dtype=float)  # [E, P, H]
+    rows, metrics, all_hits, all_steps = [], {}, 0.0, 0.0
+    for grp in groups:
+        g, hits, steps = grp["group"], 0.0, 0.0
+        for p, counts in zip(grp["params"], grp["counts"], strict=True):
+            counts = np.asarray(counts, dtype=float)  # [E, H]
+            near = int(np.argmin(np.abs(train - p)))
+            for e, member in enumerate(counts):
+                assigned = int(np.argmax(table[e, near]))
+                total = member.sum()
+                hits, steps = hits + member[assigned], steps + total
+                for h, n in enumerate(member):
+                    rows.append({"group": g, "param": float(p), "member": e, "head": h, "steps": int(n),
+                                 "fraction": n / total if total else float("nan"),
+                                 "nearest_train_param": float(train[near]), "assigned": int(h == assigned),
+                                 "nearest_share": float(table[e, near, h])})
+        metrics[names.group(g, names.SELECTION_NEAREST)] = hits / steps if steps else float("nan")
+        all_hits, all_steps = all_hits + hits, all_steps + steps
+    metrics[names.TEST + names.SELECTION_NEAREST] = all_hits / all_steps if all_steps else float("nan")
+    return pd.DataFrame(rows), metrics
+
+
 def normalized_return(ret: float, random: float, true_dynamics: float) -> float:
     """(R - random) / (true dynamics - random): 0 at random actions, 1 at MPC with the exact model; NaN
     where the reference does not beat random actions."""

@@ -25,6 +25,9 @@ class Episode:
     param: float
     seed: int
     terminated: bool
+    # planning steps on which each member planned with each head [E, H] (an agent that selects heads,
+    # ``last_heads``: which head is used where the parameters were never trained on); None otherwise
+    head_counts: np.ndarray | None = None
 
     @property
     def length(self) -> int:
@@ -42,6 +45,7 @@ class Episode:
             "param": self.param,
             "seed": self.seed,
             "terminated": self.terminated,
+            "head_counts": self.head_counts,
         }
 
     @classmethod
@@ -87,7 +91,9 @@ def collect(
     ``agent`` None acts uniformly at random in [-1, 1] (iteration 0 of the protocol), from a generator
     seeded by the episode seed. With an agent, one ``act`` call plans for all B envs; envs whose
     episode has ended idle (their rows are planned and discarded) until the round ends.
-    ``episode_len`` cuts episodes shorter than the env's own time limit. ``episode_hooks``: the agent is
+    ``episode_len`` cuts episodes shorter than the env's own time limit. An agent whose ``last_heads``
+    ([E, B] after each ``act``; None: no head chosen) and ``num_heads`` say which head each member
+    planned with gives each episode its ``head_counts``. ``episode_hooks``: the agent is
     told each round's episode seeds and reset infos (``agent.begin_episodes(seeds, infos)``) and, before
     each ``observe``, which of its rows are real transitions (``agent.set_active(mask)``); a family
     declares it (``tmcl.families.Family.episode_hooks``).
@@ -121,6 +127,7 @@ def _round(envs, seeds, agent, episode_len, stats: CollectStats, episode_hooks: 
         if episode_hooks:  # an agent that reads each episode's seed and reset info
             agent.begin_episodes(list(seeds), [info for _, info in first])
         padded = np.zeros((agent.num_envs, obs.shape[1]), dtype=np.float32)
+    counts = None  # [n, E, H] planning steps of each episode, member and head
     t = 0
     while active.any() and (episode_len is None or t < episode_len):
         if agent is None:
@@ -132,6 +139,7 @@ def _round(envs, seeds, agent, episode_len, stats: CollectStats, episode_hooks: 
             stats.plan_seconds += time.perf_counter() - tic
             stats.plan_calls += 1
             stats.planned_actions += int(active.sum())
+            counts = _count_heads(agent, counts, active)
         next_obs = obs.copy()
         was_active = active.copy()
         for i in np.flatnonzero(active):
@@ -164,9 +172,25 @@ def _round(envs, seeds, agent, episode_len, stats: CollectStats, episode_hooks: 
             param=params[i],
             seed=int(seeds[i]),
             terminated=bool(terminated[i]),
+            head_counts=None if counts is None else counts[i],
         )
         for i in range(n)
     ]
+
+
+def _count_heads(agent, counts: np.ndarray | None, active: np.ndarray) -> np.ndarray | None:
+    """Add the heads of the agent's last plan (``last_heads`` [E, B]) to the active episodes' counts."""
+    heads = getattr(agent, "last_heads", None)
+    if heads is None:
+        return counts
+    heads = np.asarray(heads.cpu() if hasattr(heads, "cpu") else heads)[:, : len(active)]  # [E, n]
+    if counts is None:
+        counts = np.zeros((len(active), heads.shape[0], int(agent.num_heads)), dtype=np.int64)
+    rows = np.flatnonzero(active)
+    members = np.arange(heads.shape[0])
+    for i in rows:
+        counts[i, members, heads[:, i]] += 1
+    return counts
 
 
 def collect_explored(

@@ -43,6 +43,10 @@ ASSIGNMENT_PURITY_MAX = "model/assignment_purity_max"
 ASSIGNMENT_NMI_RATIO = "model/assignment_nmi_ratio"  # NMI / its maximum
 ASSIGNMENT_PURITY_RATIO = "model/assignment_purity_ratio"
 
+# the share of a test group's (member, planning step) pairs that planned with the head the nearest
+# training parameter's windows went to: test/group<g>/<SELECTION_NEAREST> (a family with heads)
+SELECTION_NEAREST = "selection_nearest"
+
 # ----- planning, workers -------------------------------------------------------------------------------
 PLAN_MS_PER_ACTION = "plan/ms_per_action"
 WORKER_RESTARTS = "worker/restarts"

@@ -161,6 +161,11 @@ class MPCAgent:
         return t.to(device=self.device, dtype=torch.float32).reshape(self.num_envs, dim)
 
     @property
+    def num_heads(self) -> int:
+        """The heads each member chooses among (``last_heads`` holds their indices)."""
+        return self.model.num_heads
+
+    @property
     def history(self) -> History:
         return History(self.hist_obs, self.hist_act, self.hist_next, self.hist_mask)
 

@@ -2,7 +2,8 @@
 does (scikit-learn's ``TSNE``, fixed seed), or by PCA.
 
 The checkpoint's trajectory store holds training data only, so test-group episodes are rolled here
-with uniformly random actions; each step's context is what the planner would compute there: the
+with uniformly random actions, stratified over each group's parameters (episode i of a group runs its
+parameter i mod P, where an env left to itself draws one at random per episode and may never show some); each step's context is what the planner would compute there: the
 encoder of member 0 on the K transitions before it (``MPCAgent.context``).
 """
 
@@ -20,7 +21,8 @@ def context_features(model, env: str, episodes_per_group: int = 4, steps: int = 
                      member: int = 0) -> pd.DataFrame:
     """One row per test-env step with a full history of K = ``model.context_len`` transitions: group,
     episode, t, param (the true parameter) and the context vector g0..g{C-1} of ``member``.
-    Episodes last ``steps`` steps or until the env ends them."""
+    Episodes last ``steps`` steps or until the env ends them. Episode ``ep`` of group g runs the group's
+    parameter ``ep mod P`` (P of them): every parameter shows when ``episodes_per_group`` >= P."""
     k = model.context_len
     if k == 0:
         raise ValueError("this model takes no context (model.context_at = 'none' or model.context_len = 0)")
@@ -28,8 +30,9 @@ def context_features(model, env: str, episodes_per_group: int = 4, steps: int = 
     rng = np.random.default_rng(seed)
     rows, windows = [], []
     for g in range(len(spec.test_groups)):
-        e = tenvs.make(env, split="test", test_group=g)
+        params = spec.params_for("test", g)
         for ep in range(episodes_per_group):
+            e = tenvs.make(env, split="test", test_group=g, params=[params[ep % len(params)]])
             obs, info = e.reset(seed=int(rng.integers(2**31)))
             trans = []
             for _ in range(steps):
@@ -43,7 +46,7 @@ def context_features(model, env: str, episodes_per_group: int = 4, steps: int = 
             for t in range(k, len(trans) + 1):  # the context at step t reads transitions t-K .. t-1
                 windows.append((n[t - k:t] - o[t - k:t], a[t - k:t]))
                 rows.append({"group": g, "episode": ep, "t": t, "param": float(info["param"])})
-        e.close()
+            e.close()
     if not windows:
         raise ValueError(f"no {env} test episode lasted the {k} steps a context needs")
     delta = torch.from_numpy(np.stack([w[0] for w in windows]))

@@ -41,10 +41,30 @@ PANEL = (3.6, 2.8)  # inches per panel
 ASSIGNMENT_COLUMNS = 5  # one row per variant at the paper's 5 members
 
 
-def colors(labels: Sequence[str]) -> dict[str, tuple]:
-    """A fixed colour per method; labels that are not a method (ablation variants) take Dark2 in order."""
+def colors(labels: Sequence[str], methods: Mapping[str, str] | None = None) -> dict[str, tuple]:
+    """A fixed colour per method. Labels that are not a method: the variants of a known method (``methods``:
+    label -> method) in its colour, lighter for the earlier ones (the data-scaling study's smaller amounts);
+    any other label takes Dark2 in order."""
     extra = iter(plt.get_cmap("Dark2").colors * 4)
-    return {lab: METHOD_COLORS[lab] if lab in METHOD_COLORS else next(extra) for lab in labels}
+    methods = methods or {}
+    siblings: dict[str, list[str]] = {}
+    for lab in labels:
+        if lab not in METHOD_COLORS and methods.get(lab) in METHOD_COLORS:
+            siblings.setdefault(methods[lab], []).append(lab)
+    out = {}
+    for lab in labels:
+        if lab in METHOD_COLORS:
+            out[lab] = METHOD_COLORS[lab]
+        elif lab in methods and methods[lab] in siblings and len(siblings[methods[lab]]) > 1:
+            group = siblings[methods[lab]]
+            light = 0.6 * (len(group) - 1 - group.index(lab)) / (len(group) - 1)  # the last: the method's own
+            base = np.asarray(matplotlib.colors.to_rgb(METHOD_COLORS[methods[lab]]))
+            out[lab] = tuple(base + (1.0 - base) * light)
+        elif lab in methods and methods[lab] in siblings:
+            out[lab] = METHOD_COLORS[methods[lab]]
+        else:
+            out[lab] = next(extra)
+    return out
 
 
 def styled(fn):
@@ -58,10 +78,32 @@ def styled(fn):
     return wrapper
 
 
-def _panels(n_rows: int, n_cols: int, scale: tuple[float, float] = PANEL):
-    fig, axes = plt.subplots(n_rows, n_cols, figsize=(scale[0] * n_cols, scale[1] * n_rows), squeeze=False,
-                             layout="constrained")
+def _panels(n_rows: int, n_cols: int, scale: tuple[float, float] = PANEL, legend: Sequence[str] = (),
+            legend_size: float = 8.0, min_height: float = 0.0):
+    """A grid of panels, widened by what a legend of ``legend``'s labels beside them takes (at font size
+    ``legend_size``) and at least ``min_height`` inches tall: else constrained layout, finding no room,
+    gives up and titles, labels and legend overlap or are cut off."""
+    extra = (0.6 + 0.56 * legend_size / 72 * max(len(lab) for lab in legend)) if legend else 0.0
+    size = (scale[0] * n_cols + extra, max(scale[1] * n_rows, min_height))
+    fig, axes = plt.subplots(n_rows, n_cols, figsize=size, squeeze=False, layout="constrained")
     return fig, axes
+
+
+def _legend_outside(fig, axes, handles=None, labels=None, **kw) -> None:
+    """One legend for the figure, right of its panels (constrained layout makes room for it; ``save``
+    crops to what is drawn): an axes' legend placed beside it was cut off at the figure's edge."""
+    if handles is None:
+        seen: dict[str, object] = {}
+        for ax in axes.ravel():
+            for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+                seen.setdefault(lab, h)
+        labels, handles = list(seen), list(seen.values())
+    if handles:
+        fig.legend(handles, labels, loc="outside right center", **kw)
+
+
+def _methods(frame: pd.DataFrame) -> dict[str, str]:
+    return dict(frame.drop_duplicates("variant").set_index("variant")["method"])
 
 
 def _titles(runs_or_history: pd.DataFrame) -> dict[str, str]:
@@ -77,10 +119,11 @@ REFERENCE_STYLE = {"random actions": dict(color="0.45", ls="--", lw=1.1),
 def _curve(ax, h: pd.DataFrame, metric: str, color, label: str, final: bool = True, band: str = "std",
            **line) -> None:
     """Mean over seeds of ``metric`` per iteration (x: the seeds' mean env steps), with a band of +- the
-    std over seeds (``band="std"``) or the seeds' range (``"range"``, for a log scale)."""
+    sample std over seeds (``band="std"``) or the seeds' range (``"range"``, for a log scale)."""
     g = h.groupby("iteration")
     x, m = g["env_steps"].mean(), g[metric].mean()
-    lo, hi = (m - g[metric].std(ddof=0), m + g[metric].std(ddof=0)) if band == "std" else (g[metric].min(), g[metric].max())
+    sd = g[metric].std(ddof=tables.DDOF).fillna(0.0)  # one seed: no band
+    lo, hi = (m - sd, m + sd) if band == "std" else (g[metric].min(), g[metric].max())
     ax.plot(x, m, color=color, lw=line.pop("lw", 1.6), label=label, **line)
     ax.fill_between(x, lo, hi, color=color, alpha=0.18 if final else 0.08, lw=0)
     if final:
@@ -91,15 +134,17 @@ def _curve(ax, h: pd.DataFrame, metric: str, color, label: str, final: bool = Tr
 @styled
 def learning_curves(history: pd.DataFrame, metric: str, ylabel: str, title: str,
                     references: Mapping[str, Mapping[str, float]] | None = None) -> Figure:
-    """``metric`` vs training env steps, mean and std over seeds per method (variant), one panel per env;
+    """``metric`` vs training env steps, mean and sample std over seeds per method (variant), one panel per env;
     the final mean is marked and drawn dotted across the panel (paper Fig. 3: "performance at
     convergence"). Seeds are aligned by iteration (episodes that terminate early give seeds different
     env-step counts; the x position is their mean). ``references``: env -> {label: value} drawn as
     horizontal lines (REFERENCE_STYLE)."""
     envs = tables.env_order(history["env"].unique())
     labels = tables.label_order(history.drop_duplicates("run_id"))
-    col, names = colors(labels), _titles(history)
-    fig, axes = _panels(1, len(envs))
+    col, names = colors(labels, _methods(history)), _titles(history)
+    n = history.groupby("variant")["run_id"].nunique()
+    fig, axes = _panels(1, len(envs), legend=[f"{names[lab]} (n={n.get(lab, 0)})" for lab in labels],
+                        min_height=0.2 * len(labels) + 1.6)
     for ax, env in zip(axes[0], envs, strict=True):
         for lab in labels:
             h = history[(history["env"] == env) & (history["variant"] == lab)].dropna(subset=[metric])
@@ -113,7 +158,7 @@ def learning_curves(history: pd.DataFrame, metric: str, ylabel: str, title: str,
         ax.set_title(env)
         ax.set_xlabel("training env steps")
         ax.set_ylabel(ylabel)
-    axes[0, -1].legend(loc="center left", bbox_to_anchor=(1.02, 0.5))
+    _legend_outside(fig, axes)
     fig.suptitle(title)
     return fig
 
@@ -128,8 +173,9 @@ def model_errors(history: pd.DataFrame, steps: Sequence[int], stat: str = "_medi
     episodes (dotted), and on the training parameters (dashed), where runs logged them."""
     envs = tables.env_order(history["env"].unique())
     labels = tables.label_order(history.drop_duplicates("run_id"))
-    col, names = colors(labels), _titles(history)
-    fig, axes = _panels(len(steps), len(envs))
+    col, names = colors(labels, _methods(history)), _titles(history)
+    fig, axes = _panels(len(steps), len(envs), legend=[names[lab] for lab in labels] + ["unseen, shared episodes"],
+                        legend_size=7, min_height=0.18 * (len(labels) + 3) + 1.6)
     for r, k in enumerate(steps):
         for c, env in enumerate(envs):
             ax = axes[r, c]
@@ -147,7 +193,17 @@ def model_errors(history: pd.DataFrame, steps: Sequence[int], stat: str = "_medi
             ax.set_title(f"{env}: {k}-step")
             ax.set_xlabel("training env steps")
             ax.set_ylabel(f"{k}-step model error ({'median' if stat else 'mean'} over dims)")
-        axes[r, -1].legend(loc="center left", bbox_to_anchor=(1.02, 0.5), fontsize=7)
+    # a colour per variant and a line style per set of episodes, not every combination (27 entries for 9
+    # variants overflowed the figure)
+    from matplotlib.lines import Line2D
+
+    drawn = {lab for ax in axes.ravel() for lab in ax.get_legend_handles_labels()[1]}
+    shown = [lab for lab in labels if any(d.startswith(f"{names[lab]}: ") for d in drawn)]
+    wheres = [(w, st) for w, st in (("unseen, shared episodes", "-"), ("unseen, own episodes", ":"),
+                                    ("training", "--")) if any(d.endswith(f": {w}") for d in drawn)]
+    handles = [Line2D([], [], color=col[lab], lw=1.6) for lab in shown] + [Line2D([], [], color="0.3", ls=st, lw=1.2)
+                                                                           for _, st in wheres]
+    _legend_outside(fig, axes, handles, [names[lab] for lab in shown] + [w for w, _ in wheres], fontsize=7)
     fig.suptitle("Open-loop model error")
     return fig
 
@@ -176,7 +232,7 @@ def _means(ax, finals: pd.DataFrame, labels: Sequence[str], names: Mapping[str, 
     col = colors(labels)
     for i, lab in enumerate(labels):
         v = finals.loc[finals["variant"] == lab, metric].to_numpy()
-        ax.errorbar(i, v.mean(), yerr=v.std(), fmt="s", ms=7, color=col[lab], capsize=4, lw=1.5)
+        ax.errorbar(i, v.mean(), yerr=v.std(ddof=tables.DDOF) if len(v) > 1 else 0.0, fmt="s", ms=7, color=col[lab], capsize=4, lw=1.5)
         ax.plot(np.full(len(v), i + 0.15), v, ".", color="0.3", ms=4)
     ax.set_xticks(range(len(labels)), [textwrap.fill(names[lab], 12) + f"\n(n={(finals['variant'] == lab).sum()})"
                                        for lab in labels], fontsize=7)
@@ -222,7 +278,7 @@ def hyperparameter_ablations(ablations: Mapping[str, pd.DataFrame], metric: str 
                 continue
             g = e.groupby(key)[metric]
             x = g.mean().index.to_numpy(dtype=float)
-            ax.errorbar(x, g.mean(), yerr=g.std(ddof=0), fmt="o-", color=METHOD_COLORS["tmcl"], capsize=3)
+            ax.errorbar(x, g.mean(), yerr=g.std(ddof=tables.DDOF).fillna(0.0), fmt="o-", color=METHOD_COLORS["tmcl"], capsize=3)
             for xv, n in zip(x, g.count(), strict=True):
                 ax.annotate(f"n={n}", (xv, g.mean().loc[xv]), textcoords="offset points", xytext=(3, 4),
                             fontsize=7)
@@ -274,12 +330,13 @@ def phase_times(times: pd.DataFrame, title: str) -> Figure | None:
     ax.set_xlabel(" / ".join(str(n) for n in times.index.names if n))
     ax.set_ylabel("seconds per iteration")
     ax.set_title(title)
-    ax.legend(loc="center left", bbox_to_anchor=(1.02, 0.5))
+    _legend_outside(fig, axes)
     return fig
 
 
 def save(fig: Figure, path) -> None:
-    fig.savefig(path, format="png")
+    # cropped to what is drawn, with a margin: no legend or label past the figure's edge is cut off
+    fig.savefig(path, format="png", bbox_inches="tight", pad_inches=0.1)
     plt.close(fig)
 
 
@@ -330,5 +387,5 @@ def scaling(long: pd.DataFrame, env: str, groups: Mapping[int, str] | None = Non
             ax.set_xlabel("training transitions")
     handles, labels = axes[0, 0].get_legend_handles_labels()  # the first panel has every method
     fig.legend(handles, labels, loc="outside right center", fontsize=8)
-    fig.suptitle(f"{env}: final values against the amount of training data (mean ± std over seeds)")
+    fig.suptitle(f"{env}: final values against the amount of training data (mean ± sample std over seeds)")
     return fig

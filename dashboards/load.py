@@ -39,6 +39,12 @@ PARAMS_OF_INTEREST = (
     "train.oracle",
 )
 NUMERIC_PARAMS = ("model.num_heads", "train.segment_len", "plan.selection_len")
+# the config keys that set a run's amount of training data (iterations x episodes per iteration): in both
+# frames, so that runs are compared (paired, scaled) at one amount of data
+DATA_KEYS = ("run.iterations", "run.train_episodes")
+# where the code a run ran came from (workers/provenance.py's tags): the directory the imported tmcl came
+# from and where the commit was read (a checkout's path, or TMCL_GIT_COMMIT from whoever started the run)
+SOURCE_TAGS = {"package_dir": "tmcl.package_dir", "git_source": "tmcl.git_source"}
 # identify a run, not the experiment it runs: left out when configs are compared
 RUN_KEYS = ("env", "method", "seed")
 SWEPT_PREFIX = "swept."
@@ -104,12 +110,19 @@ class RunSet:
         return keys
 
     # ----- frames ------------------------------------------------------------------------------------
+    has_artifacts = True  # assignment tables and models to draw from (a report rebuilt from CSV has none)
+
+    @property
+    def data_keys(self) -> list[str]:
+        """The ``DATA_KEYS`` that are not swept (swept ones are columns already)."""
+        return [k for k in DATA_KEYS if k not in self.swept_keys]
+
     @cached_property
     def history(self) -> pd.DataFrame:
         frames = [self._run_history(r) for r in self.mlflow_runs]
         frame = pd.concat(frames, ignore_index=True)
-        ident = ["run_id", "run_name", "env", "method", "seed", "variant", *self.swept_keys, "env_steps",
-                 "iteration"]
+        ident = ["run_id", "run_name", "env", "method", "seed", "variant", *self.swept_keys, *self.data_keys,
+                 "env_steps", "iteration"]
         metrics = sorted(c for c in frame.columns if c not in ident)
         return frame[ident + metrics]
 
@@ -137,6 +150,7 @@ class RunSet:
                  "method": tags.get("method"), "seed": int(tags.get("seed", -1)),
                  "variant": tags.get("variant") or tags.get("method")}
         ident.update({k: parse_value(r.data.params.get(SWEPT_PREFIX + k)) for k in self.swept_keys})
+        ident.update({k: parse_value(r.data.params.get(k)) for k in self.data_keys})
         return frame.assign(**ident)
 
     @cached_property
@@ -155,11 +169,13 @@ class RunSet:
                 "parent_run_id": tags.get("mlflow.parentRunId"),
                 # the code that made it: the commit and whether its checkout had uncommitted changes
                 "commit": tags.get(COMMIT_TAG), "git_dirty": tags.get(DIRTY_TAG),
+                **{col: tags.get(tag) for col, tag in SOURCE_TAGS.items()},
                 "swept": ",".join(k[len(SWEPT_PREFIX):] for k in sorted(params) if k.startswith(SWEPT_PREFIX)),
             }
             row.update({k: parse_value(params.get(k)) for k in PARAMS_OF_INTEREST})
             row.update({k: parse_value(params.get(SWEPT_PREFIX + k)) for k in self.swept_keys
                         if k not in PARAMS_OF_INTEREST})
+            row.update({k: parse_value(params.get(k)) for k in self.data_keys})
             n = int((hist["run_id"] == info.run_id).sum())
             row["iterations"] = n
             row["env_steps"] = int(last.at[info.run_id, "env_steps"]) if n else 0
@@ -351,3 +367,94 @@ def _check_store(uri: str) -> None:
                                 "the runs were tracked in")
     else:
         check_reachable(uri)
+
+
+# ----- a report's own CSV files (the store gone) ---------------------------------------------------
+SHARED_CONFIGS = "configs_shared.csv"  # the keys all runs share, with their value (configs.csv: those that differ)
+
+
+@dataclass
+class CsvRunSet:
+    """The runs of an earlier report, rebuilt from the CSV files it wrote beside report.html: ``history.csv``
+    and ``runs.csv`` are the two frames as :class:`RunSet` made them, ``configs.csv`` the config keys whose
+    value differs between runs, and the keys all runs share come from ``configs_shared.csv`` (reports
+    before it: the table of them in report.html). What needs the store's artifacts (assignment tables,
+    models) is not there: ``has_artifacts`` is False. Made by :func:`from_csv`."""
+
+    folder: Path
+    label: str
+    tracking_uri: str  # the store the runs were read from by the report that wrote the CSVs ("" if unknown)
+    history: pd.DataFrame
+    runs: pd.DataFrame
+    configs: dict[str, dict[str, str]]  # run id -> the flat config as logged (strings)
+    source: str = "csv"
+    parent: Any | None = None
+    skipped: list[str] = field(default_factory=list)
+    has_artifacts = False
+    ui_command = None
+
+    @property
+    def run_ids(self) -> list[str]:
+        return list(self.runs["run_id"])
+
+    def params(self, run_id: str) -> dict[str, str]:
+        return dict(self.configs[run_id])
+
+    def assignment(self, run_id: str) -> None:
+        return None
+
+    def model(self, run_id: str) -> None:
+        return None
+
+    def run_url(self, run_id: str) -> None:
+        return None
+
+
+def from_csv(folder: str | Path) -> CsvRunSet:
+    """The frames of the report in ``folder`` (see :class:`CsvRunSet`), metric names as this version names
+    them; raises :class:`SelectionError` where a file is missing."""
+    import html as _html
+
+    folder = Path(folder)
+    missing = [f for f in ("history.csv", "runs.csv", "configs.csv") if not (folder / f).is_file()]
+    if missing:
+        raise SelectionError(f"{folder} has no {', '.join(missing)}: not a folder `tmcl report` wrote")
+    history = pd.read_csv(folder / "history.csv")
+    runs = pd.read_csv(folder / "runs.csv")
+    history.columns = [current_name(c) for c in history.columns]
+    runs.columns = [current_name(c) for c in runs.columns]
+    page = (folder / "report.html").read_text() if (folder / "report.html").is_file() else ""
+    if (folder / SHARED_CONFIGS).is_file():
+        shared = pd.read_csv(folder / SHARED_CONFIGS, dtype=str, keep_default_na=False)
+        common = dict(zip(shared["key"], shared["value"], strict=True))
+    else:  # an older report: the table in its <details> (pandas' to_html: one <td>key</td><td>value</td> a row)
+        part = page.split("The keys all runs share</summary>", 1)[1].split("</table>", 1)[0] if page else ""
+        common = {_html.unescape(k): _html.unescape(v)
+                  for k, v in re.findall(r"<td>(.*?)</td>\s*<td>(.*?)</td>", part, flags=re.S)}
+    diff = pd.read_csv(folder / "configs.csv", dtype=str, keep_default_na=False).set_index("run")
+    ids = dict(zip(runs["run_name"], runs["run_id"], strict=True))
+    configs = {ids[name]: {**common, **{k: v for k, v in row.items() if v != "–"}} for name, row in diff.iterrows()}
+    if set(configs) != set(runs["run_id"]):
+        raise SelectionError(f"{folder}/configs.csv and runs.csv name different runs")
+    # the data keys in both frames, as select() makes them (older reports' CSVs left the unswept ones out)
+    for k in DATA_KEYS:
+        values = {rid: parse_value(c.get(k)) for rid, c in configs.items()}
+        for frame in (runs, history):
+            if k not in frame and any(v is not None for v in values.values()):
+                frame[k] = frame["run_id"].map(values)
+    after = "git_dirty"
+    for col in SOURCE_TAGS:  # older reports' runs.csv lacks them: unknown here, not absent from the runs
+        if col not in runs:
+            at = list(runs.columns).index(after) + 1 if after in runs else len(runs.columns)
+            runs.insert(at, col, pd.Series([None] * len(runs), dtype=object))
+        after = col
+    for k in NUMERIC_PARAMS:
+        if k in runs:
+            runs[k] = pd.to_numeric(runs[k], errors="coerce").astype("Int64")
+    for col in ("seed", "iteration", "env_steps"):
+        if col in history:
+            history[col] = history[col].astype(int)
+    found = re.search(r"<h1>T-MCL report: (.*?)</h1>", page)
+    uri = re.search(r"tracking URI <code>(.*?)</code>", page)
+    return CsvRunSet(folder, _html.unescape(found.group(1)) if found else folder.name,
+                     _html.unescape(uri.group(1)) if uri else "", history, runs, configs)

@@ -19,12 +19,22 @@ from tmcl import metric_names as mn
 from workers.tracking import masked
 
 from . import context, figures, tables
-from .load import PARAMS_OF_INTEREST, RunSet, SelectionError, select
+from .load import (
+    DATA_KEYS,
+    PARAMS_OF_INTEREST,
+    SHARED_CONFIGS,
+    SOURCE_TAGS,
+    CsvRunSet,
+    RunSet,
+    SelectionError,
+    from_csv,
+    select,
+)
 
 # (file, heading, caption) of every figure the report can hold, in the paper's order
 FIGURES = {
     "unseen_returns": ("Returns on unseen environments (paper Fig. 3)",
-                       "Mean (line) and std (band) over seeds of the average return on the test groups; "
+                       "Mean (line) and sample std (band) over seeds of the average return on the test groups; "
                        "the dotted line and dot mark the final value. Grey dashed: uniformly random actions; "
                        "black dash-dotted: MPC with the true dynamics and the same planner (the torch physics, "
                        "or on MuJoCo the simulator itself), the ceiling of a perfect model."),
@@ -38,14 +48,14 @@ FIGURES = {
                     "dotted: on each method's own evaluation episodes (a better controller visits harder "
                     "states); dashed: on the training parameters. Mean over seeds, band: the seeds' range."),
     "train_returns": ("Returns on training environments",
-                      "Average return of the training episodes collected in each iteration, mean and std over seeds."),
+                      "Average return of the training episodes collected in each iteration, mean and sample std over seeds."),
     "assignment": ("Assignment of training trajectories to heads (paper Figs. 4-5)",
                    "Each member's fraction of each training parameter's windows assigned to each head in the "
                    "final iteration (heads carry no identity across members); over several seeds, each seed's "
                    "heads are aligned to the first seed's same member by an optimal matching "
-                   "(linear_sum_assignment) and the cells show mean ± std."),
+                   "(linear_sum_assignment) and the cells show mean ± sample std."),
     "method_ablations": ("Method ablations (paper Fig. 6 a-c)",
-                         "Final unseen-env return: mean and std over seeds (squares and error bars), single seeds (dots)."),
+                         "Final unseen-env return: mean and sample std over seeds (squares and error bars), single seeds (dots)."),
     "hyperparameter_ablations": ("Hyperparameter ablations (paper Fig. 7)",
                                  "Final unseen-env return vs the number of heads H, the T-MCL horizon M and the "
                                  "selection horizon N, over runs whose configs differ only in that key."),
@@ -59,13 +69,15 @@ FIGURES = {
                     "spends once (set-up, references, finish)."),
     "scaling": ("Against the amount of training data",
                 "Each method's final values against its runs' training transitions (log scale): mean (marker) "
-                "and std (bar) over seeds. Top: the unseen-env return per test group and over groups, and the "
+                "and sample std (bar) over seeds. Top: the unseen-env return per test group and over groups, and the "
                 "assignment's NMI over the most these heads allow (methods with heads). Bottom: the k-step "
                 "open-loop model error on the shared episodes of MPC with the exact dynamics, median over "
                 "dimensions, per test group (scaling.csv has every number, the means over dimensions too)."),
     "context": ("Context vectors on unseen environments (paper Fig. 6d)",
-                "Member 0's context vector at each step of random-action test-group episodes, embedded in 2-D "
-                "by t-SNE (scikit-learn, seed 0) as in the paper, coloured by the true parameter."),
+                "Member 0's context vector at each step of random-action test-group episodes (each group's "
+                "parameters in turn, the same number of episodes each), embedded in 2-D by t-SNE "
+                "(scikit-learn, seed 0) as in the paper, coloured by the true parameter; the run: T-MCL's "
+                "first seed at the largest amount of training data (else a run with a context)."),
 }
 
 
@@ -90,11 +102,16 @@ def report(
     echo: Callable[[str], None] = print,
     log_to: str | None = None,
     error_summary: str = "median",
+    paired_iterations: tuple[int, int] | None = None,
+    csv_folder: str | Path | None = None,
 ) -> Report:
     """Select the runs, write the report, and log it as artifacts ``report/`` of run ``log_to`` (a run of
     the same store, checked before anything is made), else of the sweep's parent run when given a sweep.
     ``error_summary``: the model errors' summary over dimensions drawn and listed first, "median" or
-    "mean" (the tables hold both)."""
+    "mean" (the tables hold both). ``paired_iterations``: the paired table's window (a, b), each run's
+    metric averaged over iterations a..b inclusive (None: the final iteration). ``csv_folder``: instead of
+    selecting runs in a store, rebuild the report of an earlier one from the CSV files it wrote
+    (``load.from_csv``; figures that need the store's artifacts are kept from that folder, not redrawn)."""
     if error_summary not in ERROR_SUMMARIES:
         raise ValueError(f"error_summary={error_summary!r}: use one of {', '.join(ERROR_SUMMARIES)}")
     from tmcl.durable import make_output_dir, remove_if_empty
@@ -102,7 +119,12 @@ def report(
     created = make_output_dir(out_dir, "the output directory", "pick another --out")
     echo("[report] selecting runs")
     try:
-        rs = select(tracking_uri, experiment, sweep, run_ids)
+        if csv_folder is not None:
+            if log_to is not None:
+                raise SelectionError("--log-to-run needs the runs' store: a report rebuilt from CSV logs nowhere")
+            rs = from_csv(csv_folder)
+        else:
+            rs = select(tracking_uri, experiment, sweep, run_ids)
         if log_to is not None:
             check_run(rs, log_to)
     except BaseException:
@@ -114,7 +136,7 @@ def report(
     # made in a folder of its own, then copied into out_dir: what is logged to MLflow is the report's own
     # files, never anything else that out_dir holds
     with tempfile.TemporaryDirectory(prefix="tmcl-report-") as tmp:
-        made = build(rs, tmp, context_episodes, echo, error_summary)
+        made = build(rs, tmp, context_episodes, echo, error_summary, paired_iterations)
         out = Path(out_dir)
         for f in sorted(Path(tmp).iterdir()):
             shutil.copy2(f, out / f.name)
@@ -143,12 +165,14 @@ def check_run(rs: RunSet, run_id: str) -> None:
 ERROR_SUMMARIES = {"median": "_median", "mean": ""}
 
 
-def build(rs: RunSet, out_dir: str | Path, context_episodes: int = 4,
-          echo: Callable[[str], None] = print, error_summary: str = "median") -> Report:
+def build(rs: RunSet | CsvRunSet, out_dir: str | Path, context_episodes: int = 4,
+          echo: Callable[[str], None] = print, error_summary: str = "median",
+          paired_iterations: tuple[int, int] | None = None) -> Report:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     n = len(rs.run_ids)
-    echo(f"[report] 1/6 loading the metrics of {n} run(s) from {masked(rs.tracking_uri)}")
+    where = f"{rs.folder}'s CSV files" if isinstance(rs, CsvRunSet) else masked(rs.tracking_uri)
+    echo(f"[report] 1/6 loading the metrics of {n} run(s) from {where}")
     history, runs = rs.history, rs.runs
     history.to_csv(out / "history.csv", index=False)
     runs.to_csv(out / "runs.csv", index=False)
@@ -169,6 +193,7 @@ def build(rs: RunSet, out_dir: str | Path, context_episodes: int = 4,
     names = dict(zip(runs["run_id"], runs["run_name"], strict=True))
     diff, common = tables.config_diff(params, names)
     diff.to_csv(out / "configs.csv")
+    pd.DataFrame({"value": common}).rename_axis("key").to_csv(out / SHARED_CONFIGS)
 
     made: list[tuple[str, Path]] = []  # (figure kind, file)
     notes: list[str] = []
@@ -231,11 +256,7 @@ def build(rs: RunSet, out_dir: str | Path, context_episodes: int = 4,
     scores = tables.assignment_scores(runs)
     if not scores.empty:
         scores.to_csv(out / "assignment_scores.csv")
-    pairs = tables.paired(runs, history)
-    pairs_wide = tables.paired_wide(pairs) if not pairs.empty else None
-    if pairs_wide is not None:
-        pairs.to_csv(out / "paired.csv", index=False)
-        (out / "paired.md").write_text(tables.markdown(pairs_wide))
+    pairs_wide = write_paired(runs, history, out, paired_iterations)
 
     times = tables.phase_times(history, runs)
     if not times.empty:
@@ -247,6 +268,9 @@ def build(rs: RunSet, out_dir: str | Path, context_episodes: int = 4,
 
     echo("[report] 4/6 assignment tables")
     for env in tables.env_order(runs["env"].unique()):
+        if not rs.has_artifacts:
+            _keep_earlier(rs, out, "assignment", f"assignment_{env}", made, notes)
+            continue
         panels = _assignment_panels(rs, runs[runs["env"] == env])
         if panels:
             save("assignment", figures.assignment_tables(panels, f"{env}: windows per head"),
@@ -275,6 +299,10 @@ def build(rs: RunSet, out_dir: str | Path, context_episodes: int = 4,
         if pick is None:
             notes.append(f"context vectors of {env}: no run with a context encoder")
             continue
+        if not rs.has_artifacts:
+            _keep_earlier(rs, out, "context", f"context_{env}", made, notes,
+                          f"it shows the run its title names; this report would draw {pick['run_name']}")
+            continue
         model = rs.model(pick["run_id"])
         if model is None:
             notes.append(f"context vectors of {env}: run {pick['run_name']} has no model/model.pt")
@@ -287,9 +315,46 @@ def build(rs: RunSet, out_dir: str | Path, context_episodes: int = 4,
 
     path = out / "report.html"
     path.write_text(_html(rs, runs, wide, diff, common, made, notes, normalized, group_md, scores, pairs_wide,
-                          error_md, times, scaling_md))
+                          error_md, times, scaling_md, paired_iterations))
     echo(f"[report] wrote report.html ({len(made)} figures)")
     return Report(out, path, [p for _, p in made], long, table_md, notes)
+
+
+def write_paired(runs: pd.DataFrame, history: pd.DataFrame, out: Path,
+                 iterations: tuple[int, int] | None = None) -> dict[str, pd.DataFrame]:
+    """paired.csv and paired.md: within each env and amount of data, each variant minus the first on the
+    seeds both ran (``tables.paired``), on the unseen return over groups and on each group's, the final
+    iteration's or the mean over ``iterations``. Returns the tables per env (empty: nothing to pair)."""
+    pairs = tables.paired(runs, history, tables.paired_metrics(runs), iterations)
+    if pairs.empty:
+        return {}
+    pairs.to_csv(out / "paired.csv", index=False)
+    wide = tables.paired_wide(pairs)
+    (out / "paired.md").write_text(f"Iterations: {tables.window_label(iterations)}; {PAIRED_NOTE}\n\n" + "".join(
+        f"### {env}\n\n" + tables.markdown(t) + "\n" for env, t in wide.items()))
+    return wide
+
+
+PAIRED_NOTE = ("per seed the variant minus the reference at the same amount of training data, then the mean, "
+               "the sample std (ddof 1) and the 95 % Student t-interval of the mean over seeds (df = seeds - 1), "
+               "and on how many seeds the variant is higher")
+
+
+def _keep_earlier(rs: CsvRunSet, out: Path, kind: str, name: str, made: list[tuple[str, Path]],
+                  notes: list[str], why: str = "") -> None:
+    """A report rebuilt from CSV cannot draw what needs the store's artifacts: the earlier report's figure
+    ``name``.png, where its folder has one, is kept as it was (copied into ``out``) and a note says so."""
+    import shutil
+
+    src = rs.folder / f"{name}.png"
+    if not src.is_file():
+        notes.append(f"{name}: needs the runs' store (artifacts); rebuilt from CSV, it is not drawn")
+        return
+    if src.resolve() != (out / src.name).resolve():
+        shutil.copy2(src, out / src.name)
+    made.append((kind, out / src.name))
+    notes.append(f"{name}.png: kept from the report made from the store, not redrawn (it needs the runs' "
+                 f"artifacts){'; ' + why if why else ''}")
 
 
 def _assignment_panels(rs: RunSet, runs: pd.DataFrame):
@@ -302,7 +367,7 @@ def _assignment_panels(rs: RunSet, runs: pd.DataFrame):
     for v in variants:
         found = [t for t in (rs.assignment(r) for r in multi.loc[multi["variant"] == v, "run_id"]) if t is not None]
         for member in sorted(found[0]["member"].unique()) if found else []:
-            name = f"{titles[v]}, member {member}"
+            name = f"{titles[v]},\nmember {member}"
             if len(found) == 1:
                 panels.append((f"{name}, 1 seed", tables.member_table(found[0], member), None))
             else:
@@ -320,12 +385,22 @@ def model_error_steps(history: pd.DataFrame) -> list[int]:
 
 
 def _context_run(runs: pd.DataFrame):
-    """The run whose context vectors are shown: T-MCL's first seed, else any run with a context."""
-    with_ctx = runs[runs["model.context_at"].isin(["input", "heads"])].sort_values("seed")
+    """The run whose context vectors are shown: of the runs with a context, T-MCL's (by method, whatever
+    its variant's label) at the largest amount of training data (the product of the ``DATA_KEYS`` the
+    frame has: iterations x episodes per iteration; without them, all its runs count as one amount), its
+    plain variant where it ran ablations of itself, its first seed; else any method's with a context."""
+    with_ctx = runs[runs["model.context_at"].isin(["input", "heads"])]
     if with_ctx.empty:
         return None
-    tmcl = with_ctx[with_ctx["variant"] == "tmcl"]
-    return (tmcl if len(tmcl) else with_ctx).iloc[0]
+    tmcl = with_ctx[with_ctx["method"] == "tmcl"]
+    pool = tmcl if len(tmcl) else with_ctx
+    keys = [k for k in DATA_KEYS if k in pool and pool[k].notna().any()]
+    if keys:
+        amount = pool[keys].apply(pd.to_numeric, errors="coerce").fillna(1).prod(axis=1)
+        pool = pool[amount == amount.max()]
+    plain = pool[pool["variant"] == pool["method"]]
+    pool = plain if len(plain) else pool[pool["variant"] == tables.label_order(pool)[0]]
+    return pool.sort_values("seed").iloc[0]
 
 
 # ----- HTML ----------------------------------------------------------------------------------------
@@ -351,44 +426,46 @@ def _img(path: Path) -> str:
     return f'<img src="data:image/png;base64,{data}" alt="{html.escape(path.stem)}">'
 
 
-def _html(rs: RunSet, runs: pd.DataFrame, wide: pd.DataFrame, diff: pd.DataFrame, common: dict[str, str],
+def _html(rs: RunSet | CsvRunSet, runs: pd.DataFrame, wide: pd.DataFrame, diff: pd.DataFrame, common: dict[str, str],
           made: list[tuple[str, Path]], notes: list[str], normalized: pd.DataFrame | None = None,
           groups: dict[str, pd.DataFrame] | None = None, scores: pd.DataFrame | None = None,
-          pairs: pd.DataFrame | None = None, errors: dict[str, pd.DataFrame] | None = None,
-          times: pd.DataFrame | None = None, scaling: dict[str, pd.DataFrame] | None = None) -> str:
+          pairs: dict[str, pd.DataFrame] | None = None, errors: dict[str, pd.DataFrame] | None = None,
+          times: pd.DataFrame | None = None, scaling: dict[str, pd.DataFrame] | None = None,
+          paired_iterations: tuple[int, int] | None = None) -> str:
     e = html.escape
     what = {"experiment": f"experiment <code>{e(rs.label)}</code>",
             "sweep": f"sweep <code>{e(rs.label)}</code> (parent run <code>{e(rs.parent.info.run_id) if rs.parent else ''}</code>)",
-            "runs": "the runs given"}[rs.source]
+            "runs": "the runs given",
+            "csv": f"the runs of the report <code>{e(rs.label)}</code>, rebuilt from its CSV files "
+                   f"(<code>{e(str(rs.folder))}</code>: history.csv, runs.csv, configs.csv) without the store"}[rs.source]
+    store = (f"tracking URI <code>{e(masked(rs.tracking_uri))}</code>" if rs.source != "csv" else
+             f"tracking URI of the report that wrote them <code>{e(rs.tracking_uri or 'unknown')}</code>")
     parts = [
         "<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
         f"<title>T-MCL report: {e(rs.label)}</title><style>{CSS}</style></head><body>",
         f"<h1>T-MCL report: {e(rs.label)}</h1>",
         f"<p>{what}: {len(runs)} run(s), envs {e(', '.join(tables.env_order(runs['env'].unique())))}, "
-        f"tracking URI <code>{e(masked(rs.tracking_uri))}</code>, made {e(time.strftime('%Y-%m-%d %H:%M:%S'))}.</p>",
+        f"{store}, made {e(time.strftime('%Y-%m-%d %H:%M:%S'))}.</p>",
+        f"<p class=\"note\">Every ± and spread over seeds in this report is the <b>{tables.STD_NAME}</b> (ddof = "
+        f"{tables.DDOF}: n - 1 in the denominator); paired differences are taken per seed, within one amount of "
+        "training data, with a 95 % Student t-interval.</p>",
     ]
     if rs.skipped:
         parts.append(f"<p class=\"note\">Left out (not finished): {e(', '.join(rs.skipped))}.</p>")
     parts += ["<h2>Results</h2>",
-              "<p>Final unseen-env return (mean over the test groups, last iteration): mean ± std over seeds "
-              "(ddof 0), n = seeds. Also in <code>results.md</code> and <code>results.csv</code>.</p>",
+              "<p>Final unseen-env return (mean over the test groups, last iteration): mean ± sample std over "
+              "seeds (ddof 1), n = seeds. Also in <code>results.md</code> and <code>results.csv</code>.</p>",
               _table(wide if normalized is None else tables.side_by_side(wide, normalized, "normalized"))]
     if normalized is not None:
         parts += ["<p>Next to each env's return, its normalized return: (R - random) / (true dynamics - random) "
                   "per test group, then the mean over groups; 0 is uniformly random actions, 1 MPC with the env's "
                   "exact physics and the same planner (<code>results_normalized.csv</code>).</p>"]
-    if pairs is not None and not pairs.empty:
-        parts += ["<h3>Paired by seed</h3>",
-                  "<p class=\"note\">Each variant against the first of the table (per env), on the seeds both "
-                  "ran: the final unseen-env return's difference per seed, its mean ± std over those seeds and on "
-                  "how many the variant scored higher; and each one's planning time per action (median over a run's "
-                  "iterations, mean over seeds) with the speed-up, the first's time over the variant's: what the runs "
-                  "saw, beside whatever ran with them (<code>paired.csv</code>, <code>paired.md</code>).</p>", _table(pairs)]
+    parts += _paired_html(pairs or {}, paired_iterations)
     for env, table in (groups or {}).items():
         if not table.empty:
             parts += [f"<h3>{e(env)} per test group</h3>",
                       "<p class=\"note\">Final return, normalized return and k-step model error per test "
-                      "group (g0, g1 ...; mean ± std over seeds), with the group's reference returns "
+                      "group (g0, g1 ...; mean ± sample std over seeds), with the group's reference returns "
                       "(<code>groups.csv</code>, <code>groups.md</code>). The model error here is each method's "
                       "own evaluation episodes': those differ between methods.</p>", _table(table)]
     for env, table in (errors or {}).items():
@@ -397,13 +474,13 @@ def _html(rs: RunSet, runs: pd.DataFrame, wide: pd.DataFrame, diff: pd.DataFrame
                   "episodes every method of a seed shares, those of MPC with the exact dynamics "
                   "(<code>reference/</code>: states a good controller visits) and of random actions "
                   "(<code>random/</code>); the median over dimensions of MSE / scale² (<code>_median</code>) and "
-                  "beside it the mean over dimensions; mean ± std over seeds (<code>model_errors.md</code>).</p>",
+                  "beside it the mean over dimensions; mean ± sample std over seeds (<code>model_errors.md</code>).</p>",
                   _table(table)]
     for env, table in (scaling or {}).items():
         if not table.empty:
             parts += [f"<h3>{e(env)} against the amount of training data</h3>",
                       "<p class=\"note\">Final values per method and amount of training data (training "
-                      "transitions), mean ± std over seeds: returns and normalized returns per test group, the "
+                      "transitions), mean ± sample std over seeds: returns and normalized returns per test group, the "
                       "shared-episode model errors (median over dimensions, then the mean), the NMI ratio "
                       "(<code>scaling.csv</code>, <code>scaling.md</code>; T-MCL minus PETS and CaDM per seed and "
                       "iteration: <code>scaling_paired.csv</code>).</p>", _table(table)]
@@ -439,12 +516,33 @@ def _html(rs: RunSet, runs: pd.DataFrame, wide: pd.DataFrame, diff: pd.DataFrame
     return "\n".join(parts)
 
 
-def _runs_section(rs: RunSet, runs: pd.DataFrame) -> str:
+def _paired_html(pairs: dict[str, pd.DataFrame], iterations: tuple[int, int] | None) -> list[str]:
+    if not pairs:
+        return []
+    which = ("the final iteration's" if iterations is None else
+             f"each run's mean over iterations {tables.window_label(iterations)}")
+    parts = ["<h3>Paired by seed</h3>",
+             "<p class=\"note\">Per env and amount of training data (never across amounts), each variant against the "
+             f"first there (T-MCL in a comparison), on the seeds both ran: {which} unseen-env return (over groups, and "
+             "per group), " + html.escape(PAIRED_NOTE) + "; and each one's planning time per action (median over a "
+             "run's iterations, mean over seeds) with the speed-up, the first's time over the variant's: what the runs "
+             "saw, beside whatever ran with them (<code>paired.csv</code> has every number, <code>paired.md</code>; "
+             "<code>tmcl report --paired-iterations A-B</code> averages over a window).</p>"]
+    for env, table in pairs.items():
+        parts += [f"<h4>{html.escape(env)}</h4>", _table(table)]
+    return parts
+
+
+def _runs_section(rs: RunSet | CsvRunSet, runs: pd.DataFrame) -> str:
     e = html.escape
     cols = ["run_name", "run_id", "env", "method", "seed", "variant", *PARAMS_OF_INTEREST, "iterations",
-            "env_steps", mn.TEST_RETURN, mn.TRAIN_RETURN]
+            "env_steps", mn.TEST_RETURN, mn.TRAIN_RETURN, "commit", *SOURCE_TAGS]
     shown = runs[[c for c in cols if c in runs.columns]].copy()
-    if rs.ui_command is None:
+    if rs.source == "csv":
+        head = ("<p>The runs as the earlier report's runs.csv lists them; their ids are those of the store it read "
+                "(not at hand when this report was made).</p>")
+        table = _table(shown, index=False)
+    elif rs.ui_command is None:
         shown["MLflow"] = [f'<a href="{e(rs.run_url(r))}">open</a>' for r in runs["run_id"]]
         head = f"<p>Each run's page on the MLflow server <code>{e(masked(rs.tracking_uri))}</code>:</p>"
         table = '<div class="wide">' + shown.to_html(

@@ -15,9 +15,13 @@ from tmcl.methods import all_methods
 from tmcl.metric_names import TEST_RETURN
 from tmcl.sweeps import ABLATION_VALUES, COMPARE_METHODS, SWEEPS
 
-from .load import RUN_KEYS
+from .load import DATA_KEYS, RUN_KEYS
 
 METRIC = TEST_RETURN  # the unseen-env return (mean over test groups)
+# every spread over seeds the report gives is the sample std (ddof = 1: n - 1 in the denominator); the
+# sweep's own summary.csv (sweeps/) keeps the population std
+DDOF = 1
+STD_NAME = "sample std"
 ABLATION_KEYS = tuple(ABLATION_VALUES)  # H, M, N (paper Fig. 7)
 # paper Fig. 6 a-c: the methods each panel compares
 METHOD_ABLATIONS = {
@@ -68,12 +72,12 @@ def variant_title(variant: str, method: str) -> str:
 
 # ----- results -----------------------------------------------------------------------------------
 def results(runs: pd.DataFrame, metric: str = METRIC) -> pd.DataFrame:
-    """Final ``metric`` per variant and env over seeds: variant, method, env, mean, std, seeds (std
-    over seeds with ddof=0, as the sweep's summary.csv). Rows in the paper's order."""
+    """Final ``metric`` per variant and env over seeds: variant, method, env, mean, std, seeds (the
+    sample std over seeds, ddof = ``DDOF``: NaN for one seed). Rows in the paper's order."""
     if metric not in runs:  # no run logged it (run.eval_episodes = 0): the table says nan, n=0
         runs = runs.assign(**{metric: float("nan")})
     g = runs.groupby(["variant", "env"], sort=False)[metric]
-    out = pd.DataFrame({"mean": g.mean(), "std": g.std(ddof=0), "seeds": g.count()}).reset_index()
+    out = pd.DataFrame({"mean": g.mean(), "std": g.std(ddof=DDOF), "seeds": g.count()}).reset_index()
     out["method"] = out["variant"].map(runs.drop_duplicates("variant").set_index("variant")["method"])
     rows, envs = label_order(runs), env_order(runs["env"].unique())
     out["_r"], out["_e"] = out["variant"].map(rows.index), out["env"].map(envs.index)
@@ -81,7 +85,7 @@ def results(runs: pd.DataFrame, metric: str = METRIC) -> pd.DataFrame:
 
 
 def results_wide(long: pd.DataFrame, digits: int = 1) -> pd.DataFrame:
-    """The paper's layout: rows methods (variants), columns envs, cells "mean ± std (n=seeds)" ("mean
+    """The paper's layout: rows methods (variants), columns envs, cells "mean ± sample std (n=seeds)" ("mean
     (n=1)" for one seed, whose spread is unknown, not zero)."""
 
     def cell_text(r) -> str:
@@ -97,65 +101,248 @@ def results_wide(long: pd.DataFrame, digits: int = 1) -> pd.DataFrame:
     return wide.fillna("–")
 
 
-PLAN_MS = names.PLAN_MS_PER_ACTION
+# ----- paired differences (one amount of data, one variant against another, on the seeds both ran) ------
+def data_amount(frame: pd.DataFrame) -> pd.Series:
+    """Each row's amount of training data as its config set it: "run.iterations=10, run.train_episodes=8"
+    (the ``DATA_KEYS`` the frame has; "" where it has none, so all its runs count as one amount)."""
+    keys = [k for k in DATA_KEYS if k in frame]
+    if not keys:
+        return pd.Series("", index=frame.index, dtype=object)
+    return frame[keys].apply(lambda r: ", ".join(f"{k}={_plain(v)}" for k, v in r.items() if pd.notna(v)), axis=1)
 
 
-def paired(runs: pd.DataFrame, history: pd.DataFrame | None = None, metric: str = METRIC) -> pd.DataFrame:
-    """Each variant against its env's first (``label_order``: T-MCL in a comparison, float32 in the
-    ``dtype`` sweep) on the seeds both ran: the final ``metric``'s difference (variant - reference) per
-    seed, its mean and std over those seeds (ddof 0), on how many of them the variant scored higher, and
-    (from ``history``, where it has ``plan/ms_per_action``) each one's planning time per action (median
-    over a run's iterations, mean over the seeds) and the speed-up (reference's time / variant's). Long:
-    env, variant, method, reference, reference_method, seeds, diff_mean, diff_std, higher, ms_per_action,
-    reference_ms_per_action, speedup; empty where no env has two variants with a seed in common."""
-    cols = ["env", "variant", "method", "reference", "reference_method", "seeds", "diff_mean", "diff_std", "higher",
-            "ms_per_action", "reference_ms_per_action", "speedup"]
-    if metric not in runs or runs.empty:
-        return pd.DataFrame(columns=cols)
-    ms = pd.Series(dtype=float)
-    if history is not None and PLAN_MS in history and history[PLAN_MS].notna().any():
-        ms = history.groupby("run_id")[PLAN_MS].median()
-    runs = runs.assign(_ms=runs["run_id"].map(ms) if len(ms) else float("nan"))
-    order, rows = label_order(runs), []
-    methods = runs.drop_duplicates("variant").set_index("variant")["method"]
-    for env in env_order(runs["env"].unique()):
-        e = runs[runs["env"] == env]
-        present = [v for v in order if v in set(e["variant"])]
-        if len(present) < 2:
+def _plain(v) -> str:
+    """A config value as a label shows it: 8, not 8.0 (a column with a missing value reads as floats)."""
+    return str(int(v)) if isinstance(v, float) and v.is_integer() else str(v)
+
+
+def t_interval(values: Sequence[float], level: float = 0.95) -> tuple[float, float, float, float]:
+    """(mean, sample std, low, high) of ``values``: the two-sided Student t-interval of the mean at
+    ``level`` (``scipy.stats.t``, n - 1 degrees of freedom); std and interval NaN for one value."""
+    from scipy import stats
+
+    x = np.asarray(values, dtype=float)
+    n = len(x)
+    if n == 0:
+        return (float("nan"),) * 4
+    mean = float(x.mean())
+    if n < 2:
+        return mean, float("nan"), float("nan"), float("nan")
+    std = float(x.std(ddof=1))
+    half = float(stats.t.ppf(0.5 + level / 2, n - 1)) * std / np.sqrt(n)
+    return mean, std, mean - half, mean + half
+
+
+def iteration_window(text: str | None) -> tuple[int, int] | None:
+    """``--paired-iterations``: "7-9" -> (7, 9), "9" -> (9, 9), None or "final" -> None (each run's last)."""
+    if text is None or text.strip() in ("", "final"):
+        return None
+    m = re.fullmatch(r"\s*(\d+)\s*(?:-\s*(\d+))?\s*", text)
+    if not m:
+        raise ValueError(f"iterations {text!r}: give A-B (inclusive, e.g. 7-9), one iteration, or 'final'")
+    a, b = int(m.group(1)), int(m.group(2) or m.group(1))
+    if b < a:
+        raise ValueError(f"iterations {text!r}: the window's end comes before its start")
+    return a, b
+
+
+def window_label(iterations: tuple[int, int] | None) -> str:
+    if iterations is None:
+        return "final"
+    a, b = iterations
+    return f"{a}" if a == b else f"{a}-{b}"
+
+
+def run_values(frame: pd.DataFrame, metric: str, iterations: tuple[int, int] | None = None) -> pd.DataFrame:
+    """One row per run: run_id, env, method, variant, seed, data (``data_amount``), transitions (its final
+    env_steps) and ``value``: ``metric`` at the run's last iteration (``iterations`` None) or its mean over
+    iterations a..b inclusive, NaN for a run that lacks one of them. ``frame``: the history (one row per run
+    and iteration) or, for the final value only, the runs frame."""
+    ident = ["run_id", "env", "method", "variant", "seed"]
+    if metric not in frame:
+        frame = frame.assign(**{metric: float("nan")})
+    if "iteration" not in frame:  # the runs frame: final values
+        if iterations is not None:
+            raise ValueError("a window of iterations needs the history frame (one row per run and iteration)")
+        out = frame[ident].copy()
+        out["data"], out["transitions"], out["value"] = data_amount(frame), frame.get("env_steps"), frame[metric]
+        return out.reset_index(drop=True)
+    h = frame.sort_values(["run_id", "iteration"])
+    order = pd.unique(frame["run_id"])  # the runs in the frame's order
+    first = h.groupby("run_id", sort=False).tail(1).set_index("run_id").reindex(order)
+    out = first.reset_index()[ident].copy()
+    out["data"] = data_amount(first).to_numpy()
+    out["transitions"] = first["env_steps"].to_numpy()
+    if iterations is None:
+        out["value"] = first[metric].to_numpy(dtype=float)
+    else:
+        a, b = iterations
+        w = h[h["iteration"].between(a, b)].dropna(subset=[metric])
+        g = w.groupby("run_id")[metric]
+        full = g.count() == b - a + 1
+        out["value"] = out["run_id"].map(g.mean().where(full))
+    return out
+
+
+def _matches(values: pd.DataFrame, name: str) -> pd.Series:
+    return (values["variant"] == name) | (values["method"] == name)
+
+
+PAIRED_COLUMNS = ["env", "data", "transitions", "variant", "method", "baseline", "baseline_method", "metric",
+                  "iterations", "seeds", "per_seed", "n", "mean", "std", "ci_low", "ci_high", "higher", "ahead"]
+
+
+def paired_values(frame: pd.DataFrame, baseline: str, metric: str = METRIC,
+                  iterations: tuple[int, int] | None = None, variants: Sequence[str] | None = None) -> pd.DataFrame:
+    """Per env, amount of data (``data_amount``), variant and seed: ``metric`` (``run_values``: final, or
+    the mean over ``iterations``) of the variant minus that of ``baseline`` on the same seed, only within
+    one env and one amount of data. ``baseline`` and ``variants`` name a method or a variant label; without
+    ``variants`` every other variant of the group is set against the baseline. A seed that only one side
+    ran (or whose window is incomplete) is left out. Long: env, data, transitions (the baseline runs' mean
+    final env_steps), variant, method, baseline, baseline_method, metric, iterations, seed, value,
+    baseline_value, diff."""
+    cols = ["env", "data", "transitions", "variant", "method", "baseline", "baseline_method", "metric",
+            "iterations", "seed", "value", "baseline_value", "diff"]
+    v = run_values(frame, metric, iterations).dropna(subset=["value"])
+    rows = []
+    for (env, data), g in v.groupby(["env", "data"], sort=False):
+        base = g[_matches(g, baseline)]
+        if base.empty:
             continue
-        ref = e[e["variant"] == present[0]].drop_duplicates("seed").set_index("seed")
-        for v in present[1:]:
-            mine = e[e["variant"] == v].drop_duplicates("seed").set_index("seed")
-            seeds = sorted(set(ref.index) & set(mine.index))
-            if not seeds:
-                continue
-            diff = (mine.loc[seeds, metric] - ref.loc[seeds, metric]).to_numpy(dtype=float)
-            ms_v, ms_r = float(mine.loc[seeds, "_ms"].mean()), float(ref.loc[seeds, "_ms"].mean())
-            rows.append({"env": env, "variant": v, "method": methods[v], "reference": present[0],
-                         "reference_method": methods[present[0]], "seeds": len(seeds),
-                         "diff_mean": float(diff.mean()), "diff_std": float(diff.std()), "higher": int((diff > 0).sum()),
-                         "ms_per_action": ms_v, "reference_ms_per_action": ms_r,
-                         "speedup": ms_r / ms_v if ms_v > 0 else float("nan")})
+        if base["variant"].nunique() > 1:
+            raise ValueError(f"baseline {baseline!r} matches several variants in {env} ({data or 'one amount'}): "
+                             f"{', '.join(sorted(base['variant'].unique()))}; name one variant")
+        ref = base.drop_duplicates("seed").set_index("seed")
+        others = g[~g["variant"].isin(base["variant"])]
+        if variants is not None:
+            others = others[np.logical_or.reduce([_matches(others, n) for n in variants])] if len(variants) else others.iloc[0:0]
+        for variant, mine in others.groupby("variant", sort=False):
+            mine = mine.drop_duplicates("seed").set_index("seed")
+            for seed in sorted(set(ref.index) & set(mine.index)):
+                rows.append({"env": env, "data": data, "transitions": float(ref["transitions"].mean()),
+                             "variant": variant, "method": mine.at[seed, "method"], "baseline": ref.at[seed, "variant"],
+                             "baseline_method": ref.at[seed, "method"], "metric": metric,
+                             "iterations": window_label(iterations), "seed": int(seed),
+                             "value": float(mine.at[seed, "value"]), "baseline_value": float(ref.at[seed, "value"]),
+                             "diff": float(mine.at[seed, "value"] - ref.at[seed, "value"])})
     return pd.DataFrame(rows, columns=cols)
 
 
-def paired_wide(long: pd.DataFrame, digits: int = 1) -> pd.DataFrame:
-    """``paired`` as rows "variant - reference", per env a column of the return difference
-    ("mean ± std, higher in k of n"; no spread for one seed) and one of the planning times."""
-    cells: dict[str, dict[str, str]] = {}
-    for _, r in long.iterrows():
-        row = f"{variant_title(r['variant'], r['method'])} - {variant_title(r['reference'], r['reference_method'])}"
-        n = int(r["seeds"])
-        spread = f" ± {r['diff_std']:.{digits}f}" if n > 1 else ""
-        cells.setdefault(row, {})[r["env"]] = f"{r['diff_mean']:+.{digits}f}{spread} (higher in {int(r['higher'])} of {n})"
-        if np.isfinite(r["ms_per_action"]) and np.isfinite(r["reference_ms_per_action"]):
-            cells[row][f"{r['env']} ms/action"] = (f"{r['ms_per_action']:.1f} vs {r['reference_ms_per_action']:.1f} "
-                                                   f"({r['speedup']:.2f}x)")
-    envs = env_order(long["env"].unique())
-    columns = [c for env in envs for c in (env, f"{env} ms/action")]
-    frame = pd.DataFrame.from_dict(cells, orient="index").reindex(columns=columns).dropna(axis=1, how="all")
-    frame.index.name = "paired by seed"
-    return frame.fillna("–")
+def paired_intervals(frame: pd.DataFrame, baseline: str, metric: str = METRIC,
+                     iterations: tuple[int, int] | None = None, variants: Sequence[str] | None = None,
+                     level: float = 0.95) -> pd.DataFrame:
+    """The paired difference "variant - ``baseline``" of ``metric`` (``paired_values``: per seed, within one
+    env and one amount of data; the final iteration, or the mean over ``iterations`` a..b inclusive) over
+    seeds: the per-seed values, their mean, sample std and two-sided ``level`` Student t-interval
+    (``t_interval``), on how many seeds the variant is higher, and ``ahead``: the interval lies above 0.
+    Long: ``PAIRED_COLUMNS`` (seeds "0,1,2"; per_seed the differences in the seeds' order)."""
+    p = paired_values(frame, baseline, metric, iterations, variants)
+    rows = []
+    for _, g in p.groupby(["env", "data", "variant"], sort=False):
+        g = g.sort_values("seed")
+        d = g["diff"].to_numpy()
+        mean, std, lo, hi = t_interval(d, level)
+        first = g.iloc[0]
+        rows.append({**{k: first[k] for k in ("env", "data", "transitions", "variant", "method", "baseline",
+                                               "baseline_method", "metric", "iterations")},
+                     "seeds": ",".join(str(s) for s in g["seed"]), "per_seed": ",".join(f"{x:.4g}" for x in d),
+                     "n": len(d), "mean": mean, "std": std, "ci_low": lo, "ci_high": hi,
+                     "higher": int((d > 0).sum()), "ahead": bool(np.isfinite(lo) and lo > 0)})
+    return pd.DataFrame(rows, columns=PAIRED_COLUMNS)
+
+
+PLAN_MS = names.PLAN_MS_PER_ACTION
+
+
+def paired_metrics(frame: pd.DataFrame) -> list[str]:
+    """What the report pairs: the unseen return over groups, then each test group's."""
+    groups = sorted({int(m.group(1)) for m in (re.match(names.group_pattern("return"), c) for c in frame.columns) if m})
+    keys = [METRIC, *[names.group(g, "return") for g in groups]]
+    return [k for k in keys if k in frame and frame[k].notna().any()]
+
+
+def paired(runs: pd.DataFrame, history: pd.DataFrame | None = None, metric: str | Sequence[str] = METRIC,
+           iterations: tuple[int, int] | None = None, level: float = 0.95) -> pd.DataFrame:
+    """Within each env and amount of data (``data_amount``: never across amounts), each variant against the
+    group's first (``label_order``: T-MCL in a comparison, float32 in the ``dtype`` sweep) on the seeds both
+    ran: ``paired_intervals`` of each ``metric`` (the final value from ``runs``, or its mean over
+    ``iterations`` from ``history``), and (from ``history``, where it has ``plan/ms_per_action``) each one's
+    planning time per action (median over a run's iterations, mean over the seeds) and the speed-up
+    (reference's time / variant's). Long: ``PAIRED_COLUMNS`` with reference, reference_method (= baseline's),
+    ms_per_action, reference_ms_per_action, speedup; empty where no group has two variants with a seed in
+    common."""
+    metrics = [metric] if isinstance(metric, str) else list(metric)
+    extra = ["reference", "reference_method", "ms_per_action", "reference_ms_per_action", "speedup"]
+    cols = PAIRED_COLUMNS + extra
+    if runs.empty or not any(m in runs for m in metrics):
+        return pd.DataFrame(columns=cols)
+    source = runs if iterations is None else history
+    if source is None:
+        raise ValueError("paired over a window of iterations needs the history frame")
+    ms = pd.Series(dtype=float)
+    if history is not None and PLAN_MS in history and history[PLAN_MS].notna().any():
+        ms = history.groupby("run_id")[PLAN_MS].median()
+    amounts = runs.assign(_data=data_amount(runs))
+    parts = []
+    for env in env_order(runs["env"].unique()):
+        for _, g in amounts[amounts["env"] == env].groupby("_data", sort=False):
+            present = label_order(g)
+            if len(present) < 2:
+                continue
+            sel = source[source["run_id"].isin(g["run_id"])]
+            for m in metrics:
+                part = paired_intervals(sel, present[0], m, iterations, level=level)
+                if part.empty:
+                    continue
+                part = part.sort_values("variant", key=lambda v: v.map(present.index), kind="stable")
+                base_ids = g.loc[g["variant"] == present[0]].set_index("seed")["run_id"]
+                mine_ms, ref_ms = [], []
+                for _, r in part.iterrows():
+                    seeds = [int(s) for s in r["seeds"].split(",")]
+                    mine = g[(g["variant"] == r["variant"]) & g["seed"].isin(seeds)]["run_id"]
+                    mine_ms.append(float(ms.reindex(mine).mean()) if len(ms) else float("nan"))
+                    ref_ms.append(float(ms.reindex(base_ids.reindex(seeds)).mean()) if len(ms) else float("nan"))
+                parts.append(part.assign(ms_per_action=mine_ms, reference_ms_per_action=ref_ms))
+    if not parts:
+        return pd.DataFrame(columns=cols)
+    out = pd.concat(parts, ignore_index=True)
+    out["reference"], out["reference_method"] = out["baseline"], out["baseline_method"]
+    out["speedup"] = out["reference_ms_per_action"] / out["ms_per_action"].where(out["ms_per_action"] > 0)
+    return out[cols]
+
+
+def _interval_text(r, digits: int) -> str:
+    if r["n"] < 2:
+        return "–"
+    return f"[{r['ci_low']:+.{digits}f}, {r['ci_high']:+.{digits}f}]"
+
+
+def paired_wide(long: pd.DataFrame, digits: int = 1) -> dict[str, pd.DataFrame]:
+    """``paired`` per env as a table: rows "variant - reference" (one amount of data each; its training
+    transitions in a column), per metric the per-seed differences, "mean ± sample std", the 95 %
+    t-interval and "higher in k of n", then the planning times per action."""
+    out: dict[str, pd.DataFrame] = {}
+    for env in env_order(long["env"].unique()):
+        e = long[long["env"] == env]
+        cells: dict[str, dict[str, str]] = {}
+        for _, r in e.iterrows():
+            row = f"{variant_title(r['variant'], r['method'])} - {variant_title(r['reference'], r['reference_method'])}"
+            short = "return" if r["metric"] == METRIC else r["metric"].removeprefix(names.TEST).replace("/", " ")
+            c = cells.setdefault(row, {"transitions": f"{r['transitions']:,.0f}", "seeds": r["seeds"]})
+            n = int(r["n"])
+            spread = f" ± {r['std']:.{digits}f}" if n > 1 else ""
+            per_seed = ", ".join(f"{float(x):+.{digits}f}" for x in str(r["per_seed"]).split(","))
+            c[f"{short}: per seed"] = per_seed
+            c[f"{short}: mean ± {STD_NAME}"] = f"{r['mean']:+.{digits}f}{spread}"
+            c[f"{short}: 95 % t-interval"] = _interval_text(r, digits)
+            c[f"{short}: higher"] = f"{int(r['higher'])} of {n}"
+            if np.isfinite(r["ms_per_action"]) and np.isfinite(r["reference_ms_per_action"]):
+                c["ms/action"] = f"{r['ms_per_action']:.1f} vs {r['reference_ms_per_action']:.1f} ({r['speedup']:.2f}x)"
+        frame = pd.DataFrame.from_dict(cells, orient="index")
+        frame = frame[[c for c in frame.columns if c != "ms/action"] + [c for c in frame.columns if c == "ms/action"]]
+        frame.index.name = "paired by seed"
+        out[env] = frame.fillna("–")
+    return out
 
 
 def side_by_side(wide: pd.DataFrame, other: pd.DataFrame, name: str) -> pd.DataFrame:
@@ -206,7 +393,7 @@ def average_assignments(tables: Sequence[pd.DataFrame], member: int = 0) -> tupl
 
     Heads carry no identity across members or seeds, so each table's heads are permuted to best match
     the reference before averaging. A parameter a seed never saw (short runs) is left out of that seed's
-    mean. Returns (mean, std) over seeds, indexed by the parameter."""
+    mean. Returns (mean, sample std) over seeds, indexed by the parameter."""
     mts = [member_table(t, member) for t in tables]
     params = sorted(set().union(*(m.index for m in mts)))
     ref = mts[0].reindex(params).fillna(0.0)
@@ -217,7 +404,11 @@ def average_assignments(tables: Sequence[pd.DataFrame], member: int = 0) -> tupl
         aligned.append(pd.DataFrame(m.to_numpy()[:, list(perm)], index=m.index, columns=ref.columns))
     stack = np.stack([a.to_numpy() for a in aligned])
     mean = pd.DataFrame(np.nanmean(stack, 0), index=ref.index, columns=ref.columns)
-    std = pd.DataFrame(np.nanstd(stack, 0), index=ref.index, columns=ref.columns)
+    # the sample std over the seeds that saw the parameter (NaN where one did)
+    count = np.sum(~np.isnan(stack), 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        spread = np.where(count > DDOF, np.nanstd(stack, 0) * np.sqrt(count / np.maximum(count - DDOF, 1)), np.nan)
+    std = pd.DataFrame(spread, index=ref.index, columns=ref.columns)
     return mean, std
 
 
@@ -272,7 +463,7 @@ GROUP_METRICS = ("return", "normalized_return")
 
 def group_results(runs: pd.DataFrame) -> pd.DataFrame:
     """Per variant, env and test group: the final return, normalized return and k-step model errors
-    (mean and std over seeds), and the group's references (mean over seeds). Long: variant, method, env,
+    (mean and sample std over seeds), and the group's references (mean over seeds). Long: variant, method, env,
     group, metric, mean, std, seeds."""
     rows = []
     pattern = re.compile(names.group_pattern())
@@ -381,8 +572,13 @@ def _scale_of(runs: pd.DataFrame) -> pd.Series:
 
 
 def scaled_envs(runs: pd.DataFrame) -> list[str]:
-    """The envs where some method ran at two or more amounts of training data (final ``env_steps``)."""
-    n = runs.groupby(["env", "method"])["env_steps"].nunique()
+    """The envs where some method ran at two or more amounts of training data, as the config set them
+    (``data_amount``; the final ``env_steps`` for a frame without those keys): episodes that end early give
+    one config's seeds different env_steps (CartPole), which is no scaling."""
+    if any(k in runs for k in DATA_KEYS):
+        n = runs.assign(_data=data_amount(runs)).groupby(["env", "method"])["_data"].nunique()
+    else:  # a frame without the config's data keys: the env_steps alone say it
+        n = runs.groupby(["env", "method"])["env_steps"].nunique()
     return env_order(sorted({env for (env, _), k in n.items() if k >= 2}))
 
 
@@ -414,7 +610,7 @@ def _with_heads_only(runs: pd.DataFrame) -> pd.DataFrame:
 
 def scaling(runs: pd.DataFrame) -> pd.DataFrame:
     """The final value of each ``scaling_metrics`` per env, method and amount of training data (the
-    runs' final env_steps), mean and std over seeds (ddof 0). Long: env, method, env_steps, metric, mean,
+    runs' final env_steps), mean and sample std over seeds (ddof 1). Long: env, method, env_steps, metric, mean,
     std, seeds; envs where no method ran at two amounts are left out."""
     cols = ["env", "method", "env_steps", "metric", "mean", "std", "seeds"]
     envs = scaled_envs(runs)
@@ -425,7 +621,7 @@ def scaling(runs: pd.DataFrame) -> pd.DataFrame:
     parts = []
     for metric in scaling_metrics(r):
         g = r.groupby(["env", "method", "env_steps"])[metric]
-        parts.append(pd.DataFrame({"mean": g.mean(), "std": g.std(ddof=0), "seeds": g.count()})
+        parts.append(pd.DataFrame({"mean": g.mean(), "std": g.std(ddof=DDOF), "seeds": g.count()})
                      .reset_index().assign(metric=metric))
     out = pd.concat(parts, ignore_index=True).dropna(subset=["mean"])
     out["_e"], out["_m"] = out["env"].map(envs.index), out["method"].map(lambda m: rank.get(m, len(rank)))

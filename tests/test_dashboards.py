@@ -271,9 +271,10 @@ def test_results_table_equals_mean_and_std_over_seeds(store, children, cli_repor
     normalized = pd.read_csv(out / "results_normalized.csv").set_index("method")
     for i, (method, row) in enumerate(zip(table["method"], table.itertuples(), strict=True)):
         v = np.array(finals[method])
-        assert row.mean == pytest.approx(v.mean()) and row.std == pytest.approx(v.std()) and row.seeds == SEEDS
+        sd = v.std(ddof=1)  # the sample std
+        assert row.mean == pytest.approx(v.mean()) and row.std == pytest.approx(sd) and row.seeds == SEEDS
         n = normalized.loc[method]
-        assert md[2 + i] == (f"| {tables.method_title(method)} | {v.mean():.1f} ± {v.std():.1f} (n={SEEDS}) | "
+        assert md[2 + i] == (f"| {tables.method_title(method)} | {v.mean():.1f} ± {sd:.1f} (n={SEEDS}) | "
                              f"{n['mean']:.2f} ± {n['std']:.2f} (n={SEEDS}) |")
 
 
@@ -289,18 +290,20 @@ def test_paired_table_is_each_method_minus_tmcl_on_the_same_seed(store, children
     c = store["client"]
     by = {(r.data.tags["method"], int(r.data.tags["seed"])): r.info.run_id for r in children}
     paired = pd.read_csv(out / "paired.csv")
+    paired = paired[paired["metric"] == "test/return"]  # each test group's return is paired too
     assert list(paired["variant"]) == [m for m in COMPARE_METHODS if m != "tmcl"]
-    assert set(paired["reference"]) == {"tmcl"} and set(paired["seeds"]) == {SEEDS}
+    assert set(paired["reference"]) == {"tmcl"} and set(paired["n"]) == {SEEDS}
     for row in paired.itertuples():
         diff = np.array([final(c, by[row.method, s], "test/return") - final(c, by["tmcl", s], "test/return")
                          for s in range(SEEDS)])
-        assert row.diff_mean == pytest.approx(diff.mean()) and row.diff_std == pytest.approx(diff.std())
+        assert row.mean == pytest.approx(diff.mean()) and row.std == pytest.approx(diff.std(ddof=1))
+        assert (row.ci_low, row.ci_high) == tuple(pytest.approx(x) for x in tables.t_interval(diff)[2:])
         assert row.higher == int((diff > 0).sum())
         ms = [np.median([m.value for m in c.get_metric_history(by[row.method, s], "plan/ms_per_action")])
               for s in range(SEEDS)]
         assert row.ms_per_action == pytest.approx(np.mean(ms))
     md = (out / "paired.md").read_text()
-    assert "| PETS - T-MCL |" in md and "(higher in " in md
+    assert "| PETS - T-MCL |" in md and "95 % t-interval" in md
     assert "Paired by seed" in (out / "report.html").read_text()
 
 
@@ -316,14 +319,14 @@ def test_paired_runs_take_the_registered_reference_and_only_common_seeds():
     p = tables.paired(runs, history)
     assert len(p) == 1
     r = p.iloc[0]
-    assert (r["variant"], r["reference"], r["seeds"], r["higher"]) == (b16, f32, 2, 1)
-    assert r["diff_mean"] == pytest.approx(5.0) and r["diff_std"] == pytest.approx(15.0)
+    assert (r["variant"], r["reference"], r["seeds"], r["n"], r["higher"]) == (b16, f32, "0,1", 2, 1)
+    assert r["mean"] == pytest.approx(5.0) and r["std"] == pytest.approx(15.0 * np.sqrt(2))  # sample std of -10, 20
     assert (r["reference_ms_per_action"], r["ms_per_action"]) == (pytest.approx(12.0), pytest.approx(5.5))
     assert r["speedup"] == pytest.approx(12.0 / 5.5)
-    wide = tables.paired_wide(p)
+    wide = tables.paired_wide(p)["pendulum"]
     assert list(wide.index) == ["T-MCL (plan.dtype=bfloat16) - T-MCL (plan.dtype=float32)"]
-    assert wide.iloc[0]["pendulum"] == "+5.0 ± 15.0 (higher in 1 of 2)"
-    assert wide.iloc[0]["pendulum ms/action"] == "5.5 vs 12.0 (2.18x)"
+    assert wide.iloc[0]["return: mean ± sample std"] == "+5.0 ± 21.2" and wide.iloc[0]["return: higher"] == "1 of 2"
+    assert wide.iloc[0]["ms/action"] == "5.5 vs 12.0 (2.18x)"
     assert tables.paired(runs[runs["variant"] == f32], history).empty  # one variant: nothing to pair
 
 
@@ -496,12 +499,12 @@ def test_scaling_table_is_each_methods_final_values_per_amount_of_data():
     runs, _ = _scaled_runs()
     long = tables.scaling(runs)
     cell = long[(long["method"] == "tmcl") & (long["env_steps"] == 400) & (long["metric"] == "test/group0/return")]
-    assert cell[["mean", "std", "seeds"]].values.tolist() == [[14.5, 0.5, 2]]
+    assert cell[["mean", "std", "seeds"]].values.tolist() == [[14.5, pytest.approx(np.sqrt(0.5)), 2]]  # sample std
     nmi = long[long["metric"] == "model/assignment_nmi_ratio"]
     assert set(nmi["method"]) == {"tmcl"} and nmi["mean"].tolist() == [0.1, 0.4]  # not one head's
     assert list(dict.fromkeys(long["method"])) == ["tmcl", "pets"]  # the paper's order
     wide = tables.scaling_wide(long, "halfcheetah")
-    assert wide.loc[("T-MCL", 400), "g0 return"] == "14.5 ± 0.5"
+    assert wide.loc[("T-MCL", 400), "g0 return"] == "14.5 ± 0.7"
     assert wide.loc[("PETS", 100), "g1 1-step error"] == "0.01 ± 0.00"
     # one amount of data per method: nothing to draw
     assert tables.scaling(runs[runs["env_steps"] == 100]).empty

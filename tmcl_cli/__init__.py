@@ -256,12 +256,22 @@ def _sweep_report(result) -> str | None:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
+def _iteration_window(text: str):
+    from dashboards.tables import iteration_window
+
+    try:
+        return iteration_window(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
     from dashboards import report  # MLflow, pandas and matplotlib only for this command
 
     run_ids = args.runs.split(",") if args.runs is not None else None
     rep = report.report(args.out, args.tracking_uri, args.experiment, args.sweep, run_ids,
                         log_to=args.log_to_run,
-                        error_summary=args.error_summary)
+                        error_summary=args.error_summary, paired_iterations=args.paired_iterations,
+                        csv_folder=args.from_csv)
     print()
     print(rep.results_markdown)
     for note in rep.notes:
@@ -354,6 +364,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="MLflow URI (default $MLFLOW_TRACKING_URI or sqlite:///mlflow.db)")
     rp.add_argument("--out", required=True, metavar="DIR",
                     help="where report.html and its figures and tables go")
+    which.add_argument("--from-csv", metavar="DIR", default=None,
+                       help="no store: rebuild the tables and the figures drawn from metrics of the report in DIR from "
+                            "its history.csv, runs.csv and configs.csv (assignment tables and context vectors need "
+                            "the store: the ones in DIR are kept)")
     rp.add_argument("--log-to-run", metavar="RUN_ID", default=None,
                     help="also log the report as artifacts report/ of this MLflow run (of the same store; a sweep's "
                          "report goes to its parent run without it)")
@@ -364,6 +378,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("resume", help="continue an interrupted run from its last completed iteration",
                        parents=[verbose])
+    rp.add_argument("--paired-iterations", metavar="A-B", default=None, type=_iteration_window,
+                    help="the paired table's statistic: each run's metric averaged over iterations A..B inclusive "
+                         "(e.g. 7-9; default: the final iteration)")
     r.add_argument("run_dir")
     r.add_argument("--no-progress", action="store_true")
     r.add_argument("--tracking-uri", default=None,

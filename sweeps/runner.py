@@ -123,7 +123,16 @@ def run_trial(param: dict[str, Any], plan: dict[str, dict[str, Any]], tracking: 
         with checkpoint.as_directory() as d:
             shutil.copytree(d, ckpt.checkpoint_dir(run_dir), dirs_exist_ok=True)
         state = ckpt.load(ckpt.checkpoint_dir(run_dir) / ckpt.LATEST)
+        changes = provenance.code_changes(state.get("code"))
+        if changes and not tracking.get("allow_code_change"):
+            raise ckpt.CheckpointError(f"trial {config['name']}'s checkpoint was made by other code than this "
+                                       f"({'; '.join(changes)}): resume the sweep with that code, or with "
+                                       "--allow-code-change")
         tracker.start(config["name"], {}, {}, "", run_id=state["mlflow_run_id"])
+        if changes:
+            from workers.commands import tag_code_change
+
+            tag_code_change(tracker.client, tracker.run_id, state.get("code"))
     else:
         trial_id = tune.get_context().get_trial_id()
         tags = {"env": cfg.env, "method": cfg.method, "seed": str(cfg.seed), "preset": cfg.preset,
@@ -312,7 +321,8 @@ def run_sweep(
         raise
     meta = {"sweep": name, "envs": envs, "preset": preset, "seeds": seeds, "overrides": list(overrides or []),
             "tracking_uri": without_password(uri), "tracking_password": has_password(uri), "experiment": experiment,
-            "trials": len(trials), "max_concurrent": max_concurrent, "only": list(only or [])}
+            "trials": len(trials), "max_concurrent": max_concurrent, "only": list(only or []),
+            "code": provenance.code_identity()}  # a resume with other code is refused (unless allowed)
     with one_writer(uri) as writer:
         tracker = Tracker(writer, experiment)
         parent = tracker.create_parent(name, {"sweep": name, "env": ",".join(envs), "preset": preset,
@@ -439,9 +449,11 @@ def check_state_unchanged(path: str, meta: dict[str, Any]) -> None:
 
 
 def resume_sweep(path: str | os.PathLike, max_failures: int = 2, tracking_uri: str | None = None,
-                 resource_wait_s: float | None = None) -> SweepResult:
+                 resource_wait_s: float | None = None, allow_code_change: bool = False) -> SweepResult:
     """Continue an interrupted sweep; finished trials are kept, not rerun. ``tracking_uri``: its store with
-    the password that the sweep's state file does not hold (else from the environment)."""
+    the password that the sweep's state file does not hold (else from the environment). Refused where the
+    code (commit, source files, libraries) differs from the one that started the sweep, unless
+    ``allow_code_change``: then the parent and each restored trial's run are tagged with both."""
     from ray import tune
 
     wait_s = res.wait_seconds(resource_wait_s)
@@ -453,16 +465,21 @@ def resume_sweep(path: str | os.PathLike, max_failures: int = 2, tracking_uri: s
     meta = read_state(path)
     if meta is None or not tune.Tuner.can_restore(path):
         raise ConfigError(f"{path} is not a sweep directory that can be resumed (no {STATE_FILE} / Tune state)")
+    changes = provenance.code_changes(meta.get("code"))
+    if changes and not allow_code_change:
+        raise ConfigError(f"{path}'s sweep was started by other code than this ({'; '.join(changes)}): its trials "
+                          "would mix the two; resume with that code, or pass --allow-code-change (its runs are then "
+                          "tagged with both source digests)")
     owner = _claim(path)  # refused while the sweep's own driver (or another resume) still runs
     try:
-        return _resume_owned(path, meta, max_failures, tracking_uri, wait_s)
+        return _resume_owned(path, meta, max_failures, tracking_uri, wait_s, allow_code_change)
     finally:
         if owner is not None:
             owner.release()
 
 
 def _resume_owned(path: str, meta: dict[str, Any], max_failures: int, tracking_uri: str | None,
-                  wait_s: float) -> SweepResult:
+                  wait_s: float, allow_code_change: bool = False) -> SweepResult:
     """``resume_sweep`` from the point where this process owns the sweep's directory."""
     from ray import tune
 
@@ -485,9 +502,14 @@ def _resume_owned(path: str, meta: dict[str, Any], max_failures: int, tracking_u
     group = placement(trials, meta.get("max_concurrent", 0), cluster)
     with one_writer(meta["tracking_uri"]) as writer:
         tracking = {"uri": writer, "experiment": meta["experiment"], "sweep": meta["sweep"],
-                    "parent_run_id": meta["parent_run_id"], "tags": provenance.tags()}
+                    "parent_run_id": meta["parent_run_id"], "tags": provenance.tags(),
+                    "allow_code_change": allow_code_change}
         tracker = Tracker(writer, meta["experiment"])
         tracker.client.update_run(meta["parent_run_id"], "RUNNING")  # an interrupted sweep's parent was KILLED
+        if provenance.code_changes(meta.get("code")):
+            from workers.commands import tag_code_change
+
+            tag_code_change(tracker.client, meta["parent_run_id"], meta.get("code"))
         try:
             check_state_unchanged(path, meta)
             tuner = tune.Tuner.restore(path, trainable=_trainable(trials, tracking, group), resume_errored=True)
@@ -628,10 +650,11 @@ def _remove_local_trial_dirs(prefix: str) -> int:
 
 
 def summarize(trials: pd.DataFrame) -> pd.DataFrame:
-    """Mean and std over seeds of the final unseen-env return, per env and variant (one decimal)."""
+    """Mean and sample std (ddof = 1; NaN for one seed) over seeds of the final unseen-env return, per env and
+    variant (one decimal)."""
     ok = trials[trials["error"] == ""]
     g = ok.groupby(["env", "variant"], sort=False)["final_test_return"]
-    out = pd.DataFrame({"mean": g.mean().round(1), "std": g.std(ddof=0).round(1), "seeds": g.count()}).reset_index()
+    out = pd.DataFrame({"mean": g.mean().round(1), "std": g.std(ddof=1).round(1), "seeds": g.count()}).reset_index()
     return out
 
 
@@ -646,7 +669,7 @@ def _children_metrics(tracker: Tracker, parent_run_id: str) -> pd.DataFrame:
 
 def sweep_description(meta: dict[str, Any], trials: pd.DataFrame, children: pd.DataFrame) -> str:
     """The parent run's MLflow description (Markdown, on its Overview): the sweep, its trials, and per env
-    each variant's final unseen-env return (mean ± std over seeds) next to the references (uniformly random
+    each variant's final unseen-env return (mean ± sample std over seeds) next to the references (uniformly random
     actions, MPC with the exact physics: means over seeds and test groups)."""
     failed = int((trials["error"] != "").sum()) if len(trials) else 0
     parts = [f"Sweep **{meta['sweep']}** on `{', '.join(meta['envs'])}`, preset `{meta['preset']}`, "
@@ -655,14 +678,14 @@ def sweep_description(meta: dict[str, Any], trials: pd.DataFrame, children: pd.D
         items = []
         for env, runs in children.groupby("env", sort=False):
             g = runs.groupby("variant", sort=False)[TEST_RETURN]
-            cells = [f"{v} {m:.1f} ± {sd:.1f}" for v, m, sd in zip(g.mean().index, g.mean(), g.std(ddof=0), strict=True)]
+            cells = [f"{v} {m:.1f} ± {sd:.1f}" for v, m, sd in zip(g.mean().index, g.mean(), g.std(ddof=1), strict=True)]
             refs = []
             for kind, name in (("random_return", "random actions"), ("true_dynamics_return", "exact physics")):
                 cols = [c for c in runs if c.startswith(REF_GROUP) and c.endswith("/" + kind)]
                 if cols:
                     refs.append(f"{name} {runs[cols].mean(axis=1).mean():.1f}")
             items.append(f"- `{env}`: {', '.join(cells)}" + (f" ({'; '.join(refs)})" if refs else ""))
-        parts.append("Final unseen-env return, mean ± std over seeds:\n\n" + "\n".join(items))
+        parts.append("Final unseen-env return, mean ± sample std over seeds:\n\n" + "\n".join(items))
     parts.append("Its report (report.html, every figure as PNG, the tables as CSV and Markdown) is in this run's "
                  "artifacts under `report/`; its trials are its child runs.")
     return "\n\n".join(parts)

@@ -100,3 +100,9 @@ def test_a_groups_counts_are_summed_per_test_parameter():
            {"param": 3.0, "head_counts": np.array([[0, 4]])}]
     assert _head_counts(1, eps) == [{"group": 1, "params": [2.75, 3.0], "counts": [[[3, 0]], [[1, 6]]]}]
     assert _head_counts(0, [{"param": 0.1, "head_counts": None}]) == []
+
+
+def test_the_logged_numbers_are_plain_floats_a_checkpoint_loads_as_weights():
+    _, metrics = head_selection([{"group": 0, "params": [0.1], "counts": [[[0, 0, 10], [10, 0, 0]]]}],
+                                {"params": [0.25], "table": [[[0.1, 0.0, 0.9]], [[0.7, 0.3, 0.0]]]})
+    assert all(type(v) is float for v in metrics.values())

@@ -201,7 +201,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
     if args.resume:
         result = runner.resume_sweep(args.resume, tracking_uri=args.tracking_uri,
-                                     resource_wait_s=args.wait_for_resources)
+                                     resource_wait_s=args.wait_for_resources,
+                                     allow_code_change=args.allow_code_change)
     else:
         if not args.name or not args.env:
             raise ConfigError("give a sweep name and --env (e.g. `tmcl sweep ablate-heads --env pendulum`), "
@@ -255,7 +256,6 @@ def _sweep_report(result) -> str | None:
     return str(rep.html) if local else None
 
 
-def cmd_report(args: argparse.Namespace) -> int:
 def _iteration_window(text: str):
     from dashboards.tables import iteration_window
 
@@ -265,6 +265,7 @@ def _iteration_window(text: str):
         raise argparse.ArgumentTypeError(str(e)) from None
 
 
+def cmd_report(args: argparse.Namespace) -> int:
     from dashboards import report  # MLflow, pandas and matplotlib only for this command
 
     run_ids = args.runs.split(",") if args.runs is not None else None
@@ -333,6 +334,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"one of {', '.join(SWEEPS)} (see `tmcl sweep --list`)")
     w.add_argument("--list", action="store_true", help="list the sweeps")
     w.add_argument("--resume", metavar="PATH", help="continue an interrupted sweep from its directory")
+    w.add_argument("--allow-code-change", action="store_true",
+                   help="with --resume: continue with other code (commit, source files, library versions) than the "
+                        "sweep's; its runs are then tagged tmcl.resumed_commits and tmcl.resumed_sources")
     w.add_argument("--env", metavar="ENV[,ENV...]", help=f"env(s), comma separated: {envs}")
     w.add_argument("--preset", default="quick", metavar="PRESET", help=f"one of {presets} (default quick)")
     w.add_argument("--seeds", type=int, default=3, help="seeds per configuration (default 3)")
@@ -360,34 +364,35 @@ def build_parser() -> argparse.ArgumentParser:
     which.add_argument("--experiment", help="every finished run of this MLflow experiment")
     which.add_argument("--sweep", metavar="RUN_ID", help="the runs of a sweep, by its parent run id")
     which.add_argument("--runs", metavar="ID,...", help="these run ids, comma separated")
-    rp.add_argument("--tracking-uri", default=None,
-                    help="MLflow URI (default $MLFLOW_TRACKING_URI or sqlite:///mlflow.db)")
-    rp.add_argument("--out", required=True, metavar="DIR",
-                    help="where report.html and its figures and tables go")
     which.add_argument("--from-csv", metavar="DIR", default=None,
                        help="no store: rebuild the tables and the figures drawn from metrics of the report in DIR from "
                             "its history.csv, runs.csv and configs.csv (assignment tables and context vectors need "
                             "the store: the ones in DIR are kept)")
+    rp.add_argument("--tracking-uri", default=None,
+                    help="MLflow URI (default $MLFLOW_TRACKING_URI or sqlite:///mlflow.db)")
+    rp.add_argument("--out", required=True, metavar="DIR",
+                    help="where report.html and its figures and tables go")
     rp.add_argument("--log-to-run", metavar="RUN_ID", default=None,
                     help="also log the report as artifacts report/ of this MLflow run (of the same store; a sweep's "
                          "report goes to its parent run without it)")
     rp.add_argument("--error-summary", choices=("median", "mean"), default="median",
                     help="the model errors' summary over dimensions drawn and listed first (default median: the "
                          "mean is dominated by a few drifting dimensions; the tables keep both)")
+    rp.add_argument("--paired-iterations", metavar="A-B", default=None, type=_iteration_window,
+                    help="the paired table's statistic: each run's metric averaged over iterations A..B inclusive "
+                         "(e.g. 7-9; default: the final iteration)")
     rp.set_defaults(func=cmd_report)
 
     r = sub.add_parser("resume", help="continue an interrupted run from its last completed iteration",
                        parents=[verbose])
-    rp.add_argument("--paired-iterations", metavar="A-B", default=None, type=_iteration_window,
-                    help="the paired table's statistic: each run's metric averaged over iterations A..B inclusive "
-                         "(e.g. 7-9; default: the final iteration)")
     r.add_argument("run_dir")
     r.add_argument("--no-progress", action="store_true")
     r.add_argument("--tracking-uri", default=None,
                    help="the run's store with its password, which run.json leaves out (or set TMCL_TRACKING_PASSWORD)")
     r.add_argument("--allow-code-change", action="store_true",
-                   help="resume with other code (commit, library versions) than the checkpoint's; the run is then "
-                        "tagged tmcl.resumed_commits with this commit")
+                   help="resume with other code (commit, source files, library versions) than the checkpoint's; "
+                        "the run is then tagged tmcl.resumed_commits with this commit and tmcl.resumed_sources with "
+                        "both source digests")
     wait(r)
     r.set_defaults(func=cmd_resume)
     return p

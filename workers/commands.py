@@ -131,7 +131,8 @@ def _train_owned(cfg: ExperimentConfig, run_dir: Path, owner, created: list[Path
 
     # no password in files: a resume takes it from the environment or --tracking-uri (tracking.with_password)
     meta = {"tracking_uri": without_password(uri), "tracking_password": has_password(uri), "experiment": experiment,
-            "run_id": None, "identity": uuid.uuid4().hex, "tags": tags, "parent_run_id": parent_run_id}
+            "run_id": None, "identity": uuid.uuid4().hex, "tags": tags, "parent_run_id": parent_run_id,
+            "source_digest": provenance.source_digest()}
     if register_model:
         meta["register_model"] = register_model
     ckpt.atomic_write_text(run_dir / "run.json", json.dumps(meta, indent=2))
@@ -193,9 +194,9 @@ def resume(run_dir: str | os.PathLike, progress: bool = True, tracking_uri: str 
     honour (an unreadable run.json or config.yaml, a config.yaml edited since the checkpoint, a finished run)
     is refused before anything starts, the MLflow run untouched. ``tracking_uri``: the run's store with its
     password, which run.json does not hold (else from the environment: ``tracking.with_password``). Refused
-    while another process drives the run (``tmcl.durable.claim``), and where the code (its commit, the
-    libraries' versions) differs from the checkpoint's unless ``allow_code_change``, which then tags the
-    run with the resuming commit too."""
+    while another process drives the run (``tmcl.durable.claim``), and where the code (its commit, its source
+    files' digest, the libraries' versions) differs from the checkpoint's unless ``allow_code_change``, which
+    then tags the run with the resuming commit and both source digests (``tag_code_change``)."""
     faults.active()
     actor_start_timeout()
     res.wait_seconds(resource_wait_s)  # a bad value refused before anything starts
@@ -213,6 +214,22 @@ def resume(run_dir: str | os.PathLike, progress: bool = True, tracking_uri: str 
 
 
 RESUMED_COMMITS_TAG = "tmcl.resumed_commits"  # the commits that resumed a run with other code than its own
+# the source digests it ran with, in order ("<before> -> <after>", comma separated: each resume with other source)
+RESUMED_SOURCES_TAG = "tmcl.resumed_sources"
+
+
+def tag_code_change(client, run_id: str, saved: dict[str, Any] | None) -> None:
+    """MLflow run ``run_id``, resumed with other code than its checkpoint's (``--allow-code-change``), tagged
+    with the resuming commit (``RESUMED_COMMITS_TAG``) and, where the source differs, both source digests
+    (``RESUMED_SOURCES_TAG``); a run resumed so twice keeps the earlier changes in front."""
+    now, tags = provenance.code_identity(), client.get_run(run_id).data.tags
+    before = tags.get(RESUMED_COMMITS_TAG)
+    client.set_tag(run_id, RESUMED_COMMITS_TAG, str(now["commit"]) if not before else f"{before},{now['commit']}")
+    old = (saved or {}).get("source")
+    if old and old != now["source"]:
+        change = f"{old} -> {now['source']}"
+        earlier = tags.get(RESUMED_SOURCES_TAG)
+        client.set_tag(run_id, RESUMED_SOURCES_TAG, change if not earlier else f"{earlier},{change}")
 
 
 def _resume_owned(run_dir: Path, progress: bool, tracking_uri: str | None,
@@ -258,7 +275,7 @@ def _resume_owned(run_dir: Path, progress: bool, tracking_uri: str | None,
             raise ckpt.CheckpointError(
                 f"{run_dir}'s checkpoint was made by other code than this ({'; '.join(changes)}): half a run on "
                 f"each would be neither; resume with that code, or pass --allow-code-change (the run is then "
-                f"tagged {RESUMED_COMMITS_TAG} with this commit)")
+                f"tagged {RESUMED_COMMITS_TAG} with this commit and {RESUMED_SOURCES_TAG} with both source digests)")
     _same_run(run, meta, cfg, meta_path)
     # a run is over when its last checkpoint says so, whatever MLflow's status (an outage's run that a
     # server back too soon recorded FINISHED still resumes)
@@ -278,9 +295,7 @@ def _resume_owned(run_dir: Path, progress: bool, tracking_uri: str | None,
     tracker = Tracker(uri, meta["experiment"])
     tracker.start(cfg.run_name, {}, {}, "", run_id=meta["run_id"])
     if state is not None and provenance.code_changes(state.get("code")):
-        commit = str(provenance.code_identity()["commit"])
-        before = run.data.tags.get(RESUMED_COMMITS_TAG)
-        tracker.tag(RESUMED_COMMITS_TAG, commit if not before else f"{before},{commit}")
+        tag_code_change(tracker.client, tracker.run_id, state.get("code"))
     return _drive(cfg=cfg, run_dir=run_dir, tracker=tracker, state=state, progress=progress,
                   resources=resources, reopened=True,
                   register_model=meta.get("register_model"))

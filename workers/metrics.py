@@ -60,10 +60,10 @@ def head_selection(groups: list[dict[str, Any]], assignment: dict[str, Any]) -> 
             for e, member in enumerate(counts):
                 assigned = int(np.argmax(table[e, near]))
                 total = member.sum()
-                hits, steps = hits + member[assigned], steps + total
+                hits, steps = hits + float(member[assigned]), steps + float(total)
                 for h, n in enumerate(member):
                     rows.append({"group": g, "param": float(p), "member": e, "head": h, "steps": int(n),
-                                 "fraction": n / total if total else float("nan"),
+                                 "fraction": float(n / total) if total else float("nan"),
                                  "nearest_train_param": float(train[near]), "assigned": int(h == assigned),
                                  "nearest_share": float(table[e, near, h])})
         metrics[names.group(g, names.SELECTION_NEAREST)] = hits / steps if steps else float("nan")

@@ -16,7 +16,7 @@ export MALLOC_MMAP_THRESHOLD_ ?= 33554432
 export MALLOC_TRIM_THRESHOLD_ ?= 4294967296
 export MALLOC_TOP_PAD_ ?= 268435456
 
-.PHONY: setup run test test-fast test-slow test-extended test-learning test-browser gpu-check lint bench clean clean-runs study study-mujoco study-scaling study-scaling-resume
+.PHONY: setup run test test-fast test-slow test-extended test-learning test-browser gpu-check lint bench clean clean-runs study study-mujoco study-scaling study-scaling-resume study-attribution study-attribution-resume
 
 setup: $(STAMP)
 
@@ -91,6 +91,43 @@ study-scaling-resume: $(STAMP)
 	test -n "$$d" || { echo "no scaling study to continue under $(STUDY_SCALING)/tune: start one with make study-scaling"; exit 2; }; \
 	echo "continuing $$d"; TMCL_CACHE_DIR=$(abspath $(STUDY_SCALING))/cache $(VENV)/bin/tmcl sweep --resume "$$d"
 	$(VENV)/bin/tmcl report --experiment halfcheetah-scaling --tracking-uri $(STUDY_SCALING_DB) --out $(STUDY_SCALING_OUT)
+
+# the HalfCheetah attribution study (docs/results/halfcheetah-attribution): is T-MCL's gain the heads? At the scaling
+# study's largest scale (preset study-scaling, 8 training episodes per iteration, 16,000 transitions): T-MCL, PETS,
+# CaDM, MH-PETS, T-MCL non-adaptive and without context on seeds 0-4 (sweep study-attribution), then MCL, GrBAL,
+# ReBAL and PEARL on seeds 0-2 (sweep study-attribution-baselines), paired; a store and reference cache of their own,
+# then the report into docs/results/halfcheetah-attribution. It replaces an earlier study's store. Stopped with
+# Ctrl-C, `make study-attribution-resume` continues whichever part is unfinished, starts the second if it never
+# began, and writes the report. The slow suite runs it smoke-sized (STUDY_ATTRIBUTION_PRESET=smoke, one seed
+# each, a store and report of its own).
+STUDY_ATTRIBUTION ?= results/halfcheetah-attribution
+STUDY_ATTRIBUTION_OUT ?= docs/results/halfcheetah-attribution
+STUDY_ATTRIBUTION_PRESET ?= study-scaling
+STUDY_ATTRIBUTION_SEEDS ?= 5
+STUDY_ATTRIBUTION_BASELINE_SEEDS ?= 3
+STUDY_ATTRIBUTION_DB = sqlite:///$(abspath $(STUDY_ATTRIBUTION))/mlflow.db
+ATTRIBUTION_SWEEP = TMCL_CACHE_DIR=$(abspath $(STUDY_ATTRIBUTION))/cache $(VENV)/bin/tmcl sweep
+ATTRIBUTION_ARGS = --env halfcheetah --preset $(STUDY_ATTRIBUTION_PRESET) --experiment halfcheetah-attribution \
+	--max-concurrent $(STUDY_CONCURRENT) --tracking-uri $(STUDY_ATTRIBUTION_DB) --storage-path $(abspath $(STUDY_ATTRIBUTION))/tune
+ATTRIBUTION_REPORT = $(VENV)/bin/tmcl report --experiment halfcheetah-attribution --tracking-uri $(STUDY_ATTRIBUTION_DB) \
+	--out $(STUDY_ATTRIBUTION_OUT) --paired-iterations 7-9
+# each part in turn: continued where its Tune directory exists (finished trials kept), started where it does not
+ATTRIBUTION_PARTS = t=$(abspath $(STUDY_ATTRIBUTION))/tune; \
+	for part in study-attribution:$(STUDY_ATTRIBUTION_SEEDS) study-attribution-baselines:$(STUDY_ATTRIBUTION_BASELINE_SEEDS); do \
+	  name=$${part%%:*}; d=$$(ls -d $$t/$$name-halfcheetah-* 2>/dev/null | head -n 1); \
+	  if test -n "$$d"; then echo "continuing $$d"; $(ATTRIBUTION_SWEEP) --resume "$$d" || exit $$?; \
+	  else $(ATTRIBUTION_SWEEP) $$name --seeds $${part\#\#*:} $(ATTRIBUTION_ARGS) || exit $$?; fi; \
+	done
+study-attribution: $(STAMP)
+	rm -rf $(STUDY_ATTRIBUTION) && mkdir -p $(STUDY_ATTRIBUTION)
+	@$(ATTRIBUTION_PARTS)
+	$(ATTRIBUTION_REPORT)
+
+study-attribution-resume: $(STAMP)
+	@ls -d $(abspath $(STUDY_ATTRIBUTION))/tune/study-attribution-* >/dev/null 2>&1 || { echo "no attribution study to \
+	continue under $(STUDY_ATTRIBUTION)/tune: start one with make study-attribution"; exit 2; }
+	@$(ATTRIBUTION_PARTS)
+	$(ATTRIBUTION_REPORT)
 
 # the slow tests; PostgreSQL (Debian's package, installed when missing) for the MLflow-on-PostgreSQL test
 test-slow: $(STAMP)

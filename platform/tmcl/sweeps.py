@@ -17,6 +17,11 @@ MUJOCO_STUDY_METHODS = ("tmcl", "pets", "cadm")
 # data, set by the training episodes per iteration (10 iterations of 200-step episodes: 2,000 to 16,000
 # transitions), everything else the same at every scale
 SCALING_EPISODES = (1, 4, 8)
+# the HalfCheetah attribution study (docs/results/halfcheetah-attribution), at the scaling study's largest
+# scale: is T-MCL's gain the heads? The paper's ablations (Fig. 6) and CaDM on five paired seeds ...
+ATTRIBUTION_METHODS = ("tmcl", "pets", "cadm", "mh_pets", "tmcl_non_adaptive", "tmcl_no_context")
+# ... and MCL (Fig. 5) and the paper's other baselines (Fig. 3) on three
+ATTRIBUTION_BASELINES = ("mcl", "grbal", "rebal", "pearl")
 ABLATION_VALUES = {
     "model.num_heads": (2, 3, 4, 5, 8),  # paper Fig. 7a
     "train.segment_len": (1, 5, 10, 20, 30),  # Fig. 7b
@@ -125,6 +130,12 @@ SWEEPS: dict[str, Sweep] = {
         Sweep("study-scaling", "the HalfCheetah data-scaling study: T-MCL, PETS and CaDM at 1, 4 and 8 training "
               "episodes per iteration (with --preset study-scaling --env halfcheetah)",
               tuple(Variant(m, (("run.train_episodes", e),)) for m in MUJOCO_STUDY_METHODS for e in SCALING_EPISODES)),
+        Sweep("study-attribution", "the HalfCheetah attribution study, its five-seed part: T-MCL, PETS, CaDM, "
+              "MH-PETS, T-MCL non-adaptive and without context at 16,000 transitions (with --preset "
+              "study-scaling --env halfcheetah --seeds 5)", tuple(Variant(m) for m in ATTRIBUTION_METHODS)),
+        Sweep("study-attribution-baselines", "the HalfCheetah attribution study, its three-seed part: MCL, GrBAL, "
+              "ReBAL and PEARL at 16,000 transitions (with --preset study-scaling --env halfcheetah --seeds 3)",
+              tuple(Variant(m) for m in ATTRIBUTION_BASELINES)),
         Sweep("paper", "every figure's runs: the methods and the three ablations", _paper),
         Sweep("dtype", "T-MCL planning in float32 and in bfloat16 on the same seeds (bfloat16 needs a CPU "
               "or GPU with bf16 matmul kernels)", tuple(Variant("tmcl", (("plan.dtype", d),)) for d in DTYPES)),

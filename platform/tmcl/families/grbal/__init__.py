@@ -67,6 +67,10 @@ def gradient_steps(cfg) -> int:
 PRESET_SIZES = {
     "cpu": {"grbal.epochs": 50},
     "quick": {"grbal.hidden_sizes": [128, 128, 128], "grbal.epochs": 50},
+    # the HalfCheetah studies (preset study-scaling): the released network (3 x 512) and epochs (100) shrunk
+    # by about the ensemble's own factors there (4 x 200 -> 3 x 64 wide, 50 -> 20 epochs), to the quick
+    # preset's width; early stopping as released
+    "study-scaling": {"grbal.hidden_sizes": [128, 128, 128], "grbal.epochs": 40},
     "smoke": {"grbal.hidden_sizes": [32, 32], "grbal.past_len": 4, "grbal.future_len": 4, "grbal.epochs": 2},
 }
 

@@ -57,6 +57,10 @@ PRESET_SIZES = {
     "cpu": {"pearl.meta_batch": 5, "pearl.updates_per_step": 0.2},
     "quick": {"pearl.hidden": [128, 128, 128], "pearl.encoder_hidden": [128, 128, 128], "pearl.meta_batch": 4,
               "pearl.batch_size": 128, "pearl.updates_per_step": 0.25},
+    # the HalfCheetah studies (preset study-scaling): the quick preset's networks and updates; its 16,000
+    # environment steps are PEARL's whole experience (its test-time exploration episodes are not training)
+    "study-scaling": {"pearl.hidden": [128, 128, 128], "pearl.encoder_hidden": [128, 128, 128],
+                      "pearl.meta_batch": 4, "pearl.batch_size": 128, "pearl.updates_per_step": 0.25},
     "smoke": {"pearl.hidden": [32, 32], "pearl.encoder_hidden": [32], "pearl.meta_batch": 2, "pearl.batch_size": 16,
               "pearl.context_batch": 8, "pearl.updates_per_step": 0.25, "pearl.explore_episodes": 1},
 }

@@ -61,6 +61,9 @@ def gradient_steps(cfg) -> int:
 PRESET_SIZES = {
     "cpu": {"rebal.epochs": 25},
     "quick": {"rebal.hidden": 128},
+    # the HalfCheetah studies (preset study-scaling): the released LSTM (256) and epochs (50) shrunk by about
+    # the ensemble's own factors there, to the quick preset's width
+    "study-scaling": {"rebal.hidden": 128, "rebal.epochs": 20},
     "smoke": {"rebal.hidden": 16, "rebal.epochs": 2, "rebal.bptt_len": 8},
 }
 

@@ -78,15 +78,31 @@ class MultiHeadedEnsemble(nn.Module):
         context: torch.Tensor | None = None,
         heads: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        E, N = inputs.shape[0], inputs.shape[1]
+        return self.from_features([self.norm_input(inputs), self.norm_act(act)], context, heads)
+
+    def features(self, inputs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """The normalized network input without the context: [..., in], [..., act] -> [..., in + act].
+        The trainer computes it once per fit for every transition (``from_features`` reads its rows)."""
+        return torch.cat([self.norm_input(inputs), self.norm_act(act)], dim=-1)
+
+    def from_features(
+        self,
+        parts: list[torch.Tensor],
+        context: torch.Tensor | None = None,
+        heads: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``forward`` from the normalized input's parts [E, N, ...] (``forward``: the normalized inputs
+        and actions; the trainer: one ``features`` row per sample); the context appended as ``forward``
+        does, in one cat."""
+        E, N = parts[0].shape[0], parts[0].shape[1]
         H, D = self.num_heads, self.target_dim
         if (context is None) != (self.context_at == "none"):
             want = "no context" if self.context_at == "none" else f"a context [E, N, {self.context_dim}]"
             raise ValueError(f"this model takes {want}")
-        parts = [self.norm_input(inputs), self.norm_act(act)]
         if self.context_at == "input":
-            parts.append(context)
-        x = self.backbone(torch.cat(parts, dim=-1))
+            parts = [*parts, context]
+        # one part alone (the trainer's rows, no context at the input) is the input itself: cat would copy it
+        x = self.backbone(torch.cat(parts, dim=-1) if len(parts) > 1 else parts[0])
         if self.context_at == "heads":
             x = torch.cat([x, context], dim=-1)
         out = torch.baddbmm(self.head_bias.view(E, 1, H * 2 * D), x, self.head_weight.view(E, -1, H * 2 * D))
@@ -199,13 +215,21 @@ class DynamicsEnsemble(nn.Module):
                 f"history must have K={K} steps: got hist_delta {list(hist_delta.shape)}, "
                 f"hist_act {list(hist_act.shape)}, hist_mask {list(hist_mask.shape)}"
             )
-        mask = hist_mask.to(hist_delta.dtype).unsqueeze(-1)
-        feats = torch.cat(
-            [(hist_delta * mask).flatten(-2), (self.net.norm_act(hist_act) * mask).flatten(-2)], dim=-1
-        )
+        feats = self.context_features(hist_delta, hist_act, hist_mask)
         if feats.ndim == 2:
             feats = feats.expand(self.ensemble_size, -1, -1)
         return self.encoder(feats)
+
+    def context_features(
+        self, hist_delta: torch.Tensor, hist_act: torch.Tensor, hist_mask: torch.Tensor
+    ) -> torch.Tensor:
+        """The encoder's input: histories [..., K, obs_dim], [..., K, act_dim], [..., K] ->
+        [..., K * (obs_dim + act_dim)], the deltas then the normalized actions, zero where masked. The
+        trainer computes it once per fit for every transition's history (it depends on no parameter)."""
+        mask = hist_mask.to(hist_delta.dtype).unsqueeze(-1)
+        return torch.cat(
+            [(hist_delta * mask).flatten(-2), (self.net.norm_act(hist_act) * mask).flatten(-2)], dim=-1
+        )
 
     def encode_context(
         self, hist_delta: torch.Tensor, hist_act: torch.Tensor, hist_mask: torch.Tensor

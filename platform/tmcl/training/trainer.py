@@ -20,6 +20,12 @@ The backward model predicts s_{t+k} from (s_{t+k+1}, a_{t+k}) with the same cont
 Devices: the model, the backward model, the normalizers and Adam live on the trainer's device; each
 fit copies the store's flat layout there once, samples every index there, and reads the losses back
 once per epoch (one host sync). What the trainer hands out (``FitResult``, ``state_dict``) is on the CPU.
+
+Per-fit tables (docs/performance.md, "Fitting"): what a minibatch reads of a transition depends on no
+parameter within a fit (the normalizers are refit at its start only), so ``_prepare`` computes it once for
+every transition (the normalized network inputs and targets, the context encoder's input built from the
+transition's history) and each step reads its rows with ``index_select``. The values are the ones the
+per-step gathers computed, element for element: a fit is bitwise what it was (tests/test_fit_bitwise.py).
 """
 
 from __future__ import annotations
@@ -103,6 +109,8 @@ class Trainer:
         params = list(model.parameters()) + (list(self.backward.parameters()) if self.backward else [])
         # fused: one kernel for all parameters (~8 % of a CPU step at the paper's size); same arithmetic
         self.optimizer = torch.optim.Adam(params, lr=config.lr, fused=True)
+        self._params = params
+        self._adam_state: tuple[list[torch.Tensor], list[torch.Tensor], list[torch.Tensor]] | None = None
         # the minibatch's forward pass and losses, compiled with train.compile (dynamic: the store grows
         # every fit); window scoring and the assignment table stay eager (no-grad passes over big chunks)
         self._batch_nll, self._batch_loss = self._nll, self._loss
@@ -145,7 +153,12 @@ class Trainer:
     # ----- data --------------------------------------------------------------------------------------
     @torch.no_grad()
     def _prepare(self, store: TrajectoryStore, refit: bool = True) -> dict[str, Any]:
-        """Flat model inputs and normalized targets of every transition; refits the normalizers."""
+        """The per-fit tables, one row per transition (N of them); refits the normalizers first.
+
+        x [N, in + act]: the network's normalized input (``MultiHeadedEnsemble.features``); target [N, D]:
+        the normalized target; features [N, K * (obs_dim + act_dim)]: the encoder's input from the
+        transition's history (``DynamicsEnsemble.context_features``; with a context only); back_x,
+        back_target: the backward model's (with one)."""
         if len(store) == 0:
             raise ValueError("cannot fit on an empty trajectory store")
         if (store.obs_dim, store.act_dim) != (self.model.obs_dim, self.model.act_dim):
@@ -158,17 +171,19 @@ class Trainer:
         if refit:
             self.model.fit_normalizer(obs, act, next_obs)
         data = {
-            "inputs": t.obs_to_input(obs),
-            "act": act,
+            "x": self.model.net.features(t.obs_to_input(obs), act),
             "target": self.model.net.norm_target(t.target(obs, next_obs)),
         }
+        if self.model.encoder is not None:
+            every = torch.arange(len(store), device=self.device)
+            data["features"] = self.model.context_features(*store.history(every, self.model.context_len))
         if self.backward is not None:
             back_inputs, back_target = t.obs_to_input(next_obs), t.target(next_obs, obs)
             if refit:
                 self.backward.norm_input.fit(back_inputs)
                 self.backward.norm_act.fit(act)
                 self.backward.norm_target.fit(back_target)
-            data["back_inputs"] = back_inputs
+            data["back_x"] = self.backward.features(back_inputs, act)
             data["back_target"] = self.backward.norm_target(back_target)
         return data
 
@@ -181,17 +196,24 @@ class Trainer:
         backward: bool = True,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Per-head loss of each sample: anchor, target [E, P] transition indices -> [E, P, H] for the
-        forward model and the backward model (None without one, or when not asked)."""
+        forward model and the backward model (None without one, or when not asked). The sample's rows
+        of the per-fit tables: its context from the anchor's history, its input and target from the
+        target transition."""
+        E, P = target.shape
+
+        def rows(table: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+            # [N, w] -> [E, P, w] contiguous, the layout the per-step gathers gave the first matmul
+            return table.index_select(0, idx.reshape(-1)).view(E, P, -1)
+
         context = None
         if self.model.encoder is not None:
-            context = self.model.context(*store.history(anchor, self.model.context_len))
-        act = data["act"][target]
-        mean, logvar = self.model.net(data["inputs"][target], act, context)
-        nll = gaussian_nll(mean, logvar, data["target"][target])
+            context = self.model.encoder(rows(data["features"], anchor))
+        mean, logvar = self.model.net.from_features([rows(data["x"], target)], context)
+        nll = gaussian_nll(mean, logvar, rows(data["target"], target))
         back = None
         if backward and self.backward is not None:
-            mean, logvar = self.backward(data["back_inputs"][target], act, context)
-            back = gaussian_nll(mean, logvar, data["back_target"][target])
+            mean, logvar = self.backward.from_features([rows(data["back_x"], target)], context)
+            back = gaussian_nll(mean, logvar, rows(data["back_target"], target))
         return nll, back
 
     @torch.no_grad()
@@ -241,13 +263,16 @@ class Trainer:
             back_heads = back_win[:, ids] if back_win is not None else None
         pool = data["pool"]
         order = pool.gather(1, torch.rand(pool.shape, generator=self.generator, device=dev).argsort(1))
+        # the epoch's samples in their order, and their stamped heads, gathered once: a step slices them
+        anchors, targets = pair_anchor[order], pair_target[order]  # [E, P]
+        anchor_heads = heads.gather(1, anchors) if heads is not None else None
+        anchor_back_heads = back_heads.gather(1, anchors) if back_heads is not None else None
         sums: dict[str, torch.Tensor] = {}
         for s in range(0, order.shape[1], B):
-            pid = order[:, s : s + B]
-            anchor, target = pair_anchor[pid], pair_target[pid]
+            anchor, target = anchors[:, s : s + B], targets[:, s : s + B]
             nll, back = self._batch_nll(store, data, anchor, target)
-            hf = heads.gather(1, anchor) if heads is not None else None
-            hb = back_heads.gather(1, anchor) if back_heads is not None else None
+            hf = anchor_heads[:, s : s + B] if anchor_heads is not None else None
+            hb = anchor_back_heads[:, s : s + B] if anchor_back_heads is not None else None
             self._step(self._batch_loss(nll, back, hf, hb, None), sums)
         return self._means(sums, math.ceil(order.shape[1] / B))
 
@@ -333,11 +358,39 @@ class Trainer:
         return out
 
     def _step(self, losses: dict[str, torch.Tensor], sums: dict[str, torch.Tensor]) -> None:
-        self.optimizer.zero_grad(set_to_none=True)
+        for p in self._params:  # optimizer.zero_grad(set_to_none=True), without its profiler scope
+            p.grad = None
         losses["loss"].backward()
-        self.optimizer.step()
+        self._adam_step()
         for k, v in losses.items():
             sums[k] = sums.get(k, 0.0) + v.detach()
+
+    def _adam_step(self) -> None:
+        """``optimizer.step()``: the kernel the fused Adam runs (``torch._fused_adam_``, after
+        incrementing the step counts), on parameter and state lists cached after the first step.
+        ``Adam.step`` rebuilds the lists, groups them by device and dtype, and wraps the call in hooks
+        and a profiler scope at every step: ~1 % of a step at the study's sizes. Same kernel, same
+        arguments, same state tensors (``optimizer.state_dict`` sees them): the same bits. Falls back to
+        ``optimizer.step()`` for the first step (it creates the state), when a parameter has no
+        gradient (``Adam.step`` skips it), and where torch has no such kernel."""
+        opt, grads = self.optimizer, [p.grad for p in self._params]
+        if self._adam_state is None or any(g is None for g in grads) or not hasattr(torch, "_fused_adam_"):
+            opt.step()
+            states = [opt.state.get(p, {}) for p in self._params]
+            if len(opt.param_groups) == 1 and all("step" in st for st in states):
+                self._adam_state = ([st["exp_avg"] for st in states], [st["exp_avg_sq"] for st in states],
+                                    [st["step"] for st in states])
+            return
+        group = opt.param_groups[0]
+        exp_avgs, exp_avg_sqs, steps = self._adam_state
+        beta1, beta2 = group["betas"]
+        with torch.no_grad():
+            torch._foreach_add_(steps, 1)
+            torch._fused_adam_(
+                self._params, grads, exp_avgs, exp_avg_sqs, [], steps, amsgrad=group["amsgrad"], lr=group["lr"],
+                beta1=beta1, beta2=beta2, weight_decay=group["weight_decay"], eps=group["eps"],
+                maximize=group["maximize"], grad_scale=None, found_inf=None,
+            )
 
     # ----- checkpoints -------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
@@ -362,6 +415,7 @@ class Trainer:
         if self.backward is not None:
             self.backward.load_state_dict(state["backward"])
         self.optimizer.load_state_dict(state["optimizer"])  # moves its state to the parameters' device
+        self._adam_state = None  # the cached lists hold the replaced state tensors
         restore_generator(self.generator, state["generator"], state.get("generator_device", "cpu"), self.device.type)
 
 

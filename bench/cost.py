@@ -16,10 +16,12 @@ Counts, not timings. Per run, from the resolved ``paper`` configuration of each 
   as the ensemble's, although each of their steps differs in size.
 
 Hours divide the counts by a throughput per device: ``--planner-gflops`` (sustained planner GFLOP/s, as
-``bench.planner`` measures at B = 10) and ``--fit-steps-per-s`` (``Trainer.fit`` gradient steps per
-second end to end, as ``bench.train_step`` measures). Their defaults are the latest such figures in
-bench/RESULTS.md for ``--device`` (default: cuda where RESULTS.md has a cuda figure, else cpu); the
-output says which entry each came from.
+``bench.planner`` measures at B = 10) and ``--fit-steps-per-s`` (gradient steps per second of T-MCL's fit
+at the paper's sizes: ``bench.fit --preset paper``'s tmcl epoch, or ``Trainer.fit`` end to end as
+``bench.train_step`` measures it). Their defaults are the latest such figures in bench/RESULTS.md for
+``--device`` (default: cuda where RESULTS.md has a cuda figure, else cpu); the output says which entry
+each came from. A ``bench.fit`` entry at another preset (the study's 3 x 64 networks) is not the paper's
+step, and is not read.
 """
 
 from __future__ import annotations
@@ -68,6 +70,7 @@ class Measured:
 
 PLANNER_LINE = re.compile(r"^- planner \(.*?\): .*?, ([\d.]+) GFLOP/s, ratio", re.M)
 FIT_LINE = re.compile(r"^- Trainer\.fit end to end .*?: ([\d.]+) steps/s", re.M)
+FIT_EPOCH_LINE = re.compile(r"^- tmcl: \d+ steps, .*?, ([\d.]+) steps/s", re.M)  # bench.fit's tmcl epoch
 
 
 def _sections(text: str) -> list[tuple[str, str]]:
@@ -81,8 +84,8 @@ def _device(heading: str) -> str:
 
 
 def latest(text: str, kind: str, device: str) -> Measured | None:
-    """The newest figure of ``kind`` ("planner": paper preset at B = 10, float32; "fit": Trainer.fit)
-    measured on ``device``."""
+    """The newest figure of ``kind`` ("planner": paper preset at B = 10, float32; "fit": T-MCL's fit at the
+    paper preset, from bench.fit or bench.train_step) measured on ``device``."""
     found = None
     for heading, body in _sections(text):
         if _device(heading) != device:
@@ -91,6 +94,8 @@ def latest(text: str, kind: str, device: str) -> Measured | None:
             m = PLANNER_LINE.search(body)
         elif kind == "fit" and heading.startswith("train_step,"):
             m = FIT_LINE.search(body)
+        elif kind == "fit" and heading.startswith("fit,") and "preset paper," in heading:
+            m = FIT_EPOCH_LINE.search(body)
         else:
             continue
         if m:

@@ -317,3 +317,22 @@ def test_return_noise_reads_a_reference_cache_and_prints_each_groups_standard_er
     assert "exact dynamics 208.8 (sd 8.5, 4 episodes)" in line and "random" in line  # the 60-step record left out
     ses = [float(x) for x in re.findall(r"N = 0 / 0.5 / 1: ([\d.]+) / ([\d.]+) / ([\d.]+)", out)[0]]
     assert all(0 < x < 1 for x in ses)
+
+
+def test_cost_reads_the_fit_bench_at_the_paper_preset_only():
+    from bench import cost
+
+    text = """# Benchmark results
+
+## train_step, 2026-01-01T00:00:00: halfcheetah, E=5 H=3 K=10 hidden=[200, 200, 200, 200] batch=256
+- Trainer.fit end to end (F = 5 samples per anchor, backward model, window scoring): 35.0 steps/s
+
+## fit, 2026-01-02T00:00:00: preset paper, halfcheetah, 16000 transitions, cpu
+- tmcl: 310 steps, 900.0 GFLOP (matmuls), 10.00 s/epoch, 31.0 steps/s, 90.0 GFLOP/s, 0.45 of the ceiling
+- pets: 63 steps, 20.0 GFLOP (matmuls), 1.00 s/epoch, 63.0 steps/s, 20.0 GFLOP/s, 0.10 of the ceiling
+
+## fit, 2026-01-03T00:00:00: preset study-scaling, halfcheetah, 16000 transitions, cpu
+- tmcl: 310 steps, 301.0 GFLOP (matmuls), 7.00 s/epoch, 44.3 steps/s, 43.0 GFLOP/s, 0.46 of the ceiling
+"""
+    fit = cost.latest(text, "fit", "cpu")
+    assert fit.value == 31.0 and fit.source.startswith("fit, 2026-01-02")  # the study's 3 x 64 step is not read

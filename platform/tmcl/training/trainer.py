@@ -377,7 +377,8 @@ class Trainer:
         if self._adam_state is None or any(g is None for g in grads) or not hasattr(torch, "_fused_adam_"):
             opt.step()
             states = [opt.state.get(p, {}) for p in self._params]
-            if len(opt.param_groups) == 1 and all("step" in st for st in states):
+            # amsgrad (never set here) would need its max_exp_avg_sq list: that stays with Adam.step
+            if len(opt.param_groups) == 1 and not opt.param_groups[0]["amsgrad"] and all("step" in st for st in states):
                 self._adam_state = ([st["exp_avg"] for st in states], [st["exp_avg_sq"] for st in states],
                                     [st["step"] for st in states])
             return

@@ -96,7 +96,8 @@ study-scaling-resume: $(STAMP)
 # study's largest scale (preset study-scaling, 8 training episodes per iteration, 16,000 transitions): T-MCL, PETS,
 # CaDM, MH-PETS, T-MCL non-adaptive and without context on seeds 0-4 (sweep study-attribution), then MCL, GrBAL,
 # ReBAL and PEARL on seeds 0-2 (sweep study-attribution-baselines), paired; a store and reference cache of their own,
-# then the report into docs/results/halfcheetah-attribution. It replaces an earlier study's store. Stopped with
+# then the report into docs/results/halfcheetah-attribution, with the verdicts of its criteria (criteria.yaml there,
+# fixed before the runs). It replaces an earlier study's store. Stopped with
 # Ctrl-C, `make study-attribution-resume` continues whichever part is unfinished, starts the second if it never
 # began, and writes the report. The slow suite runs it smoke-sized (STUDY_ATTRIBUTION_PRESET=smoke, one seed
 # each, a store and report of its own).
@@ -106,11 +107,12 @@ STUDY_ATTRIBUTION_PRESET ?= study-scaling
 STUDY_ATTRIBUTION_SEEDS ?= 5
 STUDY_ATTRIBUTION_BASELINE_SEEDS ?= 3
 STUDY_ATTRIBUTION_DB = sqlite:///$(abspath $(STUDY_ATTRIBUTION))/mlflow.db
+STUDY_ATTRIBUTION_CRITERIA ?= docs/results/halfcheetah-attribution/criteria.yaml
 ATTRIBUTION_SWEEP = TMCL_CACHE_DIR=$(abspath $(STUDY_ATTRIBUTION))/cache $(VENV)/bin/tmcl sweep
 ATTRIBUTION_ARGS = --env halfcheetah --preset $(STUDY_ATTRIBUTION_PRESET) --experiment halfcheetah-attribution \
 	--max-concurrent $(STUDY_CONCURRENT) --tracking-uri $(STUDY_ATTRIBUTION_DB) --storage-path $(abspath $(STUDY_ATTRIBUTION))/tune
 ATTRIBUTION_REPORT = $(VENV)/bin/tmcl report --experiment halfcheetah-attribution --tracking-uri $(STUDY_ATTRIBUTION_DB) \
-	--out $(STUDY_ATTRIBUTION_OUT) --paired-iterations 7-9
+	--out $(STUDY_ATTRIBUTION_OUT) --paired-iterations 7-9 --criteria $(abspath $(STUDY_ATTRIBUTION_CRITERIA))
 # each part in turn: continued where its Tune directory exists (finished trials kept), started where it does not
 ATTRIBUTION_PARTS = t=$(abspath $(STUDY_ATTRIBUTION))/tune; \
 	for part in study-attribution:$(STUDY_ATTRIBUTION_SEEDS) study-attribution-baselines:$(STUDY_ATTRIBUTION_BASELINE_SEEDS); do \

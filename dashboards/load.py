@@ -44,7 +44,9 @@ NUMERIC_PARAMS = ("model.num_heads", "train.segment_len", "plan.selection_len")
 DATA_KEYS = ("run.iterations", "run.train_episodes")
 # where the code a run ran came from (workers/provenance.py's tags): the directory the imported tmcl came
 # from and where the commit was read (a checkout's path, or TMCL_GIT_COMMIT from whoever started the run)
-SOURCE_TAGS = {"package_dir": "tmcl.package_dir", "git_source": "tmcl.git_source"}
+SOURCE_TAGS = {"package_dir": "tmcl.package_dir", "git_source": "tmcl.git_source",
+               # the digest of the source files the run imported (workers.provenance), whatever git said of them
+               "source_digest": "tmcl.source_digest", "resumed_sources": "tmcl.resumed_sources"}
 # identify a run, not the experiment it runs: left out when configs are compared
 RUN_KEYS = ("env", "method", "seed")
 SWEPT_PREFIX = "swept."
@@ -59,6 +61,7 @@ ONCE_TIMES = (mn.SETUP_S, mn.REFERENCES_S)
 def logged_once(key: str) -> bool:
     return key in ONCE or key in ONCE_TIMES or key.startswith(ONCE_PREFIX)
 _ASSIGNMENT = re.compile(r"^assignment/iter_(\d+)\.csv$")
+_SELECTION = re.compile(r"^selection/iter_(\d+)\.csv$")
 
 
 
@@ -196,6 +199,16 @@ class RunSet:
         """The run's last assignment table (member, <param name>, head0..), or None if it logged none."""
         found = [(int(m.group(1)), a.path) for a in self.client.list_artifacts(run_id, "assignment")
                  if (m := _ASSIGNMENT.match(a.path))]
+        if not found:
+            return None
+        with tempfile.TemporaryDirectory() as d:
+            return pd.read_csv(self._download(run_id, max(found)[1], d))
+
+    def selection(self, run_id: str) -> pd.DataFrame | None:
+        """The run's last test-time head selection table (``selection/iter_NNN.csv``: group, param, member,
+        head, steps, fraction, nearest_train_param, assigned, nearest_share), or None if it logged none."""
+        found = [(int(m.group(1)), a.path) for a in self.client.list_artifacts(run_id, "selection")
+                 if (m := _SELECTION.match(a.path))]
         if not found:
             return None
         with tempfile.TemporaryDirectory() as d:
@@ -401,6 +414,9 @@ class CsvRunSet:
         return dict(self.configs[run_id])
 
     def assignment(self, run_id: str) -> None:
+        return None
+
+    def selection(self, run_id: str) -> None:
         return None
 
     def model(self, run_id: str) -> None:

@@ -18,7 +18,7 @@ from tmcl import envs as tenvs
 from tmcl import metric_names as mn
 from workers.tracking import masked
 
-from . import context, figures, tables
+from . import context, figures, selection, tables
 from .load import (
     DATA_KEYS,
     PARAMS_OF_INTEREST,
@@ -104,6 +104,7 @@ def report(
     error_summary: str = "median",
     paired_iterations: tuple[int, int] | None = None,
     csv_folder: str | Path | None = None,
+    criteria_file: str | Path | None = None,
 ) -> Report:
     """Select the runs, write the report, and log it as artifacts ``report/`` of run ``log_to`` (a run of
     the same store, checked before anything is made), else of the sweep's parent run when given a sweep.
@@ -111,11 +112,16 @@ def report(
     "mean" (the tables hold both). ``paired_iterations``: the paired table's window (a, b), each run's
     metric averaged over iterations a..b inclusive (None: the final iteration). ``csv_folder``: instead of
     selecting runs in a store, rebuild the report of an earlier one from the CSV files it wrote
-    (``load.from_csv``; figures that need the store's artifacts are kept from that folder, not redrawn)."""
+    (``load.from_csv``; figures that need the store's artifacts are kept from that folder, not redrawn).
+    ``criteria_file``: a study's criteria (``dashboards.criteria``), read before anything is made; their
+    verdicts go into criteria.md, criteria.csv and the top of report.html."""
     if error_summary not in ERROR_SUMMARIES:
         raise ValueError(f"error_summary={error_summary!r}: use one of {', '.join(ERROR_SUMMARIES)}")
     from tmcl.durable import make_output_dir, remove_if_empty
 
+    from . import criteria as crit
+
+    fixed = crit.load(criteria_file) if criteria_file is not None else None  # a bad file refused first
     created = make_output_dir(out_dir, "the output directory", "pick another --out")
     echo("[report] selecting runs")
     try:
@@ -136,7 +142,7 @@ def report(
     # made in a folder of its own, then copied into out_dir: what is logged to MLflow is the report's own
     # files, never anything else that out_dir holds
     with tempfile.TemporaryDirectory(prefix="tmcl-report-") as tmp:
-        made = build(rs, tmp, context_episodes, echo, error_summary, paired_iterations)
+        made = build(rs, tmp, context_episodes, echo, error_summary, paired_iterations, fixed)
         out = Path(out_dir)
         for f in sorted(Path(tmp).iterdir()):
             shutil.copy2(f, out / f.name)
@@ -167,7 +173,7 @@ ERROR_SUMMARIES = {"median": "_median", "mean": ""}
 
 def build(rs: RunSet | CsvRunSet, out_dir: str | Path, context_episodes: int = 4,
           echo: Callable[[str], None] = print, error_summary: str = "median",
-          paired_iterations: tuple[int, int] | None = None) -> Report:
+          paired_iterations: tuple[int, int] | None = None, fixed=None) -> Report:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     n = len(rs.run_ids)
@@ -278,6 +284,9 @@ def build(rs: RunSet | CsvRunSet, out_dir: str | Path, context_episodes: int = 4
         else:
             notes.append(f"assignment tables of {env}: no run with several heads trained by the oracle loss")
 
+    selection_html = _head_selection(rs, runs, history, out, paired_iterations, notes)
+    criteria_html = _criteria(fixed, history, out) if fixed is not None else []
+
     echo("[report] 5/6 ablations")
     fig = figures.method_ablations(runs)
     if fig is not None:
@@ -315,7 +324,7 @@ def build(rs: RunSet | CsvRunSet, out_dir: str | Path, context_episodes: int = 4
 
     path = out / "report.html"
     path.write_text(_html(rs, runs, wide, diff, common, made, notes, normalized, group_md, scores, pairs_wide,
-                          error_md, times, scaling_md, paired_iterations))
+                          error_md, times, scaling_md, paired_iterations, selection_html, criteria_html))
     echo(f"[report] wrote report.html ({len(made)} figures)")
     return Report(out, path, [p for _, p in made], long, table_md, notes)
 
@@ -355,6 +364,66 @@ def _keep_earlier(rs: CsvRunSet, out: Path, kind: str, name: str, made: list[tup
     made.append((kind, out / src.name))
     notes.append(f"{name}.png: kept from the report made from the store, not redrawn (it needs the runs' "
                  f"artifacts){'; ' + why if why else ''}")
+
+
+def _criteria(fixed, history: pd.DataFrame, out: Path) -> list[str]:
+    """The study's criteria read from the runs (``dashboards.criteria``): criteria.csv, criteria.md, and the
+    report's HTML for them (each criterion's verdict, then its checks)."""
+    from . import criteria as crit
+
+    table = crit.evaluate(fixed, history)
+    table.to_csv(out / "criteria.csv", index=False)
+    text = crit.markdown(table)
+    (out / "criteria.md").write_text(text)
+    e = html.escape
+    parts = ["<h2>Criteria</h2>",
+             "<p class=\"note\">The study's criteria as its file fixed them before the runs, read from the runs: "
+             "each check's per-seed values, their mean, sample std and 95 % Student t-interval; a criterion is met "
+             "where every check with a verdict holds (<code>criteria.md</code>, <code>criteria.csv</code>).</p>",
+             "<ul>"] + [f"<li>({e(i)}) {e(t)}: <b>{e(v)}</b></li>" for i, t, v in crit.summary(table)] + ["</ul>"]
+    if not table.empty:
+        shown = table[["criterion", "check", "iterations", "expect", "seeds", "per_seed", "mean", "std", "ci_low",
+                       "ci_high", "holds", "met"]]
+        parts.append(_table(shown.round(4), index=False))
+    return parts
+
+
+def _head_selection(rs: RunSet | CsvRunSet, runs: pd.DataFrame, history: pd.DataFrame, out: Path,
+                    iterations: tuple[int, int] | None, notes: list[str]) -> list[str]:
+    """Which head planned on the unseen parameters: ``selection_summary.csv`` (each variant's share of
+    planning steps on the nearest training parameter's head, over seeds) and, for the run whose context
+    vectors are shown (T-MCL's first seed at the largest amount of data), a table per test group of each
+    member's share of steps on each head (``selection_<env>.md``, ``selection_<env>.csv``). Returns the
+    report's HTML for them, shown after the assignment tables."""
+    e = html.escape
+    summary = selection.summary(runs, history, iterations, ddof=tables.DDOF)
+    if summary.empty:
+        notes.append("head selection on unseen parameters: no run logged it (test/group<g>/selection_nearest: "
+                     "a family with heads, runs made since it was logged)")
+        return []
+    summary.to_csv(out / "selection_summary.csv", index=False)
+    parts = ["<h2>Head selection on unseen parameters</h2>",
+             "<p class=\"note\">The share of (member, planning step) pairs of the test episodes that planned with "
+             "the head the nearest training parameter's windows went to most in that member (1/H: a head drawn "
+             f"at random), at iterations {e(tables.window_label(iterations))} (each run's mean over them), "
+             f"mean ± {tables.STD_NAME} over seeds "
+             "(<code>selection_summary.csv</code>).</p>",
+             _table(summary.round(3), index=False)]
+    for env in tables.env_order(runs["env"].unique()):
+        pick = _context_run(runs[(runs["env"] == env) & (runs["model.num_heads"] > 1)])
+        found = None if pick is None else rs.selection(pick["run_id"])
+        if found is None:
+            continue
+        found.to_csv(out / f"selection_{env}.csv", index=False)
+        per_group = selection.tables(found)
+        (out / f"selection_{env}.md").write_text(selection.markdown(per_group, pick["run_name"]))
+        parts.append(f"<p class=\"note\"><code>{e(pick['run_name'])}</code>, final iteration: per test group, "
+                     "each member's share of planning steps on each head; the nearest training parameter, the head "
+                     "its windows went to most in that member (read against its assignment table above) and the "
+                     f"share of steps on it (<code>selection_{e(env)}.md</code>).</p>")
+        for g, t in per_group.items():
+            parts += [f"<h3>{e(env)}, test group {g}</h3>", _table(t)]
+    return parts
 
 
 def _assignment_panels(rs: RunSet, runs: pd.DataFrame):
@@ -431,13 +500,17 @@ def _html(rs: RunSet | CsvRunSet, runs: pd.DataFrame, wide: pd.DataFrame, diff: 
           groups: dict[str, pd.DataFrame] | None = None, scores: pd.DataFrame | None = None,
           pairs: dict[str, pd.DataFrame] | None = None, errors: dict[str, pd.DataFrame] | None = None,
           times: pd.DataFrame | None = None, scaling: dict[str, pd.DataFrame] | None = None,
-          paired_iterations: tuple[int, int] | None = None) -> str:
+          paired_iterations: tuple[int, int] | None = None, selection_html: Sequence[str] = (),
+          criteria_html: Sequence[str] = ()) -> str:
     e = html.escape
-    what = {"experiment": f"experiment <code>{e(rs.label)}</code>",
-            "sweep": f"sweep <code>{e(rs.label)}</code> (parent run <code>{e(rs.parent.info.run_id) if rs.parent else ''}</code>)",
-            "runs": "the runs given",
-            "csv": f"the runs of the report <code>{e(rs.label)}</code>, rebuilt from its CSV files "
-                   f"(<code>{e(str(rs.folder))}</code>: history.csv, runs.csv, configs.csv) without the store"}[rs.source]
+    what = {"experiment": lambda: f"experiment <code>{e(rs.label)}</code>",
+            "sweep": lambda: f"sweep <code>{e(rs.label)}</code> (parent run "
+                             f"<code>{e(rs.parent.info.run_id) if rs.parent else ''}</code>)",
+            "runs": lambda: "the runs given",
+            # only a report rebuilt from CSV has a folder
+            "csv": lambda: f"the runs of the report <code>{e(rs.label)}</code>, rebuilt from its CSV files "
+                           f"(<code>{e(str(rs.folder))}</code>: history.csv, runs.csv, configs.csv) without the store",
+            }[rs.source]()
     store = (f"tracking URI <code>{e(masked(rs.tracking_uri))}</code>" if rs.source != "csv" else
              f"tracking URI of the report that wrote them <code>{e(rs.tracking_uri or 'unknown')}</code>")
     parts = [
@@ -452,6 +525,7 @@ def _html(rs: RunSet | CsvRunSet, runs: pd.DataFrame, wide: pd.DataFrame, diff: 
     ]
     if rs.skipped:
         parts.append(f"<p class=\"note\">Left out (not finished): {e(', '.join(rs.skipped))}.</p>")
+    parts += list(criteria_html)
     parts += ["<h2>Results</h2>",
               "<p>Final unseen-env return (mean over the test groups, last iteration): mean ± sample std over "
               "seeds (ddof 1), n = seeds. Also in <code>results.md</code> and <code>results.csv</code>.</p>",
@@ -499,12 +573,16 @@ def _html(rs: RunSet | CsvRunSet, runs: pd.DataFrame, wide: pd.DataFrame, diff: 
                   "than training parameters 1 is impossible) (<code>assignment_scores.csv</code>).</p>",
                   _table(scores)]
     shown = set()
-    for kind, path in made:
+    for i, (kind, path) in enumerate(made):
         if kind not in shown:
             heading, caption = FIGURES[kind]
             parts += [f"<h2>{e(heading)}</h2>", f"<p class=\"note\">{e(caption)}</p>"]
             shown.add(kind)
         parts.append(f"<figure>{_img(path)}<figcaption>{e(path.name)}</figcaption></figure>")
+        if kind == "assignment" and (i + 1 == len(made) or made[i + 1][0] != "assignment"):
+            parts += list(selection_html)  # beside the assignment tables it is read against
+    if selection_html and "assignment" not in shown:
+        parts += list(selection_html)
     if notes:
         parts += ["<h2>Figures left out</h2>", "<ul>"] + [f"<li>{e(n)}</li>" for n in notes] + ["</ul>"]
     parts += ["<h2>Configs compared</h2>",

@@ -106,3 +106,9 @@ def test_the_logged_numbers_are_plain_floats_a_checkpoint_loads_as_weights():
     _, metrics = head_selection([{"group": 0, "params": [0.1], "counts": [[[0, 0, 10], [10, 0, 0]]]}],
                                 {"params": [0.25], "table": [[[0.1, 0.0, 0.9]], [[0.7, 0.3, 0.0]]]})
     assert all(type(v) is float for v in metrics.values())
+
+
+def test_one_head_has_no_choice_to_count():
+    envs = [tenvs.make("pendulum") for _ in range(2)]
+    episodes, _ = collect(envs, [1, 2], ScriptedHeads(2, 2, 1, lambda e, b, t: 0), episode_len=3)
+    assert all(ep.head_counts is None for ep in episodes)

@@ -272,7 +272,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     rep = report.report(args.out, args.tracking_uri, args.experiment, args.sweep, run_ids,
                         log_to=args.log_to_run,
                         error_summary=args.error_summary, paired_iterations=args.paired_iterations,
-                        csv_folder=args.from_csv)
+                        csv_folder=args.from_csv, criteria_file=args.criteria)
     print()
     print(rep.results_markdown)
     for note in rep.notes:
@@ -378,6 +378,9 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--error-summary", choices=("median", "mean"), default="median",
                     help="the model errors' summary over dimensions drawn and listed first (default median: the "
                          "mean is dominated by a few drifting dimensions; the tables keep both)")
+    rp.add_argument("--criteria", metavar="FILE", default=None,
+                    help="a study's criteria (YAML, fixed before its runs: dashboards/criteria.py says how): their "
+                         "verdicts in criteria.md, criteria.csv and at the top of report.html")
     rp.add_argument("--paired-iterations", metavar="A-B", default=None, type=_iteration_window,
                     help="the paired table's statistic: each run's metric averaged over iterations A..B inclusive "
                          "(e.g. 7-9; default: the final iteration)")

@@ -93,7 +93,7 @@ def collect(
     episode has ended idle (their rows are planned and discarded) until the round ends.
     ``episode_len`` cuts episodes shorter than the env's own time limit. An agent whose ``last_heads``
     ([E, B] after each ``act``; None: no head chosen) and ``num_heads`` say which head each member
-    planned with gives each episode its ``head_counts``. ``episode_hooks``: the agent is
+    planned with gives each episode its ``head_counts`` (where there are two heads or more to choose from). ``episode_hooks``: the agent is
     told each round's episode seeds and reset infos (``agent.begin_episodes(seeds, infos)``) and, before
     each ``observe``, which of its rows are real transitions (``agent.set_active(mask)``); a family
     declares it (``tmcl.families.Family.episode_hooks``).
@@ -181,7 +181,7 @@ def _round(envs, seeds, agent, episode_len, stats: CollectStats, episode_hooks: 
 def _count_heads(agent, counts: np.ndarray | None, active: np.ndarray) -> np.ndarray | None:
     """Add the heads of the agent's last plan (``last_heads`` [E, B]) to the active episodes' counts."""
     heads = getattr(agent, "last_heads", None)
-    if heads is None:
+    if heads is None or int(agent.num_heads) < 2:  # averaged heads, or one: no choice to count
         return counts
     heads = np.asarray(heads.cpu() if hasattr(heads, "cpu") else heads)[:, : len(active)]  # [E, n]
     if counts is None:

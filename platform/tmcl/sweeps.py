@@ -125,8 +125,8 @@ SWEEPS: dict[str, Sweep] = {
         Sweep("compare", "the methods under one protocol (Figs. 3, 6)", _compare),
         Sweep("study", "the three-seed CPU study: T-MCL, PETS, MH-PETS, T-MCL non-adaptive and without "
               "context (with --preset study --env pendulum,cartpole_swingup)", tuple(Variant(m) for m in STUDY_METHODS)),
-        Sweep("study-mujoco", "the three-seed MuJoCo study: T-MCL, PETS and CaDM (with --preset study-mujoco "
-              "--env halfcheetah,crippled_ant,hopper,slim_humanoid)", tuple(Variant(m) for m in MUJOCO_STUDY_METHODS)),
+        Sweep("study-mujoco", "the three-seed MuJoCo study: T-MCL, PETS and CaDM (with --preset study-mujoco on "
+              "halfcheetah, crippled_ant, hopper and slim_humanoid)", tuple(Variant(m) for m in MUJOCO_STUDY_METHODS)),
         Sweep("study-scaling", "the HalfCheetah data-scaling study: T-MCL, PETS and CaDM at 1, 4 and 8 training "
               "episodes per iteration (with --preset study-scaling --env halfcheetah)",
               tuple(Variant(m, (("run.train_episodes", e),)) for m in MUJOCO_STUDY_METHODS for e in SCALING_EPISODES)),

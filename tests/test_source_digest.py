@@ -13,8 +13,9 @@ import mlflow
 import pytest
 import torch
 
-from runs import tmcl
 from workers import provenance
+
+from runs import tmcl
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ("--env", "pendulum", "--method", "tmcl", "--preset", "smoke", "--no-progress")

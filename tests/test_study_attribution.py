@@ -10,9 +10,10 @@ from pathlib import Path
 
 import pytest
 
-from runs import cli_env
 from tmcl import metric_names as names
 from tmcl.sweeps import ATTRIBUTION_BASELINES, ATTRIBUTION_METHODS
+
+from runs import cli_env
 
 pytestmark = pytest.mark.runtime  # starts Ray, MLflow servers or tmcl runs: not in `make test-fast`
 

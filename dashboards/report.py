@@ -18,7 +18,7 @@ from tmcl import envs as tenvs
 from tmcl import metric_names as mn
 from workers.tracking import masked
 
-from . import context, figures, selection, tables
+from . import context, figures, output, selection, tables
 from .load import (
     DATA_KEYS,
     PARAMS_OF_INTEREST,
@@ -105,6 +105,7 @@ def report(
     paired_iterations: tuple[int, int] | None = None,
     csv_folder: str | Path | None = None,
     criteria_file: str | Path | None = None,
+    force: bool = False,
 ) -> Report:
     """Select the runs, write the report, and log it as artifacts ``report/`` of run ``log_to`` (a run of
     the same store, checked before anything is made), else of the sweep's parent run when given a sweep.
@@ -114,7 +115,9 @@ def report(
     selecting runs in a store, rebuild the report of an earlier one from the CSV files it wrote
     (``load.from_csv``; figures that need the store's artifacts are kept from that folder, not redrawn).
     ``criteria_file``: a study's criteria (``dashboards.criteria``), read before anything is made; their
-    verdicts go into criteria.md, criteria.csv and the top of report.html."""
+    verdicts go into criteria.md, criteria.csv and the top of report.html. ``force``: replace files of the
+    report's names in ``out_dir`` that no report of this tool wrote there (``dashboards.output``: never a
+    link)."""
     if error_summary not in ERROR_SUMMARIES:
         raise ValueError(f"error_summary={error_summary!r}: use one of {', '.join(ERROR_SUMMARIES)}")
     from tmcl.durable import make_output_dir, remove_if_empty
@@ -123,8 +126,11 @@ def report(
 
     fixed = crit.load(criteria_file) if criteria_file is not None else None  # a bad file refused first
     created = make_output_dir(out_dir, "the output directory", "pick another --out")
-    echo("[report] selecting runs")
+    out = Path(out_dir)
     try:
+        # the names every report writes looked at before the runs are read; the others once made
+        output.check(out, output.ALWAYS, output.earlier(out, force), force)
+        echo("[report] selecting runs")
         if csv_folder is not None:
             if log_to is not None:
                 raise SelectionError("--log-to-run needs the runs' store: a report rebuilt from CSV logs nowhere")
@@ -136,16 +142,16 @@ def report(
     except BaseException:
         remove_if_empty(created)  # nothing to report: no empty directory left
         raise
-    import shutil
     import tempfile
 
-    # made in a folder of its own, then copied into out_dir: what is logged to MLflow is the report's own
-    # files, never anything else that out_dir holds
+    # made in a folder of its own, then written into out_dir (never through a link, never over a file no report
+    # wrote: dashboards.output): what is logged to MLflow is the report's own files, never anything else that
+    # out_dir holds
     with tempfile.TemporaryDirectory(prefix="tmcl-report-") as tmp:
         made = build(rs, tmp, context_episodes, echo, error_summary, paired_iterations, fixed)
-        out = Path(out_dir)
-        for f in sorted(Path(tmp).iterdir()):
-            shutil.copy2(f, out / f.name)
+        known = output.earlier(out, force)
+        output.check(out, [f.name for f in Path(tmp).iterdir()], known, force)
+        output.write(Path(tmp), out, known)
         target = log_to or (rs.parent.info.run_id if rs.parent is not None else None)
         if target is not None:
             echo(f"[report] logging the report to run {target}")

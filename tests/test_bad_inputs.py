@@ -41,6 +41,13 @@ def _fifo(name: str):
     return lambda d: os.mkfifo(d / name)
 
 
+def _in_folder(name: str, setup):
+    def made(d: Path) -> None:
+        (d / name).mkdir()
+        setup(d / name)
+    return made
+
+
 def _own_files(d: Path) -> None:
     (d / "mine").mkdir()
     (d / "mine" / "config.yaml").write_text("a user's own config: not a run's\n")
@@ -184,6 +191,12 @@ CASES = [
      "cannot create the output directory a-file/x: Not a directory"),
     ("a report of a store that is not there", ["report", "--experiment", "x", "--out", "rep"], {}, None,
      "no MLflow store at"),
+    ("a report --out with a link where it writes", ["report", "--experiment", "x", "--out", "rep"], {},
+     _in_folder("rep", lambda d: (d / "report.html").symlink_to("../victim.txt")),
+     "--out rep: report.html is a symbolic link (to ../victim.txt); a report writes only its own files"),
+    ("a report --out holding a file no report wrote", ["report", "--experiment", "x", "--out", "rep"], {},
+     _in_folder("rep", _file("results.md")),
+     "--out rep: it holds results.md, which no report of this tool wrote there (none in .tmcl-report.json)"),
     ("a storage path under /proc", ["sweep", "ablate-heads", "--env", "pendulum", "--preset", "smoke",
                                     "--storage-path", "/proc/nope"], {}, None,
      "cannot create the sweep's storage path /proc/nope: No such file or directory; pick another --storage-path"),

@@ -11,7 +11,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from dashboards.errors import SelectionError
+from dashboards.errors import ReportOutputError, SelectionError
 from sweeps.errors import SweepInterrupted
 from tmcl.errors import ConfigError, DeviceError, OutputPathError
 from workers.errors import (
@@ -272,7 +272,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     rep = report.report(args.out, args.tracking_uri, args.experiment, args.sweep, run_ids,
                         log_to=args.log_to_run,
                         error_summary=args.error_summary, paired_iterations=args.paired_iterations,
-                        csv_folder=args.from_csv, criteria_file=args.criteria)
+                        csv_folder=args.from_csv, criteria_file=args.criteria, force=args.force)
     print()
     print(rep.results_markdown)
     for note in rep.notes:
@@ -371,7 +371,12 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--tracking-uri", default=None,
                     help="MLflow URI (default $MLFLOW_TRACKING_URI or sqlite:///mlflow.db)")
     rp.add_argument("--out", required=True, metavar="DIR",
-                    help="where report.html and its figures and tables go")
+                    help="where report.html and its figures and tables go (refused where it holds a link, or a "
+                         "file no report of tmcl wrote, of a name the report writes: DIR/.tmcl-report.json lists "
+                         "those it wrote)")
+    rp.add_argument("--force", action="store_true",
+                    help="replace files of the report's names in --out that no report of tmcl wrote there, or "
+                         "that were edited since (never a link)")
     rp.add_argument("--log-to-run", metavar="RUN_ID", default=None,
                     help="also log the report as artifacts report/ of this MLflow run (of the same store; a sweep's "
                          "report goes to its parent run without it)")
@@ -404,7 +409,7 @@ def build_parser() -> argparse.ArgumentParser:
 # errors that are the user's to fix: a clear message and exit code 2, no traceback (DiskFullError is an
 # OutputPathError)
 USER_ERRORS = (ConfigError, TrackingError, RunDirError, CheckpointError, SelectionError, ResourceError, DeviceError,
-               ClusterError, FaultSpecError, OutputPathError, ModelLoadError)
+               ClusterError, FaultSpecError, OutputPathError, ModelLoadError, ReportOutputError)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

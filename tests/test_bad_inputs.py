@@ -181,6 +181,20 @@ CASES = [
      "mine holds files that are not a tmcl run (config.yaml): pick an empty or new --run-dir"),
     ("a run dir in /sys", [*SMOKE, "--run-dir", "/sys/kernel"], {}, None,
      "/sys/kernel holds files that are not a tmcl run"),
+    ("a run dir inside a finished run's", [*SMOKE, "--run-dir", "run/sub"], {}, _run_dir(),
+     "--run-dir run/sub is inside the run directory"),
+    ("a run dir inside a sweep's directory", [*SMOKE, "--run-dir", "sweep/run"], {},
+     _in_folder("sweep", _file("tmcl_sweep.json", "{}")), "--run-dir sweep/run is inside the sweep directory"),
+    ("a run dir in a sweeps' storage path", [*SMOKE, "--run-dir", "tune/new/run"], {},
+     _in_folder("tune", _in_folder("sweep-1", _file("tmcl_sweep.json", "{}"))),
+     "a sweeps' storage path (its sweep sweep-1 holds tmcl_sweep.json): pick a --run-dir outside it"),
+    ("an experiment name with a newline", [*SMOKE, "--experiment", "a\nb"], {}, None,
+     "--experiment 'a\\nb': holds a control character ('\\n'): give a name of printable characters"),
+    ("an experiment name with an escape", [*SMOKE, "--experiment", "a\x1b[2Jb"], {}, None,
+     "holds a control character ('\\x1b')"),
+    ("a sweep's experiment name with a tab", ["sweep", "ablate-heads", "--env", "pendulum", "--preset", "smoke",
+                                              "--experiment", "a\tb"], {}, None,
+     "--experiment 'a\\tb': holds a control character ('\\t')"),
     ("a report --out that takes no file", ["report", "--experiment", "x", "--out", "/sys/kernel"], {}, None,
      "cannot write in the output directory /sys/kernel"),
     ("a cache that cannot be made", SMOKE, {"TMCL_CACHE_DIR": "/proc/nope/cache"}, None,
@@ -296,6 +310,13 @@ def test_there_are_at_least_40():
     assert len(CASES) >= 40 and len({c[0] for c in CASES}) == len(CASES)
 
 
+def test_a_sweep_directory_is_known_by_the_sweeps_own_state_file():
+    from sweeps.runner import STATE_FILE
+    from workers.commands import SWEEP_STATE_FILES
+
+    assert STATE_FILE in SWEEP_STATE_FILES
+
+
 def test_the_table_in_the_docs_is_this_one():
     text = (Path(__file__).parents[1] / "docs" / "developing.md").read_text()
     rows = re.findall(r"^\| (.+?) \| `(.+?)` \|", text, re.M)
@@ -307,6 +328,8 @@ def table_command(case) -> str:
     _, args, env, _, _ = case
 
     def shown(a: str) -> str:  # an argument of thousands of characters, shortened in the table
+        if any(ord(c) < 0x20 or ord(c) == 0x7F for c in a):  # control characters as the shell's $'...' writes them
+            return "$'" + a.encode("unicode_escape").decode("ascii") + "'"
         return a if len(a) <= 80 else f"{a[:30]}...({len(a)} characters)"
 
     return " ".join([*(f"{k}={v}" for k, v in env.items()), "tmcl", *(shown(a) if a else "''" for a in args)])

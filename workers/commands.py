@@ -58,6 +58,7 @@ def train(
     check_not_deleted(uri, experiment=experiment)
     if run_dir is not None:
         run_dir = Path(run_dir)
+        check_not_nested(run_dir)
         check_new_run_dir(run_dir)
         # every output directory exists before anything starts (a run dir that cannot be made is one line)
         created = make_output_dir(run_dir, "the run directory", "pick another --run-dir")
@@ -80,6 +81,56 @@ def train(
                             register_model=register_model, wait_s=wait_s)
     finally:
         owner.release()
+
+
+# the state file of a sweep's directory (sweeps.runner.STATE_FILE, which this layer cannot import; a test keeps
+# the two alike) and Tune's own
+SWEEP_STATE_FILES = ("tmcl_sweep.json", "tuner.pkl")
+
+
+def _holds_run(d: Path) -> bool:
+    try:
+        return (d / "run.json").is_file() or (ckpt.checkpoint_dir(d) / ckpt.LATEST).is_file()
+    except OSError:
+        return False
+
+
+def _sweep_dir(d: Path) -> str | None:
+    """The sweep state file ``d`` holds, if any."""
+    for name in SWEEP_STATE_FILES:
+        try:
+            if (d / name).is_file():
+                return name
+        except OSError:
+            pass
+    return None
+
+
+def check_not_nested(run_dir: Path) -> None:
+    """A new run's directory may not be inside another run's directory, a sweep's directory, or a sweeps'
+    storage path (a folder whose subfolders are sweep directories): RunDirError, one line, before anything
+    is made. Its parents as given and as resolved (through links) are both looked at."""
+    import os
+
+    parents = dict.fromkeys([*Path(os.path.abspath(run_dir)).parents, *run_dir.resolve().parents])
+    for p in parents:
+        if _holds_run(p):
+            raise RunDirError(f"--run-dir {run_dir} is inside the run directory {p} (it holds run.json): a run's "
+                              "folder is its own; pick a --run-dir outside it")
+        found = _sweep_dir(p)
+        if found is not None:
+            raise RunDirError(f"--run-dir {run_dir} is inside the sweep directory {p} (it holds {found}): pick a "
+                              "--run-dir outside it")
+    for p in parents:
+        try:
+            children = [c for c in os.scandir(p) if c.is_dir(follow_symlinks=False)]
+        except OSError:
+            continue
+        for c in children:
+            found = _sweep_dir(Path(c.path))
+            if found is not None:
+                raise RunDirError(f"--run-dir {run_dir} is inside {p}, a sweeps' storage path (its sweep {c.name} "
+                                  f"holds {found}): pick a --run-dir outside it")
 
 
 def check_new_run_dir(run_dir: Path) -> None:

@@ -246,10 +246,16 @@ def basic_auth(uri: str) -> str | None:
 
 def check_names(experiment: str | None, registered_model: str | None = None) -> None:
     """An experiment or registered-model name MLflow would refuse, refused now (with MLflow's own rules)
-    rather than when the run starts or, for the model, after its last iteration."""
+    rather than when the run starts or, for the model, after its last iteration; and one holding a control
+    character (a newline, a tab, \\x00-\\x1f, \\x7f), which MLflow takes."""
     from mlflow.exceptions import MlflowException
     from mlflow.utils.validation import _validate_experiment_name, _validate_model_name
 
+    for flag, name in (("--experiment", experiment), ("--register-model", registered_model)):
+        bad = [c for c in name or "" if ord(c) < 0x20 or ord(c) == 0x7F]
+        if bad:
+            raise TrackingError(f"{flag} {name!r}: holds a control character ({bad[0]!r}): give a name of printable "
+                                "characters")
     try:
         if experiment is not None:
             _validate_experiment_name(experiment)

@@ -513,10 +513,10 @@ def _resume_owned(path: str, meta: dict[str, Any], max_failures: int, tracking_u
         try:
             check_state_unchanged(path, meta)
             tuner = tune.Tuner.restore(path, trainable=_trainable(trials, tracking, group), resume_errored=True)
-        except KeyboardInterrupt:  # Ctrl-C before Tune runs: no trial started again
+        except KeyboardInterrupt as e:  # Ctrl-C (SIGTERM, SIGHUP: ray_session.Terminated) before Tune runs
             import signal
 
-            _end_interrupted(tracker, meta, path, signal.SIGINT)
+            _end_interrupted(tracker, meta, path, getattr(e, "signum", signal.SIGINT))
         return _finish(tuner, path, meta, tracker, trials)
 
 
@@ -580,8 +580,10 @@ def _finish(tuner, path: str, meta: dict[str, Any], tracker: Tracker, trials: li
         complete = [r for r in ended if r.error is not None or (r.metrics or {}).get("iteration") == plan[
             trial_key(r.config["env"], r.config["variant"], r.config["seed"])]["cfg"]["run"]["iterations"] - 1]
         interrupted = bool(received) or len(complete) < len(trials)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as e:
         results, interrupted = None, True
+        if hasattr(e, "signum") and not received:  # a SIGTERM or SIGHUP (ray_session.Terminated) outside fit
+            received.append(e.signum)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from dashboards.errors import ReportOutputError, SelectionError
 from sweeps.errors import SweepInterrupted
-from tmcl.errors import ConfigError, DeviceError, OutputPathError
+from tmcl.errors import ConfigError, DeviceError, OutputPathError, StateFileError
 from workers.errors import (
     CheckpointError,
     ClusterError,
@@ -409,15 +409,19 @@ def build_parser() -> argparse.ArgumentParser:
 # errors that are the user's to fix: a clear message and exit code 2, no traceback (DiskFullError is an
 # OutputPathError)
 USER_ERRORS = (ConfigError, TrackingError, RunDirError, CheckpointError, SelectionError, ResourceError, DeviceError,
-               ClusterError, FaultSpecError, OutputPathError, ModelLoadError, ReportOutputError)
+               ClusterError, FaultSpecError, OutputPathError, ModelLoadError, ReportOutputError,
+               StateFileError)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     import os
 
+    from workers import ray_session
+
     args = build_parser().parse_args(argv)
     if not getattr(args, "verbose", False):
         os.environ.setdefault("TMCL_QUIET", "1")  # workers.tracking.quiet: Ray's and MLflow's INFO lines
+    ray_session.end_on_signals()  # SIGTERM and SIGHUP end any command as Ctrl-C does, from here on
     try:
         code = args.func(args)
         sys.stdout.flush()  # here, not at exit: a reader that left is handled below
@@ -426,12 +430,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         # Python's own recipe: what is still buffered goes to /dev/null so the exit's flush cannot fail too
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 128 + 13  # as if killed by SIGPIPE, as the shell's own tools end
-    except KeyboardInterrupt:  # Ctrl-C: the run is already marked KILLED (workers.commands), and resumable
+    except KeyboardInterrupt as e:  # Ctrl-C, SIGTERM, SIGHUP: the run is already marked KILLED, and resumable
+        import signal
+
+        signum = getattr(e, "signum", signal.SIGINT)  # ray_session.Terminated for SIGTERM and SIGHUP
+        ray_session.stop_started_processes()  # nothing this command started outlives it
         hint = {"train": " (continue it with `tmcl resume RUN_DIR`)", "resume": " (run the same resume again)",
                 "sweep": " (continue it with `tmcl sweep --resume SWEEP_DIR`)"}.get(args.command, "")
-        print(f"tmcl {args.command}: interrupted{hint}", file=sys.stderr)
-        return 130
+        how = "" if signum == signal.SIGINT else f" by {signal.Signals(signum).name}"
+        print(f"tmcl {args.command}: interrupted{how}{hint}", file=sys.stderr)
+        return 128 + signum
     except SweepInterrupted as e:  # the sweep's state saved, its runs ended KILLED
+        ray_session.stop_started_processes()
         print(f"tmcl {args.command}: {e}", file=sys.stderr)
         return 128 + e.signum
     except USER_ERRORS as e:

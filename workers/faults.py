@@ -35,6 +35,7 @@ _config: dict = {}  # the flat config of the experiment this process drives (set
 POINTS = {
     "before_mlflow_run": "driver (train): run.json is written, its MLflow run not yet created (iteration 0)",
     "after_mlflow_run": "driver (train): the MLflow run exists, run.json does not yet name it (iteration 0)",
+    "before_ray": "driver (train, resume, sweep): the command's checks are done, Ray not started (iteration 0)",
     "after_collect": "driver: the iteration's training episodes are in the learner's store, not fitted",
     "after_fit": "driver: the model is fitted, nothing evaluated or saved",
     "mid_checkpoint": "driver: the checkpoint's temp file is written and synced, not renamed",

@@ -22,6 +22,54 @@ MLFLOW_CLIENT_WAIT = ("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "MLFLOW_HTTP_REQUEST_BA
 END_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, raised wherever the command is, as Ctrl-C raises KeyboardInterrupt: every clean-up
+    that ends a run KILLED on Ctrl-C (and stops what it started) does the same for these."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def end_on_signals() -> None:
+    """SIGTERM and SIGHUP end the command as Ctrl-C does (``Terminated``), from its first line on (the CLI
+    calls it first; ``init_ray`` again after Ray's start, which installs a SIGTERM handler of its own)."""
+    if threading_is_main():
+        for sig in END_SIGNALS:
+            signal.signal(sig, _terminate)
+
+
+def stop_started_processes(timeout: float = 2.0) -> None:
+    """After an interruption: Ray shut down where it is up, then every process below this one still alive
+    (what a local cluster interrupted during its own start leaves: its GCS, raylet, workers) terminated, and
+    killed if it is still there after ``timeout`` / 2. Further SIGTERMs and SIGHUPs are ignored meanwhile."""
+    import psutil
+
+    if threading_is_main():
+        for sig in END_SIGNALS:
+            signal.signal(sig, signal.SIG_IGN)
+    try:
+        import ray
+
+        if ray.is_initialized():
+            ray.shutdown()
+    except Exception:  # noqa: BLE001 - a Ray that cannot shut down cleanly is stopped below all the same
+        pass
+    children = psutil.Process().children(recursive=True)
+    for child in children:
+        try:
+            child.terminate()
+        except psutil.Error:
+            pass
+    _, alive = psutil.wait_procs(children, timeout=timeout / 2)
+    for child in alive:
+        try:
+            child.kill()
+        except psutil.Error:
+            pass
+    psutil.wait_procs(alive, timeout=timeout / 2)
+
+
 def init_ray(num_cpus: int | None = None) -> None:
     """Join the cluster at ``RAY_ADDRESS`` if it is set (refused with ClusterError when nothing answers
     there), else start a new local cluster of this process's own (``address="local"``: never a leftover
@@ -31,21 +79,24 @@ def init_ray(num_cpus: int | None = None) -> None:
 
     if ray.is_initialized():
         return
-    if threading_is_main():
-        for sig in END_SIGNALS:
-            signal.signal(sig, _terminate)
+    end_on_signals()
+    faults.hit("before_ray", 0)
     address = os.environ.get("RAY_ADDRESS")
     passed = job_env_vars()
     job = {"runtime_env": {"env_vars": passed}} if passed else {}
     if address:
         check_ray_address(address)
-        ray.init(log_to_driver=True, logging_level=_ray_log_level(), **job)
-    else:
-        ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, log_to_driver=True,
-                 logging_level=_ray_log_level(), **job)
-    if threading_is_main():  # Ray installs its own SIGTERM handler on init
-        for sig in END_SIGNALS:
-            signal.signal(sig, _terminate)
+    try:
+        if address:
+            ray.init(log_to_driver=True, logging_level=_ray_log_level(), **job)
+        else:
+            ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, log_to_driver=True,
+                     logging_level=_ray_log_level(), **job)
+    except SystemExit as e:  # Ray's own SIGTERM handler, set for the length of its start, exits with 15
+        if e.code == signal.SIGTERM:
+            raise Terminated(signal.SIGTERM) from None
+        raise
+    end_on_signals()  # Ray installs its own SIGTERM handler on init
 
 
 def job_env_vars(environ: Mapping[str, str] | None = None) -> dict[str, str]:
@@ -117,4 +168,4 @@ def threading_is_main() -> bool:
 
 
 def _terminate(signum, frame) -> None:
-    raise SystemExit(128 + signum)
+    raise Terminated(signum)

@@ -106,9 +106,17 @@ def test_the_compose_tracking_servers_authentication_works_with_the_platform(tmp
     monkeypatch.setenv("MLFLOW_FLASK_SERVER_SECRET_KEY", "a-test-key")
     with mlflow_server(tmp_path / "srv.db", "--app-name", "basic-auth",
                        "--artifacts-destination", str(tmp_path / "artifacts")) as url:
-        with pytest.raises(TrackingError, match=r"needs credentials \(401\)"):
+        with pytest.raises(TrackingError, match=r"needs credentials \(401\): give the user in the URI") as e:
             check_reachable(url)
+        assert "refused the credentials" not in str(e.value)
+        # a wrong password, from MLflow's variables and in the URI: another line, naming the user, never the password
         monkeypatch.setenv("MLFLOW_TRACKING_USERNAME", "admin")
+        monkeypatch.setenv("MLFLOW_TRACKING_PASSWORD", "a-wrong-pw")
+        for given in (url, url.replace("http://", "http://admin:a-wrong-pw@")):
+            with pytest.raises(TrackingError, match=r"refused the credentials given for user 'admin' \(401\): "
+                                                    "check the password") as e:
+                check_reachable(given)
+            assert "needs credentials" not in str(e.value) and "a-wrong-pw" not in str(e.value)
         monkeypatch.setenv("MLFLOW_TRACKING_PASSWORD", "an-admin-s3cret")
         check_reachable(url)
         tracker = Tracker(url, "authenticated")

@@ -146,3 +146,63 @@ def test_default_names_give_two_directories_to_two_runs_of_one_second(tmp_path):
     a, _ = make_unique_dir(tmp_path / "runs" / "tmcl-pendulum-s0-20261223-101010")
     b, _ = make_unique_dir(tmp_path / "runs" / "tmcl-pendulum-s0-20261223-101010")
     assert a != b and a.is_dir() and b.is_dir() and b.name == "tmcl-pendulum-s0-20261223-101010-2"
+
+
+class _Plain:
+    """A class of the test's own: a file holding an object of it is not one tmcl wrote."""
+
+
+class _Payload:
+    """Unpickled, it creates the file ``marker``: a pickle with code."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        from pathlib import Path
+
+        return (Path.touch, (self.marker,))
+
+
+def _bad_files(tmp_path):
+    """(what it asks the unpickler for, path) of files a load must refuse: pickled payloads (an object of a
+    class of this test, one whose unpickling runs code, a numpy scalar) and a truncated checkpoint (None)."""
+    import numpy as np
+
+    from workers import checkpoint as ckpt
+
+    marker = tmp_path / "pwned"
+    plain, payload = tmp_path / "plain.pt", tmp_path / "payload.pt"
+    scalar, truncated = tmp_path / "scalar.pt", tmp_path / "truncated.pt"
+    torch.save({"format": ckpt.FORMAT, "x": _Plain()}, plain)
+    torch.save({"format": ckpt.FORMAT, "x": _Payload(marker)}, payload)
+    torch.save({"format": ckpt.FORMAT, "x": np.float64(1.5)}, scalar)
+    ckpt.save(truncated, {"x": torch.arange(1000)})
+    truncated.write_bytes(truncated.read_bytes()[:300])
+    return marker, [("test_durable._Plain", plain), ("getattr", payload), ("numpy", scalar), (None, truncated)]
+
+
+def test_a_refused_checkpoint_or_model_file_is_one_line_without_torchs_advice(tmp_path):
+    from tmcl.errors import StateFileError
+    from tmcl.experiment import load_model
+    from workers import checkpoint as ckpt
+    from workers import model_flavor
+
+    marker, files = _bad_files(tmp_path)
+    for asked, path in files:
+        for load, error, what in ((ckpt.load, ckpt.CheckpointError, "checkpoint"),
+                                  (load_model, StateFileError, "model file"),
+                                  (model_flavor.load_state, model_flavor.ModelLoadError, "model file")):
+            with pytest.raises(error) as e:
+                load(path)
+            msg = str(e.value)
+            assert len(msg.splitlines()) == 1 and "weights_only" not in msg and "trust" not in msg, msg
+            assert str(path) in msg and f"not a {what} this version of tmcl wrote" in msg, msg
+            if asked is None:
+                assert msg.startswith(f"{path} is corrupt or not a {what}"), msg
+            else:
+                assert msg.startswith(f"refused {path}: not a {what}"), msg
+                assert f"it asks for the Python object {asked}" in msg and "it was not loaded" in msg, msg
+            assert msg.endswith(("`tmcl train`", "train the run again", "log the model again from its run")), msg
+    assert not marker.exists()
+

@@ -4,7 +4,6 @@ run directory's ``model/model.pt`` (``tmcl.experiment.load_model``). Real MLflow
 
 from __future__ import annotations
 
-import pickle
 from pathlib import Path
 
 import mlflow
@@ -12,6 +11,7 @@ import pytest
 import torch
 
 from tmcl import config
+from tmcl.errors import StateFileError
 from tmcl.experiment import load_model, make_model
 from workers import model_flavor
 from workers.tracking import Tracker
@@ -76,7 +76,7 @@ def test_a_planted_pickle_in_the_artifact_store_is_refused_before_it_runs(logged
     assert weights.is_file()
     marker = tmp_path / "pwned"
     _plant(weights, marker)
-    with pytest.raises(model_flavor.ModelLoadError, match="refused .*model.pt: it is not a plain weights file"):
+    with pytest.raises(model_flavor.ModelLoadError, match="refused .*model.pt: not a model file this version of tmcl wrote"):
         model_flavor.load_model(f"runs:/{run_id}/model")
     assert not marker.exists()
 
@@ -97,9 +97,9 @@ def test_a_planted_pickle_as_the_run_directorys_model_file_is_refused(tmp_path):
     assert load_model(path) is not None
     marker = tmp_path / "pwned"
     _plant(path, marker)
-    with pytest.raises(pickle.UnpicklingError):
+    with pytest.raises(StateFileError, match="refused .*model.pt: not a model file this version of tmcl wrote"):
         load_model(path)
-    with pytest.raises(model_flavor.ModelLoadError, match="not a plain weights file"):
+    with pytest.raises(model_flavor.ModelLoadError, match="not a model file this version of tmcl wrote"):
         model_flavor.load_state(path)
     assert not marker.exists()
 
@@ -109,5 +109,5 @@ def test_a_truncated_model_file_is_one_clear_error(tmp_path):
     make_model(config.resolve("pendulum", "tmcl", "smoke")).save(path)
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])
-    with pytest.raises(model_flavor.ModelLoadError, match="cannot read"):
+    with pytest.raises(model_flavor.ModelLoadError, match="is corrupt or not a model file"):
         model_flavor.load_state(path)

@@ -11,14 +11,13 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from tmcl.durable import (  # noqa: F401
     atomic_copy,
     atomic_save,
     atomic_write,
     atomic_write_text,
     check_format,
+    load_weights,
     remove_stale_temps,
 )
 from workers.errors import CheckpointError
@@ -51,8 +50,6 @@ def load(path: Path) -> dict[str, Any]:
             f"no checkpoint at {path}: the run has not completed an iteration yet (start it again with "
             "`tmcl train ...`), or this is not a run directory"
         )
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # torch raises many kinds on a truncated or foreign file
-        raise CheckpointError(f"checkpoint {path} is corrupt or not a checkpoint ({type(e).__name__}: {e})") from None
+    state = load_weights(path, "checkpoint", "restore it from a copy, or start the run again with `tmcl train`",
+                         CheckpointError)
     return check_format(state, FORMAT, f"tmcl checkpoint at {path}", CheckpointError)

@@ -18,11 +18,11 @@ it rather than load something else.
 from __future__ import annotations
 
 import os
-import pickle
 from pathlib import Path
 
 import torch
 
+from tmcl.durable import load_weights
 from workers.errors import ModelLoadError
 
 FLAVOR_NAME = "tmcl"
@@ -57,15 +57,8 @@ def load_state(path: str | os.PathLike):
     weights file (names the global it asked for) or not a model's state."""
     from tmcl.experiment import model_from_state
 
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as e:
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise ModelLoadError(f"refused {path}: it is not a plain weights file, loading it would run code "
-                             f"({first[:200]}); it was not written by this platform, so its artifact store or "
-                             "registry has been written by someone else") from None
-    except (RuntimeError, EOFError, OSError, ValueError) as e:
-        raise ModelLoadError(f"cannot read {path}: {type(e).__name__}: {str(e).splitlines()[0][:200]}") from None
+    state = load_weights(path, "model file", "its artifact store or registry was written by someone else than "
+                         "tmcl: log the model again from its run", ModelLoadError)
     try:
         return model_from_state(state)
     except (ValueError, KeyError, TypeError, RuntimeError) as e:

@@ -403,6 +403,22 @@ class _SameHostRedirects(urllib.request.HTTPRedirectHandler):
         return new
 
 
+def unauthorized(uri: str) -> str:
+    """What a 401 from the server at ``uri`` means: the credentials given (the URI's user info, else
+    MLFLOW_TRACKING_USERNAME / MLFLOW_TRACKING_PASSWORD) refused, or none given; one line with the fix."""
+    shown = masked(uri)
+    if basic_auth(uri) is None:
+        return (f"the MLflow server at {shown} needs credentials (401): give the user in the URI "
+                f"(http://USER@host:port) and the password in {PASSWORD_FILE_ENV} (a file) or {ANY_PASSWORD_ENV}, "
+                "or set MLFLOW_TRACKING_USERNAME and MLFLOW_TRACKING_PASSWORD")
+    parts = urllib.parse.urlsplit(uri)
+    user = urllib.parse.unquote(parts.username) if parts.username is not None else \
+        os.environ.get("MLFLOW_TRACKING_USERNAME")
+    return (f"the MLflow server at {shown} refused the credentials given for user {user or ''!r} (401): check the "
+            f"password ({PASSWORD_FILE_ENV}, {ANY_PASSWORD_ENV}, MLFLOW_TRACKING_PASSWORD or the URI's) and the "
+            "user name")
+
+
 def check_reachable(uri: str, timeout: float = 5.0) -> None:
     """Fail fast, before any compute, when the store cannot be reached or written: an HTTP(S) server that does
     not answer an API call, a database server that accepts no connection within ``timeout``, an SQLite or
@@ -434,8 +450,7 @@ def check_reachable(uri: str, timeout: float = 5.0) -> None:
                     "TMCL_MLFLOW_ALLOWED_HOSTS in docker/.env and restart the server)"
                 ) from None
             if e.code == 401:
-                raise TrackingError(f"the MLflow server at {shown} needs credentials (401): set "
-                                    "MLFLOW_TRACKING_USERNAME and MLFLOW_TRACKING_PASSWORD") from None
+                raise TrackingError(unauthorized(uri)) from None
             raise TrackingError(f"the MLflow server at {shown} answered {e.code}: {body}") from None
         except (urllib.error.URLError, OSError, ValueError) as e:
             reason = getattr(e, "reason", e)

@@ -17,7 +17,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
 
-from tmcl.errors import DiskFullError, InUseError, OutputPathError
+from tmcl.errors import DiskFullError, InUseError, OutputPathError, StateFileError
 
 TEMP_SUFFIX = ".tmp"
 LOCK_FILE = ".tmcl.lock"  # in a run's or a sweep's directory: its owner's advisory lock and PID
@@ -30,6 +30,30 @@ def check_format(state: Any, expected: str, what: str, error: type[Exception] = 
         return state
     found = state.get("format") if isinstance(state, dict) else type(state).__name__
     raise error(f"not a {what} (format {found!r}, expected {expected!r})")
+
+
+def load_weights(path: str | os.PathLike, what: str, fix: str, error: type[Exception] = StateFileError) -> Any:
+    """``torch.load(path, weights_only=True)``: tensors and plain data, never unpickled objects. Anything
+    else is one line of ``error``: the file, that it is not a ``what`` this version of tmcl wrote, and
+    ``fix``; never torch's own text, which advises loading an untrusted file with ``weights_only=False``."""
+    import pickle
+    import re
+
+    import torch
+
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        asked = re.search(r"GLOBAL ([\w.]+)", str(e))
+        holds = f"it asks for the Python object {asked.group(1)}" if asked else "it holds Python objects"
+        raise error(f"refused {path}: not a {what} this version of tmcl wrote ({holds}, which only unpickling, "
+                    f"that is running its code, would rebuild; it was not loaded): {fix}") from None
+    except FileNotFoundError:
+        raise error(f"no {what} at {path}: {fix}") from None
+    except Exception as e:  # noqa: BLE001 - torch raises many kinds on a truncated or foreign file
+        first = (str(e).strip().splitlines() or [""])[0][:160]
+        reason = type(e).__name__ + (f": {first}" if first and "weights_only" not in first else "")
+        raise error(f"{path} is corrupt or not a {what} this version of tmcl wrote ({reason}): {fix}") from None
 
 
 def atomic_write(

@@ -21,3 +21,8 @@ class DiskFullError(OutputPathError):
 
 class InUseError(OutputPathError):
     """A run or sweep directory whose owner (another process) is still running."""
+
+
+class StateFileError(ValueError):
+    """A saved file (a model, a checkpoint) that is not one this version wrote, or cannot be read; one line
+    naming the file and what to do."""

@@ -47,9 +47,17 @@ def model_from_state(state: dict):
 
 
 def load_model(path):
-    """A model file written by any family's ``save`` (``model/model.pt`` of a run)."""
-    state = torch.load(path, map_location="cpu", weights_only=True)
-    return model_from_state(state)
+    """A model file written by any family's ``save`` (``model/model.pt`` of a run); StateFileError, one
+    line, for a file that is not one (never unpickled)."""
+    from tmcl.durable import load_weights
+    from tmcl.errors import StateFileError
+
+    state = load_weights(path, "model file", "restore the run's model from a copy, or train the run again")
+    try:
+        return model_from_state(state)
+    except (ValueError, KeyError, TypeError, RuntimeError) as e:
+        raise StateFileError(f"{path} is not a model file this version of tmcl wrote ({e}): restore the run's "
+                             "model from a copy, or train the run again") from None
 
 
 def stratified(values, n: int) -> list[float]:

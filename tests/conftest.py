@@ -23,6 +23,9 @@ def pytest_configure(config):
     # the reference returns' cache (workers/references.py) of this session's runs, and of the `tmcl`
     # processes and Ray workers they start, in a folder of its own rather than the user's ~/.cache
     os.environ.setdefault("TMCL_CACHE_DIR", tempfile.mkdtemp(prefix="tmcl-test-cache-"))
+    # no test asks an EC2 instance metadata service off this machine (boto3 and workers.tracking.aws_region
+    # both honour this); the test of the region from the metadata serves its own on 127.0.0.1
+    os.environ.setdefault("AWS_EC2_METADATA_DISABLED", "true")
 
 
 RUNTIME_COMMANDS = ("train", "sweep", "resume")

@@ -135,6 +135,83 @@ def test_a_jobs_tracking_password_comes_from_ssm_by_name(aws, monkeypatch):
         resolve_uri("http://tmcl-job@10.0.1.5:5000")
 
 
+class _Metadata:
+    """An IMDSv2 instance metadata service of one node in ``region`` on 127.0.0.1: a token for a PUT, the
+    region for a GET that carries it (what an EC2 node's processes read; a request without the token: 401)."""
+
+    def __init__(self, region: str):
+        import http.server
+        import threading
+
+        outer = self
+
+        class Handler(http.server.BaseHTTPRequestHandler):
+            def do_PUT(self):
+                ok = self.path == "/latest/api/token" and self.headers.get("X-aws-ec2-metadata-token-ttl-seconds")
+                self._send(200 if ok else 400, "t0ken" if ok else "")
+
+            def do_GET(self):
+                if self.headers.get("X-aws-ec2-metadata-token") != "t0ken":
+                    return self._send(401, "")
+                found = self.path == "/latest/meta-data/placement/region"
+                self._send(200 if found else 404, region if found else "")
+
+            def _send(self, code, body):
+                outer.requests.append((self.command, self.path))
+                self.send_response(code)
+                self.send_header("Content-Length", str(len(body)))
+                self.end_headers()
+                self.wfile.write(body.encode())
+
+            def log_message(self, *args):
+                pass
+
+        self.requests: list[tuple[str, str]] = []
+        self.server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.url = f"http://127.0.0.1:{self.server.server_address[1]}"
+        threading.Thread(target=self.server.serve_forever, daemon=True).start()
+
+    def close(self):
+        self.server.shutdown()
+
+
+def test_a_jobs_ssm_password_is_read_in_the_nodes_region_when_the_job_names_none(aws, monkeypatch):
+    """A job's processes on a cluster node get no AWS_DEFAULT_REGION from the cluster: the region comes from
+    the node's instance metadata (IMDSv2), and without either the refusal is one line naming the fix."""
+    import boto3
+
+    from workers.tracking import TrackingError, resolve_uri
+
+    boto3.client("ssm", region_name=REGION).put_parameter(Name="/tmcl/mlflow/job-password", Type="SecureString",
+                                                          Value="fr0m-ssm")
+    for name in ("AWS_DEFAULT_REGION", "AWS_REGION", "TMCL_TRACKING_PASSWORD_FILE"):
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setenv("TMCL_TRACKING_PASSWORD_SSM", "/tmcl/mlflow/job-password")
+    with pytest.raises(TrackingError, match=re.escape("no AWS region to read it in: set AWS_DEFAULT_REGION")):
+        resolve_uri("http://tmcl-job@10.0.1.5:5000")  # metadata off (the suite's setting): no region anywhere
+    metadata = _Metadata(REGION)
+    try:
+        monkeypatch.delenv("AWS_EC2_METADATA_DISABLED", raising=False)
+        monkeypatch.setenv("AWS_EC2_METADATA_SERVICE_ENDPOINT", metadata.url)
+        assert resolve_uri("http://tmcl-job@10.0.1.5:5000") == "http://tmcl-job:fr0m-ssm@10.0.1.5:5000"
+        assert ("GET", "/latest/meta-data/placement/region") in metadata.requests
+    finally:
+        metadata.close()
+
+
+def test_the_jobs_runtime_env_carries_the_clusters_region():
+    from workers import runtime_env
+
+    out = subprocess.run([sys.executable, "-m", "workers.runtime_env", "--tracking-password-ssm", "/tmcl/x"],
+                         capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    env = json.loads(out.stdout)["env_vars"]
+    assert env["AWS_DEFAULT_REGION"] == env["AWS_REGION"] == runtime_env.cluster_region() == "us-west-2"
+    out = subprocess.run([sys.executable, "-m", "workers.runtime_env", "--region", "eu-central-1"],
+                         capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert json.loads(out.stdout)["env_vars"]["AWS_DEFAULT_REGION"] == "eu-central-1"
+
+
 @pytest.mark.runtime
 @pytest.mark.slow  # a smoke run against a tracking server whose artifacts are on S3: ~1 minute
 def test_the_tracking_server_keeps_artifacts_on_s3(aws, tmp_path):

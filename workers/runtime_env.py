@@ -87,6 +87,27 @@ def _git(root: Path, *args: str) -> str | None:
 CREDENTIALS = ("MLFLOW_TRACKING_USERNAME", "MLFLOW_TRACKING_PASSWORD")  # never in a job's runtime env
 
 
+def with_region(env: dict, region: str | None) -> dict:
+    """``env`` with the job's AWS region (``AWS_DEFAULT_REGION``, and ``AWS_REGION`` which newer SDKs read
+    first): every boto3 client of the job's processes is made in it. Without one, a process on an EC2 node
+    reads its node's own (``workers.tracking.aws_region``)."""
+    if region:
+        env["env_vars"]["AWS_DEFAULT_REGION"] = env["env_vars"]["AWS_REGION"] = region
+    return env
+
+
+def cluster_region(path: Path = ROOT / "docker" / "cluster.yaml") -> str | None:
+    """The region of the cluster file (``provider.region``, written once there), or None."""
+    import yaml
+
+    try:
+        cfg = yaml.safe_load(path.read_text()) or {}
+    except (OSError, yaml.YAMLError):
+        return None
+    region = (cfg.get("provider") or {}).get("region")
+    return str(region) if region else None
+
+
 def with_password_reference(env: dict, ssm: str | None = None, file: str | None = None) -> dict:
     """``env`` with where the job's processes find the tracking password: an SSM Parameter Store name, read
     on each node with its instance role (``TMCL_TRACKING_PASSWORD_SSM``), or a file on the nodes
@@ -130,6 +151,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--tracking-password-ssm", metavar="PARAMETER",
                    help="the SSM parameter the job's processes read the tracking password from (a cloud cluster: "
                         "setup.py made /tmcl/mlflow/job-password)")
+    p.add_argument("--region", metavar="REGION", default=None,
+                   help="the job's AWS region (AWS_DEFAULT_REGION in its runtime env; default: provider.region of "
+                        "docker/cluster.yaml)")
     p.add_argument("--tracking-password-file", metavar="PATH",
                    help="a file on every node holding the tracking password (mode 600)")
     p.add_argument("--gpu-check", metavar="OUT",
@@ -143,6 +167,7 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 2
     env = with_password_reference(runtime_env(), args.tracking_password_ssm, args.tracking_password_file)
+    env = with_region(env, args.region or cluster_region())
     if args.gpu_check:
         gpu_check(env, args.gpu_check)
     if "TMCL_GIT_COMMIT" not in env["env_vars"]:

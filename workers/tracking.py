@@ -173,17 +173,54 @@ def password_from_file() -> str | None:
     return password
 
 
+# AWS's own variables for the instance metadata service (boto3 reads the same): where it is, and off
+IMDS_ENDPOINT_ENV, IMDS_DISABLED_ENV = "AWS_EC2_METADATA_SERVICE_ENDPOINT", "AWS_EC2_METADATA_DISABLED"
+IMDS_ENDPOINT = "http://169.254.169.254"
+
+
+def aws_region() -> str | None:
+    """The AWS region this process works in: ``AWS_REGION`` or ``AWS_DEFAULT_REGION``, else the EC2 node's own
+    from its instance metadata (IMDSv2, which the cluster's nodes require: boto3 does not read the region
+    from there), else None (not on EC2, or ``AWS_EC2_METADATA_DISABLED=true``)."""
+    for name in ("AWS_REGION", "AWS_DEFAULT_REGION"):
+        if os.environ.get(name):
+            return os.environ[name]
+    if os.environ.get(IMDS_DISABLED_ENV, "").lower() == "true":
+        return None
+    import urllib.request
+
+    base = os.environ.get(IMDS_ENDPOINT_ENV, IMDS_ENDPOINT).rstrip("/")
+    try:
+        token_request = urllib.request.Request(f"{base}/latest/api/token", method="PUT",
+                                               headers={"X-aws-ec2-metadata-token-ttl-seconds": "60"})
+        with urllib.request.urlopen(token_request, timeout=1) as r:
+            token = r.read().decode()
+        region_request = urllib.request.Request(f"{base}/latest/meta-data/placement/region",
+                                                headers={"X-aws-ec2-metadata-token": token})
+        with urllib.request.urlopen(region_request, timeout=1) as r:
+            region = r.read().decode().strip()
+    except (OSError, ValueError):
+        return None
+    return region or None
+
+
 def password_from_ssm() -> str | None:
     """The tracking password in the SSM Parameter Store parameter ``TMCL_TRACKING_PASSWORD_SSM`` names (a
-    SecureString, read with this machine's role: a cluster node's instance profile), or None where it is
-    unset. The job's runtime environment then carries the parameter's name, never the password."""
+    SecureString, read with this machine's role: a cluster node's instance profile, in ``aws_region()``), or
+    None where it is unset. The job's runtime environment then carries the parameter's name, never the password."""
     name = os.environ.get(PASSWORD_SSM_ENV)
     if not name:
         return None
+    region = aws_region()
+    if region is None:
+        raise TrackingError(f"{PASSWORD_SSM_ENV}={name}: no AWS region to read it in: set AWS_DEFAULT_REGION (a "
+                            "job's: `python -m workers.runtime_env --region REGION`), or run on an EC2 node, whose "
+                            "instance metadata names its region")
     try:
         import boto3
 
-        return boto3.client("ssm").get_parameter(Name=name, WithDecryption=True)["Parameter"]["Value"]
+        ssm = boto3.client("ssm", region_name=region)
+        return ssm.get_parameter(Name=name, WithDecryption=True)["Parameter"]["Value"]
     except Exception as e:  # noqa: BLE001 - no boto3, no role, no region, no such parameter: one line
         raise TrackingError(f"{PASSWORD_SSM_ENV}={name}: cannot read it ({type(e).__name__}: "
                             f"{str(e).splitlines()[0][:200] if str(e) else ''}); the node's role needs "

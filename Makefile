@@ -35,8 +35,6 @@ run: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest
 
-# the edit loop: the default suite without the files whose tests start `tmcl` runs, sweeps or clusters
-# (the unit tests: config, refusals, models, training, planning, envs, baselines; under 3 minutes on 2 cores)
 # the edit loop: the default suite without the tests marked runtime (those that start Ray, an MLflow server
 # or a tmcl run; tests/conftest.py fails an unmarked one that does)
 test-fast: $(STAMP)
@@ -159,7 +157,7 @@ gpu-check: $(STAMP)
 	PY=$(PY) bash bench/gpu_check.sh
 
 lint: $(STAMP)
-	$(VENV)/bin/ruff check platform workers sweeps dashboards tests bench
+	$(VENV)/bin/ruff check platform workers sweeps dashboards tests bench tmcl_cli
 	$(VENV)/bin/lint-imports --no-cache
 
 # the environment and caches; tracked runs (mlflow.db, mlruns/) and results stay

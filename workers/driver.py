@@ -10,6 +10,7 @@ against, computed once), ``metrics`` (the arithmetic behind the logged numbers).
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -35,6 +36,8 @@ from .tracking import Tracker
 
 # the times that include logging itself: logged after the rest of an iteration
 LATE_TIMES = (names.LOG_S, names.ITERATION_S)
+# the rollout workers' version of the final model's weights (the video's), which no iteration's (it + 1) can be
+FINAL_WEIGHTS = -2
 
 
 class PhaseClock:
@@ -42,7 +45,7 @@ class PhaseClock:
     start, the whole (``time/iteration_s``), so the phases add up to the iteration but for the loop's own
     bookkeeping between them."""
 
-    PHASES = ("collect", "fit", "evaluate", "model_error", "scores", "checkpoint", "log")
+    PHASES = names.ITERATION_PHASES
 
     def __init__(self):
         self.start = time.perf_counter()
@@ -464,13 +467,15 @@ class Experiment:
         worker = self.pool.actors[0]
         last = self._last_test_episode
         if last is not None:  # the final model's first test episode replayed: no planning again
-            record = lambda: worker.record.remote(0, int(last["seed"]), 0, -2, None,  # noqa: E731
-                                                  actions=np.asarray(last["act"]), param=float(last["param"]))
+            record = functools.partial(worker.record.remote, test_group=0, seed=int(last["seed"]), noise_seed=0,
+                                       weights_version=FINAL_WEIGHTS, weights=None, actions=np.asarray(last["act"]),
+                                       param=float(last["param"]))
         else:  # a resume after the last iteration: a fresh episode with the final model
             seed = episode_seeds(self.cfg.seed, self.cfg.run.iterations, "test", 0, 1)[0]
             first = test_params(self.cfg, 0, 1)
-            record = lambda: worker.record.remote(0, seed, seed, -2, self.learner.get_weights.remote(),  # noqa: E731
-                                                  param=None if first is None else first[0])
+            record = functools.partial(worker.record.remote, test_group=0, seed=seed, noise_seed=seed,
+                                       weights_version=FINAL_WEIGHTS, weights=self.learner.get_weights.remote(),
+                                       param=None if first is None else first[0])
         export.video(self.tracker, self.ray, record, self.run_dir)
 
     def shutdown(self) -> None:

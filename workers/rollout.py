@@ -206,25 +206,27 @@ class RolloutWorker:
             frames = [env.render()]
         except Exception as e:  # no GL context, no EGL: a reason, not a failed run
             return {"error": f"{type(e).__name__}: {e}"}
-        agent = None
-        if actions is None:
-            agent = make_agent(self.cfg, self.model, 1, self.device)
-            agent.noise.generator.manual_seed(noise_seed)
-            agent.reset()
-        total, t, done = 0.0, 0, False
-        limit = min(self.cfg.run.episode_len or np.inf, np.inf if actions is None else len(actions))
-        while not done and t < limit:
-            if agent is None:
-                action = np.asarray(actions[t], dtype=np.float32)
-            else:
-                action = agent.act(obs[None].astype(np.float32))[0]
-            next_obs, reward, term, trunc, _ = env.step(action)
-            if agent is not None:
-                agent.observe(obs[None], action[None], next_obs[None])
-            obs, total, t, done = next_obs, total + reward, t + 1, term or trunc
-            if t % every == 0:
-                frames.append(env.render())
-        env.close()
+        try:
+            agent = None
+            if actions is None:
+                agent = make_agent(self.cfg, self.model, 1, self.device)
+                agent.noise.generator.manual_seed(noise_seed)
+                agent.reset()
+            total, t, done = 0.0, 0, False
+            limit = min(self.cfg.run.episode_len or np.inf, np.inf if actions is None else len(actions))
+            while not done and t < limit:
+                if agent is None:
+                    action = np.asarray(actions[t], dtype=np.float32)
+                else:
+                    action = agent.act(obs[None].astype(np.float32))[0]
+                next_obs, reward, term, trunc, _ = env.step(action)
+                if agent is not None:
+                    agent.observe(obs[None], action[None], next_obs[None])
+                obs, total, t, done = next_obs, total + reward, t + 1, term or trunc
+                if t % every == 0:
+                    frames.append(env.render())
+        finally:  # on an error too: a renderer's GL context is not left behind
+            env.close()
         return {"frames": np.stack(frames), "return": total, "fps": env.metadata.get("render_fps", 30) / every}
 
 

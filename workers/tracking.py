@@ -724,9 +724,6 @@ class Tracker:
         keys = self.client.get_run(self.run_id).data.metrics
         return {k: self.logged_steps(k) for k in keys}
 
-    def status(self) -> str:
-        return self.client.get_run(self.run_id).info.status
-
     def tag(self, key: str, value: str) -> None:
         self.mlflow.set_tag(key, value)
 

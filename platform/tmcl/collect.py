@@ -217,13 +217,16 @@ def collect_explored(
         chunk = list(seeds[lo : lo + b])
         params = [float(envs[i].reset(seed=int(s))[1]["param"]) for i, s in enumerate(chunk)]
         pinned = [pinned_env(p) for p in params]
-        agent.start_exploration()
-        for j in range(explore_episodes):
-            eps = _round(pinned, [explore_seed(s, j) for s in chunk], agent, episode_len, CollectStats(), episode_hooks)
-            explored += sum(e.length for e in eps)
-        agent.exploit()
-        episodes += _round(envs, chunk, agent, episode_len, stats, episode_hooks)
-        agent.end_evaluation()
-        for env in pinned:
-            env.close()
+        try:
+            agent.start_exploration()
+            for j in range(explore_episodes):
+                eps = _round(pinned, [explore_seed(s, j) for s in chunk], agent, episode_len, CollectStats(),
+                             episode_hooks)
+                explored += sum(e.length for e in eps)
+            agent.exploit()
+            episodes += _round(envs, chunk, agent, episode_len, stats, episode_hooks)
+            agent.end_evaluation()
+        finally:  # the envs made here are closed here, on an error too (the caller's are the caller's)
+            for env in pinned:
+                env.close()
     return episodes, stats, explored

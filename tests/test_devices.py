@@ -295,9 +295,11 @@ def test_bfloat16_planning_is_refused_where_the_device_has_no_bf16_kernels(monke
     bf16_plan = smoke("plan.dtype=bfloat16").plan
     experiment.check_plan_dtype(smoke(method="pearl").model_copy(update={"plan": bf16_plan}), cpu)
     experiment.check_plan_dtype(smoke(), cpu)  # float32 is never refused
-    if not native:  # a rollout worker on such a node refuses it as it starts (a cluster of other machines)
+    if not native:  # a rollout worker on such a node refuses it at its first health check, as the driver
+        # starts it (a cluster of other machines): a DeviceError the driver reads as one, not a dead actor's text
+        worker = RolloutWorker(smoke("plan.dtype=bfloat16").model_dump(), 0)
         with pytest.raises(DeviceError, match="plan.dtype=bfloat16"):
-            RolloutWorker(smoke("plan.dtype=bfloat16").model_dump(), 0)
+            worker.ping()
 
 
 def test_cpu_name_says_torchs_vector_capability():

@@ -178,7 +178,7 @@ class Experiment:
     def _started(self) -> dict[str, Any]:
         """Wait for every actor's constructor; tag the run with where each computes. An actor that
         cannot use ``run.device`` (e.g. ``cuda`` under a CPU build of torch) raises DeviceError."""
-        from ray.exceptions import GetTimeoutError, RayActorError
+        from ray.exceptions import GetTimeoutError
 
         from tmcl.experiment import DeviceError
 
@@ -194,11 +194,8 @@ class Experiment:
                 f"{r.worker_gpus:g} GPU for each of {len(self.pool)} workers): free those resources, lower "
                 "run.*_cpus / run.*_gpus, or raise TMCL_ACTOR_START_TIMEOUT"
             ) from None
-        except RayActorError as e:
-            if "DeviceError" in str(e):
-                msg = str(e).split("DeviceError:", 1)[-1].strip().splitlines()[0]
-                raise DeviceError(msg) from None
-            raise
+        except DeviceError as e:  # an actor's own check (its info or ping raised it: Ray's task error is one)
+            raise DeviceError(str(getattr(e, "cause", None) or e).strip().splitlines()[-1]) from None
 
         def where(info: dict[str, Any]) -> str:
             gpus = f", GPU ids {','.join(info['gpu_ids'])}" if info["gpu_ids"] else ""

@@ -15,6 +15,7 @@ from tmcl import families
 from tmcl.config import ExperimentConfig
 from tmcl.data import TrajectoryStore
 from tmcl.envs import spec as env_spec
+from tmcl.errors import DeviceError
 from tmcl.experiment import make_model, make_trainer, resolve_device, set_threads
 from tmcl.training.trainer import to_cpu
 from workers.errors import DivergedError
@@ -29,7 +30,12 @@ class Learner:
         from the CPUs it reserved (``workers.resources``); None leaves them as they are."""
         self.cfg = ExperimentConfig.model_validate(config)
         self.threads = set_threads(self.cfg, threads)
-        self.device = resolve_device(self.cfg.run.device, given_gpu())
+        self.unusable: DeviceError | None = None  # answered by info, as the rollout workers' by ping
+        try:
+            self.device = resolve_device(self.cfg.run.device, given_gpu())
+        except DeviceError as e:
+            self.unusable = e
+            return
         spec = env_spec(self.cfg.env)
         self.model = make_model(self.cfg)
         self.trainer = make_trainer(self.cfg, self.model, self.device)
@@ -37,7 +43,9 @@ class Learner:
         self.has_heads = families.get(self.cfg.algo).has_heads
 
     def info(self) -> dict:
-        """Health check: where the learner computes."""
+        """Health check: where the learner computes (DeviceError where it cannot)."""
+        if self.unusable is not None:
+            raise self.unusable
         return device_info(self.device, self.threads)
 
     def add(self, episodes: list[dict]) -> int:

@@ -16,6 +16,7 @@ from tmcl import envs as tenvs
 from tmcl import families
 from tmcl.collect import collect, collect_explored
 from tmcl.config import ExperimentConfig
+from tmcl.errors import DeviceError
 from tmcl.experiment import (
     check_plan_dtype,
     make_agent,
@@ -42,8 +43,15 @@ class RolloutWorker:
         self.family = families.get(self.cfg.algo)  # what its agent does beyond act/observe: its capabilities
         self.worker_index = worker_index
         self.threads = set_threads(self.cfg, threads)
-        self.device = resolve_device(self.cfg.run.device, given_gpu())
-        check_plan_dtype(self.cfg, self.device)  # bf16 without kernels of its own: refused
+        # a device this node cannot use is answered by ping (DeviceError, which the driver reads as such),
+        # not raised here: a constructor's error reaches the driver as text only, and restarts the actor
+        self.unusable: DeviceError | None = None
+        try:
+            self.device = resolve_device(self.cfg.run.device, given_gpu())
+            check_plan_dtype(self.cfg, self.device)  # bf16 without kernels of its own: refused
+        except DeviceError as e:
+            self.unusable = e
+            return
         self.model = make_model(self.cfg).to(self.device)
         self.model.eval()
         self.num_envs = self.cfg.run.envs_per_worker
@@ -54,7 +62,9 @@ class RolloutWorker:
         self._weights_version: int | None = None
 
     def ping(self) -> dict:
-        """Health check: who and where this worker is, and where it computes."""
+        """Health check: who and where this worker is, and where it computes (DeviceError where it cannot)."""
+        if self.unusable is not None:
+            raise self.unusable
         return {"worker_index": self.worker_index, **device_info(self.device, self.threads)}
 
     def _set_weights(self, version: int, weights: dict | None) -> None:

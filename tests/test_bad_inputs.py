@@ -160,6 +160,15 @@ CASES = [
      "no mysql server answers at 127.0.0.1:1"),
     ("a store in a directory that cannot exist", [*SMOKE, "--tracking-uri", "sqlite:////proc/nope/m.db"], {}, None,
      "cannot write the MLflow store sqlite:////proc/nope/m.db: /proc/nope is not a writable directory"),
+    ("a store in a directory that takes no file", [*SMOKE, "--tracking-uri", "sqlite:////proc/x.db"], {}, None,
+     "cannot write the MLflow store sqlite:////proc/x.db: /proc takes no new file"),
+    ("a sweep's store in a directory that takes no file", ["sweep", "ablate-heads", "--env", "pendulum", "--preset",
+                                                           "smoke", "--tracking-uri", "sqlite:////proc/x.db"], {}, None,
+     "cannot write the MLflow store sqlite:////proc/x.db: /proc takes no new file"),
+    ("a store whose lock cannot be opened", [*SMOKE, "--tracking-uri", "sqlite:///m.db"], {},
+     lambda d: (d / "m.db.tmcl-init.lock").mkdir(),
+     "m.db.tmcl-init.lock cannot be opened for writing (Is a directory): pick a --tracking-uri in a directory you can "
+     "write, or make it writable"),
     ("a text file as the SQLite store", [*SMOKE, "--tracking-uri", "sqlite:///notes.txt"], {},
      _file("notes.txt", "my notes\n"), "notes.txt is not a SQLite database ("),
     ("a FIFO as the SQLite store", [*SMOKE, "--tracking-uri", "sqlite:///pipe.db"], {}, _fifo("pipe.db"),
@@ -338,6 +347,7 @@ def table_command(case) -> str:
 @pytest.mark.parametrize("args", [
     ["--env", "pendulm"],
     ["--env", "pendulum", "--tracking-uri", "postgresql://alice:pw0rd@127.0.0.1:1/mlflow"],
+    ["--env", "pendulum", "--tracking-uri", "sqlite:////proc/x.db"],  # refused in seconds, no run dir left
 ])
 @pytest.mark.runtime  # a real `tmcl train`, refused before Ray starts (seconds)
 def test_a_refusal_is_the_same_in_a_real_process(tmp_path, args):

@@ -502,6 +502,7 @@ def check_reachable(uri: str, timeout: float = 5.0) -> None:
         if not parent.is_dir() or not os.access(parent, os.W_OK):
             raise TrackingError(f"cannot write the MLflow store {shown}: {parent} is not a writable directory")
         check_sqlite_file(path, shown)
+        check_sqlite_writable(path, shown)
     elif scheme in DATABASE_PORTS:
         import socket
 
@@ -571,6 +572,31 @@ def describe(client, run_id: str, text: str) -> None:
     from mlflow.utils.mlflow_tags import MLFLOW_RUN_NOTE
 
     client.set_tag(run_id, MLFLOW_RUN_NOTE, text)
+
+
+def check_sqlite_writable(path: Path, shown: str) -> None:
+    """The SQLite store ``path``, its journal and ``open_client``'s lock beside it can be written: a file
+    made and removed in its directory (os.access says yes to root where nothing can be made, as in /proc),
+    the database and an existing lock opened for writing (neither changed). TrackingError, one line."""
+    import tempfile
+
+    fix = "pick a --tracking-uri in a directory you can write"
+    try:
+        fd, probe = tempfile.mkstemp(dir=path.parent, prefix=".tmcl-probe-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise TrackingError(f"cannot write the MLflow store {shown}: {path.parent} takes no new file "
+                            f"({e.strerror or e}; SQLite writes its journal there): {fix}") from None
+    for f in (path, Path(f"{path}.tmcl-init.lock")):
+        try:
+            fd = os.open(f, os.O_RDWR)
+        except FileNotFoundError:
+            continue
+        except OSError as e:
+            raise TrackingError(f"cannot write the MLflow store {shown}: {f} cannot be opened for writing "
+                                f"({e.strerror or e}): {fix}, or make it writable") from None
+        os.close(fd)
 
 
 def open_client(uri: str):

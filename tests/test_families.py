@@ -5,6 +5,7 @@ every Ray actor the command starts."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 from pathlib import Path
@@ -87,8 +88,13 @@ def test_the_config_reads_the_families_from_the_registry(toy):
         config.resolve("pendulum", TOY, "smoke", overrides=["plan.horizon=5"])
     with pytest.raises(ValueError, match="unknown algorithm family 'nope'"):
         config.ExperimentConfig.model_validate({**cfg.model_dump(), "algo": "nope"})
-    with pytest.raises(ValueError, match="registered already"):
-        methods.register(Method(TOY, "another", "a clash", algo="ensemble"))
+    clash = dataclasses.replace(FAMILY, name="toy2", methods=(Method(TOY, "another", "a clash", algo="toy2"),))
+    families.register(clash)
+    try:
+        with pytest.raises(ValueError, match=f"a method named {TOY!r} is declared by two families"):
+            methods.all_methods()
+    finally:
+        families.FAMILIES.pop("toy2", None)
 
 
 def test_a_plug_in_family_brings_its_own_config_section(toy):

@@ -14,10 +14,10 @@ import numpy as np
 from tmcl import families
 from tmcl.config import ExperimentConfig
 from tmcl.data import TrajectoryStore
+from tmcl.durable import to_cpu
 from tmcl.envs import spec as env_spec
 from tmcl.errors import DeviceError
 from tmcl.experiment import make_model, make_trainer, resolve_device, set_threads
-from tmcl.training.trainer import to_cpu
 from workers.errors import DivergedError
 
 from . import faults

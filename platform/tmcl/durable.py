@@ -297,3 +297,17 @@ def make_unique_dir(path: str | os.PathLike) -> tuple[Path, list[Path]]:
         fsync_dir(candidate.parent)
         return candidate, [*created, candidate.absolute()]
     raise OutputPathError(f"cannot create a new directory beside {path}: 10,000 of that name exist")
+
+
+def to_cpu(tree: Any) -> Any:
+    """``tree`` (dicts, lists, tuples of tensors and plain data) with every tensor a detached CPU copy: what
+    a state handed out for a checkpoint (or across Ray) holds, whichever device it was computed on."""
+    import torch
+
+    if isinstance(tree, torch.Tensor):
+        return tree.detach().to("cpu", copy=True)
+    if isinstance(tree, dict):
+        return {k: to_cpu(v) for k, v in tree.items()}
+    if isinstance(tree, list | tuple):
+        return type(tree)(to_cpu(v) for v in tree)
+    return tree

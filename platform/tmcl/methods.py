@@ -7,23 +7,12 @@ from __future__ import annotations
 
 from tmcl.families import Method, method
 
-__all__ = ["Method", "all_methods", "built_in", "built_in_names", "get", "method", "register"]
-
-_EXTRA: dict[str, Method] = {}  # methods registered one by one (a plug-in family's, with ``register``)
-
-
-def register(m: Method) -> Method:
-    """Add a method of a registered family one by one (a family can also declare them: ``Family.methods``)."""
-    existing = all_methods().get(m.name)
-    if existing is not None and existing != m:
-        raise ValueError(f"a method named {m.name!r} is registered already")
-    _EXTRA[m.name] = m
-    return m
+__all__ = ["Method", "all_methods", "built_in", "built_in_names", "get", "method"]
 
 
 def all_methods() -> dict[str, Method]:
-    """Every method, by name: the families' own, in the registry's order, then those registered one by
-    one (the plug-in families of ``TMCL_FAMILIES`` included)."""
+    """Every method, by name: the families' own (``Family.methods``), in the registry's order, the plug-in
+    families of ``TMCL_FAMILIES`` included; a name two families declare is refused."""
     from tmcl import families
 
     out: dict[str, Method] = {}
@@ -32,9 +21,6 @@ def all_methods() -> dict[str, Method]:
             if m.name in out and out[m.name] != m:
                 raise ValueError(f"a method named {m.name!r} is declared by two families")
             out[m.name] = m
-    for name, m in _EXTRA.items():
-        if out.setdefault(name, m) != m:
-            raise ValueError(f"a method named {name!r} is registered already")
     return out
 
 

@@ -13,10 +13,9 @@ import torch
 from torch import nn
 
 from tmcl.data import TrajectoryStore
-from tmcl.durable import atomic_save, check_format
+from tmcl.durable import atomic_save, check_format, to_cpu
 from tmcl.envs.spec import ModelTransforms
 from tmcl.seeding import restore_generator
-from tmcl.training.trainer import to_cpu
 
 
 def transforms_state(t: ModelTransforms) -> dict[str, Any]:

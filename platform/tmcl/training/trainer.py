@@ -38,6 +38,7 @@ import torch
 
 from ..contracts import FitResult
 from ..data.store import TrajectoryStore
+from ..durable import to_cpu
 from ..models.dynamics import DynamicsEnsemble, MultiHeadedEnsemble
 from ..seeding import restore_generator
 from .config import TrainConfig
@@ -418,14 +419,3 @@ class Trainer:
         self.optimizer.load_state_dict(state["optimizer"])  # moves its state to the parameters' device
         self._adam_state = None  # the cached lists hold the replaced state tensors
         restore_generator(self.generator, state["generator"], state.get("generator_device", "cpu"), self.device.type)
-
-
-def to_cpu(tree: Any) -> Any:
-    """``tree`` (dicts, lists, tuples of tensors and plain data) with every tensor a detached CPU copy."""
-    if isinstance(tree, torch.Tensor):
-        return tree.detach().to("cpu", copy=True)
-    if isinstance(tree, dict):
-        return {k: to_cpu(v) for k, v in tree.items()}
-    if isinstance(tree, list | tuple):
-        return type(tree)(to_cpu(v) for v in tree)
-    return tree

@@ -33,12 +33,11 @@ from torch import nn
 
 from tmcl.contracts import FitResult
 from tmcl.data import TrajectoryStore
-from tmcl.durable import check_format
+from tmcl.durable import check_format, to_cpu
 from tmcl.families.common import StateFile
 from tmcl.families.pearl.config import PEARLConfig
 from tmcl.planning.noise import Noise
 from tmcl.seeding import restore_generator
-from tmcl.training.trainer import to_cpu
 
 VAR_FLOOR = 1e-7  # [O]'s clamp of each factor's sigma^2
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # [O]'s clip of the policy's log-std

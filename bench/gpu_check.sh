@@ -14,6 +14,9 @@ if [ -z "${PY:-}" ]; then  # the Makefile's venv where there is one (a job on a 
     if [ -x .venv/bin/python ]; then PY=.venv/bin/python; else PY=python; fi
 fi
 export PYTHONUNBUFFERED=1
+# as a job (`ray job submit --entrypoint-num-gpus 1`), this script holds its node's one GPU: the smoke run
+# starts a Ray cluster of its own on that GPU instead of asking the job's cluster for a second one
+unset RAY_ADDRESS
 export PYTHONPATH="$PWD/platform:$PWD${PYTHONPATH:+:$PYTHONPATH}"
 step() { printf '\n=== gpu-check %s: %s\n' "$(date +%H:%M:%S)" "$*"; }
 

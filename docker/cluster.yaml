@@ -1,15 +1,17 @@
 # A Ray cluster on AWS for a paper reproduction: a CPU head that also serves the MLflow tracking server,
-# two GPU workers kept up for the sweep, and spot GPU workers the autoscaler adds on demand.
-# docs/cluster.md walks through it from zero. `docker/aws/setup.sh` creates what this file names (the
+# and GPU workers the autoscaler adds when a sweep asks for them and ends when idle (none kept up): spot
+# first, on-demand where no spot node can be had. The head ends itself once idle (idle_stop below).
+# docs/cluster.md walks through it from zero. `docker/aws/setup.py up` creates what this file names (the
 # security group, the database, the secrets, the roles, the registry) and prints the values to put at the
 # places marked EDIT (each value starting with REPLACE_ME must go). Then check the file before `ray up`:
 #   python -m sweeps.cluster_file docker/cluster.yaml        # refuses what is left to edit, and a mismatch
 #   ray up docker/cluster.yaml
 # The client needs boto3 for Ray's AWS provider (`make setup` installs it, at the image's version).
 cluster_name: tmcl
-# at most this many workers in all; the GPU workers below are kept up from `ray up` to `ray down`
+# at most this many workers in all (the quota step, `setup.py quota`, asks for what these need)
 max_workers: 4
 upscaling_speed: 1.0
+# a worker with nothing scheduled on it for this long is ended: nothing bills for GPUs while idle
 idle_timeout_minutes: 10
 
 provider:
@@ -33,6 +35,9 @@ docker:
   run_options:
     - --ulimit nofile=65536:65536
     - --env MUJOCO_GL=egl
+    # the head ends itself after this many minutes with no Ray job running and no worker up (0: never);
+    # docs/cluster.md, "The head stops itself when idle"
+    - --env TMCL_IDLE_STOP_MINUTES=60
   # Ray sizes /dev/shm for its object store from each host's memory, and starts the container with the
   # NVIDIA runtime where the host has it (the AMI below does)
 
@@ -64,29 +69,41 @@ available_node_types:
       # EDIT: your account id
       IamInstanceProfile:
         Arn: arn:aws:iam::REPLACE_ME_ACCOUNT_ID:instance-profile/tmcl-head
-      # EDIT: the group setup.sh made (SSH from your address only, the nodes to each other, nothing else)
+      # EDIT: the group setup.py up made (SSH from your address only, the nodes to each other, nothing else)
       SecurityGroupIds: [REPLACE_ME_SECURITY_GROUP]
       # IMDSv2 only (a session token for every metadata read); 2 hops: the containers reach it too
       MetadataOptions: {HttpTokens: required, HttpEndpoint: enabled, HttpPutResponseHopLimit: 2}
       BlockDeviceMappings:
         - DeviceName: /dev/sda1
           Ebs: {VolumeSize: 60, VolumeType: gp3}
-      # the tracking server, started once at the head's first boot, beside Ray's container: MLflow's own
-      # slim image (docker/mlflow.Dockerfile) over the database and the bucket setup.sh made, its secrets
-      # read from SSM Parameter Store with the head's role (docs/cluster.md, "The tracking server")
-      # EDIT: the bucket (setup.sh put docker/aws/start-mlflow.sh there)
+      # a shutdown from inside (the idle stop below) terminates the head: it holds nothing (the runs are
+      # in RDS and the bucket, a sweep's state in the bucket); `ray up` makes a new one
+      InstanceInitiatedShutdownBehavior: terminate
+      # at the head's first boot, on the host: the idle stop (docker/aws/idle-stop.sh, every minute from
+      # cron), then the tracking server beside Ray's container: MLflow's own slim image
+      # (docker/mlflow.Dockerfile) over the database and the bucket setup.py made, its secrets read from
+      # SSM Parameter Store with the head's role (docs/cluster.md, "The tracking server")
+      # EDIT: the bucket (setup.py put docker/aws/start-mlflow.sh and idle-stop.sh there)
       UserData: |
         #!/bin/bash
         set -euo pipefail
         exec > /var/log/tmcl-mlflow.log 2>&1
         install -d -m 700 /opt/tmcl
+        aws s3 cp s3://REPLACE_ME_BUCKET/setup/idle-stop.sh /opt/tmcl/idle-stop.sh
+        echo '* * * * * root bash /opt/tmcl/idle-stop.sh >> /var/log/tmcl-idle-stop.log 2>&1' > /etc/cron.d/tmcl-idle-stop
         aws s3 cp s3://REPLACE_ME_BUCKET/setup/start-mlflow.sh /opt/tmcl/start-mlflow.sh
         bash /opt/tmcl/start-mlflow.sh
-  gpu-worker:
-    # one trial per node: its learner and rollout workers share the GPU (run.learner_gpus / run.worker_gpus).
-    # min_workers: the nodes start with the cluster and stay up, so a submitted sweep finds them (it also
-    # waits for them: --wait-for-resources)
-    min_workers: 2
+  # The GPU workers: none kept up (min_workers 0). A sweep's trials ask the autoscaler for nodes of
+  # {"CPU": 4, "GPU": 1}; both types below fit, and the head's autoscaler picks with
+  # workers.autoscaler_score.prefer_spot (head_start_ray_commands): a "-spot" type first, the other
+  # where a spot launch failed recently (no capacity, the spot quota) or the spot type is at its
+  # max_workers. One trial per node: its learner and rollout workers share the GPU
+  # (run.learner_gpus / run.worker_gpus).
+  gpu-spot:
+    # at the spot price (about 40 % of on-demand). AWS may reclaim one at two minutes' notice: its trial
+    # is retried from its last checkpoint (tmcl sweep's max_failures), on another node;
+    # docs/cluster.md, "Spot nodes and reclaims"
+    min_workers: 0
     max_workers: 4
     resources: {"CPU": 4, "GPU": 1}
     node_config:
@@ -97,14 +114,12 @@ available_node_types:
         Arn: arn:aws:iam::REPLACE_ME_ACCOUNT_ID:instance-profile/tmcl-worker  # EDIT: your account id
       SecurityGroupIds: [REPLACE_ME_SECURITY_GROUP]  # EDIT: the same group as the head
       MetadataOptions: {HttpTokens: required, HttpEndpoint: enabled, HttpPutResponseHopLimit: 2}
+      InstanceMarketOptions: {MarketType: spot}
       BlockDeviceMappings:
         - DeviceName: /dev/sda1
           Ebs: {VolumeSize: 100, VolumeType: gp3}  # the GPU image is ~10 GB; Ray's logs and spill
-  gpu-spot:
-    # the same node at the spot price (about a third of on-demand): none kept up, added by the autoscaler
-    # when the sweep asks for more trials at once than the kept-up workers hold. AWS may reclaim one at
-    # two minutes' notice: its trial is retried from its last checkpoint (tmcl sweep's max_failures), on
-    # another node; docs/cluster.md, "Spot nodes and reclaims"
+  gpu-ondemand:
+    # the same node on demand: the fallback where spot cannot be had
     min_workers: 0
     max_workers: 2
     resources: {"CPU": 4, "GPU": 1}
@@ -115,7 +130,6 @@ available_node_types:
         Arn: arn:aws:iam::REPLACE_ME_ACCOUNT_ID:instance-profile/tmcl-worker  # EDIT: your account id
       SecurityGroupIds: [REPLACE_ME_SECURITY_GROUP]  # EDIT: the same group as the head
       MetadataOptions: {HttpTokens: required, HttpEndpoint: enabled, HttpPutResponseHopLimit: 2}
-      InstanceMarketOptions: {MarketType: spot}
       BlockDeviceMappings:
         - DeviceName: /dev/sda1
           Ebs: {VolumeSize: 100, VolumeType: gp3}
@@ -124,7 +138,10 @@ head_node_type: head
 
 head_start_ray_commands:
   - ray stop
-  - ray start --head --port=6379 --dashboard-host=0.0.0.0 --autoscaling-config=~/ray_bootstrap_config.yaml
+  # the autoscaler's choice among node types that fit: spot first, on-demand as the fallback
+  - >-
+    RAY_AUTOSCALER_UTILIZATION_SCORER=workers.autoscaler_score.prefer_spot
+    ray start --head --port=6379 --dashboard-host=0.0.0.0 --autoscaling-config=~/ray_bootstrap_config.yaml
 
 worker_start_ray_commands:
   - ray stop

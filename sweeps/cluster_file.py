@@ -5,11 +5,14 @@ cluster of it can run. From the repository root:
                                                        --max-concurrent 2 --set KEY=VALUE ...]
 
 It prints, for the sweep, what the cluster holds at submission (the head alone, before any worker has
-joined: the sweep waits, ``--wait-for-resources``) and once the workers every node type keeps up
-(``min_workers``) have joined: the trials at once and what each holds. Exit 2, one line per problem,
-where the file cannot work: values still ``REPLACE_ME``, a schema error, an outdated machine image
-(``latest_dlami``), GPU workers that are not kept up, workers without an instance profile (they could not
-write the bucket), or a sweep no node of it could hold.
+joined: the sweep waits, ``--wait-for-resources``) and once the autoscaler has added the nodes the sweep
+asks for (``--max-concurrent`` trials, one node each where a node holds one; spot types first, as the
+head's scorer ``workers.autoscaler_score.prefer_spot`` picks them): the trials at once and what each
+holds. Exit 2, one line per problem, where the file cannot work or costs while idle: values still
+``REPLACE_ME``, a schema error, an outdated machine image (``latest_dlami``), GPU workers kept up
+(``min_workers`` above 0: they bill while idle), a spot type not named ``*-spot`` or spot and on-demand
+GPU types without the head's scorer, workers without an instance profile (they could not write the
+bucket), or a sweep no node of it could hold.
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ class NodeType:
     gpus: float
     min_workers: int
     max_workers: int
+    spot: bool = False
 
 
 @dataclass
@@ -60,8 +64,9 @@ def node_types(cfg: dict[str, Any]) -> tuple[NodeType, list[NodeType]]:
     def node(name: str) -> NodeType:
         t = types[name]
         r = t.get("resources") or {}
+        market = ((t.get("node_config") or {}).get("InstanceMarketOptions") or {}).get("MarketType", "")
         return NodeType(name, float(r.get("CPU", 0)), float(r.get("GPU", 0)), int(t.get("min_workers", 0)),
-                        int(t.get("max_workers", 0)))
+                        int(t.get("max_workers", 0)), str(market).lower() == "spot")
 
     return node(head_name), [node(n) for n in types if n != head_name]
 
@@ -95,11 +100,7 @@ def check(path: str | Path, sweep: str = "paper", envs: list[str] | None = None,
         if cfg.get("provider", {}).get("type") == "aws" and image in ("", "latest_dlami"):
             problems.append(f"{path}: available_node_types.{name}.node_config.ImageId is {image or 'unset'}: in "
                             "this Ray version that is an old Ubuntu 18.04 / CUDA 11 image; set a current AMI ID")
-    gpu_types = [w for w in workers if w.gpus]
-    if gpu_types and not any(w.min_workers >= 1 for w in gpu_types):
-        names = ", ".join(f"available_node_types.{w.name}.min_workers" for w in gpu_types)
-        problems.append(f"{path}: {names} is 0: some GPU workers must be kept up (min_workers >= 1) for the sweep "
-                        "to find them (a spot type beside them may keep none)")
+    problems += _costs(cfg, path, workers)
     problems += _versions_and_region(cfg, path)
     for w in workers:
         t = cfg["available_node_types"][w.name]
@@ -107,7 +108,7 @@ def check(path: str | Path, sweep: str = "paper", envs: list[str] | None = None,
             problems.append(f"{path}: available_node_types.{w.name}.node_config has no IamInstanceProfile: its trials "
                             "could not write an s3:// --storage-path (only the head gets Ray's default role)")
     lines, plan_problems = _plan(head, workers, sweep, envs or ["halfcheetah"], preset, max_concurrent,
-                                 list(overrides or []))
+                                 list(overrides or []), int(cfg.get("max_workers", 2)))
     return Report(problems + [f"{path}: {p}" for p in plan_problems], lines)
 
 
@@ -167,7 +168,7 @@ def _schema(cfg: dict[str, Any], path: Path) -> list[str]:
 
 
 def _plan(head: NodeType, workers: list[NodeType], sweep: str, envs: list[str], preset: str, max_concurrent: int,
-          overrides: list[str]) -> tuple[list[str], list[str]]:
+          overrides: list[str], total_workers: int) -> tuple[list[str], list[str]]:
     from sweeps.runner import plan_trials
     from tmcl.config import ExperimentConfig
     from tmcl.sweeps import get
@@ -182,23 +183,84 @@ def _plan(head: NodeType, workers: list[NodeType], sweep: str, envs: list[str], 
     except res.ResourceError as e:
         lines.append(f"  at submission (the head, node type {head.name}, alone): the sweep waits for workers "
                      f"(--wait-for-resources), since {res.shortfall(cluster_of([head]), e)}")
-    kept = [w for w in workers for _ in range(w.min_workers)]
-    joined = [head, *kept]
-    names = ", ".join(f"{w.min_workers} x {w.name} ({w.cpus:g} CPUs, {w.gpus:g} GPU)" for w in workers if w.min_workers)
-    try:
-        r = res.plan(run, cluster_of(joined), trial=True, concurrent=max_concurrent)
-    except res.ResourceError as e:
-        return lines, [f"once its kept-up workers have joined ({names or 'none'}), the sweep is refused: {e}"]
+    want = max_concurrent or len(trials)
+    added, r, e = autoscaled(run, head, workers, want, max_concurrent, total_workers)
+    if r is None:
+        return lines, [f"once the autoscaler has added every worker it may ({_names(added) or 'none'}), the sweep "
+                       f"is refused: {e}"]
+    joined = [head, *added]
     cpus, gpus = res.pack_size(r.bundles(run.num_workers))
-    at_once = res.packs(r.bundles(run.num_workers), cluster_of(joined).per_node)
-    if max_concurrent:
-        at_once = min(at_once, max_concurrent)
-    lines.append(f"  once {names} have joined: {at_once} trials at once, each {cpus:g} CPUs and {gpus:g} GPU on one "
-                 f"node (learner {r.learner_cpus:g} CPU + {r.learner_gpus:g} GPU, {run.num_workers} rollout worker(s) "
-                 f"{r.worker_cpus:g} CPU + {r.worker_gpus:g} GPU each)")
+    at_once = min(res.packs(r.bundles(run.num_workers), cluster_of(joined).per_node), want)
+    lines.append(f"  once the autoscaler has added {_names(added)}: {at_once} trials at once, each {cpus:g} CPUs and "
+                 f"{gpus:g} GPU on one node (learner {r.learner_cpus:g} CPU + {r.learner_gpus:g} GPU, "
+                 f"{run.num_workers} rollout worker(s) {r.worker_cpus:g} CPU + {r.worker_gpus:g} GPU each)")
+    if at_once < want and max_concurrent:
+        lines.append(f"  --max-concurrent {max_concurrent}: the cluster's workers hold {at_once} at once (max_workers); "
+                     "the others wait for room")
+    fallback = [w for w in workers if w.gpus and not w.spot and w.max_workers]
+    if any(w.spot for w in added) and fallback:
+        lines.append(f"  where spot cannot be had: on demand instead, up to "
+                     f"{', '.join(f'{w.max_workers} x {w.name}' for w in fallback)}")
     if not gpus:
         lines.append("  (no GPU per trial: add GPU workers, or the trials run on CPUs)")
     return lines, []
+
+
+def _names(nodes: list[NodeType]) -> str:
+    counts: dict[str, int] = {}
+    for n in nodes:
+        counts[n.name] = counts.get(n.name, 0) + 1
+    by_name = {n.name: n for n in nodes}
+    return ", ".join(f"{k} x {name} ({by_name[name].cpus:g} CPUs, {by_name[name].gpus:g} GPU"
+                     f"{', spot' if by_name[name].spot else ''})" for name, k in counts.items())
+
+
+def autoscaled(run, head: NodeType, workers: list[NodeType], want: int, max_concurrent: int,
+               total_workers: int) -> tuple[list[NodeType], Any, Exception | None]:
+    """The workers the autoscaler adds for ``want`` trials at once: one node at a time, spot types first
+    (``workers.autoscaler_score.prefer_spot``), each type up to its ``max_workers`` and all up to the
+    cluster's ``max_workers``, until the plan holds ``want`` trials. Returns them, the plan on them (None
+    where none holds a trial) and the last refusal."""
+    order = sorted((w for w in workers if w.max_workers), key=lambda w: not w.spot)
+    added: list[NodeType] = []
+    best, error = None, None
+    while True:
+        joined = [head, *added]
+        try:
+            r = res.plan(run, cluster_of(joined), trial=True, concurrent=max_concurrent)
+            best, error = r, None
+            if res.packs(r.bundles(run.num_workers), cluster_of(joined).per_node) >= want:
+                return added, r, None
+        except res.ResourceError as e:
+            best, error = None, e
+        nxt = next((w for w in order if sum(a.name == w.name for a in added) < w.max_workers), None)
+        if nxt is None or len(added) >= total_workers:
+            return added, best, error
+        added.append(nxt)
+
+
+def _costs(cfg: dict[str, Any], path: Path, workers: list[NodeType]) -> list[str]:
+    """Nothing GPU kept up while idle; spot types named so that the head's scorer puts them first, which
+    the head's start command loads where spot and on-demand GPU types are both declared."""
+    problems = []
+    for w in workers:
+        if w.gpus and w.min_workers:
+            problems.append(f"{path}: available_node_types.{w.name}.min_workers is {w.min_workers}: those GPU nodes "
+                            "bill from `ray up` to `ray down`, idle or not; set 0 (the autoscaler adds them when a "
+                            "sweep asks, and a sweep waits for them)")
+        if w.spot != w.name.endswith("-spot"):
+            problems.append(f"{path}: available_node_types.{w.name}: " + (
+                "a spot type (InstanceMarketOptions) whose name does not end in -spot: rename it, so that the "
+                "head's autoscaler launches it first" if w.spot else
+                "a name ending in -spot without InstanceMarketOptions {MarketType: spot}: add it, or rename"))
+    gpu = [w for w in workers if w.gpus]
+    if any(w.spot for w in gpu) and any(not w.spot for w in gpu):
+        commands = " ".join(str(c) for c in cfg.get("head_start_ray_commands") or [])
+        if "RAY_AUTOSCALER_UTILIZATION_SCORER=workers.autoscaler_score.prefer_spot" not in commands:
+            problems.append(f"{path}: head_start_ray_commands start the head without "
+                            "RAY_AUTOSCALER_UTILIZATION_SCORER=workers.autoscaler_score.prefer_spot: Ray's own "
+                            "scorer picks between the spot and the on-demand GPU types by name, never falling back")
+    return problems
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -52,11 +52,12 @@ def edited(tmp_path: Path, change=None) -> Path:
 def test_the_committed_cluster_file_names_every_place_left_to_edit():
     report = cluster_file.check(CLUSTER_YAML)
     where = sorted(p.split(": ")[1].split(" is still")[0] for p in report.problems)
-    node = [f"available_node_types.{t}.node_config.{k}" for t in ("head", "gpu-worker", "gpu-spot")
+    node = [f"available_node_types.{t}.node_config.{k}" for t in ("head", "gpu-spot", "gpu-ondemand")
             for k in ("ImageId", "IamInstanceProfile.Arn", "SecurityGroupIds[0]")]
     assert where == sorted([
         "docker.head_image", "docker.worker_image", "initialization_commands[0]",
         "available_node_types.head.node_config.UserData", *node]), report.problems
+    assert not [p for p in report.problems if "min_workers" in p]  # nothing GPU kept up
     out = subprocess.run([sys.executable, "-m", "sweeps.cluster_file", str(CLUSTER_YAML)], cwd=ROOT,
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and f"{len(where)} problem(s): fix them before `ray up`" in out.stderr, out.stderr
@@ -64,38 +65,50 @@ def test_the_committed_cluster_file_names_every_place_left_to_edit():
 
 
 def test_the_edited_cluster_file_passes_rays_schema_and_holds_the_paper_sweep(tmp_path):
-    """At submission a fresh cluster is its head alone (CPU 0: no trial there), so the sweep waits; once
-    the two kept-up GPU workers have joined, two trials run at once, each on one node with one GPU."""
-    report = cluster_file.check(edited(tmp_path), "paper", ["halfcheetah"], "paper", max_concurrent=2)
+    """At submission a fresh cluster is its head alone (CPU 0: no trial there, no GPU worker kept up), so
+    the sweep waits; the autoscaler adds spot GPU nodes for the documented --max-concurrent 4, one trial
+    each, with the on-demand type as the fallback."""
+    report = cluster_file.check(edited(tmp_path), "paper", ["halfcheetah"], "paper", max_concurrent=4)
     assert report.problems == []
-    at_submission, joined = report.lines[1], report.lines[2]
+    at_submission, joined, fallback = report.lines[1:4]
     assert "the sweep waits for workers" in at_submission and "no node with CPUs" in at_submission
-    assert "2 x gpu-worker (4 CPUs, 1 GPU) have joined: 2 trials at once, each 2 CPUs and 1 GPU" in joined
+    assert ("once the autoscaler has added 4 x gpu-spot (4 CPUs, 1 GPU, spot): 4 trials at once, each 2 CPUs and "
+            "1 GPU") in joined
+    assert "where spot cannot be had: on demand instead, up to 2 x gpu-ondemand" in fallback
+    guide = (ROOT / "docs" / "cluster.md").read_text()
+    assert "--max-concurrent 4" in guide and "--max-concurrent 2" not in guide
     # the planner itself on those node types: refused on the head alone, planned with one GPU per trial after
     cfg = yaml.safe_load(edited(tmp_path).read_text())
     head, workers = cluster_file.node_types(cfg)
     run = config.resolve("halfcheetah", "tmcl", "paper", 0, []).run
     with pytest.raises(res.ResourceError):
         res.plan(run, cluster_file.cluster_of([head]), trial=True, concurrent=2)
-    nodes = [head] + [w for w in workers for _ in range(w.min_workers)]
-    r = res.plan(run, cluster_file.cluster_of(nodes), trial=True, concurrent=2)
+    assert all(w.min_workers == 0 for w in workers) and {w.name: w.spot for w in workers} == {
+        "gpu-spot": True, "gpu-ondemand": False}
+    added, r, _ = cluster_file.autoscaled(run, head, workers, 4, 4, cfg["max_workers"])
+    assert [w.name for w in added] == ["gpu-spot"] * 4
     assert r.learner_gpus + run.num_workers * r.worker_gpus == 1.0
-    assert res.packs(r.bundles(run.num_workers), cluster_file.cluster_of(nodes).per_node) == 2
+    assert res.packs(r.bundles(run.num_workers), cluster_file.cluster_of([head, *added]).per_node) == 4
 
 
 @pytest.mark.parametrize("change, problem", [
-    (lambda c: c["available_node_types"]["gpu-worker"]["node_config"].update(ImageId="latest_dlami"),
+    (lambda c: c["available_node_types"]["gpu-ondemand"]["node_config"].update(ImageId="latest_dlami"),
      "ImageId is latest_dlami"),
-    (lambda c: c["available_node_types"]["gpu-worker"].update(min_workers=0), "some GPU workers must be kept up"),
+    (lambda c: c["available_node_types"]["gpu-ondemand"].update(min_workers=2),
+     "gpu-ondemand.min_workers is 2: those GPU nodes bill from `ray up` to `ray down`"),
+    (lambda c: c["available_node_types"].update({"gpu-cheap": c["available_node_types"].pop("gpu-spot")}),
+     "a spot type (InstanceMarketOptions) whose name does not end in -spot"),
+    (lambda c: c.update(head_start_ray_commands=["ray stop", "ray start --head --port=6379"]),
+     "without RAY_AUTOSCALER_UTILIZATION_SCORER=workers.autoscaler_score.prefer_spot"),
     (lambda c: c["provider"].update(region="eu-west-1"), "the registry us-west-2 is not provider.region eu-west-1"),
     (lambda c: c.update(initialization_commands=["aws ecr get-login-password --region us-west-2 | docker login x"]),
      "initialization_commands name a region"),
-    (lambda c: c["available_node_types"]["gpu-worker"]["node_config"].pop("IamInstanceProfile"),
+    (lambda c: c["available_node_types"]["gpu-ondemand"]["node_config"].pop("IamInstanceProfile"),
      "could not write an s3:// --storage-path"),
-    (lambda c: c["available_node_types"]["gpu-worker"].update(resources={"CPU": 1, "GPU": 1}),
+    (lambda c: [c["available_node_types"][t].update(resources={"CPU": 1, "GPU": 1}) for t in ("gpu-spot", "gpu-ondemand")],
      "the sweep is refused"),
     (lambda c: c.update(max_worker=4), "Ray's cluster schema refuses"),
-], ids=["old-ami", "no-kept-gpu-workers", "other-region", "region-twice", "no-worker-role", "too-small", "schema"])
+], ids=["old-ami", "gpu-kept-up", "spot-unnamed", "no-spot-scorer", "other-region", "region-twice", "no-worker-role", "too-small", "schema"])
 def test_a_cluster_file_that_cannot_work_is_refused(tmp_path, change, problem):
     report = cluster_file.check(edited(tmp_path, change))
     assert any(problem in p for p in report.problems), report.problems
@@ -259,7 +272,7 @@ def test_the_node_roles_are_the_ones_the_cluster_file_names():
     cfg = yaml.safe_load(CLUSTER_YAML.read_text())
     profiles = {name: t["node_config"]["IamInstanceProfile"]["Arn"].rsplit("/", 1)[1]
                 for name, t in cfg["available_node_types"].items()}
-    assert profiles == {"head": "tmcl-head", "gpu-worker": "tmcl-worker", "gpu-spot": "tmcl-worker"}
+    assert profiles == {"head": "tmcl-head", "gpu-spot": "tmcl-worker", "gpu-ondemand": "tmcl-worker"}
     policies = {r: json.loads((ROOT / "docker" / "aws" / f"{r}-policy.json").read_text()) for r in ("head", "worker")}
     json.loads((ROOT / "docker" / "aws" / "trust.json").read_text())
 

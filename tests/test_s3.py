@@ -59,10 +59,19 @@ def setup(*args: str) -> subprocess.CompletedProcess:
                           timeout=300)
 
 
+def ssh_from(ec2) -> list[str]:
+    group = next(g for g in ec2.describe_security_groups()["SecurityGroups"] if g["GroupName"] == "tmcl-cluster")
+    return sorted(r["CidrIp"] for p in group["IpPermissions"] if p.get("FromPort") == 22 for r in p["IpRanges"])
+
+
+# moto's RDS offers PostgreSQL 13 alone (AWS: 16 and others); the default major's refusal is tested below
+UP = ("up", "--bucket", "my-tmcl", "--postgres-major", "13")
+
+
 def test_the_setup_script_makes_what_the_cluster_file_names_and_removes_it(aws):
     import boto3
 
-    out = setup("up", "--bucket", "my-tmcl", "--ssh-cidr", "203.0.113.7/32")
+    out = setup(*UP, "--ssh-cidr", "203.0.113.7/32")
     assert out.returncode == 0, out.stdout + out.stderr
     edits = json.loads(out.stdout.strip().splitlines()[-1])
     assert set(edits) == {"REPLACE_ME_REGISTRY", "REPLACE_ME_ACCOUNT_ID", "REPLACE_ME_SECURITY_GROUP",
@@ -86,6 +95,13 @@ def test_the_setup_script_makes_what_the_cluster_file_names_and_removes_it(aws):
     assert '"ec2:*"' not in head  # scoped to what the autoscaler does
     db = rds.describe_db_instances(DBInstanceIdentifier="tmcl-mlflow")["DBInstances"][0]
     assert db["BackupRetentionPeriod"] == 7 and db["DeletionProtection"] and not db["PubliclyAccessible"]
+    assert db["EngineVersion"] == "13.4" and "database tmcl-mlflow: PostgreSQL 13.4" in out.stdout  # offered, not pinned
+    # every overwritten checkpoint's old version expires
+    (rule,) = s3.get_bucket_lifecycle_configuration(Bucket="my-tmcl")["Rules"]
+    assert rule["Status"] == "Enabled" and rule["NoncurrentVersionExpiration"]["NoncurrentDays"] == 30
+    assert s3.get_bucket_versioning(Bucket="my-tmcl")["Status"] == "Enabled"
+    assert s3.get_object(Bucket="my-tmcl", Key="setup/idle-stop.sh")["Body"].read() == \
+        (ROOT / "docker" / "aws" / "idle-stop.sh").read_bytes()
     names = {p["Name"] for p in ssm.describe_parameters()["Parameters"]}
     assert names == {f"/tmcl/mlflow/{n}" for n in ("db-password", "admin-password", "flask-secret", "job-password")}
     script = s3.get_object(Bucket="my-tmcl", Key="setup/start-mlflow.sh")["Body"].read().decode()
@@ -93,23 +109,98 @@ def test_the_setup_script_makes_what_the_cluster_file_names_and_removes_it(aws):
                                                                                        "BUCKET=", "DB_HOST=")))
     assert db["Endpoint"]["Address"] in script
     # again: nothing new, the same values
-    again = setup("up", "--bucket", "my-tmcl", "--ssh-cidr", "203.0.113.7/32")
+    again = setup(*UP, "--ssh-cidr", "203.0.113.7/32")
     assert again.returncode == 0 and json.loads(again.stdout.strip().splitlines()[-1]) == edits
-    assert "made" not in again.stdout.replace("made;", "")
-    # a snapshot, then down: the cluster's parts go, the data (database, secrets, bucket, groups) stays
+    assert "made" not in again.stdout.replace("made;", "") and "revoked" not in again.stdout
+    # again from another address: SSH from the new one alone
+    moved = setup(*UP, "--ssh-cidr", "198.51.100.9/32")
+    assert moved.returncode == 0, moved.stdout + moved.stderr
+    assert ssh_from(ec2) == ["198.51.100.9/32"]
+    assert "SSH from 203.0.113.7/32 revoked" in moved.stdout
+    assert json.loads(moved.stdout.strip().splitlines()[-1]) == edits
+    # a snapshot, then down: the cluster's parts go, the data (database, secrets, bucket, groups) stays, the
+    # database stopped (RDS bills a running one by the hour)
     assert setup("snapshot").returncode == 0
     assert rds.describe_db_snapshots(DBInstanceIdentifier="tmcl-mlflow")["DBSnapshots"]
     out = setup("down", "--bucket", "my-tmcl")
     assert out.returncode == 0, out.stdout + out.stderr
     assert not [r for r in iam.list_roles()["Roles"] if r["RoleName"].startswith("tmcl-")]
-    assert rds.describe_db_instances(DBInstanceIdentifier="tmcl-mlflow")["DBInstances"]
+    db = rds.describe_db_instances(DBInstanceIdentifier="tmcl-mlflow")["DBInstances"][0]
+    assert db["DBInstanceStatus"] == "stopped" and "database tmcl-mlflow: stopped" in out.stdout
     assert "kept: the database tmcl-mlflow" in out.stdout
+    # down --delete-data on the stopped database: started, waited for, unprotected, deleted after a final
+    # snapshot of a name of its own, waited for until gone
     out = setup("down", "--bucket", "my-tmcl", "--delete-data")
     assert out.returncode == 0, out.stdout + out.stderr
-    assert "removed database tmcl-mlflow (its final snapshot: tmcl-mlflow-final)" in out.stdout
+    found = re.search(r"removed database tmcl-mlflow \(its final snapshot: (tmcl-mlflow-final-\d{8}-\d{6})\)",
+                      out.stdout)
+    assert found, out.stdout
+    assert "stopped, started for its final snapshot" in out.stdout
+    snap = rds.describe_db_snapshots(DBSnapshotIdentifier=found.group(1))["DBSnapshots"][0]
+    assert snap["DBInstanceIdentifier"] == "tmcl-mlflow"
+    with pytest.raises(rds.exceptions.DBInstanceNotFoundFault):
+        rds.describe_db_instances(DBInstanceIdentifier="tmcl-mlflow")
     assert not {"tmcl-cluster", "tmcl-db"} & {g["GroupName"] for g in ec2.describe_security_groups()["SecurityGroups"]}
     assert not ssm.describe_parameters()["Parameters"]
     assert "my-tmcl" not in {b["Name"] for b in s3.list_buckets()["Buckets"]}
+
+
+def test_an_account_without_a_default_vpc_is_refused_in_one_line_with_the_fix(aws):
+    """An account (or region) whose default VPC was deleted: `up` says how to make one, and once made it
+    goes on."""
+    import boto3
+
+    ec2 = boto3.client("ec2", region_name=REGION)
+    vpc = ec2.describe_vpcs(Filters=[{"Name": "isDefault", "Values": ["true"]}])["Vpcs"][0]["VpcId"]
+    for s in ec2.describe_subnets(Filters=[{"Name": "vpc-id", "Values": [vpc]}])["Subnets"]:
+        ec2.delete_subnet(SubnetId=s["SubnetId"])
+    for g in ec2.describe_internet_gateways(Filters=[{"Name": "attachment.vpc-id", "Values": [vpc]}])["InternetGateways"]:
+        ec2.detach_internet_gateway(InternetGatewayId=g["InternetGatewayId"], VpcId=vpc)
+        ec2.delete_internet_gateway(InternetGatewayId=g["InternetGatewayId"])
+    ec2.delete_vpc(VpcId=vpc)
+    out = setup(*UP, "--ssh-cidr", "203.0.113.7/32")
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr
+    assert out.stderr.strip().splitlines() == [
+        f"python docker/aws/setup.py up: no default VPC in {REGION} (Ray's AWS provider and this script use it): "
+        f"make one with `aws ec2 create-default-vpc --region {REGION}`, then run this again"]
+    ec2.create_default_vpc()
+    out = setup(*UP, "--ssh-cidr", "203.0.113.7/32")
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert ssh_from(ec2) == ["203.0.113.7/32"]
+
+
+def test_the_database_version_is_one_rds_offers(aws):
+    """The default major (16) where RDS offers none of it (moto offers 13 alone): one line naming what it
+    offers and the option, before the database is made."""
+    import boto3
+
+    out = setup("up", "--bucket", "my-tmcl", "--ssh-cidr", "203.0.113.7/32")
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr
+    assert ("RDS offers no PostgreSQL 16.x in us-west-2 (it offers 13): give `--postgres-major` one of those"
+            in out.stderr)
+    assert not boto3.client("rds", region_name=REGION).describe_db_instances()["DBInstances"]
+
+
+def test_the_quota_step_asks_for_what_the_documented_sweep_uses():
+    """Spot vCPUs for the spot type's nodes, on-demand vCPUs for the fallback's, from the cluster file (all
+    capped by its max_workers); the guide quotes the same."""
+    import importlib.util
+
+    import yaml
+
+    spec = importlib.util.spec_from_file_location("aws_setup", SETUP)
+    aws_setup = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(aws_setup)
+    cfg = yaml.safe_load((ROOT / "docker" / "cluster.yaml").read_text())
+    need = {"spot": 0, "on-demand": 0}
+    for t in cfg["available_node_types"].values():
+        if t.get("resources", {}).get("GPU"):
+            spot = (t["node_config"].get("InstanceMarketOptions") or {}).get("MarketType") == "spot"
+            assert t["node_config"]["InstanceType"] == "g5.xlarge"  # 4 vCPUs
+            need["spot" if spot else "on-demand"] += 4 * min(t["max_workers"], cfg["max_workers"])
+    assert {"spot" if "Spot" in n else "on-demand": v for n, v in aws_setup.QUOTAS.values()} == need
+    guide = (ROOT / "docs" / "cluster.md").read_text()
+    assert f"{need['spot']} spot vCPUs" in guide and f"{need['on-demand']} on-demand vCPUs" in guide
 
 
 def test_ssh_from_anywhere_is_refused():
@@ -278,3 +369,21 @@ def test_a_sweep_whose_tune_storage_is_s3_is_interrupted_and_resumed_from_there(
         shutil.rmtree(tmp, ignore_errors=True)
         shutil.rmtree(ray_tmp, ignore_errors=True)
 
+
+
+def test_the_heads_start_script_waits_for_docker_and_allows_a_tunnel_from_any_local_port():
+    """The tracking server's allowed Host headers: the head's private address for the nodes, and a tunnel's
+    localhost on whatever local port the user forwards (macOS keeps 5000 for AirPlay)."""
+    from mlflow.server.security_utils import is_allowed_host_header
+
+    script = (ROOT / "docker" / "aws" / "start-mlflow.sh").read_text()
+    hosts = re.search(r'MLFLOW_SERVER_ALLOWED_HOSTS="([^"]+)"', script).group(1).replace("${HOST_IP}", "10.0.1.5")
+    hosts = hosts.split(",")
+    for ok in ("10.0.1.5:5000", "localhost:5000", "localhost:5001", "127.0.0.1:15000"):
+        assert is_allowed_host_header(hosts, ok), ok
+    for refused in ("evil.example:5000", "localhost.evil.example:5001", "10.0.1.6:5000"):
+        assert not is_allowed_host_header(hosts, refused), refused
+    wait = script.index("docker info")
+    assert wait < script.index("docker login") and "seq 1 60" in script[wait - 200:wait]
+    guide = (ROOT / "docs" / "cluster.md").read_text()
+    assert "-L 5001:localhost:5000" in guide

@@ -3,7 +3,8 @@
 # by `ray up` again whenever it runs (docs/cluster.md, "The tracking server"). What it runs:
 # - the slim MLflow image (docker/mlflow.Dockerfile) from the cluster's registry, beside Ray's container,
 #   published on the head's port 5000 (the cluster's security group lets only the nodes and an SSH tunnel
-#   reach it);
+#   reach it); it accepts the Host headers of the nodes (the head's private address) and of a tunnel from
+#   any local port (localhost:*, 127.0.0.1:*: docs/cluster.md, step 8);
 # - the backend store and the users in the PostgreSQL database that setup.py made (RDS: it outlives
 #   `ray down`, and RDS backs it up every day; `setup.py snapshot` takes one at will);
 # - artifacts on S3 through the server (--artifacts-destination), with the head's instance role: no keys.
@@ -43,6 +44,12 @@ grant_default_workspace_access = false
 INI
 chown 1000:1000 /opt/tmcl/secrets/auth.ini
 
+# the head's first boot may run this before Docker's daemon is up: wait for it (5 minutes at most)
+for i in $(seq 1 60); do
+    docker info > /dev/null 2>&1 && break
+    if [ "$i" -eq 60 ]; then echo "tmcl-mlflow: Docker did not come up in 5 minutes" >&2; exit 1; fi
+    sleep 5
+done
 aws ecr get-login-password --region "$REGION" | docker login --username AWS --password-stdin "$REGISTRY"
 docker pull "$IMAGE"
 docker rm -f tmcl-mlflow 2>/dev/null || true
@@ -51,7 +58,7 @@ docker rm -f tmcl-mlflow 2>/dev/null || true
 docker run -d --name tmcl-mlflow --restart unless-stopped -p 5000:5000 \
     -v /opt/tmcl/secrets:/run/secrets:ro \
     -e MLFLOW_AUTH_CONFIG_PATH=/run/secrets/auth.ini \
-    -e MLFLOW_SERVER_ALLOWED_HOSTS="${HOST_IP}:5000,localhost:5000,127.0.0.1:5000" \
+    -e MLFLOW_SERVER_ALLOWED_HOSTS="${HOST_IP}:5000,localhost:*,127.0.0.1:*" \
     "$IMAGE" --app-name basic-auth --host 0.0.0.0 --port 5000 --workers 2 \
     --backend-store-uri "postgresql://mlflow@${DB_HOST}:5432/mlflow" \
     --artifacts-destination "s3://${BUCKET}/mlflow"

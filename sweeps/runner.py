@@ -297,10 +297,11 @@ def run_sweep(
     uri = resolve_uri(tracking_uri)
     check_reachable(uri)
     experiment = experiment or f"sweep-{name}"
-    from workers.tracking import check_names, check_not_deleted
+    from workers.tracking import check_names, check_not_deleted, check_writable
 
     check_names(experiment)
     check_not_deleted(uri, experiment=experiment)
+    check_writable(uri, experiment)  # a server's 401 / 403 / 405 / 5xx on a write: one line, before anything
     root = storage_root(storage_path)
     tune_name = f"{name}-{'_'.join(envs)}-{preset}-{time.strftime('%Y%m%d-%H%M%S')}"
     path = _join(root, tune_name)

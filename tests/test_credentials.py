@@ -132,6 +132,17 @@ def test_the_compose_tracking_servers_authentication_works_with_the_platform(tmp
         denied = requests.get(f"{url}/api/2.0/mlflow/experiments/get", params={"experiment_id": exp.experiment_id},
                               auth=("bob", "bob-s3cret-pw"), timeout=10)
         assert denied.status_code == 403, denied.text
+        # bob trains into the admin's experiment: refused at the first write, one line, before Ray, no run dir
+        from runs import refused
+
+        monkeypatch.delenv("MLFLOW_TRACKING_USERNAME")
+        monkeypatch.delenv("MLFLOW_TRACKING_PASSWORD")
+        bob = url.replace("http://", "http://bob:bob-s3cret-pw@")
+        code, _, err = refused("train", "--env", "pendulum", "--method", "tmcl", "--preset", "smoke", "--run-dir",
+                               "run", "--experiment", "authenticated", "--tracking-uri", bob, cwd=tmp_path)
+        assert code == 2 and len(err.strip().splitlines()) == 1, err
+        assert "refused user 'bob' permission on experiment 'authenticated' (403): ask its admin for EDIT" in err
+        assert "bob-s3cret-pw" not in err and not (tmp_path / "run").exists()
 
 
 def test_every_shown_uri_is_redacted_and_a_bad_one_refused():
@@ -243,3 +254,36 @@ def test_a_password_from_a_file_reaches_no_uri_argv_or_file(tmp_path, monkeypatc
     secret.write_text("\n")
     with pytest.raises(TrackingError, match="its first line is empty"):
         resolve_uri("postgresql://alice@db.example/mlflow")
+
+
+def test_a_server_that_redirects_is_refused_at_the_first_write_naming_the_fix(tmp_path, server):
+    """A tracking URI whose server answers every request with a 302 to the real one: its reads follow, but a
+    redirected POST arrives as a GET (405); refused with one line before Ray, no run directory left."""
+    import http.server
+    import threading
+
+    from runs import refused
+
+    class Redirect(http.server.BaseHTTPRequestHandler):
+        def _redirect(self):
+            self.send_response(302)
+            self.send_header("Location", f"http://127.0.0.1:{server}{self.path}")
+            self.send_header("Content-Length", "0")
+            self.end_headers()
+
+        do_GET = do_POST = _redirect  # noqa: N815 - http.server's names
+
+        def log_message(self, *a):
+            pass
+
+    proxy = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Redirect)
+    threading.Thread(target=proxy.serve_forever, daemon=True).start()
+    try:
+        code, _, err = refused("train", "--env", "pendulum", "--method", "tmcl", "--preset", "smoke", "--run-dir",
+                               "run", "--tracking-uri", f"http://127.0.0.1:{proxy.server_port}", cwd=tmp_path)
+    finally:
+        proxy.shutdown()
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert "answered a write with 405" in err and "use its final address as --tracking-uri" in err
+    assert not (tmp_path / "run").exists()
+

@@ -52,10 +52,11 @@ def train(
     check_reachable(uri)
     from tmcl.durable import claim, make_output_dir, make_unique_dir, remove_if_empty
 
-    from .tracking import check_names, check_not_deleted
+    from .tracking import check_names, check_not_deleted, check_writable
 
     check_names(experiment, register_model)
     check_not_deleted(uri, experiment=experiment)
+    check_writable(uri, experiment)  # a server's 401 / 403 / 405 / 5xx on a write: one line, before any directory
     if run_dir is not None:
         run_dir = Path(run_dir)
         check_not_nested(run_dir)

@@ -412,7 +412,13 @@ def check_not_deleted(uri: str, experiment: str | None = None, run_id: str | Non
         return
     client = mlflow.MlflowClient(uri)  # only reads (no lock file, no journal mode set: nothing written)
     if experiment is not None:
-        exp = client.get_experiment_by_name(experiment)
+        try:
+            exp = client.get_experiment_by_name(experiment)
+        except Exception as e:  # noqa: BLE001 - a server's refusal (no permission to read it): one line
+            refusal = write_refusal(e, uri, experiment)
+            if refusal is None:
+                raise
+            raise TrackingError(refusal) from None
         if exp is not None and exp.lifecycle_stage == "deleted":
             raise TrackingError(f"the MLflow experiment {experiment!r} is deleted (in MLflow's trash): restore it "
                                 f"(`mlflow experiments restore --experiment-id {exp.experiment_id}`) or pick another "
@@ -454,6 +460,69 @@ def unauthorized(uri: str) -> str:
     return (f"the MLflow server at {shown} refused the credentials given for user {user or ''!r} (401): check the "
             f"password ({PASSWORD_FILE_ENV}, {ANY_PASSWORD_ENV}, MLFLOW_TRACKING_PASSWORD or the URI's) and the "
             "user name")
+
+
+def http_status(e: BaseException) -> int | None:
+    """The HTTP status an MLflow client call failed with, where it says (a JSON error's code mapped as MLflow
+    maps it, or a non-JSON answer's "failed with error code N"), along the exception's chain; else None."""
+    import re
+
+    seen = set()
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        found = re.search(r"failed with error code (\d{3})", str(e))
+        if found:
+            return int(found.group(1))
+        code = getattr(e, "error_code", None)
+        if code is not None and hasattr(e, "get_http_status_code") and type(e).__name__ == "RestException":
+            return int(e.get_http_status_code())
+        e = e.__cause__ or e.__context__
+    return None
+
+
+def write_refusal(e: BaseException, uri: str, experiment: str) -> str | None:
+    """What a server's answer to a write means, one line with what to do (None: not a server's refusal):
+    401 (credentials), 403 (no permission on the experiment), 405 (a redirect turned the POST into a GET),
+    5xx (the server failed)."""
+    status, shown = http_status(e), masked(uri)
+    if status is None:
+        return None
+    if status == 401:
+        return unauthorized(uri)
+    if status == 403:
+        parts = urllib.parse.urlsplit(uri)
+        user = urllib.parse.unquote(parts.username) if parts.username else os.environ.get("MLFLOW_TRACKING_USERNAME")
+        who = f"user {user!r}" if user else "this client"
+        return (f"the MLflow server at {shown} refused {who} permission on experiment {experiment!r} (403): ask its "
+                "admin for EDIT permission on that experiment (MLflow's basic-auth app: experiment permissions), or "
+                "pick an experiment of your own with --experiment NAME")
+    if status == 405:
+        return (f"the MLflow server at {shown} answered a write with 405 (method not allowed): the address redirects, "
+                "and a redirected POST arrives as a GET: the server redirects: use its final address as --tracking-uri")
+    if status >= 500:
+        return (f"the MLflow server at {shown} failed on a write ({status}): see its log; nothing was created; try "
+                "again once it answers")
+    return f"the MLflow server at {shown} refused a write ({status}): {str(e).splitlines()[0][:200]}"
+
+
+def check_writable(uri: str, experiment: str) -> None:
+    """An HTTP(S) server's first writes tried before anything exists (no run directory, no Ray): the
+    experiment made where it is missing, and its kind tag set (the permission a run's creation needs);
+    a refusal is one line (``write_refusal``). Other stores: ``check_reachable`` tried writing already."""
+    if not uri.startswith(("http://", "https://")):
+        return
+    import mlflow
+
+    client = mlflow.MlflowClient(uri)
+    try:
+        exp = client.get_experiment_by_name(experiment)
+        exp_id = exp.experiment_id if exp is not None else client.create_experiment(experiment)
+        client.set_experiment_tag(exp_id, EXPERIMENT_KIND_TAG, MODEL_TRAINING)
+    except Exception as e:  # noqa: BLE001 - MLflow raises its own kinds; only a server's answer is refused here
+        refusal = write_refusal(e, uri, experiment)
+        if refusal is None:
+            raise
+        raise TrackingError(refusal) from None
 
 
 def check_reachable(uri: str, timeout: float = 5.0) -> None:

@@ -1,7 +1,7 @@
 """One fit epoch per method at a preset's sizes, against the matmul ceiling and against mbrl-lib (docs/performance.md, "Fitting").
 
-    python -m bench.fit [--preset study-scaling] [--env halfcheetah] [--methods tmcl,cadm,pets] [--epochs 3]
-                        [--transitions 16000] [--threads 1] [--rounds 3] [--no-old] [--no-peer] [--venv DIR]
+    python -m bench.fit [--preset study-scaling] [--env halfcheetah] [--methods tmcl,cadm,pets] [--epochs 1]
+                        [--min-time 2] [--transitions 16000] [--threads 1] [--rounds 3] [--no-old] [--no-peer] [--venv DIR]
                         [--malloc tuned|default|inherit] [--note TEXT] [--no-results]
 
 The store: ``--transitions`` of uniformly random actions (``tmcl.collect.collect``, as a run's iteration 0
@@ -12,8 +12,9 @@ fit as a run fits it past its warm-up (T-MCL with the oracle: each epoch scores 
 - GFLOP: the matmul FLOPs of one epoch, counted by ``torch.profiler`` as ``bench.main_job`` counts them
   (forward, backward and the oracle's window scoring; the FLOPs the configuration implies, no formula
   of ours), in an epoch of its own (the profiler slows what it watches);
-- seconds: the median of ``--epochs`` epochs per round over ``--rounds`` rounds, the normalizers and
-  the per-fit tables built once before (``Trainer._prepare``: once per fit, not per epoch);
+- seconds: the median over ``--rounds`` rounds of ``--epochs`` epochs each (more while they took less
+  than ``--min-time`` seconds in the round), the normalizers and the per-fit tables built once before
+  (``Trainer._prepare``: once per fit, not per epoch);
 - the ceiling: ``bench.planner.matmul_ceiling`` in the same process, on the same threads: a 2048
   square matmul and bmms of the method's widest hidden layer at a minibatch's rows; the best of them;
 - old: the fit before the per-fit tables (the frozen copy in tests/test_fit_bitwise.py, bitwise the
@@ -93,12 +94,14 @@ def epoch():
 
 
 epoch()  # warm-up
-times = []
+times, cpu_times = [], []
 for _ in range(epochs):
-    tic = time.perf_counter()
+    tic, cpu = time.perf_counter(), time.process_time()
     epoch()
     times.append(time.perf_counter() - tic)
-print(json.dumps({"times": times, "batches_per_pass": len(train_iter), "torch": torch.__version__}))
+    cpu_times.append(time.process_time() - cpu)
+print(json.dumps({"times": times, "cpu_times": cpu_times, "batches_per_pass": len(train_iter),
+                  "torch": torch.__version__}))
 '''
 
 
@@ -154,10 +157,11 @@ class Variant:
             return math.ceil(pairs / tc.batch_size)
         return math.ceil(len(self.store) / (max(1, tc.batch_size // tc.segment_len) * tc.segment_len))
 
-    def epoch(self) -> float:
-        tic = time.perf_counter()
+    def epoch(self) -> tuple[float, float]:
+        """(wall seconds, CPU seconds of this process) of one epoch."""
+        tic, cpu = time.perf_counter(), time.process_time()
         self.run(self.store, self.data, self.use_oracle)
-        return time.perf_counter() - tic
+        return time.perf_counter() - tic, time.process_time() - cpu
 
     def gflop(self) -> float:
         with profile(activities=[ProfilerActivity.CPU], with_flops=True) as prof:
@@ -165,7 +169,9 @@ class Variant:
         return _ops(prof)[0] / 1e9
 
 
-def run_peer(python: Path, npz: Path, cfg, hidden: list[int], steps: int, epochs: int, threads: int) -> list[float]:
+def run_peer(python: Path, npz: Path, cfg, hidden: list[int], steps: int, epochs: int,
+             threads: int) -> tuple[list[float], list[float]]:
+    """mbrl-lib's epochs in a fresh process of the peer venv: (wall seconds, CPU seconds) of each."""
     args = [str(len(hidden)), str(hidden[0]), str(cfg.model.ensemble_size), str(cfg.train.batch_size), str(steps),
             str(epochs), str(threads), str(cfg.model.hidden_decays[0])]
     with tempfile.NamedTemporaryFile("w", suffix=".py", delete=False) as f:
@@ -175,7 +181,8 @@ def run_peer(python: Path, npz: Path, cfg, hidden: list[int], steps: int, epochs
                               env=peer._env("inherit"))
     finally:
         os.unlink(f.name)
-    return json.loads(done.stdout.strip().splitlines()[-1])["times"]
+    out = json.loads(done.stdout.strip().splitlines()[-1])
+    return out["times"], out["cpu_times"]
 
 
 def main(argv=None) -> int:
@@ -184,7 +191,9 @@ def main(argv=None) -> int:
     p.add_argument("--env", default="halfcheetah")
     p.add_argument("--methods", default="tmcl,cadm,pets", help="comma-separated ensemble-family methods")
     p.add_argument("--transitions", type=int, default=16000, help="random-action transitions in the store")
-    p.add_argument("--epochs", type=int, default=1, help="timed epochs per variant and round")
+    p.add_argument("--epochs", type=int, default=1, help="timed epochs per variant and round (at least)")
+    p.add_argument("--min-time", type=float, default=2.0,
+                   help="more epochs per variant and round until they took this many seconds (short epochs)")
     p.add_argument("--rounds", type=int, default=3, help="rounds of every variant in turn (median reported)")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (both sides)")
     p.add_argument("--no-old", action="store_true", help="skip the fit before the per-fit tables")
@@ -244,15 +253,25 @@ def main(argv=None) -> int:
     gflop = {k: v.gflop() for k, v in variants.items() if not k.endswith(" old")}  # the profiled epoch
     for v in variants.values():  # warm-up: an epoch of each
         v.epoch()
+    # wall seconds, and this process's CPU seconds: on a shared machine the second leaves out the time
+    # the process waited for a core (one thread: CPU seconds are its own work, slowed only by the caches)
     times: dict[str, list[float]] = {k: [] for k in variants}
+    cpus: dict[str, list[float]] = {k: [] for k in variants}
     theirs: dict[str, list[float]] = {k: [] for k in sizes}
+    theirs_cpu: dict[str, list[float]] = {k: [] for k in sizes}
     ceilings = []
     for r in range(args.rounds):
         for name, v in variants.items():
-            times[name] += [v.epoch() for _ in range(args.epochs)]
-            if name in peer_after:  # A B: ours at this size, then theirs
+            ran = [v.epoch() for _ in range(args.epochs)]
+            while sum(w for w, _ in ran) < args.min_time:  # a short epoch alone samples a neighbour's load
+                ran.append(v.epoch())
+            times[name] += [w for w, _ in ran]
+            cpus[name] += [c for _, c in ran]
+            if name in peer_after:  # A B: ours at this size, then theirs, as many epochs
                 size = peer_after[name]
-                theirs[size] += run_peer(python, npz, cfgs["pets"], sizes[size], v.steps, args.epochs, args.threads)
+                wall, cpu = run_peer(python, npz, cfgs["pets"], sizes[size], v.steps, len(ran), args.threads)
+                theirs[size] += wall
+                theirs_cpu[size] += cpu
         # the ceiling, in every round: the machine's load moves it as it moves the fits
         widest = max(max(c.model.hidden_sizes) for c in cfgs.values())
         ceilings.append(matmul_ceiling(cfgs[methods[0]].model.ensemble_size, cfgs[methods[0]].train.batch_size,
@@ -261,32 +280,37 @@ def main(argv=None) -> int:
               file=sys.stderr)
     ceiling = statistics.median(ceilings)
     med = {k: statistics.median(t) for k, t in times.items() if t}
+    med_cpu = {k: statistics.median(t) for k, t in cpus.items() if t}
 
     info = common.run_info("bench.fit", load_before)
     lines = [
-        f"{len(store)} random-action {args.env} transitions ({store.num_episodes} episodes), preset {args.preset}; "
-        f"{args.threads} thread(s); medians of {args.rounds} rounds x {args.epochs} epochs, every variant in turn "
-        "per round",
-        f"ceiling (bench.planner.matmul_ceiling, this process, median of the rounds' best): {ceiling:.1f} GFLOP/s",
-        *([f"note: {args.note}"] if args.note else []),
+        f"- store: {len(store)} random-action {args.env} transitions ({store.num_episodes} episodes), preset {args.preset}; "
+        f"{args.threads} thread(s); medians over {args.rounds} rounds of >= {args.epochs} epochs (>= {args.min_time:g} s) "
+        "of each variant in turn, epochs per variant: " + ", ".join(f"{k} {len(t)}" for k, t in times.items()),
+        f"- ceiling (bench.planner.matmul_ceiling, this process, median of the rounds' best): {ceiling:.1f} GFLOP/s",
+        *([f"- note: {args.note}"] if args.note else []),
     ]
     for m in methods:
         v, s = variants[m], med[m]
         line = (f"- {m}: {v.steps} steps, {gflop[m]:.1f} GFLOP (matmuls), {s:.2f} s/epoch, {v.steps / s:.1f} steps/s, "
-                f"{gflop[m] / s:.1f} GFLOP/s, {gflop[m] / s / ceiling:.2f} of the ceiling")
+                f"{gflop[m] / s:.1f} GFLOP/s, {gflop[m] / s / ceiling:.2f} of the ceiling (CPU {med_cpu[m]:.2f} s/epoch)")
         if f"{m} old" in med:
-            line += f"; before the per-fit tables {med[f'{m} old']:.2f} s/epoch: {med[f'{m} old'] / s:.2f}x"
+            old, old_cpu = med[f"{m} old"], med_cpu[f"{m} old"]
+            line += (f"; before the per-fit tables {old:.2f} s/epoch: {old / s:.2f}x (CPU {old_cpu:.2f} s: "
+                     f"{old_cpu / med_cpu[m]:.2f}x)")
         lines.append(line)
     for size, hidden in sizes.items():
         name = ours_at[size]
         ours, mbrl, g, v = med[name], statistics.median(theirs[size]), gflop[name], variants[name]
+        cpu_ratio = statistics.median(theirs_cpu[size]) / med_cpu[name]
         lines.append(
             f"- PETS vs {peer.MBRL} at {len(hidden)} x {hidden[0]} (E {cfgs['pets'].model.ensemble_size}, batch "
             f"{cfgs['pets'].train.batch_size}, {v.steps} minibatches): ours {ours:.3f} s ({g / ours:.1f} GFLOP/s, "
             f"{g / ours / ceiling:.2f} of the ceiling), mbrl-lib {mbrl:.3f} s (medians of {len(theirs[size])} "
-            f"interleaved epochs): **{mbrl / ours:.2f}x**")
+            f"epochs, interleaved): **{mbrl / ours:.2f}x** (CPU seconds: {cpu_ratio:.2f}x)")
     print("\n".join(lines))
-    print(json.dumps({**info, "seconds": times, "mbrl_seconds": theirs, "gflop": gflop, "ceilings": ceilings}))
+    print(json.dumps({**info, "seconds": times, "cpu_seconds": cpus, "mbrl_seconds": theirs,
+                      "mbrl_cpu_seconds": theirs_cpu, "gflop": gflop, "ceilings": ceilings}))
     if not args.no_results:
         r = info
         common.append_results([

@@ -22,8 +22,6 @@ from workers.tracking import TrackingError, check_reachable
 
 from runs import tmcl
 
-pytestmark = pytest.mark.runtime  # starts Ray, MLflow servers or tmcl runs: not in `make test-fast`
-
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -196,6 +194,7 @@ def strict_server(tmp_path):
         yield url
 
 
+@pytest.mark.runtime
 def test_a_server_refusing_our_host_header_is_refused_before_ray_starts(strict_server, tmp_path):
     with pytest.raises(TrackingError, match="refused this client \\(403"):
         check_reachable(strict_server)
@@ -280,6 +279,7 @@ def postgres_mlflow():
         shutil.rmtree(root, ignore_errors=True)
 
 
+@pytest.mark.runtime
 @pytest.mark.slow
 def test_concurrent_sweep_on_postgresql(postgres_mlflow, tmp_path):
     import mlflow

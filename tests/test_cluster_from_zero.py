@@ -27,8 +27,6 @@ from workers import runtime_env
 from procs import flags, kill_all, mlflow_server, node_ports, ray_start, with_marker
 from runs import start, tmcl
 
-pytestmark = pytest.mark.runtime  # starts Ray, MLflow servers or tmcl runs: not in `make test-fast`
-
 ROOT = Path(__file__).resolve().parents[1]
 CLUSTER_YAML = ROOT / "docker" / "cluster.yaml"
 FILLED = {"REPLACE_ME_REGISTRY": "123456789012.dkr.ecr.us-west-2.amazonaws.com",
@@ -181,6 +179,7 @@ def test_untracked_files_in_the_upload_tag_the_run_dirty_and_secrets_stay_behind
 
 
 # ----- a fresh cluster: the head alone, then a worker joining --------------------------------------
+@pytest.mark.runtime
 @pytest.mark.slow
 def test_a_sweep_on_a_fresh_cluster_waits_for_its_workers_then_runs(tmp_path):
     """A head with no CPU (as `ray up` starts one) and no worker yet: a sweep with a short wait is refused

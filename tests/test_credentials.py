@@ -15,8 +15,6 @@ from workers.tracking import TrackingError, has_password, with_password, without
 from procs import mlflow_server
 from runs import end_session, start, tmcl
 
-pytestmark = pytest.mark.runtime  # starts Ray, MLflow servers or tmcl runs: not in `make test-fast`
-
 
 def test_the_password_is_left_out_and_put_back(monkeypatch):
     uri = "postgresql://alice:p%40ss@db.example:5432/mlflow"
@@ -44,6 +42,7 @@ def server(tmp_path):
         yield int(url.rsplit(":", 1)[1])
 
 
+@pytest.mark.runtime
 def test_run_json_holds_no_password_and_resume_asks_for_it(tmp_path, server, monkeypatch):
     for name in ("TMCL_TRACKING_PASSWORD", "MLFLOW_TRACKING_PASSWORD"):
         monkeypatch.delenv(name, raising=False)
@@ -79,6 +78,7 @@ def test_run_json_holds_no_password_and_resume_asks_for_it(tmp_path, server, mon
     assert "s3cretPW" not in json.dumps([r.to_dictionary() for r in runs])
 
 
+@pytest.mark.runtime
 @pytest.mark.slow  # a basic-auth MLflow server and a run against it: ~1 minute, out of the default suite's 20
 def test_the_compose_tracking_servers_authentication_works_with_the_platform(tmp_path, monkeypatch):
     """MLflow's basic-auth app as docker/tracking.yaml runs it, with the repository's docker/mlflow-auth.ini
@@ -213,6 +213,7 @@ def test_credentials_are_not_sent_to_the_host_a_server_redirects_to():
     assert seen[1:] == [None]  # the one it redirected to does not
 
 
+@pytest.mark.runtime
 def test_no_password_in_a_runs_output_or_its_report(tmp_path, server, monkeypatch):
     """`tmcl train` against a server given as http://user:password@host: nothing it prints (MLflow's own
     "View run at" line included) holds the password, nor does `tmcl report`'s report.html or its links."""
@@ -256,6 +257,7 @@ def test_a_password_from_a_file_reaches_no_uri_argv_or_file(tmp_path, monkeypatc
         resolve_uri("postgresql://alice@db.example/mlflow")
 
 
+@pytest.mark.runtime
 def test_a_server_that_redirects_is_refused_at_the_first_write_naming_the_fix(tmp_path, server):
     """A tracking URI whose server answers every request with a 302 to the real one: its reads follow, but a
     redirected POST arrives as a GET (405); refused with one line before Ray, no run directory left."""

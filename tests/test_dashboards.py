@@ -22,8 +22,6 @@ from workers.tracking import TrackingError
 
 from runs import tmcl
 
-pytestmark = pytest.mark.runtime  # starts Ray, MLflow servers or tmcl runs: not in `make test-fast`
-
 SEEDS = 2
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -66,6 +64,7 @@ def final(client, run_id: str, key: str) -> float:
 
 
 # ----- loading -----------------------------------------------------------------------------------
+@pytest.mark.runtime
 def test_history_has_one_row_per_run_and_iteration_with_mlflows_values(store, children):
     rs = select(store["uri"], sweep=store["parent"])
     h, c = rs.history, store["client"]
@@ -86,6 +85,7 @@ def test_history_has_one_row_per_run_and_iteration_with_mlflows_values(store, ch
         assert list(rows["iteration"]) == [0, 1] and list(rows["env_steps"]) == [40, 80]
 
 
+@pytest.mark.runtime
 def test_every_method_of_the_sweep_logs_every_standard_metric_at_every_iteration(store, children):
     """The ensemble methods, GrBAL and ReBAL alike: one driver, one set of metrics (plus each family's own)."""
     from test_faults import HEADED, STANDARD
@@ -103,6 +103,7 @@ def test_every_method_of_the_sweep_logs_every_standard_metric_at_every_iteration
         assert r.data.params.get("algo") == {"grbal": "grbal", "rebal": "rebal", "pearl": "pearl"}.get(method, "ensemble")
 
 
+@pytest.mark.runtime
 def test_runs_frame_has_final_values_and_params(store, children):
     runs = select(store["uri"], sweep=store["parent"]).runs.set_index("run_id")
     c = store["client"]
@@ -123,6 +124,7 @@ def test_runs_frame_has_final_values_and_params(store, children):
     assert set(runs.loc[runs["method"] == "mcl", "train.segment_len"]) == {1}
 
 
+@pytest.mark.runtime
 def test_selecting_by_experiment_and_by_run_ids(store, children):
     # a sweep's experiment holds its parent run too, which is not an experiment run
     by_exp = select(store["uri"], experiment="sweep-compare")
@@ -133,6 +135,7 @@ def test_selecting_by_experiment_and_by_run_ids(store, children):
     assert sorted(by_ids.run_ids) == sorted(picked) and set(by_ids.history["run_id"]) == set(picked)
 
 
+@pytest.mark.runtime
 @pytest.mark.parametrize(
     "how, message",
     [
@@ -152,6 +155,7 @@ def test_bad_selections_raise_selection_error(store, how, message):
         select(store["uri"], **how)
 
 
+@pytest.mark.runtime
 def test_a_missing_store_is_not_created(tmp_path):
     with pytest.raises(TrackingError, match="no MLflow store"):
         select(f"sqlite:///{tmp_path / 'none.db'}", experiment="tmcl")
@@ -161,6 +165,7 @@ def test_a_missing_store_is_not_created(tmp_path):
 # an --out that cannot be created: tests/test_bad_inputs.py
 
 
+@pytest.mark.runtime
 @pytest.mark.parametrize(
     "args, message",
     [
@@ -178,6 +183,7 @@ def test_cli_bad_selection_exits_2_with_the_message(store, args, message):
 
 
 # ----- the report --------------------------------------------------------------------------------
+@pytest.mark.runtime
 def test_cli_report_writes_html_and_logs_to_the_sweep_parent(store, cli_report):
     proc, out = cli_report
     html = (out / "report.html").read_text()
@@ -198,6 +204,7 @@ def test_cli_report_writes_html_and_logs_to_the_sweep_parent(store, cli_report):
     assert "model error on shared episodes" in html
 
 
+@pytest.mark.runtime
 def test_the_sweep_logs_its_own_report_and_describes_its_runs(store, children):
     """Without any `tmcl report`: the sweep wrote its report into its directory and logged it to its parent run;
     the parent's and every trial's descriptions name what they are and their returns."""
@@ -219,6 +226,7 @@ def test_the_sweep_logs_its_own_report_and_describes_its_runs(store, children):
     assert all(f"{v} {m:.1f} ± " in note for v, m in means.items()), note
 
 
+@pytest.mark.runtime
 def test_every_iterations_phases_add_up_to_its_time(store, children):
     """time/iteration_s is the sum of the phases but for the loop's bookkeeping between them: a few ms, more
     where the process lost the CPU or collected garbage there (0.46 s of 14.1 s once, on a loaded machine);
@@ -240,6 +248,7 @@ def test_every_iterations_phases_add_up_to_its_time(store, children):
     assert np.median(gaps) < 0.02, sorted(gaps)
 
 
+@pytest.mark.runtime
 def test_every_figure_is_a_real_png(cli_report):
     _, out = cli_report
     expected = ["unseen_returns", "model_error", "train_returns", "phase_times", "assignment_pendulum",
@@ -258,6 +267,7 @@ def test_every_figure_is_a_real_png(cli_report):
     assert left_out.count("<li>") == 1 and "Against the amount of training data: needs runs" in left_out, left_out
 
 
+@pytest.mark.runtime
 def test_results_table_equals_mean_and_std_over_seeds(store, children, cli_report):
     _, out = cli_report
     c = store["client"]
@@ -285,6 +295,7 @@ def test_one_seed_cell_shows_no_spread():
     assert list(wide["pendulum"]) == ["-869.1 (n=1)", "-939.4 ± 3.0 (n=3)"]
 
 
+@pytest.mark.runtime
 def test_paired_table_is_each_method_minus_tmcl_on_the_same_seed(store, children, cli_report):
     _, out = cli_report
     c = store["client"]
@@ -330,6 +341,7 @@ def test_paired_runs_take_the_registered_reference_and_only_common_seeds():
     assert tables.paired(runs[runs["variant"] == f32], history).empty  # one variant: nothing to pair
 
 
+@pytest.mark.runtime
 def test_configs_compared_are_the_keys_that_differ(children, cli_report):
     _, out = cli_report
     diff = pd.read_csv(out / "configs.csv", index_col="run")
@@ -341,6 +353,7 @@ def test_configs_compared_are_the_keys_that_differ(children, cli_report):
             "plan.head_selection", "algo", "grbal.past_len", "rebal.hidden"} <= differ and "run.iterations" not in differ  # PEARL reads no plan section: plan.* differ
 
 
+@pytest.mark.runtime
 def test_train_summary_points_to_a_working_report(store, children, capsys):
     from tmcl_cli import _summary
     from workers.driver import Summary
@@ -360,6 +373,7 @@ def test_train_summary_points_to_a_working_report(store, children, capsys):
     assert "logged to" not in proc.stdout  # only a sweep has a parent run to log to
 
 
+@pytest.mark.runtime
 def test_runs_link_to_an_mlflow_server(store, children):
     rs = select(store["uri"], sweep=store["parent"])
     server = dataclasses.replace(rs, tracking_uri="http://mlflow.example:5000/")
@@ -372,6 +386,7 @@ def test_runs_link_to_an_mlflow_server(store, children):
     assert f'<a href="{server.run_url(r.run_id)}">open</a>' in page and "&lt;a" not in page
 
 
+@pytest.mark.runtime
 def test_a_runs_model_loads_from_its_own_store_not_mlflows_default(store, children, tmp_path):
     """MLflow 3.18 looks a file of a run's MLflow model up through the *default* tracking store first: after a
     sweep, that was the sweep's own mlflow server, gone, and each model its report loaded waited out the
@@ -391,6 +406,7 @@ def test_a_runs_model_loads_from_its_own_store_not_mlflows_default(store, childr
 
 
 # ----- the pieces --------------------------------------------------------------------------------
+@pytest.mark.runtime
 def test_seed_average_aligns_heads_by_the_best_permutation(store, children):
     rs = select(store["uri"], sweep=store["parent"])
     tmcl_runs = [r.info.run_id for r in children if r.data.tags["method"] == "tmcl"]
@@ -421,6 +437,7 @@ def test_best_permutation_is_an_optimal_matching_for_any_number_of_heads():
     assert tables.best_permutation(score_table, np.eye(2)) == (0, 1)
 
 
+@pytest.mark.runtime
 def test_context_features_of_test_episodes(store, children):
     rs = select(store["uri"], sweep=store["parent"])
     run = next(r for r in children if r.data.tags["method"] == "tmcl")

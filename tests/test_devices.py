@@ -29,8 +29,6 @@ from workers.rollout import RolloutWorker
 
 from runs import tmcl
 
-pytestmark = pytest.mark.runtime  # starts Ray, MLflow servers or tmcl runs: not in `make test-fast`
-
 SMOKE_SETS = ["run.device=cpu"]
 
 
@@ -208,6 +206,7 @@ def test_bad_resource_settings_are_refused(sets, match):
         smoke(*sets)
 
 
+@pytest.mark.runtime
 def test_logical_gpus_reserved_per_actor_while_computing_on_the_cpu(tmp_path, monkeypatch):
     """A real local cluster with 2 logical GPUs: explicit shares on a CPU run place the learner and the
     workers on GPUs (Ray gives each its ids) and the experiment runs to the end on the CPU; with
@@ -265,6 +264,7 @@ def test_logical_gpus_reserved_per_actor_while_computing_on_the_cpu(tmp_path, mo
         ray.shutdown()
 
 
+@pytest.mark.runtime
 def test_cuda_on_a_cluster_without_gpus_exits_2_before_any_mlflow_run(tmp_path, ray_cluster):
     import mlflow
 
@@ -322,6 +322,7 @@ BF16_ARGS = {"train": ["train", "--env", "pendulum", "--run-dir", "run", "--no-p
 
 @pytest.mark.skipif(_cpu_bf16(), reason="this CPU has bf16 kernels (oneDNN): nothing to refuse here; "
                     "test_bfloat16_plans_where_this_cpu_has_bf16_kernels runs instead")
+@pytest.mark.runtime
 @pytest.mark.parametrize("command", list(BF16_ARGS))
 def test_bfloat16_where_this_cpu_has_no_bf16_kernels_exits_2_before_any_mlflow_run(tmp_path, ray_cluster, command):
     """Refused (exit 2, nothing written) on a CPU without bf16 kernels. ``dtype-sweep``: the bfloat16 comes
@@ -344,6 +345,7 @@ def test_bfloat16_where_this_cpu_has_no_bf16_kernels_exits_2_before_any_mlflow_r
 
 @pytest.mark.skipif(not _cpu_bf16(), reason="this CPU has no bf16 kernels (oneDNN): a bf16 plan is refused here "
                     "(test_bfloat16_where_this_cpu_has_no_bf16_kernels_exits_2_before_any_mlflow_run)")
+@pytest.mark.runtime
 def test_bfloat16_plans_where_this_cpu_has_bf16_kernels(tmp_path, ray_cluster):
     out = tmcl(*BF16_ARGS["train"], "--preset", "smoke", "--set", "run.device=cpu", cwd=tmp_path, timeout=600,
                env=ray_cluster)
@@ -425,6 +427,7 @@ def test_rollout_worker_plans_on_cuda():
     assert out["planned_actions"] == 2 * 20 and worker.agent.hist_obs.device.type == "cuda"
 
 
+@pytest.mark.runtime
 def test_a_cuda_sweep_on_a_cluster_without_gpus_exits_2_before_its_parent_run(tmp_path, ray_cluster):
     import mlflow
 

@@ -24,8 +24,6 @@ from tmcl.planning import Noise
 
 from runs import only_run, refused, tmcl
 
-pytestmark = pytest.mark.runtime  # starts Ray, MLflow servers or tmcl runs: not in `make test-fast`
-
 TOY = "toy_still"
 
 
@@ -156,6 +154,7 @@ def test_an_unimportable_plug_in_is_refused_with_its_name(tmp_path):
     assert "Traceback" not in out.stderr
 
 
+@pytest.mark.runtime
 def test_a_plug_in_family_runs_through_the_real_driver_workers_and_mlflow(tmp_path):
     """The toy family, registered by this module alone, trains end to end: `tmcl train` on a local Ray
     cluster of its own, the rollout workers and the learner importing it through ``TMCL_FAMILIES``, its

@@ -93,6 +93,9 @@ def test_the_setup_script_makes_what_the_cluster_file_names_and_removes_it(aws):
         assert iam.get_instance_profile(InstanceProfileName=role)["InstanceProfile"]["Roles"][0]["RoleName"] == role
     head = json.dumps(iam.get_role_policy(RoleName="tmcl-head", PolicyName="tmcl-head")["PolicyDocument"])
     assert '"ec2:*"' not in head  # scoped to what the autoscaler does
+    # launches only in the group and VPC made here, in this region (tests/test_policies.py: the rest)
+    assert f":security-group/{cluster['GroupId']}" in head and f":vpc/{cluster['VpcId']}" in head
+    assert f"arn:aws:ec2:{REGION}:" in head and "arn:aws:ec2:*:" not in head
     db = rds.describe_db_instances(DBInstanceIdentifier="tmcl-mlflow")["DBInstances"][0]
     assert db["BackupRetentionPeriod"] == 7 and db["DeletionProtection"] and not db["PubliclyAccessible"]
     assert db["EngineVersion"] == "13.4" and "database tmcl-mlflow: PostgreSQL 13.4" in out.stdout  # offered, not pinned

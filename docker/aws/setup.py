@@ -110,7 +110,7 @@ def up(region: str, bucket: str, ssh_cidr: str, postgres_major: str = PG_MAJOR) 
     account = client("sts", region).get_caller_identity()["Account"]
     _bucket(region, bucket)
     group, db_group = _groups(region, ssh_cidr)
-    _roles(region, account, bucket)
+    _roles(region, account, bucket, group)
     registry = _repositories(region, account)
     _secrets(region)
     host = _database(region, db_group, postgres_major)
@@ -198,18 +198,28 @@ def _groups(region: str, ssh_cidr: str) -> tuple[str, str]:
     return ids["tmcl-cluster"], ids["tmcl-db"]
 
 
-def _roles(region: str, account: str, bucket: str) -> None:
+def policy(role: str, region: str, account: str, bucket: str, group: str, vpc: str) -> str:
+    """The role's policy (docker/aws/<head|worker>-policy.json) as ``up`` puts it: the region, the account,
+    the bucket, the cluster's security group and its VPC written in (docs/cluster.md, "Roles for the nodes")."""
+    text = (HERE / f"{role.split('-')[1]}-policy.json").read_text()
+    for key, value in (("REPLACE_ME_REGION", region), ("REPLACE_ME_ACCOUNT_ID", account),
+                       ("REPLACE_ME_BUCKET", bucket), ("REPLACE_ME_SECURITY_GROUP", group), ("REPLACE_ME_VPC", vpc)):
+        text = text.replace(key, value)
+    return text
+
+
+def _roles(region: str, account: str, bucket: str, group: str) -> None:
     iam = client("iam", region)
     trust = (HERE / "trust.json").read_text()
+    vpc = client("ec2", region).describe_security_groups(GroupIds=[group])["SecurityGroups"][0]["VpcId"]
     for role in ROLES:
-        policy = (HERE / f"{role.split('-')[1]}-policy.json").read_text()
-        policy = policy.replace("REPLACE_ME_ACCOUNT_ID", account).replace("REPLACE_ME_BUCKET", bucket)
+        policy_text = policy(role, region, account, bucket, group, vpc)
         try:
             iam.get_role(RoleName=role)
         except iam.exceptions.NoSuchEntityException:
             iam.create_role(RoleName=role, AssumeRolePolicyDocument=trust)
             say(f"role {role}: made")
-        iam.put_role_policy(RoleName=role, PolicyName=role, PolicyDocument=policy)
+        iam.put_role_policy(RoleName=role, PolicyName=role, PolicyDocument=policy_text)
         try:
             iam.get_instance_profile(InstanceProfileName=role)
         except iam.exceptions.NoSuchEntityException:

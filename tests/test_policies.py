@@ -1,0 +1,218 @@
+"""The nodes' IAM policies (docker/aws/head-policy.json, worker-policy.json, trust.json) as
+``docker/aws/setup.py up`` puts them: parliament (the policy linter, with its community auditors) over each,
+and what least privilege means for this cluster (docs/cluster.md, "Roles for the nodes"): the head launches
+only the cluster file's worker types, tags only at launch (and Ray's status tags on its own nodes), ends only
+this cluster's nodes, passes only the worker's role to EC2; the workers cannot write the head's start scripts
+(setup/); only the head, for the tracking server's own start, reads the admin's and the database's
+passwords. What AWS itself would decide (an IAM simulation, a real launch) cannot be run here."""
+
+from __future__ import annotations
+
+import fnmatch
+import json
+import os
+import sys
+import types
+from pathlib import Path
+
+import pytest
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+AWS = ROOT / "docker" / "aws"
+sys.path.insert(0, str(AWS))
+import setup  # noqa: E402  (docker/aws/setup.py)
+
+FILLED = dict(region="us-west-2", account="123456789012", bucket="my-tmcl", group="sg-0123456789abcdef0",
+              vpc="vpc-0123456789abcdef0")
+CLUSTER = yaml.safe_load((ROOT / "docker" / "cluster.yaml").read_text())
+
+
+def filled(role: str) -> dict:
+    return json.loads(setup.policy(role, **FILLED))
+
+
+def statements(role: str, action: str) -> list[dict]:
+    return [s for s in filled(role)["Statement"] if s["Effect"] == "Allow" and action in as_list(s["Action"])]
+
+
+def as_list(x) -> list:
+    return x if isinstance(x, list) else [x]
+
+
+def worker_types() -> dict[str, dict]:
+    return {name: t for name, t in CLUSTER["available_node_types"].items() if name != CLUSTER["head_node_type"]}
+
+
+def parliament():
+    """parliament 1.6.4 imports pkg_resources, which setuptools >= 81 no longer has: give it the one function
+    it uses (its own data files' paths) where the module is missing."""
+    try:
+        import pkg_resources  # noqa: F401
+    except ImportError:
+        shim = types.ModuleType("pkg_resources")
+        shim.resource_filename = lambda pkg, name: os.path.join(os.path.dirname(sys.modules[pkg].__file__), name)
+        sys.modules["pkg_resources"] = shim
+    return pytest.importorskip("parliament", reason="parliament (the dev extra) is not installed")
+
+
+# parliament's findings that are true of any node role of a Ray cluster on AWS, each with why it is accepted;
+# anything else fails the test
+ACCEPTED = {
+    # pulling an image needs the registry's token, which is only ever for "*"; the pulls themselves are
+    # limited to the project's repositories
+    ("CREDENTIALS_EXPOSURE", "ecr:getauthorizationtoken"),
+    # iam:PassRole of the worker's role to EC2 alone, and the spot service's linked role: see the tests below
+    ("PERMISSIONS_MANAGEMENT_ACTIONS", "iam:createservicelinkedrole,iam:passrole"),
+    # the community auditor matches the pair of actions whatever their resources and conditions: the head must
+    # launch workers with their role. That it is no escalation is the subset test below (the worker's role
+    # may do nothing the head's may not)
+    ("PRIVILEGE_ESCALATION", "ec2:runinstances,iam:passrole"),
+}
+
+
+def findings(role: str) -> list[tuple[str, str, dict]]:
+    p = parliament()
+    from parliament import analyze_policy_string, override_config
+
+    override_config(Path(p.__file__).parent / "community_auditors" / "config_override.yaml")
+    policy = analyze_policy_string(setup.policy(role, **FILLED), include_community_auditors=True)
+    out = []
+    for f in policy.findings:
+        actions = f.location.get("actions") or sorted(a for d in (f.detail if isinstance(f.detail, list) else [])
+                                                      for a in [d.get("action", "")] if a) or f.detail
+        out.append((f.issue, ",".join(sorted({str(a).lower() for a in as_list(actions)})), f.location))
+    return out
+
+
+@pytest.mark.parametrize("role", setup.ROLES)
+def test_parliament_finds_no_escalation_and_no_star_on_a_mutating_action(role):
+    found = findings(role)
+    assert not [f for f in found if f[0] == "RESOURCE_STAR"], found  # the project never relied on it either
+    assert not [f for f in found if f[0] in ("MALFORMED", "INVALID_ARN", "UNKNOWN_ACTION", "UNKNOWN_CONDITION_FOR_ACTION",
+                                             "UNKNOWN_PREFIX", "MISMATCHED_TYPE")], found
+    # RESOURCE_MISMATCH: parliament wants each RunInstances statement to name every resource type the action
+    # touches; they are split by type on purpose (each type's condition keys apply to it alone; one statement
+    # with ec2:InstanceType would deny the subnet, which has no instance type). That together they cover
+    # every type is tested below
+    rest = [f for f in found if f[0] != "RESOURCE_MISMATCH" and (f[0], f[1]) not in ACCEPTED]
+    assert not rest, rest
+    mismatches = [f for f in found if f[0] == "RESOURCE_MISMATCH"]
+    assert all(f[1] == "ec2:runinstances" for f in mismatches), mismatches
+    escalations = [f for f in found if f[0] == "PRIVILEGE_ESCALATION"]
+    assert not escalations or role == "tmcl-head", escalations
+
+
+def test_run_instances_statements_together_cover_every_resource_type_it_needs():
+    resources = [r for s in statements("tmcl-head", "ec2:RunInstances") for r in as_list(s["Resource"])]
+    assert "*" not in resources
+    for kind in ("instance", "image", "subnet", "network-interface", "security-group", "volume", "key-pair",
+                 "spot-instances-request"):
+        assert [r for r in resources if r.split(":")[5].startswith(kind + "/")], kind
+    assert all(r.split(":")[3] == FILLED["region"] for r in resources)  # its own region alone
+
+
+def test_the_head_launches_only_the_cluster_files_worker_types_with_the_workers_role():
+    (instance,) = [s for s in statements("tmcl-head", "ec2:RunInstances")
+                   if any(":instance/" in r for r in as_list(s["Resource"]))]
+    cond = instance["Condition"]
+    types_in_file = {t["node_config"]["InstanceType"] for t in worker_types().values()}
+    assert set(as_list(cond["StringEquals"]["ec2:InstanceType"])) == types_in_file
+    # launched with the cluster's tag (which ends them later) and the worker's profile, IMDSv2 only
+    assert cond["StringEquals"]["aws:RequestTag/ray-cluster-name"] == CLUSTER["cluster_name"]
+    profile = f"arn:aws:iam::{FILLED['account']}:instance-profile/tmcl-worker"
+    assert cond["ArnEquals"]["ec2:InstanceProfile"] == profile
+    assert cond["StringEquals"]["ec2:MetadataHttpTokens"] == "required"
+    for name, t in worker_types().items():  # the cluster file launches what the policy allows
+        nc = t["node_config"]
+        assert nc["IamInstanceProfile"]["Arn"].endswith(":instance-profile/tmcl-worker"), name
+        assert nc["MetadataOptions"]["HttpTokens"] == "required", name
+    # the group and the VPC are the ones setup.py made; the images are Amazon's (the Deep Learning AMI)
+    groups = [r for s in statements("tmcl-head", "ec2:RunInstances") for r in as_list(s["Resource"])
+              if ":security-group/" in r]
+    assert groups == [f"arn:aws:ec2:{FILLED['region']}:{FILLED['account']}:security-group/{FILLED['group']}"]
+    (vpc,) = [s for s in statements("tmcl-head", "ec2:RunInstances")
+              if any(":subnet/" in r for r in as_list(s["Resource"]))]
+    assert vpc["Condition"]["ArnEquals"]["ec2:Vpc"].endswith(f":vpc/{FILLED['vpc']}")
+    # Ray's own key pair for the nodes (made by `ray up`, named ray-autoscaler_...)
+    from ray.autoscaler._private.aws.config import key_pair
+
+    keys = [r for s in statements("tmcl-head", "ec2:RunInstances") for r in as_list(s["Resource"]) if ":key-pair/" in r]
+    assert any(fnmatch.fnmatchcase(f"x:key-pair/{key_pair(i, 'us-west-2', None)[0]}", "x:" + k.split(":", 5)[5])
+               for k in keys for i in (0, 1))
+
+
+def test_tags_only_at_launch_and_the_cluster_tag_never_afterwards():
+    tagging = statements("tmcl-head", "ec2:CreateTags")
+    assert all("*" != r for s in tagging for r in as_list(s["Resource"]))
+    at_launch = [s for s in tagging if s.get("Condition", {}).get("StringEquals", {}).get("ec2:CreateAction")]
+    assert [s["Condition"]["StringEquals"]["ec2:CreateAction"] for s in at_launch] == ["RunInstances"]
+    later = [s for s in tagging if s not in at_launch]
+    from ray.autoscaler import tags
+
+    for s in later:  # Ray's updater sets its status on running nodes: only those keys, only on this cluster's
+        assert s["Condition"]["StringEquals"]["ec2:ResourceTag/ray-cluster-name"] == CLUSTER["cluster_name"]
+        keys = set(s["Condition"]["ForAllValues:StringEquals"]["aws:TagKeys"])
+        assert keys == {tags.TAG_RAY_NODE_STATUS, tags.TAG_RAY_RUNTIME_CONFIG, tags.TAG_RAY_FILE_MOUNTS_CONTENTS}
+        assert tags.TAG_RAY_CLUSTER_NAME not in keys and "Name" not in keys
+
+
+def test_the_head_ends_only_this_clusters_nodes_and_passes_only_the_workers_role():
+    for action in ("ec2:TerminateInstances", "ec2:StopInstances"):
+        (s,) = statements("tmcl-head", action)
+        assert s["Condition"]["StringEquals"]["ec2:ResourceTag/ray-cluster-name"] == CLUSTER["cluster_name"]
+    assert not statements("tmcl-head", "ec2:StartInstances")
+    assert CLUSTER["provider"]["cache_stopped_nodes"] is False  # so the autoscaler never starts a stopped node
+    (passing,) = statements("tmcl-head", "iam:PassRole")
+    assert as_list(passing["Resource"]) == [f"arn:aws:iam::{FILLED['account']}:role/tmcl-worker"]
+    assert passing["Condition"]["StringEquals"]["iam:PassedToService"] == "ec2.amazonaws.com"
+    trust = json.loads((AWS / "trust.json").read_text())  # parliament does not read trust policies
+    assert [(s["Principal"], s["Action"]) for s in trust["Statement"]] == [({"Service": "ec2.amazonaws.com"},
+                                                                            "sts:AssumeRole")]
+
+
+def allowed(role: str, action: str, resource: str) -> bool:
+    return any(fnmatch.fnmatchcase(resource, r) for s in statements(role, action) for r in as_list(s["Resource"]))
+
+
+def test_passing_the_workers_role_gives_nothing_the_head_has_not():
+    """Why parliament's PRIVILEGE_ESCALATION (PassRole + RunInstances) on the head is no escalation: every
+    action on every resource the worker's role allows, the head's allows too, with no condition."""
+    for s in filled("tmcl-worker")["Statement"]:
+        assert s["Effect"] == "Allow" and "Condition" not in s
+        for action in as_list(s["Action"]):
+            assert not action.startswith(("iam:", "sts:")), action
+            for resource in as_list(s["Resource"]):
+                assert allowed("tmcl-head", action, resource), (action, resource)
+
+
+@pytest.mark.parametrize("role", setup.ROLES)
+def test_no_node_writes_the_heads_start_scripts(role):
+    bucket = FILLED["bucket"]
+    for action in ("s3:PutObject", "s3:DeleteObject"):
+        for key in ("setup/start-mlflow.sh", "setup/idle-stop.sh", "anything"):
+            assert not allowed(role, action, f"arn:aws:s3:::{bucket}/{key}"), (role, action, key)
+        assert allowed(role, action, f"arn:aws:s3:::{bucket}/tmcl/exp/trial/checkpoint")  # Tune's storage
+        assert allowed(role, action, f"arn:aws:s3:::{bucket}/gpu-check/RESULTS.md")  # the GPU check's copy
+    # the tracking server (on the head) writes the artifacts; the workers send theirs through it
+    assert allowed("tmcl-head", "s3:PutObject", f"arn:aws:s3:::{bucket}/mlflow/1/run/artifacts/x")
+    assert not allowed("tmcl-worker", "s3:PutObject", f"arn:aws:s3:::{bucket}/mlflow/1/run/artifacts/x")
+    assert allowed("tmcl-head", "s3:GetObject", f"arn:aws:s3:::{bucket}/setup/start-mlflow.sh")
+
+
+def test_only_the_tracking_servers_start_reads_the_admin_and_database_passwords():
+    def param(name):
+        return f"arn:aws:ssm:{FILLED['region']}:{FILLED['account']}:parameter/tmcl/mlflow/{name}"
+
+    # the trials' nodes: the jobs' own user's password, nothing else
+    assert allowed("tmcl-worker", "ssm:GetParameter", param("job-password"))
+    for name in ("admin-password", "db-password", "flask-secret"):
+        assert not allowed("tmcl-worker", "ssm:GetParameter", param(name)), name
+    # the head: its host's start of the tracking server (docker/aws/start-mlflow.sh) reads the four by name
+    # (no wildcard: a new parameter under /tmcl/mlflow is not readable by it); its Ray container shares the
+    # instance role (host networking), which docs/cluster.md says, with what that means for jobs on the head
+    readable = [r for s in statements("tmcl-head", "ssm:GetParameter") for r in as_list(s["Resource"])]
+    assert sorted(readable) == sorted(param(n) for n in setup.SECRETS)
+    assert not [r for r in readable if "*" in r]
+    script = (AWS / "start-mlflow.sh").read_text()
+    assert "for name in db-password admin-password flask-secret job-password" in script

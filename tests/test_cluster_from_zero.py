@@ -265,7 +265,7 @@ def test_the_gpu_check_job_ships_the_benchmarks_and_tests_and_says_where_its_res
 
 def test_the_node_roles_are_the_ones_the_cluster_file_names():
     """The head hands the workers the role the cluster file gives them (iam:PassRole), both may write the
-    bucket and pull the image, and the guide creates exactly these."""
+    bucket's storage prefixes and pull the image, and the guide creates exactly these."""
     import json
 
     cfg = yaml.safe_load(CLUSTER_YAML.read_text())
@@ -279,10 +279,16 @@ def test_the_node_roles_are_the_ones_the_cluster_file_names():
         return [s["Resource"] for s in policy["Statement"]
                 if s["Effect"] == "Allow" and action in ([s["Action"]] if isinstance(s["Action"], str) else s["Action"])]
 
-    passed = [r for rs in allowed(policies["head"], "iam:PassRole") for r in rs]
-    assert {p.rsplit("/", 1)[1] for p in passed} == {"tmcl-head", "tmcl-worker"}
+    def flat(rs):
+        return [r for x in rs for r in ([x] if isinstance(x, str) else x)]
+
+    # the worker's role alone (the head is made by `ray up` from your machine); tests/test_policies.py: the rest
+    passed = flat(allowed(policies["head"], "iam:PassRole"))
+    assert {p.rsplit("/", 1)[1] for p in passed} == {"tmcl-worker"}
+    storage = {"arn:aws:s3:::REPLACE_ME_BUCKET/tmcl/*", "arn:aws:s3:::REPLACE_ME_BUCKET/gpu-check/*"}
+    assert set(flat(allowed(policies["worker"], "s3:PutObject"))) == storage  # not setup/
+    assert set(flat(allowed(policies["head"], "s3:PutObject"))) == storage | {"arn:aws:s3:::REPLACE_ME_BUCKET/mlflow/*"}
     for policy in policies.values():
-        assert allowed(policy, "s3:PutObject") == ["arn:aws:s3:::REPLACE_ME_BUCKET/*"]
         assert allowed(policy, "ecr:BatchGetImage")
     # the guide's set-up script makes exactly these (tests/test_s3.py runs it against moto's server)
     guide = (ROOT / "docs" / "cluster.md").read_text()

@@ -289,3 +289,27 @@ def test_a_server_that_redirects_is_refused_at_the_first_write_naming_the_fix(tm
     assert "answered a write with 405" in err and "use its final address as --tracking-uri" in err
     assert not (tmp_path / "run").exists()
 
+
+
+def test_each_server_answer_to_a_first_write_has_its_own_line():
+    """write_refusal on the exceptions MLflow's client raises (a JSON error, a non-JSON body with its status)."""
+    from mlflow.exceptions import MlflowException, RestException
+
+    from workers.tracking import write_refusal
+
+    def plain(status: int) -> MlflowException:
+        return MlflowException(f"API request to endpoint /api/2.0/mlflow/runs/create failed with error code {status} "
+                               "!= 200. Response body: 'x'")
+
+    uri = "http://bob:pw@127.0.0.1:5000"
+    assert "refused the credentials given for user 'bob' (401)" in write_refusal(plain(401), uri, "e")
+    assert "refused user 'bob' permission on experiment 'e' (403)" in write_refusal(plain(403), uri, "e")
+    denied = RestException({"error_code": "PERMISSION_DENIED", "message": "no"})
+    assert "(403)" in write_refusal(denied, uri, "e")
+    assert "use its final address as --tracking-uri" in write_refusal(plain(405), uri, "e")
+    assert "failed on a write (503): see its log; nothing was created" in write_refusal(plain(503), uri, "e")
+    wrapped = RuntimeError("outer")
+    wrapped.__cause__ = plain(500)
+    assert "(500)" in write_refusal(wrapped, uri, "e")
+    assert write_refusal(ConnectionError("refused"), uri, "e") is None  # not an answer: the outage path's
+    assert "pw" not in write_refusal(plain(403), uri, "e").replace("permission", "")

@@ -681,7 +681,8 @@ def sweep_description(meta: dict[str, Any], trials: pd.DataFrame, children: pd.D
         items = []
         for env, runs in children.groupby("env", sort=False):
             g = runs.groupby("variant", sort=False)[TEST_RETURN]
-            cells = [f"{v} {m:.1f} ± {sd:.1f}" for v, m, sd in zip(g.mean().index, g.mean(), g.std(ddof=1), strict=True)]
+            cells = [f"{v} {m:.1f} ± {sd:.1f}" if n > 1 else f"{v} {m:.1f} (1 seed)"
+                     for v, m, sd, n in zip(g.mean().index, g.mean(), g.std(ddof=1), g.count(), strict=True)]
             refs = []
             for kind, name in (("random_return", "random actions"), ("true_dynamics_return", "exact physics")):
                 cols = [c for c in runs if c.startswith(REF_GROUP) and c.endswith("/" + kind)]

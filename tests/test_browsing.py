@@ -74,7 +74,9 @@ def test_a_sweeps_description_has_each_variants_mean_and_std_and_the_references(
     })
     text = sweep_description(meta, trials, children)
     assert text.startswith("Sweep **compare** on `pendulum`, preset `smoke`, 2 seed(s): 4 trials, 1 failed.")
-    assert "- `pendulum`: tmcl -150.0 ± 50.0, pets -300.0 ± 0.0 (random actions -1500.0; exact physics -100.0)" in text
+    # the sample std (ddof 1) of -100 and -200; one seed has no spread to show
+    assert "- `pendulum`: tmcl -150.0 ± 70.7, pets -300.0 (1 seed) (random actions -1500.0; exact physics -100.0)" in text
+    assert "mean ± sample std over seeds" in text
     assert "`report/`" in text
 
 

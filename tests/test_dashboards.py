@@ -194,7 +194,10 @@ def test_cli_report_writes_html_and_logs_to_the_sweep_parent(store, cli_report):
         if r.info.run_id != store["parent"]:
             assert r.info.run_id in html
     logged = {a.path for a in store["client"].list_artifacts(store["parent"], "report")}
-    beside = {f"report/{p.name}" for p in out.iterdir()}
+    # the report's own files, not --out's manifest of them (dashboards.output: that folder's bookkeeping)
+    from dashboards.output import MANIFEST
+
+    beside = {f"report/{p.name}" for p in out.iterdir() if p.name != MANIFEST}
     assert "report/report.html" in logged and logged == beside
     assert f"logged to the sweep's parent run {store['parent']}" in proc.stdout
     assert "| T-MCL |" in proc.stdout

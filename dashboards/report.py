@@ -402,19 +402,23 @@ def _head_selection(rs: RunSet | CsvRunSet, runs: pd.DataFrame, history: pd.Data
     member's share of steps on each head (``selection_<env>.md``, ``selection_<env>.csv``). Returns the
     report's HTML for them, shown after the assignment tables."""
     e = html.escape
-    summary = selection.summary(runs, history, iterations, ddof=tables.DDOF)
-    if summary.empty:
+    if not any(c.endswith("/" + mn.SELECTION_NEAREST) for c in history.columns):
         notes.append("head selection on unseen parameters: no run logged it (test/group<g>/selection_nearest: "
                      "a family with heads, runs made since it was logged)")
         return []
-    summary.to_csv(out / "selection_summary.csv", index=False)
-    parts = ["<h2>Head selection on unseen parameters</h2>",
-             "<p class=\"note\">The share of (member, planning step) pairs of the test episodes that planned with "
-             "the head the nearest training parameter's windows went to most in that member (1/H: a head drawn "
-             f"at random), at iterations {e(tables.window_label(iterations))} (each run's mean over them), "
-             f"mean ± {tables.STD_NAME} over seeds "
-             "(<code>selection_summary.csv</code>).</p>",
-             _table(summary.round(3), index=False)]
+    summary = selection.summary(runs, history, iterations, ddof=tables.DDOF)
+    parts = ["<h2>Head selection on unseen parameters</h2>"]
+    if summary.empty:
+        parts.append(f"<p class=\"note\">No run with several heads has all of iterations "
+                     f"{e(tables.window_label(iterations))}: no summary over seeds; the tables below are each "
+                     "run's final iteration.</p>")
+    else:
+        summary.to_csv(out / "selection_summary.csv", index=False)
+        parts += ["<p class=\"note\">The share of (member, planning step) pairs of the test episodes that planned "
+                  "with the head the nearest training parameter's windows went to most in that member (1/H: a head "
+                  f"drawn at random), at iterations {e(tables.window_label(iterations))} (each run's mean over "
+                  f"them), mean ± {tables.STD_NAME} over seeds (<code>selection_summary.csv</code>).</p>",
+                  _table(summary.round(3), index=False)]
     for env in tables.env_order(runs["env"].unique()):
         pick = _context_run(runs[(runs["env"] == env) & (runs["model.num_heads"] > 1)])
         found = None if pick is None else rs.selection(pick["run_id"])

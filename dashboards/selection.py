@@ -47,8 +47,10 @@ def summary(runs: pd.DataFrame, history: pd.DataFrame, iterations: tuple[int, in
     if not keys:
         return pd.DataFrame()
     h = history[["run_id", "iteration", *keys]].dropna(how="all", subset=keys)
-    if iterations is not None:
-        h = h[h["iteration"].between(*iterations)]
+    if iterations is not None:  # a run's mean over the window, where it has every iteration of it
+        a, b = iterations
+        h = h[h["iteration"].between(a, b)]
+        h = h[h.groupby("run_id")["iteration"].transform("nunique") == b - a + 1]
     else:
         h = h[h["iteration"] == h.groupby("run_id")["iteration"].transform("max")]
     if "model.num_heads" in runs:  # one head has nothing to choose (runs from before collect left it out)

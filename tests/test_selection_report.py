@@ -36,4 +36,8 @@ def test_the_summary_is_over_seeds_of_the_final_value_or_of_a_window():
     assert (final["mean"], final["std"], final["seeds"]) == (pytest.approx(0.7), pytest.approx(0.1414, abs=1e-4), 2)
     window = selection.summary(runs, history, (7, 9)).iloc[0]
     assert window["mean"] == pytest.approx(0.5)  # runs' means 0.4 and 0.6
+    assert selection.summary(runs, history, (6, 9)).empty  # no run has iteration 6: none covers the window
     assert selection.summary(runs, history.drop(columns=[key])).empty
+    # a one-head run has no choice to read (runs from before collect left it out logged a trivial 1)
+    one_head = runs.assign(**{"model.num_heads": [3, 1]})
+    assert selection.summary(one_head, history).iloc[0]["seeds"] == 1

@@ -43,15 +43,19 @@ def test_the_attribution_study_target_runs_smoke_sized_reports_head_selection_an
     assert all(len(r["commit"]) == 40 and len(r["source_digest"]) == 64 for r in runs)
     assert len({r["source_digest"] for r in runs}) == 1  # one source for the whole study
 
-    # the paired statistic over the iteration window the target asks for (smoke: 2 iterations, 0-1 of 7-9 ...)
-    assert "Iterations: 7-9" in (out / "paired.md").read_text()
-    # T-MCL's head selection, logged and reported beside the assignment tables
-    summary = list(csv.DictReader((out / "selection_summary.csv").open()))
-    tmcl_rows = [r for r in summary if r["variant"] == "tmcl"]
-    assert {r["metric"] for r in tmcl_rows} == {names.TEST + names.SELECTION_NEAREST,
-                                                names.group(0, names.SELECTION_NEAREST),
-                                                names.group(1, names.SELECTION_NEAREST)}
-    assert not any(r["variant"] in ("pets", "cadm", "mh_pets", "tmcl_non_adaptive") for r in summary)
+    # the statistic over the iteration window the target asks for: smoke runs have 2 iterations, none of 7-9,
+    # so nothing is paired over it (no paired table) and the criteria's window checks have no runs to read
+    assert not (out / "paired.md").exists()
+    checks = list(csv.DictReader((out / "criteria.csv").open()))
+    assert {r["iterations"] for r in checks} == {"7-9", "final"}
+    assert all(r["why"] == "no runs to read" for r in checks if r["iterations"] == "7-9")
+    # T-MCL's head selection, logged by the multi-headed runs that select (not PETS, CaDM, MH-PETS, non-adaptive)
+    # and reported beside the assignment tables; no summary over the window smoke runs do not reach
+    history = list(csv.DictReader((out / "history.csv").open()))
+    key = names.group(1, names.SELECTION_NEAREST)
+    logged = {r["method"] for r in history if r.get(key) not in (None, "")}
+    assert logged == {"tmcl", "tmcl_no_context", "mcl"}, logged
+    assert not (out / "selection_summary.csv").exists()
     table = list(csv.DictReader((out / "selection_halfcheetah.csv").open()))
     assert {r["group"] for r in table} == {"0", "1"} and {r["assigned"] for r in table} == {"0", "1"}
     html = (out / "report.html").read_text()

@@ -189,7 +189,19 @@ def _train_owned(cfg: ExperimentConfig, run_dir: Path, owner, created: list[Path
         meta["register_model"] = register_model
     ckpt.atomic_write_text(run_dir / "run.json", json.dumps(meta, indent=2))
     faults.hit("before_mlflow_run", 0)
-    _open_run(tracker, cfg, run_dir, meta)
+    try:
+        _open_run(tracker, cfg, run_dir, meta)
+    except Exception as e:
+        from .tracking import write_refusal
+
+        refusal = write_refusal(e, uri, experiment)  # the server refused the run's creation (a new experiment's)
+        if refusal is None or tracker.run_id is not None:
+            raise
+        for name in ("run.json", "config.yaml"):  # nothing exists in MLflow: the run directory goes too
+            (run_dir / name).unlink(missing_ok=True)
+        owner.release()
+        remove_if_empty(created)
+        raise TrackingError(refusal) from None
     return _drive(cfg=cfg, run_dir=run_dir, tracker=tracker, state=None, progress=progress, resources=resources,
                   register_model=register_model)
 

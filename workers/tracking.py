@@ -505,10 +505,39 @@ def write_refusal(e: BaseException, uri: str, experiment: str) -> str | None:
     return f"the MLflow server at {shown} refused a write ({status}): {str(e).splitlines()[0][:200]}"
 
 
+def _post_probe(uri: str, timeout: float = 10.0) -> None:
+    """A POST-only endpoint that writes nothing (runs/search over no experiment), sent as the client sends its
+    writes; an HTTP error is raised as MLflow's client raises it ("failed with error code N"), for
+    ``write_refusal``. Redirects followed as urllib does: a 302 turns the POST into a GET, which the server
+    answers 405."""
+    import json
+
+    from mlflow.exceptions import MlflowException
+
+    bare = without_userinfo(uri).rstrip("/")
+    request = urllib.request.Request(f"{bare}/api/2.0/mlflow/runs/search", method="POST",
+                                     data=json.dumps({"experiment_ids": [], "max_results": 1}).encode(),
+                                     headers={"Content-Type": "application/json"})
+    auth = basic_auth(uri)
+    if auth is not None:
+        request.add_header("Authorization", auth)
+    try:
+        with urllib.request.build_opener(_SameHostRedirects).open(request, timeout=timeout) as resp:
+            resp.read()
+    except urllib.error.HTTPError as e:
+        if e.code in (401, 403, 405) or e.code >= 500:
+            raise MlflowException(f"API request to endpoint /api/2.0/mlflow/runs/search failed with error code "
+                                  f"{e.code} != 200") from None
+    except (urllib.error.URLError, OSError, ValueError):
+        pass  # not an answer: check_reachable has spoken of the server's reachability
+
+
 def check_writable(uri: str, experiment: str) -> None:
-    """An HTTP(S) server's first writes tried before anything exists (no run directory, no Ray): the
-    experiment made where it is missing, and its kind tag set (the permission a run's creation needs);
-    a refusal is one line (``write_refusal``). Other stores: ``check_reachable`` tried writing already."""
+    """An HTTP(S) server's first write tried before anything exists (no run directory, no Ray), where the
+    experiment exists: its kind tag set again (the permission a run's creation needs: a user without it on
+    someone else's experiment); a refusal is one line (``write_refusal``). A missing experiment is not made
+    here (a refused command leaves nothing behind): its creation's refusal is turned into the same line, and
+    the run directory removed, by ``workers.commands.train``. Other stores: ``check_reachable`` wrote already."""
     if not uri.startswith(("http://", "https://")):
         return
     import mlflow
@@ -516,8 +545,10 @@ def check_writable(uri: str, experiment: str) -> None:
     client = mlflow.MlflowClient(uri)
     try:
         exp = client.get_experiment_by_name(experiment)
-        exp_id = exp.experiment_id if exp is not None else client.create_experiment(experiment)
-        client.set_experiment_tag(exp_id, EXPERIMENT_KIND_TAG, MODEL_TRAINING)
+        if exp is not None:
+            client.set_experiment_tag(exp.experiment_id, EXPERIMENT_KIND_TAG, MODEL_TRAINING)
+        else:
+            _post_probe(uri)  # a POST that writes nothing: a redirect (turned into a GET) answers 405
     except Exception as e:  # noqa: BLE001 - MLflow raises its own kinds; only a server's answer is refused here
         refusal = write_refusal(e, uri, experiment)
         if refusal is None:

@@ -197,18 +197,17 @@ class RunSet:
     # ----- artifacts ---------------------------------------------------------------------------------
     def assignment(self, run_id: str) -> pd.DataFrame | None:
         """The run's last assignment table (member, <param name>, head0..), or None if it logged none."""
-        found = [(int(m.group(1)), a.path) for a in self.client.list_artifacts(run_id, "assignment")
-                 if (m := _ASSIGNMENT.match(a.path))]
-        if not found:
-            return None
-        with tempfile.TemporaryDirectory() as d:
-            return pd.read_csv(self._download(run_id, max(found)[1], d))
+        return self._last_table(run_id, "assignment", _ASSIGNMENT)
 
     def selection(self, run_id: str) -> pd.DataFrame | None:
         """The run's last test-time head selection table (``selection/iter_NNN.csv``: group, param, member,
         head, steps, fraction, nearest_train_param, assigned, nearest_share), or None if it logged none."""
-        found = [(int(m.group(1)), a.path) for a in self.client.list_artifacts(run_id, "selection")
-                 if (m := _SELECTION.match(a.path))]
+        return self._last_table(run_id, "selection", _SELECTION)
+
+    def _last_table(self, run_id: str, folder: str, pattern: re.Pattern) -> pd.DataFrame | None:
+        """The run's ``folder/iter_NNN.csv`` of the highest iteration, or None if it logged none."""
+        found = [(int(m.group(1)), a.path) for a in self.client.list_artifacts(run_id, folder)
+                 if (m := pattern.match(a.path))]
         if not found:
             return None
         with tempfile.TemporaryDirectory() as d:

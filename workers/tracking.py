@@ -505,6 +505,20 @@ def write_refusal(e: BaseException, uri: str, experiment: str) -> str | None:
     return f"the MLflow server at {shown} refused a write ({status}): {str(e).splitlines()[0][:200]}"
 
 
+def _api_call(uri: str, endpoint: str, timeout: float, data: bytes | None = None) -> None:
+    """One call to the REST API of the server at ``uri`` (a GET, or a JSON POST of ``data``), its user info
+    sent as basic auth, never as part of the host, and never to another host that the server redirects to
+    (``_SameHostRedirects``); urllib's HTTPError and URLError as they come."""
+    request = urllib.request.Request(f"{without_userinfo(uri).rstrip('/')}/api/2.0/mlflow/{endpoint}", data=data,
+                                     method="POST" if data is not None else "GET",
+                                     headers={"Content-Type": "application/json"} if data is not None else {})
+    auth = basic_auth(uri)
+    if auth is not None:
+        request.add_header("Authorization", auth)
+    with urllib.request.build_opener(_SameHostRedirects).open(request, timeout=timeout) as resp:
+        resp.read()
+
+
 def _post_probe(uri: str, timeout: float = 10.0) -> None:
     """A POST-only endpoint that writes nothing (runs/search over no experiment), sent as the client sends its
     writes; an HTTP error is raised as MLflow's client raises it ("failed with error code N"), for
@@ -514,16 +528,9 @@ def _post_probe(uri: str, timeout: float = 10.0) -> None:
 
     from mlflow.exceptions import MlflowException
 
-    bare = without_userinfo(uri).rstrip("/")
-    request = urllib.request.Request(f"{bare}/api/2.0/mlflow/runs/search", method="POST",
-                                     data=json.dumps({"experiment_ids": [], "max_results": 1}).encode(),
-                                     headers={"Content-Type": "application/json"})
-    auth = basic_auth(uri)
-    if auth is not None:
-        request.add_header("Authorization", auth)
+    body = json.dumps({"experiment_ids": [], "max_results": 1}).encode()
     try:
-        with urllib.request.build_opener(_SameHostRedirects).open(request, timeout=timeout) as resp:
-            resp.read()
+        _api_call(uri, "runs/search", timeout, data=body)
     except urllib.error.HTTPError as e:
         if e.code in (401, 403, 405) or e.code >= 500:
             raise MlflowException(f"API request to endpoint /api/2.0/mlflow/runs/search failed with error code "
@@ -568,14 +575,8 @@ def check_reachable(uri: str, timeout: float = 5.0) -> None:
         # shows a server that would answer every logging call with 403 Invalid Host header
         # user info in the URI: sent as basic auth, never as part of the host, and never to another host
         # that the server redirects to
-        bare = without_userinfo(uri)
-        request = urllib.request.Request(bare.rstrip("/") + "/api/2.0/mlflow/experiments/search?max_results=1")
-        auth = basic_auth(uri)
-        if auth is not None:
-            request.add_header("Authorization", auth)
         try:
-            with urllib.request.build_opener(_SameHostRedirects).open(request, timeout=timeout) as resp:
-                resp.read()
+            _api_call(uri, "experiments/search?max_results=1", timeout)
         except urllib.error.HTTPError as e:
             body = e.read().decode(errors="replace")[:300].strip()
             if e.code == 403:

@@ -66,7 +66,7 @@ step "learner benchmark (paper model)"
 "$PY" -c "import json,sys; t=open(sys.argv[1]).read(); r=json.loads(t[t.index('{'):]); print('steps/s', {k: round(v, 1) for k, v in r['steps_per_s'].items()})" "$work/train.json"
 
 if [ -n "${GPU_CHECK_OUT:-}" ]; then
-    # as a job on a cluster (workers/runtime_env.py --gpu-check): the results where the user gets them back
+    # as a job on a cluster (workers/infra/runtime_env.py --gpu-check): the results where the user gets them back
     step "copying bench/RESULTS.md to $GPU_CHECK_OUT"
     "$PY" - "$GPU_CHECK_OUT" <<'PY'
 import sys

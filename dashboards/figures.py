@@ -18,7 +18,7 @@ from matplotlib.figure import Figure  # noqa: E402
 
 from tmcl import metric_names as mn  # noqa: E402
 from tmcl.sweeps import COMPARE_METHODS  # noqa: E402
-from workers.figures import draw_assignment  # noqa: E402 - one drawing of an assignment table, the run's and the report's
+from workers.runtime.figures import draw_assignment  # noqa: E402 - one drawing of an assignment table, the run's and the report's
 
 from . import tables  # noqa: E402
 

@@ -1,6 +1,6 @@
 """MLflow runs -> tidy pandas frames: the one place that knows how runs are laid out.
 
-A run (``workers/driver.py``, ``sweeps/runner.py``) is named ``<method>-<env>-s<seed>``; its tags are
+A run (``workers/runtime/driver.py``, ``sweeps/runner.py``) is named ``<method>-<env>-s<seed>``; its tags are
 ``env``, ``method``, ``seed``, ``preset`` (in sweeps also ``sweep``, ``variant`` and
 ``mlflow.parentRunId``); its params are the flat config (``model.num_heads`` ...), plus ``swept.<key>``
 in sweeps. Every iteration logs its metrics at step = training env steps so far, ``ref/random_return``
@@ -27,7 +27,7 @@ import pandas as pd
 from dashboards.errors import SelectionError
 from tmcl import metric_names as mn
 from tmcl.metric_names import RANDOM_RETURN, current_name, current_names
-from workers.provenance import COMMIT_TAG, DIRTY_TAG
+from workers.infra.provenance import COMMIT_TAG, DIRTY_TAG
 
 # the config keys the figures and tables group or compare by
 PARAMS_OF_INTEREST = (
@@ -42,10 +42,10 @@ NUMERIC_PARAMS = ("model.num_heads", "train.segment_len", "plan.selection_len")
 # the config keys that set a run's amount of training data (iterations x episodes per iteration): in both
 # frames, so that runs are compared (paired, scaled) at one amount of data
 DATA_KEYS = ("run.iterations", "run.train_episodes")
-# where the code a run ran came from (workers/provenance.py's tags): the directory the imported tmcl came
+# where the code a run ran came from (workers/infra/provenance.py's tags): the directory the imported tmcl came
 # from and where the commit was read (a checkout's path, or TMCL_GIT_COMMIT from whoever started the run)
 SOURCE_TAGS = {"package_dir": "tmcl.package_dir", "git_source": "tmcl.git_source",
-               # the digest of the source files the run imported (workers.provenance), whatever git said of them
+               # the digest of the source files the run imported (workers.infra.provenance), whatever git said of them
                "source_digest": "tmcl.source_digest", "resumed_sources": "tmcl.resumed_sources"}
 # identify a run, not the experiment it runs: left out when configs are compared
 RUN_KEYS = ("env", "method", "seed")
@@ -54,7 +54,7 @@ SWEPT_PREFIX = "swept."
 # every key as this version names it (tmcl.metric_names.current_name: older runs' names mapped)
 ONCE = {RANDOM_RETURN: "random_return"}
 ONCE_PREFIX = mn.REF
-# what a run spends once before its first iteration (workers/driver.py), logged at step 0 under its own name
+# what a run spends once before its first iteration (workers/runtime/driver.py), logged at step 0 under its own name
 ONCE_TIMES = (mn.SETUP_S, mn.REFERENCES_S)
 
 
@@ -88,7 +88,7 @@ class RunSet:
     def client(self):
         import mlflow
 
-        from workers.tracking import mlflow_uri
+        from workers.infra.tracking import mlflow_uri
 
         return mlflow.MlflowClient(mlflow_uri(self.tracking_uri))
 
@@ -237,7 +237,7 @@ class RunSet:
         # a file under a run's MLflow model ("model/...") is looked up through the *default* tracking store
         # (MLflow 3.18's logged-model artifact repository): made this store for the download, or a sweep's
         # report, after the sweep's own mlflow server ended, waited minutes on that server's retries
-        from workers.tracking import mlflow_uri
+        from workers.infra.tracking import mlflow_uri
 
         default = mlflow.get_tracking_uri()
         mlflow.set_tracking_uri(mlflow_uri(self.tracking_uri))
@@ -255,7 +255,7 @@ class RunSet:
         """The MLflow UI page of a run on an http(s) server; None for a local store."""
         if not self.tracking_uri.startswith(("http://", "https://")):
             return None
-        from workers.tracking import runs_page, without_userinfo
+        from workers.infra.tracking import runs_page, without_userinfo
 
         return runs_page(without_userinfo(self.tracking_uri), self.run(run_id).info.experiment_id, run_id)
 
@@ -264,7 +264,7 @@ class RunSet:
         """How to browse a local store; None for a server (its pages are linked instead)."""
         if self.tracking_uri.startswith(("http://", "https://")):
             return None
-        from workers.tracking import masked
+        from workers.infra.tracking import masked
 
         return f"mlflow ui --backend-store-uri {masked(self.tracking_uri)}"
 
@@ -301,7 +301,7 @@ def select(
     import mlflow
     from mlflow.exceptions import MlflowException
 
-    from workers.tracking import masked, mlflow_uri, resolve_uri
+    from workers.infra.tracking import masked, mlflow_uri, resolve_uri
 
     if sum(x is not None for x in (experiment, sweep, run_ids)) != 1:
         raise SelectionError("select the runs one way: an experiment name, a sweep's parent run id, or run ids")
@@ -370,7 +370,7 @@ def _search(client, experiment_ids: list[str], filter_string: str = "") -> list:
 
 def _check_store(uri: str) -> None:
     """Reading must not create: MLflow makes a new, empty SQLite store at a path that has none."""
-    from workers.tracking import TrackingError, check_reachable, masked
+    from workers.infra.tracking import TrackingError, check_reachable, masked
 
     if uri.startswith("sqlite:///"):
         path = Path(uri[len("sqlite:///"):])

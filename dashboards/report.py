@@ -16,7 +16,7 @@ import pandas as pd
 
 from tmcl import envs as tenvs
 from tmcl import metric_names as mn
-from workers.tracking import masked
+from workers.infra.tracking import masked
 
 from . import context, figures, output, selection, tables
 from .load import (
@@ -60,7 +60,7 @@ FIGURES = {
                                  "Final unseen-env return vs the number of heads H, the T-MCL horizon M and the "
                                  "selection horizon N, over runs whose configs differ only in that key."),
     "phase_times": ("Where the time goes",
-                    "Seconds per iteration in each phase (workers/driver.py): collecting the training episodes, "
+                    "Seconds per iteration in each phase (workers/runtime/driver.py): collecting the training episodes, "
                     "fitting the model, evaluating on the test groups (planning, and the model errors on those "
                     "episodes), the model errors on the shared episodes, the assignment scores, the checkpoint, "
                     "logging to MLflow; the black tick is the iteration's measured wall time (the difference is "

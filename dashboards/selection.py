@@ -1,4 +1,4 @@
-"""Which head planned on the unseen parameters (a run's ``selection/iter_NNN.csv``, ``workers.metrics.head_selection``):
+"""Which head planned on the unseen parameters (a run's ``selection/iter_NNN.csv``, ``workers.runtime.metrics.head_selection``):
 per test group, each member's share of planning steps on each head beside the head the nearest training
 parameter's windows went to, and the share of steps on that head over seeds. Plain pandas."""
 

@@ -538,7 +538,7 @@ def assignment_scores(runs: pd.DataFrame) -> pd.DataFrame:
     return frame[sorted(order, key=lambda c: c.split(":")[0])]
 
 
-# an iteration's phases as workers/driver.py's PhaseClock times them, in the loop's order
+# an iteration's phases as workers/runtime/driver.py's PhaseClock times them, in the loop's order
 PHASES = names.ITERATION_PHASES
 WALL = "iteration (wall)"  # time/iteration_s in the table (its index may be the iteration number)
 

@@ -103,7 +103,7 @@ available_node_types:
         echo '* * * * * root bash /opt/tmcl/idle-stop.sh >> /var/log/tmcl-idle-stop.log 2>&1' > /etc/cron.d/tmcl-idle-stop
   # The GPU workers: none kept up (min_workers 0). A sweep's trials ask the autoscaler for nodes of
   # {"CPU": 4, "GPU": 1}; both types below fit, and the head's autoscaler picks with
-  # workers.autoscaler_score.prefer_spot (head_start_ray_commands): a "-spot" type first, the other
+  # workers.infra.autoscaler_score.prefer_spot (head_start_ray_commands): a "-spot" type first, the other
   # where a spot launch failed recently (no capacity, the spot quota) or the spot type is at its
   # max_workers. One trial per node: its learner and rollout workers share the GPU
   # (run.learner_gpus / run.worker_gpus).
@@ -148,7 +148,7 @@ head_start_ray_commands:
   - ray stop
   # the autoscaler's choice among node types that fit: spot first, on-demand as the fallback
   - >-
-    RAY_AUTOSCALER_UTILIZATION_SCORER=workers.autoscaler_score.prefer_spot
+    RAY_AUTOSCALER_UTILIZATION_SCORER=workers.infra.autoscaler_score.prefer_spot
     ray start --head --port=6379 --dashboard-host=0.0.0.0 --autoscaling-config=~/ray_bootstrap_config.yaml
 
 worker_start_ray_commands:

@@ -7,7 +7,7 @@ cluster of it can run. From the repository root:
 It prints, for the sweep, what the cluster holds at submission (the head alone, before any worker has
 joined: the sweep waits, ``--wait-for-resources``) and once the autoscaler has added the nodes the sweep
 asks for (``--max-concurrent`` trials, one node each where a node holds one; spot types first, as the
-head's scorer ``workers.autoscaler_score.prefer_spot`` picks them): the trials at once and what each
+head's scorer ``workers.infra.autoscaler_score.prefer_spot`` picks them): the trials at once and what each
 holds. Exit 2, one line per problem, where the file cannot work or costs while idle: values still
 ``REPLACE_ME``, a schema error, an outdated machine image (``latest_dlami``), GPU workers kept up
 (``min_workers`` above 0: they bill while idle), a spot type not named ``*-spot`` or spot and on-demand
@@ -26,7 +26,7 @@ from typing import Any
 import yaml
 
 from tmcl.config import ConfigError
-from workers import resources as res
+from workers.infra import resources as res
 
 PLACEHOLDER = "REPLACE_ME"
 
@@ -72,7 +72,7 @@ def node_types(cfg: dict[str, Any]) -> tuple[NodeType, list[NodeType]]:
 
 
 def cluster_of(nodes: list[NodeType]) -> res.Cluster:
-    """The resources a cluster of these nodes reports (``workers.resources.cluster_info``)."""
+    """The resources a cluster of these nodes reports (``workers.infra.resources.cluster_info``)."""
     return res.Cluster(cpus=sum(n.cpus for n in nodes), gpus=sum(n.gpus for n in nodes),
                        node_cpus=max((n.cpus for n in nodes), default=0.0),
                        node_gpus=max((n.gpus for n in nodes), default=0.0), nodes=len(nodes),
@@ -128,7 +128,7 @@ def _versions_and_region(cfg: dict[str, Any], path: Path) -> list[str]:
     log in to and pull from is of the provider's region (the region is written once, in provider.region)."""
     import re
 
-    import ray
+    from workers.infra import ray_api as ray
 
     problems = []
     image = image_ray_version()
@@ -155,10 +155,11 @@ def _versions_and_region(cfg: dict[str, Any], path: Path) -> list[str]:
 def _schema(cfg: dict[str, Any], path: Path) -> list[str]:
     """Ray's own cluster-launcher schema, on the file with Ray's defaults filled in (as ``ray up`` does)."""
     import jsonschema
-    from ray.autoscaler._private.util import fillout_defaults, validate_config
+
+    from workers.infra import ray_api
 
     try:
-        validate_config(fillout_defaults(dict(cfg)))
+        ray_api.validate_cluster_config(cfg)
     except jsonschema.ValidationError as e:
         where = ".".join(str(p) for p in e.absolute_path) or "the top level"
         return [f"{path}: Ray's cluster schema refuses {where}: {e.message}"]
@@ -218,7 +219,7 @@ def _names(nodes: list[NodeType]) -> str:
 def autoscaled(run, head: NodeType, workers: list[NodeType], want: int, max_concurrent: int,
                total_workers: int) -> tuple[list[NodeType], Any, Exception | None]:
     """The workers the autoscaler adds for ``want`` trials at once: one node at a time, spot types first
-    (``workers.autoscaler_score.prefer_spot``), each type up to its ``max_workers`` and all up to the
+    (``workers.infra.autoscaler_score.prefer_spot``), each type up to its ``max_workers`` and all up to the
     cluster's ``max_workers``, until the plan holds ``want`` trials. Returns them, the plan on them (None
     where none holds a trial) and the last refusal."""
     order = sorted((w for w in workers if w.max_workers), key=lambda w: not w.spot)
@@ -256,9 +257,9 @@ def _costs(cfg: dict[str, Any], path: Path, workers: list[NodeType]) -> list[str
     gpu = [w for w in workers if w.gpus]
     if any(w.spot for w in gpu) and any(not w.spot for w in gpu):
         commands = " ".join(str(c) for c in cfg.get("head_start_ray_commands") or [])
-        if "RAY_AUTOSCALER_UTILIZATION_SCORER=workers.autoscaler_score.prefer_spot" not in commands:
+        if "RAY_AUTOSCALER_UTILIZATION_SCORER=workers.infra.autoscaler_score.prefer_spot" not in commands:
             problems.append(f"{path}: head_start_ray_commands start the head without "
-                            "RAY_AUTOSCALER_UTILIZATION_SCORER=workers.autoscaler_score.prefer_spot: Ray's own "
+                            "RAY_AUTOSCALER_UTILIZATION_SCORER=workers.infra.autoscaler_score.prefer_spot: Ray's own "
                             "scorer picks between the spot and the on-demand GPU types by name, never falling back")
     return problems
 

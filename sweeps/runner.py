@@ -1,4 +1,4 @@
-"""Running a sweep on Ray Tune: one trial = one experiment of ``workers.driver``, nested in MLflow.
+"""Running a sweep on Ray Tune: one trial = one experiment of ``workers.runtime.driver``, nested in MLflow.
 
 The sweep driver creates one MLflow parent run; each trial creates its child run (tag
 ``mlflow.parentRunId``), logs every iteration as ``tmcl train`` does, and reports every iteration to
@@ -26,11 +26,9 @@ from tmcl import config as tconfig
 from tmcl.config import ConfigError, ExperimentConfig
 from tmcl.metric_names import REF_GROUP, TEST_RETURN
 from tmcl.sweeps import Sweep, get
-from workers import checkpoint as ckpt
-from workers import faults, provenance
-from workers import resources as res
-from workers.pool import actor_start_timeout
-from workers.tracking import (
+from workers.infra import faults, provenance
+from workers.infra import resources as res
+from workers.infra.tracking import (
     Tracker,
     TrackingError,
     check_reachable,
@@ -41,6 +39,8 @@ from workers.tracking import (
     with_password,
     without_password,
 )
+from workers.runtime import checkpoint as ckpt
+from workers.runtime.pool import actor_start_timeout
 
 STATE_FILE = "tmcl_sweep.json"
 MAX_SEEDS = 1000  # seeds per configuration of one sweep
@@ -97,20 +97,18 @@ def plan_trials(
 def param_space(sweep: Sweep, envs: list[str], seeds: int) -> dict[str, Any]:
     """What Tune sweeps (and shows in its table): the env, the variant (its method and swept keys), the
     seed; the grid's product is exactly ``plan_trials``."""
-    from ray import tune
+    from workers.infra import ray_api as ray
 
-    return {"env": tune.grid_search(list(envs)), "variant": tune.grid_search([v.param for v in sweep.variants]),
-            "seed": tune.grid_search(list(range(seeds)))}
+    return {"env": ray.grid_search(list(envs)), "variant": ray.grid_search([v.param for v in sweep.variants]),
+            "seed": ray.grid_search(list(range(seeds)))}
 
 
 def run_trial(param: dict[str, Any], plan: dict[str, dict[str, Any]], tracking: dict[str, str]) -> None:
     """The Tune trainable: one experiment, resumed from Tune's checkpoint when the trial is retried.
     ``plan``: the sweep's trials by key; ``tracking``: the MLflow URI, experiment, parent run and sweep
     name (given again on resume, so a restored sweep logs to its new tracking server)."""
-    import ray
-    from ray import tune
-
-    from workers.driver import Experiment
+    from workers.infra import ray_api as ray
+    from workers.runtime.driver import Experiment
 
     config = plan[trial_key(param["env"], param["variant"], param["seed"])]
     cfg = ExperimentConfig.model_validate(config["cfg"])
@@ -118,7 +116,7 @@ def run_trial(param: dict[str, Any], plan: dict[str, dict[str, Any]], tracking: 
     run_dir = trial_dir / "run"
     tracker = Tracker(tracking["uri"], tracking["experiment"])
     state = None
-    checkpoint = tune.get_checkpoint()
+    checkpoint = ray.get_checkpoint()
     if checkpoint is not None:
         with checkpoint.as_directory() as d:
             shutil.copytree(d, ckpt.checkpoint_dir(run_dir), dirs_exist_ok=True)
@@ -130,11 +128,11 @@ def run_trial(param: dict[str, Any], plan: dict[str, dict[str, Any]], tracking: 
                                        "--allow-code-change")
         tracker.start(config["name"], {}, {}, "", run_id=state["mlflow_run_id"])
         if changes:
-            from workers.commands import tag_code_change
+            from workers.runtime.commands import tag_code_change
 
             tag_code_change(tracker.client, tracker.run_id, state.get("code"))
     else:
-        trial_id = tune.get_context().get_trial_id()
+        trial_id = ray.get_context().get_trial_id()
         tags = {"env": cfg.env, "method": cfg.method, "seed": str(cfg.seed), "preset": cfg.preset,
                 "sweep": tracking["sweep"], "variant": config["variant"], "trial": trial_id, **tracking["tags"]}
         params = {**cfg.flat(), **{f"swept.{k}": v for k, v in config["swept"].items()}}
@@ -144,9 +142,9 @@ def run_trial(param: dict[str, Any], plan: dict[str, dict[str, Any]], tracking: 
     def report(row: dict[str, Any], ckpt_dir: Path | None) -> None:
         metrics = {k: v for k, v in row.items() if not k.startswith("_")}
         # a checkpoint only with the iterations that saved one (run.checkpoint_every): Tune keeps the last
-        tune.report(metrics, checkpoint=None if ckpt_dir is None else tune.Checkpoint.from_directory(str(ckpt_dir)))
+        ray.report(metrics, checkpoint=None if ckpt_dir is None else ray.Checkpoint.from_directory(str(ckpt_dir)))
 
-    group = ray.util.get_current_placement_group()
+    group = ray.current_placement_group()
     resources = res.from_bundles(group.bundle_specs, os.cpu_count() or 1)
     exp = Experiment(cfg, run_dir, tracker, resources, progress=False, placement_group=group)
     exp.checkpoint_artifacts = False  # each iteration's checkpoint goes to Tune's storage only (tune.report)
@@ -169,7 +167,7 @@ def run_trial(param: dict[str, Any], plan: dict[str, dict[str, Any]], tracking: 
 
 def ready_cluster(trials: list[dict[str, Any]], max_concurrent: int, wait_s: float) -> res.Cluster:
     """The running cluster (``init_ray`` first) once it holds the sweep's trials, waiting up to ``wait_s``
-    for nodes to join (``workers.resources.ready_cluster``)."""
+    for nodes to join (``workers.infra.resources.ready_cluster``)."""
     cfg = ExperimentConfig.model_validate(trials[0]["cfg"])
     return res.ready_cluster(cfg.run, trial=True, concurrent=max_concurrent, trials=len(trials), seconds=wait_s)
 
@@ -178,13 +176,13 @@ def placement(trials: list[dict[str, Any]], max_concurrent: int = 0, cluster: re
     """Each trial's placement group (packed on one node), planned on ``cluster`` (default: the running
     one, ``init_ray`` first); a sweep asking for what the cluster lacks is refused here, before any MLflow
     run exists."""
-    from ray import tune
+    from workers.infra import ray_api as ray
 
     # every trial of a sweep has the same worker layout (presets and --set apply to all)
     cfg = ExperimentConfig.model_validate(trials[0]["cfg"])
     resources = res.plan(cfg.run, cluster or res.cluster_info(), trial=True, concurrent=max_concurrent)
     from tmcl.experiment import DeviceError
-    from workers.commands import check_plan_dtype_here
+    from workers.runtime.commands import check_plan_dtype_here
 
     try:
         check_plan_dtype_here([ExperimentConfig.model_validate(t["cfg"]) for t in trials], resources)
@@ -193,14 +191,14 @@ def placement(trials: list[dict[str, Any]], max_concurrent: int = 0, cluster: re
             raise DeviceError(f"{e}. (This sweep's own variants set plan.dtype=bfloat16, which no --set "
                               "changes: run it on such a machine.)") from None
         raise
-    return tune.PlacementGroupFactory(resources.bundles(cfg.run.num_workers), strategy="STRICT_PACK")
+    return ray.PlacementGroupFactory(resources.bundles(cfg.run.num_workers), strategy="STRICT_PACK")
 
 
 def _trainable(trials: list[dict[str, Any]], tracking: dict[str, str], group):
-    from ray import tune
+    from workers.infra import ray_api as ray
 
     plan = {t["key"]: t for t in trials}
-    return tune.with_resources(tune.with_parameters(run_trial, plan=plan, tracking=tracking), group)
+    return ray.with_resources(ray.with_parameters(run_trial, plan=plan, tracking=tracking), group)
 
 
 def storage_root(storage_path: str | None) -> str:
@@ -259,7 +257,7 @@ def one_writer(uri: str) -> Iterator[str]:
         return
     import mlflow
 
-    from workers.tracking import mlflow_uri
+    from workers.infra.tracking import mlflow_uri
 
     from .tracking_server import serve
 
@@ -285,7 +283,7 @@ def run_sweep(
     resource_wait_s: float | None = None,
 ) -> SweepResult:
     """Run a registered sweep from scratch. ``resource_wait_s``: how long to wait for a joined cluster's
-    nodes to hold the trials (``workers.resources.wait_seconds``)."""
+    nodes to hold the trials (``workers.infra.resources.wait_seconds``)."""
     faults.active()  # a malformed TMCL_FAULT is refused before anything starts
     actor_start_timeout()  # and a malformed TMCL_ACTOR_START_TIMEOUT
     wait_s = res.wait_seconds(resource_wait_s)
@@ -297,7 +295,7 @@ def run_sweep(
     uri = resolve_uri(tracking_uri)
     check_reachable(uri)
     experiment = experiment or f"sweep-{name}"
-    from workers.tracking import check_names, check_not_deleted, check_writable
+    from workers.infra.tracking import check_names, check_not_deleted, check_writable
 
     check_names(experiment)
     check_not_deleted(uri, experiment=experiment)
@@ -306,8 +304,8 @@ def run_sweep(
     tune_name = f"{name}-{'_'.join(envs)}-{preset}-{time.strftime('%Y%m%d-%H%M%S')}"
     path = _join(root, tune_name)
     from tmcl.durable import make_output_dir, remove_if_empty
-    from workers.commands import ensure_cache_dir
-    from workers.ray_session import init_ray
+    from workers.infra.ray_session import init_ray
+    from workers.runtime.commands import ensure_cache_dir
 
     created = ensure_cache_dir()
     try:
@@ -339,21 +337,21 @@ def run_sweep(
         tracking = {"uri": writer, "experiment": experiment, "sweep": name, "parent_run_id": parent,
                     "tags": provenance.tags()}
 
-        from ray import tune
+        from workers.infra import ray_api as ray
 
-        tuner = tune.Tuner(
+        tuner = ray.Tuner(
             _trainable(trials, tracking, group),
             param_space=param_space(sweep, envs, seeds),
             # a trial's process is reused by the next trial (Tune's default for function trainables): a
             # smoke trial spends more time starting its process (Ray, Tune, torch, MLflow imports) than
             # running, and each trial ends its MLflow run and its actors itself (run_trial)
-            tune_config=tune.TuneConfig(metric=METRIC, mode="max", max_concurrent_trials=max_concurrent or None,
+            tune_config=ray.TuneConfig(metric=METRIC, mode="max", max_concurrent_trials=max_concurrent or None,
                                         reuse_actors=True),
-            run_config=tune.RunConfig(
+            run_config=ray.RunConfig(
                 name=tune_name,
                 storage_path=root,
-                failure_config=tune.FailureConfig(max_failures=max_failures),
-                checkpoint_config=tune.CheckpointConfig(num_to_keep=1),
+                failure_config=ray.FailureConfig(max_failures=max_failures),
+                checkpoint_config=ray.CheckpointConfig(num_to_keep=1),
                 callbacks=_fault_callbacks(),
                 verbose=1,
             ),
@@ -375,13 +373,13 @@ def _claim(path: str):
 
 
 def _fault_callbacks() -> list:
-    """The fault point ``sweep_after_trial`` (workers/faults.py), only when ``TMCL_FAULT`` is set."""
-    from ray import tune
+    """The fault point ``sweep_after_trial`` (workers/infra/faults.py), only when ``TMCL_FAULT`` is set."""
+    from workers.infra import ray_api as ray
 
     if faults.active() is None:
         return []
 
-    class AfterTrial(tune.Callback):
+    class AfterTrial(ray.Callback):
         ended = 0
 
         def on_trial_complete(self, iteration, trials, trial, **info) -> None:
@@ -455,7 +453,7 @@ def resume_sweep(path: str | os.PathLike, max_failures: int = 2, tracking_uri: s
     the password that the sweep's state file does not hold (else from the environment). Refused where the
     code (commit, source files, libraries) differs from the one that started the sweep, unless
     ``allow_code_change``: then the parent and each restored trial's run are tagged with both."""
-    from ray import tune
+    from workers.infra import ray_api as ray
 
     wait_s = res.wait_seconds(resource_wait_s)
     actor_start_timeout()  # a malformed TMCL_ACTOR_START_TIMEOUT refused before anything starts
@@ -464,7 +462,7 @@ def resume_sweep(path: str | os.PathLike, max_failures: int = 2, tracking_uri: s
     if "://" not in path and Path(path).is_dir():
         check_trusted(Path(path))
     meta = read_state(path)
-    if meta is None or not tune.Tuner.can_restore(path):
+    if meta is None or not ray.Tuner.can_restore(path):
         raise ConfigError(f"{path} is not a sweep directory that can be resumed (no {STATE_FILE} / Tune state)")
     changes = provenance.code_changes(meta.get("code"))
     if changes and not allow_code_change:
@@ -482,17 +480,17 @@ def resume_sweep(path: str | os.PathLike, max_failures: int = 2, tracking_uri: s
 def _resume_owned(path: str, meta: dict[str, Any], max_failures: int, tracking_uri: str | None,
                   wait_s: float, allow_code_change: bool = False) -> SweepResult:
     """``resume_sweep`` from the point where this process owns the sweep's directory."""
-    from ray import tune
+    from workers.infra import ray_api as ray
 
     uri = meta["tracking_uri"] = with_password(meta["tracking_uri"], bool(meta.get("tracking_password")), tracking_uri)
     check_reachable(uri)
-    from workers.tracking import check_not_deleted, sqlite_path
+    from workers.infra.tracking import check_not_deleted, sqlite_path
 
     if uri.startswith("sqlite:///") and not sqlite_path(uri).is_file():
         raise ConfigError(f"{path}'s sweep was tracked in {uri}, which does not exist: restore that file (or pass "
                           "--tracking-uri with the store it moved to)")
     check_not_deleted(uri, experiment=meta["experiment"], run_id=meta["parent_run_id"])
-    from workers.ray_session import init_ray
+    from workers.infra.ray_session import init_ray
 
     init_ray()
     # the same trials as the interrupted sweep: its --set overrides are in its state file
@@ -508,12 +506,12 @@ def _resume_owned(path: str, meta: dict[str, Any], max_failures: int, tracking_u
         tracker = Tracker(writer, meta["experiment"])
         tracker.client.update_run(meta["parent_run_id"], "RUNNING")  # an interrupted sweep's parent was KILLED
         if provenance.code_changes(meta.get("code")):
-            from workers.commands import tag_code_change
+            from workers.runtime.commands import tag_code_change
 
             tag_code_change(tracker.client, meta["parent_run_id"], meta.get("code"))
         try:
             check_state_unchanged(path, meta)
-            tuner = tune.Tuner.restore(path, trainable=_trainable(trials, tracking, group), resume_errored=True)
+            tuner = ray.Tuner.restore(path, trainable=_trainable(trials, tracking, group), resume_errored=True)
         except KeyboardInterrupt as e:  # Ctrl-C (SIGTERM, SIGHUP: ray_session.Terminated) before Tune runs
             import signal
 
@@ -554,7 +552,7 @@ def _finish(tuner, path: str, meta: dict[str, Any], tracker: Tracker, trials: li
     A second Ctrl-C skips Tune's saving step and is handled the same way."""
     import signal
 
-    from workers.ray_session import threading_is_main
+    from workers.infra.ray_session import threading_is_main
 
     # Under `ray job submit` the working directory is Ray's unpacked copy of the upload, which Ray may
     # delete once the trials' actors end; Tune then fails on os.getcwd(). Every path here is absolute.
@@ -629,8 +627,8 @@ def _summarized(results, path: str, meta: dict[str, Any], tracker: Tracker,
 def remove_trial_dirs(parent_run_id: str, timeout_s: float = 30.0) -> None:
     """Remove this sweep's trial temp dirs on every live node of the cluster (one zero-CPU task pinned to
     each): those of trials stopped or killed before their own cleanup ran."""
-    import ray
-    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+    from workers.infra import ray_api as ray
+    from workers.infra.ray_api import NodeAffinitySchedulingStrategy
 
     if not ray.is_initialized():
         return

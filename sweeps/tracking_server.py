@@ -29,7 +29,7 @@ import urllib.request
 from collections.abc import Iterator
 from pathlib import Path
 
-from workers.tracking import TrackingError
+from workers.infra.tracking import TrackingError
 
 START_TIMEOUT_S = 120.0
 

@@ -20,10 +20,10 @@ def pytest_configure(config):
     # token (test_job_submit) set their own.
     os.environ.setdefault("RAY_AUTH_MODE", "token")
     os.environ.setdefault("RAY_AUTH_TOKEN", secrets.token_hex(32))
-    # the reference returns' cache (workers/references.py) of this session's runs, and of the `tmcl`
+    # the reference returns' cache (workers/runtime/references.py) of this session's runs, and of the `tmcl`
     # processes and Ray workers they start, in a folder of its own rather than the user's ~/.cache
     os.environ.setdefault("TMCL_CACHE_DIR", tempfile.mkdtemp(prefix="tmcl-test-cache-"))
-    # no test asks an EC2 instance metadata service off this machine (boto3 and workers.tracking.aws_region
+    # no test asks an EC2 instance metadata service off this machine (boto3 and workers.infra.tracking.aws_region
     # both honour this); the test of the region from the metadata serves its own on 127.0.0.1
     os.environ.setdefault("AWS_EC2_METADATA_DISABLED", "true")
 
@@ -88,7 +88,7 @@ def ray_cluster():
         ray_start(["--head", "--node-ip-address", "127.0.0.1", *flags(ports), "--num-gpus", "0", "--include-dashboard=false",
                    "--disable-usage-stats", f"--temp-dir={tmp}"], env)
         # no node ever joins it: a refusal is immediate, not after the wait for joining nodes a command
-        # on a joined cluster makes by default (workers/resources.py, ready_cluster)
+        # on a joined cluster makes by default (workers/infra/resources.py, ready_cluster)
         yield {"RAY_ADDRESS": f"127.0.0.1:{ports['--port']}", "TMCL_RESOURCE_WAIT_S": "0"}
     finally:
         kill_all(with_marker(str(tmp)))  # every process of this cluster names its temp dir

@@ -108,7 +108,7 @@ def test_a_fresh_autoscaling_cluster_launches_the_gpu_nodes_a_sweep_asks_for_and
         wait_http(f"http://127.0.0.1:{mlf}/health", 180)
         wait_http(f"http://127.0.0.1:{dash}/api/version", 180)
         assert [n["resources"].get("GPU", 0) for n in alive_nodes(f"127.0.0.1:{gcs}", env)] == [0]  # the head alone
-        runtime = subprocess.run([sys.executable, "-m", "workers.runtime_env"], cwd=ROOT, capture_output=True,
+        runtime = subprocess.run([sys.executable, "-m", "workers.infra.runtime_env"], cwd=ROOT, capture_output=True,
                                  text=True, check=True).stdout
         cmd = [str(BIN / "ray"), "job", "submit", "--address", f"http://127.0.0.1:{dash}", "--runtime-env-json",
                runtime, "--", "tmcl", "sweep", "compare", "--env", "pendulum", "--preset", "smoke", "--seeds", "1",

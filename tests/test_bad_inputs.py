@@ -321,7 +321,7 @@ def test_there_are_at_least_40():
 
 def test_a_sweep_directory_is_known_by_the_sweeps_own_state_file():
     from sweeps.runner import STATE_FILE
-    from workers.commands import SWEEP_STATE_FILES
+    from workers.runtime.commands import SWEEP_STATE_FILES
 
     assert STATE_FILE in SWEEP_STATE_FILES
 

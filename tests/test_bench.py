@@ -428,7 +428,7 @@ def test_return_noise_reads_a_reference_cache_and_prints_each_groups_standard_er
 
     cache = tmp_path / "references"
     cache.mkdir()
-    # two cached reference records of the heavy group (as workers/references.py writes them), one of another length
+    # two cached reference records of the heavy group (as workers/runtime/references.py writes them), one of another length
     for i, (returns, length) in enumerate((([200.0, 210.0], 50), ([220.0, 205.0], 50), ([1.0, 2.0], 60))):
         (cache / f"{i}.json").write_text(json.dumps({"env": "halfcheetah", "episode_len": length,
                                                      "params": [2.75, 3.0], "returns": returns}))

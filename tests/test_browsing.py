@@ -17,9 +17,9 @@ import pytest
 from dashboards import tables
 from sweeps.runner import sweep_description
 from tmcl import config
-from workers.driver import PhaseClock
-from workers.export import run_description
-from workers.tracking import EXPERIMENT_KIND_TAG, MODEL_TRAINING, Tracker, browse_hint, runs_page
+from workers.infra.tracking import EXPERIMENT_KIND_TAG, MODEL_TRAINING, Tracker, browse_hint, runs_page
+from workers.runtime.driver import PhaseClock
+from workers.runtime.export import run_description
 
 pytestmark = pytest.mark.runtime  # starts Ray, MLflow servers or tmcl runs: not in `make test-fast`
 

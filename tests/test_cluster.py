@@ -16,9 +16,9 @@ import pytest
 from sweeps import runner
 from tmcl import config
 from tmcl.sweeps import SWEEPS
-from workers import provenance
-from workers import resources as res
-from workers.tracking import TrackingError, check_reachable
+from workers.infra import provenance
+from workers.infra import resources as res
+from workers.infra.tracking import TrackingError, check_reachable
 
 from runs import tmcl
 
@@ -38,8 +38,8 @@ def test_the_jobs_runtime_env_carries_families_and_faults_but_not_what_a_submitt
     """init_ray gives these to the job's runtime env, so a sweep's trials on a joined cluster see them;
     under `ray job submit` Ray refuses a key that the submitted runtime env already sets."""
     from tmcl import families
-    from workers import faults
-    from workers.ray_session import job_env_vars
+    from workers.infra import faults
+    from workers.infra.ray_session import job_env_vars
 
     assert job_env_vars({"PATH": "/bin"}) == {}
     assert job_env_vars({families.ENV: "my_family", faults.ENV: "after_fit:1"}) == {
@@ -146,7 +146,7 @@ def test_every_run_records_its_code():
 
 
 def test_runtime_env_uploads_the_packages_and_names_the_commit():
-    out = subprocess.run([sys.executable, "-m", "workers.runtime_env"], cwd=ROOT, capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-m", "workers.infra.runtime_env"], cwd=ROOT, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     env = json.loads(out.stdout)
     assert "working_dir" not in env  # the packages only: no tests, docs, stores or secrets of the checkout
@@ -165,7 +165,7 @@ def test_the_dirty_flag_counts_only_what_the_job_uploads(tmp_path):
     doc) leaves the runs clean; a change in an uploaded package makes them dirty."""
     import shutil
 
-    from workers import runtime_env
+    from workers.infra import runtime_env
 
     repo = tmp_path / "repo"
     for part in ("platform/tmcl", "tmcl_cli", "workers", "sweeps", "dashboards"):

@@ -21,8 +21,8 @@ import yaml
 from sweeps import cluster_file
 from tmcl import config
 from tmcl.config import ConfigError
-from workers import resources as res
-from workers import runtime_env
+from workers.infra import resources as res
+from workers.infra import runtime_env
 
 from procs import flags, kill_all, mlflow_server, node_ports, ray_start, with_marker
 from runs import start, tmcl
@@ -97,7 +97,7 @@ def test_the_edited_cluster_file_passes_rays_schema_and_holds_the_paper_sweep(tm
     (lambda c: c["available_node_types"].update({"gpu-cheap": c["available_node_types"].pop("gpu-spot")}),
      "a spot type (InstanceMarketOptions) whose name does not end in -spot"),
     (lambda c: c.update(head_start_ray_commands=["ray stop", "ray start --head --port=6379"]),
-     "without RAY_AUTOSCALER_UTILIZATION_SCORER=workers.autoscaler_score.prefer_spot"),
+     "without RAY_AUTOSCALER_UTILIZATION_SCORER=workers.infra.autoscaler_score.prefer_spot"),
     (lambda c: c["provider"].update(region="eu-west-1"), "the registry us-west-2 is not provider.region eu-west-1"),
     (lambda c: c.update(initialization_commands=["aws ecr get-login-password --region us-west-2 | docker login x"]),
      "initialization_commands name a region"),
@@ -232,22 +232,22 @@ def test_the_job_gets_where_its_password_is_never_the_password():
     runtime_env.with_password_reference(env, ssm="/tmcl/mlflow/job-password")
     assert env["env_vars"]["TMCL_TRACKING_PASSWORD_SSM"] == "/tmcl/mlflow/job-password"
     clean = {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_TRACKING_")}
-    out = subprocess.run([sys.executable, "-m", "workers.runtime_env", "--tracking-password-ssm", "/tmcl/mlflow/job-password"],
+    out = subprocess.run([sys.executable, "-m", "workers.infra.runtime_env", "--tracking-password-ssm", "/tmcl/mlflow/job-password"],
                          cwd=ROOT, capture_output=True, text=True, timeout=120,
                          env={**clean, "MLFLOW_TRACKING_PASSWORD": "s3cretPW"})
     assert out.returncode == 0 and "s3cretPW" not in out.stdout, out.stderr
     assert json.loads(out.stdout)["env_vars"]["TMCL_TRACKING_PASSWORD_SSM"] == "/tmcl/mlflow/job-password"
-    out = subprocess.run([sys.executable, "-m", "workers.runtime_env", "--with-tracking-credentials"], cwd=ROOT,
+    out = subprocess.run([sys.executable, "-m", "workers.infra.runtime_env", "--with-tracking-credentials"], cwd=ROOT,
                          capture_output=True, text=True, timeout=120, env={**clean, "MLFLOW_TRACKING_PASSWORD": "s3cretPW"})
     assert out.returncode == 2 and "--tracking-password-ssm" in out.stderr and not out.stdout
 
 
 def test_the_gpu_check_job_ships_the_benchmarks_and_tests_and_says_where_its_results_go():
-    """`python -m workers.runtime_env --gpu-check OUT`: the packages, and a working directory holding what
+    """`python -m workers.infra.runtime_env --gpu-check OUT`: the packages, and a working directory holding what
     bench/gpu_check.sh runs (the benchmarks, the tests, pytest's settings), as Ray takes it."""
     from ray.runtime_env import RuntimeEnv
 
-    out = subprocess.run([sys.executable, "-m", "workers.runtime_env", "--gpu-check", "s3://my-tmcl/gpu-check"],
+    out = subprocess.run([sys.executable, "-m", "workers.infra.runtime_env", "--gpu-check", "s3://my-tmcl/gpu-check"],
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     env = json.loads(out.stdout)

@@ -9,8 +9,8 @@ import signal
 
 import pytest
 
-from workers import faults
-from workers.tracking import TrackingError, has_password, with_password, without_password
+from workers.infra import faults
+from workers.infra.tracking import TrackingError, has_password, with_password, without_password
 
 from procs import mlflow_server
 from runs import end_session, start, tmcl
@@ -91,7 +91,7 @@ def test_the_compose_tracking_servers_authentication_works_with_the_platform(tmp
     import mlflow
     import requests
 
-    from workers.tracking import Tracker, check_reachable
+    from workers.infra.tracking import Tracker, check_reachable
 
     ini = configparser.ConfigParser()
     ini.read(Path(__file__).resolve().parents[1] / "docker" / "mlflow-auth.ini")
@@ -146,7 +146,7 @@ def test_the_compose_tracking_servers_authentication_works_with_the_platform(tmp
 
 
 def test_every_shown_uri_is_redacted_and_a_bad_one_refused():
-    from workers.tracking import masked, resolve_uri, without_userinfo
+    from workers.infra.tracking import masked, resolve_uri, without_userinfo
 
     assert masked("http://alice:PW@h:5000/x") == "http://alice:***@h:5000/x"
     assert masked("postgresql://u@db/mlflow?password=PW&sslmode=require") == \
@@ -160,7 +160,7 @@ def test_every_shown_uri_is_redacted_and_a_bad_one_refused():
 
 
 def test_a_servers_password_goes_to_mlflows_variables_not_its_uri(monkeypatch):
-    from workers.tracking import mlflow_uri
+    from workers.infra.tracking import mlflow_uri
 
     for name in ("MLFLOW_TRACKING_USERNAME", "MLFLOW_TRACKING_PASSWORD"):
         monkeypatch.delenv(name, raising=False)
@@ -178,7 +178,7 @@ def test_credentials_are_not_sent_to_the_host_a_server_redirects_to():
     import http.server
     import threading
 
-    from workers.tracking import check_reachable
+    from workers.infra.tracking import check_reachable
 
     seen: list[str | None] = []
 
@@ -235,7 +235,7 @@ def test_no_password_in_a_runs_output_or_its_report(tmp_path, server, monkeypatc
 def test_a_password_from_a_file_reaches_no_uri_argv_or_file(tmp_path, monkeypatch):
     """TMCL_TRACKING_PASSWORD_FILE: a URI that names a user and no password takes it from the file (in memory);
     a resume takes it too; a file others can read, or an empty one, is refused."""
-    from workers.tracking import resolve_uri
+    from workers.infra.tracking import resolve_uri
 
     secret = tmp_path / "pw"
     secret.write_text("fr0m-a-f1le\n")
@@ -295,7 +295,7 @@ def test_each_server_answer_to_a_first_write_has_its_own_line():
     """write_refusal on the exceptions MLflow's client raises (a JSON error, a non-JSON body with its status)."""
     from mlflow.exceptions import MlflowException, RestException
 
-    from workers.tracking import write_refusal
+    from workers.infra.tracking import write_refusal
 
     def plain(status: int) -> MlflowException:
         return MlflowException(f"API request to endpoint /api/2.0/mlflow/runs/create failed with error code {status} "

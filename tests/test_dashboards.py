@@ -18,7 +18,7 @@ from dashboards import context, report, tables
 from dashboards.load import PARAMS_OF_INTEREST, SelectionError, select
 from tmcl import envs as tenvs
 from tmcl.sweeps import COMPARE_METHODS
-from workers.tracking import TrackingError
+from workers.infra.tracking import TrackingError
 
 from runs import tmcl
 
@@ -359,7 +359,7 @@ def test_configs_compared_are_the_keys_that_differ(children, cli_report):
 @pytest.mark.runtime
 def test_train_summary_points_to_a_working_report(store, children, capsys):
     from tmcl_cli import _summary
-    from workers.driver import Summary
+    from workers.runtime.driver import Summary
 
     run = next(r for r in children if r.data.tags["method"] == "tmcl")
     _summary(Summary(run.info.run_id, store["dir"] / "run", store["uri"]))

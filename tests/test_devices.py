@@ -22,10 +22,10 @@ import torch
 from tmcl import config
 from tmcl.experiment import DeviceError, resolve_device
 from tmcl.planning.rollout import matmul_precision
-from workers import resources as res
-from workers.learner import Learner
-from workers.pool import chunk_threads
-from workers.rollout import RolloutWorker
+from workers.infra import resources as res
+from workers.runtime.learner import Learner
+from workers.runtime.pool import chunk_threads
+from workers.runtime.rollout import RolloutWorker
 
 from runs import tmcl
 
@@ -214,8 +214,8 @@ def test_logical_gpus_reserved_per_actor_while_computing_on_the_cpu(tmp_path, mo
     import mlflow
     import ray
 
-    from workers.driver import Experiment
-    from workers.tracking import Tracker
+    from workers.infra.tracking import Tracker
+    from workers.runtime.driver import Experiment
 
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     # the Tracker's mlflow.set_tracking_uri exports MLFLOW_TRACKING_URI: restored after the test, so that

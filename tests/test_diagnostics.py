@@ -21,8 +21,8 @@ from tmcl.families.ensemble.selection import select_heads
 from tmcl.models import TrueDynamics
 from tmcl.planning import Noise, PlanConfig, ProtocolStep
 from tmcl.planning.model_error import ErrorSums, delta_scale, scaled_error
-from workers import references
-from workers.metrics import assignment_scores, normalized_return
+from workers.runtime import references
+from workers.runtime.metrics import assignment_scores, normalized_return
 
 TRUE_ENVS = ("pendulum", "cartpole_swingup")
 
@@ -255,7 +255,7 @@ def test_reference_cache_round_trips_and_keys_on_everything(tmp_path, monkeypatc
 
 
 def test_true_dynamics_mpc_beats_random_actions_on_every_test_group():
-    from workers.rollout import RolloutWorker
+    from workers.runtime.rollout import RolloutWorker
 
     # the cpu preset's planner over whole episodes: long poles take most of an episode to swing up
     cfg = resolve("pendulum", "tmcl", "cpu")
@@ -275,7 +275,7 @@ def test_stratified_test_episodes_take_the_groups_parameters_in_turn():
     list the references take (a normalized return's denominators on the scored episodes' parameters);
     uniform: each episode draws its own at reset, the paper's reading."""
     from tmcl.experiment import stratified, test_params
-    from workers.rollout import RolloutWorker
+    from workers.runtime.rollout import RolloutWorker
 
     cfg = resolve("pendulum", "tmcl", "smoke", overrides={"run.envs_per_worker": 4})
     heavy = tenvs.spec("pendulum").test_groups[1]

@@ -39,7 +39,7 @@ def test_a_full_run_directory_is_told_apart_from_a_full_store(tmp_path):
     import sqlite3
 
     from tmcl.durable import DiskFullError
-    from workers.tracking import store_fault
+    from workers.infra.tracking import store_fault
 
     def no_space(f):
         raise OSError(errno.ENOSPC, "No space left on device")
@@ -169,7 +169,7 @@ def _bad_files(tmp_path):
     class of this test, one whose unpickling runs code, a numpy scalar) and a truncated checkpoint (None)."""
     import numpy as np
 
-    from workers import checkpoint as ckpt
+    from workers.runtime import checkpoint as ckpt
 
     marker = tmp_path / "pwned"
     plain, payload = tmp_path / "plain.pt", tmp_path / "payload.pt"
@@ -185,8 +185,8 @@ def _bad_files(tmp_path):
 def test_a_refused_checkpoint_or_model_file_is_one_line_without_torchs_advice(tmp_path):
     from tmcl.errors import StateFileError
     from tmcl.experiment import load_model
-    from workers import checkpoint as ckpt
-    from workers import model_flavor
+    from workers.infra import model_flavor
+    from workers.runtime import checkpoint as ckpt
 
     marker, files = _bad_files(tmp_path)
     for asked, path in files:

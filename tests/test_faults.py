@@ -1,4 +1,4 @@
-"""Interruptions at named fault points (``TMCL_FAULT``, workers/faults.py), each compared with the
+"""Interruptions at named fault points (``TMCL_FAULT``, workers/infra/faults.py), each compared with the
 uninterrupted run of the same seed: a real driver, real Ray actors, a real MLflow SQLite store, and
 real SIGKILLs, SIGTERMs and hangs. No sleeps: every fault happens where its point says.
 
@@ -20,7 +20,7 @@ import pytest
 import torch
 
 from sweeps.tracking_server import free_port
-from workers import faults
+from workers.infra import faults
 
 from procs import flags, kill_all, node_ports, ray_start, with_marker
 from runs import client, end_session, only_run, signal_at, start, steps, tmcl
@@ -398,7 +398,7 @@ def test_an_armed_fault_point_leaves_pearls_episodes_unchanged(monkeypatch):
     planning calls; the wrapper must pass on every hook of the agent, e.g. PEARL's per-episode z
     (``begin_episodes``) and which rows are real (``set_active``), or the training episodes change."""
     from tmcl import config
-    from workers.rollout import RolloutWorker
+    from workers.runtime.rollout import RolloutWorker
 
     cfg = config.resolve("pendulum", "pearl", "smoke", 0, ["run.envs_per_worker=2"]).model_dump()
 

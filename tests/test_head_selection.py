@@ -1,6 +1,6 @@
 """Test-time head selection as a run logs it (issue: which head plans on unseen parameters): each
 episode's planning steps per member and head (``tmcl.collect``), and the share of them that planned with
-the head the nearest training parameter's windows went to (``workers.metrics.head_selection``)."""
+the head the nearest training parameter's windows went to (``workers.runtime.metrics.head_selection``)."""
 
 from __future__ import annotations
 
@@ -17,8 +17,8 @@ from tmcl.families.ensemble.config import ModelConfig
 from tmcl.families.ensemble.model import DynamicsEnsemble
 from tmcl.families.ensemble.planning import make_agent
 from tmcl.planning import PlanConfig
-from workers.driver import _head_counts
-from workers.metrics import head_selection
+from workers.runtime.driver import _head_counts
+from workers.runtime.metrics import head_selection
 
 
 class ScriptedHeads:

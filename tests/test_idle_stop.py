@@ -1,7 +1,7 @@
 """What keeps a cloud cluster from billing while idle, decided without a cloud: the head's idle stop
-(workers.idle_stop, from the job and node lists Ray reports; docker/aws/idle-stop.sh is its shell glue on
+(workers.infra.idle_stop, from the job and node lists Ray reports; docker/aws/idle-stop.sh is its shell glue on
 the head's host) and the autoscaler's choice of spot first, on-demand as the fallback
-(workers.autoscaler_score.prefer_spot, through Ray's own node-type selection)."""
+(workers.infra.autoscaler_score.prefer_spot, through Ray's own node-type selection)."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from workers import idle_stop
-from workers.autoscaler_score import prefer_spot
+from workers.infra import idle_stop
+from workers.infra.autoscaler_score import prefer_spot
 
 ROOT = Path(__file__).resolve().parents[1]
 HEAD = {"state": "ALIVE", "is_head_node": True}
@@ -83,7 +83,7 @@ def test_the_heads_boot_installs_the_idle_stop_and_its_shutdown_terminates_the_h
     assert head["InstanceInitiatedShutdownBehavior"] == "terminate"
     assert "/etc/cron.d/tmcl-idle-stop" in head["UserData"] and "setup/idle-stop.sh" in head["UserData"]
     script = (ROOT / "docker" / "aws" / "idle-stop.sh").read_text()
-    assert "docker exec tmcl python -m workers.idle_stop" in script and "shutdown -h now" in script
+    assert "docker exec tmcl python -m workers.infra.idle_stop" in script and "shutdown -h now" in script
     assert "/opt/tmcl/keep-up" in script
     guide = (ROOT / "docs" / "cluster.md").read_text()
     assert "/opt/tmcl/keep-up" in guide and "TMCL_IDLE_STOP_MINUTES" in guide
@@ -118,11 +118,11 @@ def test_the_autoscaler_launches_spot_first_and_on_demand_where_spot_cannot_be_h
     assert _choose(demand=6) == {"gpu-spot": 4, "gpu-ondemand": 2}  # spot at its max_workers
     assert _choose(demand=1, existing={"gpu-spot": 4}) == {"gpu-ondemand": 1}
     cfg = yaml.safe_load((ROOT / "docker" / "cluster.yaml").read_text())
-    assert "RAY_AUTOSCALER_UTILIZATION_SCORER=workers.autoscaler_score.prefer_spot" in " ".join(
+    assert "RAY_AUTOSCALER_UTILIZATION_SCORER=workers.infra.autoscaler_score.prefer_spot" in " ".join(
         cfg["head_start_ray_commands"])
 
 
 def test_rays_scorer_key_loads_this_scorer():
     from ray.autoscaler._private.loader import load_function_or_class
 
-    assert load_function_or_class("workers.autoscaler_score.prefer_spot") is prefer_spot
+    assert load_function_or_class("workers.infra.autoscaler_score.prefer_spot") is prefer_spot

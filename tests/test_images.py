@@ -159,6 +159,16 @@ def test_images_run_codebuild_with_a_role_of_its_own_and_print_what_the_cluster_
     assert not logs.describe_log_groups(logGroupNamePrefix="/aws/codebuild/tmcl-images")["logGroups"]
     assert not s3.list_object_versions(Bucket="my-tmcl", Prefix="images/").get("Versions")
     assert boto3.client("ecr", region_name=REGION).describe_repositories(repositoryNames=["tmcl-platform"])
+    # built again, then `down` (which the user runs at the end, not knowing of --remove): the build's parts go
+    # with the cluster's, the images with their repositories
+    assert setup("images", "--bucket", "my-tmcl", "--wait-minutes", "5").returncode == 0
+    out = setup("down", "--bucket", "my-tmcl")
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "removed CodeBuild project tmcl-images" in out.stdout and "removed role tmcl-images" in out.stdout
+    assert not cb.batch_get_projects(names=["tmcl-images"])["projects"]
+    assert "tmcl-images" not in {r["RoleName"] for r in iam.list_roles()["Roles"]}
+    assert not logs.describe_log_groups(logGroupNamePrefix="/aws/codebuild/tmcl-images")["logGroups"]
+    assert not boto3.client("ecr", region_name=REGION).describe_repositories()["repositories"]
 
 
 def test_a_second_run_updates_the_project_with_what_create_took(monkeypatch):

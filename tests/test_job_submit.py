@@ -83,7 +83,7 @@ def cluster():
 
 def test_smoke_sweep_submitted_as_a_job(cluster):
     # the README's command: the checked-in runtime environment (with the checkout's commit), from the root
-    env_json = subprocess.run([sys.executable, "-m", "workers.runtime_env"], cwd=ROOT, capture_output=True, text=True,
+    env_json = subprocess.run([sys.executable, "-m", "workers.infra.runtime_env"], cwd=ROOT, capture_output=True, text=True,
                               check=True).stdout
     cmd = [str(BIN / "ray"), "job", "submit", "--address", cluster["dashboard"], "--runtime-env-json", env_json, "--",
            "tmcl", "sweep", "ablate-heads", "--env", "pendulum", "--preset", "smoke", "--seeds", "1",
@@ -161,7 +161,7 @@ def test_ray_job_stop_ends_a_sweep_with_its_runs_killed(cluster, monkeypatch):
 
     from ray.job_submission import JobStatus, JobSubmissionClient
 
-    env = json.loads(subprocess.run([sys.executable, "-m", "workers.runtime_env"], cwd=ROOT, capture_output=True,
+    env = json.loads(subprocess.run([sys.executable, "-m", "workers.infra.runtime_env"], cwd=ROOT, capture_output=True,
                                     text=True, check=True).stdout)
     env["env_vars"].update({"TMCL_FAULT": "after_collect:1:hang"})
     experiment = "job-stop"

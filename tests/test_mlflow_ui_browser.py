@@ -18,7 +18,7 @@ from pathlib import Path
 import mlflow
 import pytest
 
-from workers.tracking import EXPERIMENT_KIND_TAG, MODEL_TRAINING, runs_page
+from workers.infra.tracking import EXPERIMENT_KIND_TAG, MODEL_TRAINING, runs_page
 
 from chromium import Browser, require_chromium
 from procs import mlflow_server

@@ -1,5 +1,5 @@
 """The logged model loads without unpickling: its weights file replaced by a pickle that carries code is
-refused before the code runs, through the MLflow model (``workers.model_flavor.load_model``) and through the
+refused before the code runs, through the MLflow model (``workers.infra.model_flavor.load_model``) and through the
 run directory's ``model/model.pt`` (``tmcl.experiment.load_model``). Real MLflow (SQLite, local artifacts)."""
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ import torch
 from tmcl import config
 from tmcl.errors import StateFileError
 from tmcl.experiment import load_model, make_model
-from workers import model_flavor
-from workers.tracking import Tracker
+from workers.infra import model_flavor
+from workers.infra.tracking import Tracker
 
 
 class _Planted:

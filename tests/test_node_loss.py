@@ -19,7 +19,7 @@ import psutil
 import pytest
 from mlflow import MlflowClient
 
-from workers import faults
+from workers.infra import faults
 
 from procs import flags, kill_all, mlflow_server, node_ports, ray_start, with_marker
 from runs import end_session, only_run, start, tmcl
@@ -150,7 +150,7 @@ def test_a_node_lost_mid_sweep_retries_its_trial_on_a_node_still_there(tmp_path,
     cluster.add("127.0.0.2", 2)
     cluster.add("127.0.0.3", 2)
     # the fault variables only in the sweep command's environment: the job's runtime env takes them to the
-    # trials on the nodes (workers.ray_session.job_env_vars); only trial H=3 pauses, once
+    # trials on the nodes (workers.infra.ray_session.job_env_vars); only trial H=3 pauses, once
     env = {"RAY_ADDRESS": cluster.address, faults.ENV: "after_fit:1:pause", faults.WHERE_ENV: "model.num_heads=3",
            faults.ONCE_ENV: str(tmp_path / "fired"), faults.PAUSE_ENV: str(pause)}
     assert not any(k.startswith("TMCL_FAULT") for k in cluster.env)  # the nodes start without them

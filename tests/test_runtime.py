@@ -74,7 +74,7 @@ def test_smoke_run_end_to_end(smoke, monkeypatch):
     state = torch.load(run_dir / "checkpoints" / "final.pt", weights_only=True)
     assert state["iteration"] == 1 and state["total_steps"] == 80
     assert state["mlflow_run_id"] == run.info.run_id
-    from workers.learner import Learner
+    from workers.runtime.learner import Learner
 
     learner = Learner(state["config"])
     assert learner.set_state(state["learner"]) == 80
@@ -87,7 +87,7 @@ def test_smoke_run_end_to_end(smoke, monkeypatch):
     # exports MLFLOW_TRACKING_URI, which monkeypatch takes back after the test)
     import mlflow.pyfunc
 
-    from workers.model_flavor import load_model
+    from workers.infra.model_flavor import load_model
 
     before = mlflow.get_tracking_uri()
     monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlflow.db'}")
@@ -108,9 +108,9 @@ def test_smoke_run_end_to_end(smoke, monkeypatch):
             want = model.predict(obs, act, model.encode_context(*hist))
         assert all(torch.equal(g, w) for g, w in zip(got, want, strict=True))
         assert got[0].shape == (loaded.ensemble_size, 3, n, loaded.obs_dim)  # every head
-    assert "its model:  workers.model_flavor.load_model('runs:/" in out.stdout
+    assert "its model:  workers.infra.model_flavor.load_model('runs:/" in out.stdout
     # its pip requirements: what loading it imports, pinned to this machine's versions
-    from workers.tracking import MODEL_REQUIREMENTS
+    from workers.infra.tracking import MODEL_REQUIREMENTS
 
     pinned = dict(line.split("==") for line in reqs_text.split() if "==" in line)
     assert set(MODEL_REQUIREMENTS) <= set(pinned) and pinned["torch"] == torch.__version__.split("+")[0]

@@ -341,7 +341,7 @@ def test_a_jobs_tracking_password_comes_from_ssm_by_name(aws, monkeypatch):
     role (here: moto's), and a URI that names the user alone gets it, in memory."""
     import boto3
 
-    from workers.tracking import TrackingError, resolve_uri
+    from workers.infra.tracking import TrackingError, resolve_uri
 
     boto3.client("ssm", region_name=REGION).put_parameter(Name="/tmcl/mlflow/job-password", Type="SecureString",
                                                           Value="fr0m-ssm")
@@ -398,7 +398,7 @@ def test_a_jobs_ssm_password_is_read_in_the_nodes_region_when_the_job_names_none
     the node's instance metadata (IMDSv2), and without either the refusal is one line naming the fix."""
     import boto3
 
-    from workers.tracking import TrackingError, resolve_uri
+    from workers.infra.tracking import TrackingError, resolve_uri
 
     boto3.client("ssm", region_name=REGION).put_parameter(Name="/tmcl/mlflow/job-password", Type="SecureString",
                                                           Value="fr0m-ssm")
@@ -418,14 +418,14 @@ def test_a_jobs_ssm_password_is_read_in_the_nodes_region_when_the_job_names_none
 
 
 def test_the_jobs_runtime_env_carries_the_clusters_region():
-    from workers import runtime_env
+    from workers.infra import runtime_env
 
-    out = subprocess.run([sys.executable, "-m", "workers.runtime_env", "--tracking-password-ssm", "/tmcl/x"],
+    out = subprocess.run([sys.executable, "-m", "workers.infra.runtime_env", "--tracking-password-ssm", "/tmcl/x"],
                          capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert out.returncode == 0, out.stderr
     env = json.loads(out.stdout)["env_vars"]
     assert env["AWS_DEFAULT_REGION"] == env["AWS_REGION"] == runtime_env.cluster_region() == "us-west-2"
-    out = subprocess.run([sys.executable, "-m", "workers.runtime_env", "--region", "eu-central-1"],
+    out = subprocess.run([sys.executable, "-m", "workers.infra.runtime_env", "--region", "eu-central-1"],
                          capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert json.loads(out.stdout)["env_vars"]["AWS_DEFAULT_REGION"] == "eu-central-1"
 
@@ -459,7 +459,7 @@ def test_a_sweep_whose_tune_storage_is_s3_is_interrupted_and_resumed_from_there(
     URI finishes the second trial in its own run from its checkpoint there, and the first is not rerun."""
     import boto3
 
-    from workers import faults
+    from workers.infra import faults
 
     from runs import runs_of, signal_at, start, tmcl
 

@@ -7,7 +7,7 @@ import pytest
 
 from dashboards import selection
 from tmcl import metric_names as names
-from workers.metrics import head_selection
+from workers.runtime.metrics import head_selection
 
 ASSIGNMENT = {"params": [0.25, 2.5], "table": [[[0.1, 0.0, 0.9], [0.8, 0.2, 0.0]], [[0.7, 0.3, 0.0], [0.0, 0.0, 1.0]]]}
 GROUPS = [{"group": 0, "params": [0.1], "counts": [[[0, 0, 10], [10, 0, 0]]]},

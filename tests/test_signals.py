@@ -12,7 +12,7 @@ from pathlib import Path
 import psutil
 import pytest
 
-from workers import faults
+from workers.infra import faults
 
 from runs import end_session, only_run, start
 
@@ -116,7 +116,7 @@ def test_a_signal_in_the_report_ends_it_alike_and_leaves_no_report(tmp_path, sig
 
 def test_ctrl_c_keeps_its_own_line_and_exit():
     # a unit of the CLI's handling: Terminated is a KeyboardInterrupt with its signal
-    from workers.ray_session import Terminated
+    from workers.infra.ray_session import Terminated
 
     e = Terminated(signal.SIGHUP)
     assert isinstance(e, KeyboardInterrupt) and e.signum == signal.SIGHUP and str(e) == "SIGHUP"

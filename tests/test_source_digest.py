@@ -13,7 +13,7 @@ import mlflow
 import pytest
 import torch
 
-from workers import provenance
+from workers.infra import provenance
 
 from runs import tmcl
 
@@ -24,7 +24,7 @@ SMOKE = ("--env", "pendulum", "--method", "tmcl", "--preset", "smoke", "--no-pro
 def test_the_digest_covers_every_file_of_the_imported_packages_and_names_what_changed():
     files = provenance.source_files()
     assert {k.split("/")[0] for k in files} == set(provenance.PACKAGES)
-    assert "tmcl/planning/noise.py" in files and "workers/provenance.py" in files
+    assert "tmcl/planning/noise.py" in files and "workers/infra/provenance.py" in files
     assert not any("__pycache__" in k or k.endswith(".pyc") for k in files)
     edited = {**files, "tmcl/planning/noise.py": "0" * 64, "tmcl/new.py": "1" * 64}
     del edited["sweeps/runner.py"]

@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 from mlflow import MlflowClient
 
-from workers import faults
+from workers.infra import faults
 
 from runs import end_session, start, tmcl
 from test_faults import BRIEF_RETRIES, FIT_REL, VARIES, Server, of_fit

@@ -16,7 +16,7 @@ import pytest
 from sweeps.runner import plan_trials
 from tmcl.config import ConfigError
 from tmcl.sweeps import SWEEPS
-from workers import faults
+from workers.infra import faults
 
 from procs import with_marker
 from runs import end_session, runs_of, signal_at, start, tmcl
@@ -124,7 +124,7 @@ def test_smoke_ablate_heads_sweep_nests_five_children(tmp_path):
 
 
 def test_restarted_trial_supersedes_the_run_its_killed_attempt_left_running(tmp_path):
-    from workers.tracking import Tracker
+    from workers.infra.tracking import Tracker
 
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     tracker = Tracker(uri, "sweep-x")

@@ -106,7 +106,7 @@ def job_client(monkeypatch):
 def test_a_client_with_the_ca_verifies_the_server_and_logs_a_run(https_server, job_client, tmp_path):
     import mlflow
 
-    from workers.tracking import check_reachable, check_writable
+    from workers.infra.tracking import check_reachable, check_writable
 
     url, tls = https_server
     job_client.setenv("MLFLOW_TRACKING_SERVER_CERT_PATH", str(tls["ca"]))
@@ -131,7 +131,7 @@ def test_a_client_with_the_ca_verifies_the_server_and_logs_a_run(https_server, j
 @pytest.mark.runtime
 def test_a_client_trusting_another_ca_is_refused_in_one_line_naming_the_fix(https_server, job_client, tmp_path):
     from workers.errors import TrackingError
-    from workers.tracking import check_reachable
+    from workers.infra.tracking import check_reachable
 
     url, _ = https_server
     other = write_tls(tmp_path, ["localhost", "127.0.0.1"])["ca"]  # another CA, as a stale --ca-out would be
@@ -175,7 +175,7 @@ def test_the_jobs_user_logs_a_run_through_the_basic_auth_app_over_tls(tmp_path, 
     run as that user."""
     import mlflow
 
-    from workers.tracking import Tracker, check_reachable, check_writable
+    from workers.infra.tracking import Tracker, check_reachable, check_writable
 
     tls = write_tls(tmp_path, ["localhost", "127.0.0.1"])
     (tmp_path / "auth.ini").write_text(

@@ -149,10 +149,10 @@ def _summary(summary) -> None:
                      f"{k}-step " + " / ".join(err(kind, k) for kind, _ in kinds) for k in steps))
     print(line)
     print(f"run dir: {summary.run_dir}   MLflow run: {summary.run_id}")
-    from workers.tracking import browse_hint, experiment_of, masked
+    from workers.infra.tracking import browse_hint, experiment_of, masked
 
     print(browse_hint(summary.tracking_uri, experiment_of(summary.tracking_uri, summary.run_id)))
-    print(f"its model:  workers.model_flavor.load_model('runs:/{summary.run_id}/model')  (the ensemble's: model(obs, act, context); the baseline families': docs/baselines.md)")
+    print(f"its model:  workers.infra.model_flavor.load_model('runs:/{summary.run_id}/model')  (the ensemble's: model(obs, act, context); the baseline families': docs/baselines.md)")
     print(f"report: tmcl report --runs {summary.run_id} --tracking-uri {masked(summary.tracking_uri)} --out reports/{summary.run_id}")
 
 
@@ -171,7 +171,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.num_workers is not None:
         overrides.append(f"run.num_workers={args.num_workers}")
     cfg = config.resolve(args.env, args.method, args.preset, args.seed, overrides)
-    from workers import commands  # Ray and MLflow are imported only once the config is valid
+    from workers.runtime import commands  # Ray and MLflow are imported only once the config is valid
 
     summary = commands.train(cfg, args.run_dir, args.tracking_uri, args.experiment,
                              progress=not args.no_progress,
@@ -181,7 +181,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_resume(args: argparse.Namespace) -> int:
-    from workers import commands
+    from workers.runtime import commands
 
     summary = commands.resume(args.run_dir, progress=not args.no_progress, tracking_uri=args.tracking_uri,
                               resource_wait_s=args.wait_for_resources, allow_code_change=args.allow_code_change)
@@ -223,7 +223,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         print(f"\n{len(failed)} trial(s) failed: {', '.join(failed['variant'])}")
     print(f"\nsweep dir: {result.path}   MLflow parent run: {result.parent_run_id}")
     print(f"resume it: tmcl sweep --resume {result.path}")
-    from workers.tracking import browse_hint, experiment_of, masked
+    from workers.infra.tracking import browse_hint, experiment_of, masked
 
     print(browse_hint(result.tracking_uri, experiment_of(result.tracking_uri, result.parent_run_id)))
     logged = None if args.no_report else _sweep_report(result)
@@ -240,7 +240,7 @@ def _sweep_report(result) -> str | None:
     sweep: one line says why. Returns where report.html is, or None."""
     import tempfile
 
-    from workers.tracking import masked
+    from workers.infra.tracking import masked
 
     local = not isinstance(result.path, str)
     out = Path(result.path) / "report" if local else Path(tempfile.mkdtemp(prefix="tmcl-sweep-report-"))
@@ -416,11 +416,11 @@ USER_ERRORS = (ConfigError, TrackingError, RunDirError, CheckpointError, Selecti
 def main(argv: Sequence[str] | None = None) -> int:
     import os
 
-    from workers import ray_session
+    from workers.infra import ray_session
 
     args = build_parser().parse_args(argv)
     if not getattr(args, "verbose", False):
-        os.environ.setdefault("TMCL_QUIET", "1")  # workers.tracking.quiet: Ray's and MLflow's INFO lines
+        os.environ.setdefault("TMCL_QUIET", "1")  # workers.infra.tracking.quiet: Ray's and MLflow's INFO lines
     ray_session.end_on_signals()  # SIGTERM and SIGHUP end any command as Ctrl-C does, from here on
     try:
         code = args.func(args)

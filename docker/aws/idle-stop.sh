@@ -2,7 +2,7 @@
 # The head's idle stop, run every minute by cron on the head's host (/etc/cron.d/tmcl-idle-stop, which
 # the head's first boot writes: docker/cluster.yaml, UserData). It asks Ray, inside Ray's container
 # `tmcl`, whether the cluster has had no job running and no worker up for TMCL_IDLE_STOP_MINUTES minutes
-# (the cluster file's docker.run_options set 60): `python -m workers.idle_stop` (exit 0: stop now). Then
+# (the cluster file's docker.run_options set 60): `python -m workers.infra.idle_stop` (exit 0: stop now). Then
 # `shutdown -h now`, which the head's InstanceInitiatedShutdownBehavior (terminate) turns into its
 # termination: nothing of the cluster bills any more, the runs stay in RDS and the bucket.
 # Off: TMCL_IDLE_STOP_MINUTES=0 in the cluster file (before `ray up`), or on a running head
@@ -18,7 +18,7 @@ stamp() { date '+%Y-%m-%d %H:%M:%S'; }
 if [ -e "$KEEP_UP" ]; then
     exit 0
 fi
-out=$(timeout 120 docker exec tmcl python -m workers.idle_stop --state /tmp/tmcl-idle-since 2>&1)
+out=$(timeout 120 docker exec tmcl python -m workers.infra.idle_stop --state /tmp/tmcl-idle-since 2>&1)
 rc=$?
 if [ "$rc" -eq 0 ]; then
     echo "$(stamp) $out"

@@ -575,7 +575,9 @@ def snapshot(region: str, name: str | None = None) -> str:
 # ----- down -----------------------------------------------------------------------------------------------
 def down(region: str, bucket: str, delete_data: bool = False) -> list[str]:
     """Remove what ``up`` made (the data and the tracking server too with ``delete_data``); returns what it
-    removed."""
+    removed. The images' build project goes first (``images --remove``: its project, role, log group and
+    context), the images themselves with their repositories below."""
+    built = images.remove(region, bucket)  # says its own lines
     removed = []
     iam, ecr, ec2 = client("iam", region), client("ecr", region), client("ec2", region)
     # the server's role stays with its stopped instance (which names its instance profile) unless it goes too
@@ -636,7 +638,7 @@ def down(region: str, bucket: str, delete_data: bool = False) -> list[str]:
         say(f"kept: the database {DATABASE}, the tracking server's instance (stopped) and its role {SERVER}, the "
             f"secrets under {PARAMS} and the TLS keys, the bucket {bucket} and the security groups "
             f"{', '.join(GROUPS)} (--delete-data removes them)")
-    return removed
+    return built + removed
 
 
 def _end_server(ec2, terminate: bool) -> None:

@@ -25,8 +25,8 @@ from tmcl.families.ensemble.model import DynamicsEnsemble
 from tmcl.families.ensemble.planning import model_errors
 from tmcl.planning import Noise
 from tmcl.planning.model_error import delta_scale, scaled_error
-from workers.driver import REFERENCE_EPISODES
-from workers.rollout import RolloutWorker
+from workers.runtime.driver import REFERENCE_EPISODES
+from workers.runtime.rollout import RolloutWorker
 
 
 def main(db: str, env: str, seeds: list[int], group: int) -> None:

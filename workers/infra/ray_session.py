@@ -9,8 +9,7 @@ from collections.abc import Mapping
 
 from tmcl import families
 from workers.errors import ClusterError
-
-from . import faults
+from workers.infra import faults
 
 # MLflow's client settings of how long a tracking request is retried (docs/cluster.md, the fault table)
 MLFLOW_CLIENT_WAIT = ("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR",
@@ -51,7 +50,7 @@ def stop_started_processes(timeout: float = 2.0) -> None:
         for sig in END_SIGNALS:
             signal.signal(sig, signal.SIG_IGN)
     try:
-        import ray
+        from workers.infra import ray_api as ray
 
         if ray.is_initialized():
             ray.shutdown()
@@ -77,7 +76,7 @@ def init_ray(num_cpus: int | None = None) -> None:
     there), else start a new local cluster of this process's own (``address="local"``: never a leftover
     one that an earlier ``ray start`` left behind, alive or dead). SIGTERM and SIGHUP end the command like
     Ctrl-C does, from before Ray starts, so its MLflow run is marked KILLED rather than left RUNNING."""
-    import ray
+    from workers.infra import ray_api as ray
 
     if ray.is_initialized():
         return
@@ -122,10 +121,10 @@ def job_env_vars(environ: Mapping[str, str] | None = None) -> dict[str, str]:
 
 
 def _ray_log_level() -> int:
-    """Ray's start-up INFO lines only with ``tmcl --verbose`` (workers/tracking.quiet)."""
+    """Ray's start-up INFO lines only with ``tmcl --verbose`` (workers/infra/tracking.quiet)."""
     import logging
 
-    from .tracking import quiet
+    from workers.infra.tracking import quiet
 
     return logging.WARNING if quiet() else logging.INFO
 

@@ -29,9 +29,8 @@ from tmcl.experiment import (
 )
 from tmcl.planning import Noise
 from tmcl.seeding import derive_seed
-
-from . import faults
-from .resources import device_info, given_gpu
+from workers.infra import faults
+from workers.infra.resources import device_info, given_gpu
 
 
 class RolloutWorker:

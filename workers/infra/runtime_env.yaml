@@ -1,8 +1,8 @@
 # The runtime environment of `ray job submit` (docs/cluster.md): the code that runs is the code submitted,
-# and nothing else of the checkout. `python -m workers.runtime_env` prints it as JSON, paths made absolute,
+# and nothing else of the checkout. `python -m workers.infra.runtime_env` prints it as JSON, paths made absolute,
 # with the checkout's commit added (Ray's upload never carries .git) and TMCL_GIT_DIRTY=true where the
 # upload holds a change or a file git does not track:
-#   ray job submit --address http://127.0.0.1:8265 --runtime-env-json "$(python -m workers.runtime_env)" -- tmcl ...
+#   ray job submit --address http://127.0.0.1:8265 --runtime-env-json "$(python -m workers.infra.runtime_env)" -- tmcl ...
 # `py_modules` uploads the five packages and puts them first on the job's import path, ahead of any copy
 # installed on the nodes (the image's, or an editable install), for the entrypoint and every actor: the
 # `tmcl` console script the entrypoint names is the image's, but the `tmcl_cli` it imports is the one

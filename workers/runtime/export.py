@@ -12,11 +12,10 @@ import numpy as np
 
 from tmcl import metric_names as names
 from tmcl.config import ExperimentConfig
-
-from . import checkpoint as ckpt
-from . import figures
-from .metrics import head_selection, returns_frame
-from .tracking import Tracker
+from workers.infra.tracking import Tracker
+from workers.runtime import checkpoint as ckpt
+from workers.runtime import figures
+from workers.runtime.metrics import head_selection, returns_frame
 
 
 def iteration_artifacts(tracker: Tracker, cfg: ExperimentConfig, param_name: str, row: dict[str, Any],
@@ -43,7 +42,7 @@ def iteration_artifacts(tracker: Tracker, cfg: ExperimentConfig, param_name: str
 def final(tracker: Tracker, model_state: dict[str, Any], run_dir: Path, history: list[dict[str, Any]],
           register_model: str | None) -> None:
     """After the last iteration: the final checkpoint, the model (``model/model.pt``, the class's own load,
-    beside the MLflow model that ``workers.model_flavor.load_model`` reads; registered under
+    beside the MLflow model that ``workers.infra.model_flavor.load_model`` reads; registered under
     ``register_model`` where given) and ``returns.csv`` in the run directory."""
     from tmcl.experiment import model_from_state
 
@@ -63,7 +62,8 @@ def video(tracker: Tracker, ray, record, run_dir: Path) -> None:
     it), or the reason there is none (tag ``video``): the run is complete and checkpointed, so a lost video
     is not a failed run."""
     import imageio.v2 as imageio
-    from ray.exceptions import RayError
+
+    from workers.infra.ray_api import RayError
 
     try:
         out = ray.get(record())

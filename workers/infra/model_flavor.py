@@ -7,7 +7,7 @@ and loads it with ``torch.load(weights_only=True)``: the classes are the install
 chosen by the state's ``format`` key, never named by the file. A file that asks the unpickler for anything
 else (a pickle that carries code) is refused before it can run.
 
-    from workers.model_flavor import load_model
+    from workers.infra.model_flavor import load_model
     model = load_model("runs:/<run id>/model")        # or "models:/<registered name>/<version>"
 
 It is a regular MLflow model (``MLmodel``, a logged model of the run, registrable in the model registry),
@@ -37,7 +37,7 @@ def save_model(model, path: str | os.PathLike, mlflow_model=None, requirements: 
     file naming this flavor, and the pip requirements of the code that reads it."""
     from mlflow.models import Model
 
-    from . import provenance
+    from workers.infra import provenance
 
     path = Path(path)
     (path / "data").mkdir(parents=True)
@@ -45,7 +45,7 @@ def save_model(model, path: str | os.PathLike, mlflow_model=None, requirements: 
     torch.save(state, path / DATA)
     mlflow_model = mlflow_model if mlflow_model is not None else Model()
     mlflow_model.add_flavor(FLAVOR_NAME, data=DATA, format=str(state.get("format")),
-                            loader="workers.model_flavor.load_model", torch_version=str(torch.__version__),
+                            loader="workers.infra.model_flavor.load_model", torch_version=str(torch.__version__),
                             tmcl_commit=provenance.commit()[0] or "unknown")
     mlflow_model.save(str(path / "MLmodel"))
     if requirements:

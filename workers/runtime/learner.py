@@ -21,15 +21,14 @@ from tmcl.envs import spec as env_spec
 from tmcl.errors import DeviceError
 from tmcl.experiment import make_model, make_trainer, resolve_device, set_threads
 from workers.errors import DivergedError
-
-from . import faults
-from .resources import device_info, given_gpu
+from workers.infra import faults
+from workers.infra.resources import device_info, given_gpu
 
 
 class Learner:
     def __init__(self, config: dict, threads: int | None = None):
         """``threads``: torch threads unless ``run.torch_threads`` says otherwise; the driver derives them
-        from the CPUs it reserved (``workers.resources``); None leaves them as they are."""
+        from the CPUs it reserved (``workers.infra.resources``); None leaves them as they are."""
         self.cfg = ExperimentConfig.model_validate(config)
         self.threads = set_threads(self.cfg, threads)
         self.unusable: DeviceError | None = None  # answered by info, as the rollout workers' by ping

@@ -6,7 +6,7 @@ The commit is found without the ``git`` binary (a Ray job's node may not have on
 ``.git/HEAD`` and the ref it names, in this order:
 
 1. ``TMCL_GIT_COMMIT`` (and ``TMCL_GIT_DIRTY``), when whoever started the run set it: ``python -m
-   workers.runtime_env`` puts them in a job's runtime environment, since Ray's upload always leaves
+   workers.infra.runtime_env`` puts them in a job's runtime environment, since Ray's upload always leaves
    ``.git`` out;
 2. the checkout the imported ``tmcl`` package lives in (``<root>/platform/tmcl``);
 3. the working directory, when it is a checkout of this project.

@@ -1,10 +1,10 @@
-"""The runtime environment of ``ray job submit``, as JSON: ``workers/runtime_env.yaml`` with its paths
+"""The runtime environment of ``ray job submit``, as JSON: ``workers/infra/runtime_env.yaml`` with its paths
 made absolute, plus what Ray's upload cannot carry (it never includes ``.git``): the checkout's commit
 (``TMCL_GIT_COMMIT``) and whether the code uploaded is that commit's (``TMCL_GIT_DIRTY``: ``true`` where a
 tracked file has changed or the upload holds a file git does not track; ``TMCL_GIT_UNTRACKED`` names
 those files). From the repository root:
 
-    ray job submit --address http://127.0.0.1:8265 --runtime-env-json "$(python -m workers.runtime_env)" -- tmcl ...
+    ray job submit --address http://127.0.0.1:8265 --runtime-env-json "$(python -m workers.infra.runtime_env)" -- tmcl ...
 
 ``uploaded(env)`` lists what Ray uploads, packaged by Ray's own code with the excludes applied.
 """
@@ -20,7 +20,7 @@ from pathlib import Path
 
 import yaml
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SPEC = Path(__file__).with_name("runtime_env.yaml")
 NAMED = 10  # untracked files named in TMCL_GIT_UNTRACKED
 
@@ -47,13 +47,13 @@ def uploaded(env: dict) -> list[str]:
     """Every file Ray uploads for ``env``'s ``py_modules``, relative to the directory above each package
     (``tmcl/...``, ``workers/...``): each package zipped by Ray's packaging with the excludes, as
     ``ray job submit`` does, and the archive's names read back."""
-    from ray._private.runtime_env.packaging import _zip_files
+    from workers.infra import ray_api
 
     files = []
     with tempfile.TemporaryDirectory() as tmp:
         for i, module in enumerate(env["py_modules"]):
             out = Path(tmp) / f"{i}.zip"
-            _zip_files(module, env.get("excludes") or [], str(out), include_gitignore=True, include_parent_dir=True)
+            ray_api.zip_package(module, env.get("excludes") or [], str(out))
             with zipfile.ZipFile(out) as z:
                 files += [n for n in z.namelist() if not n.endswith("/")]
     return sorted(files)
@@ -90,7 +90,7 @@ CREDENTIALS = ("MLFLOW_TRACKING_USERNAME", "MLFLOW_TRACKING_PASSWORD")  # never 
 def with_region(env: dict, region: str | None) -> dict:
     """``env`` with the job's AWS region (``AWS_DEFAULT_REGION``, and ``AWS_REGION`` which newer SDKs read
     first): every boto3 client of the job's processes is made in it. Without one, a process on an EC2 node
-    reads its node's own (``workers.tracking.aws_region``)."""
+    reads its node's own (``workers.infra.tracking.aws_region``)."""
     if region:
         env["env_vars"]["AWS_DEFAULT_REGION"] = env["env_vars"]["AWS_REGION"] = region
     return env
@@ -147,7 +147,7 @@ def gpu_check(env: dict, out: str, root: Path = ROOT) -> dict:
 def main(argv: list[str] | None = None) -> int:
     import argparse
 
-    p = argparse.ArgumentParser(prog="python -m workers.runtime_env", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m workers.infra.runtime_env", description=__doc__.split("\n\n")[0])
     p.add_argument("--tracking-password-ssm", metavar="PARAMETER",
                    help="the SSM parameter the job's processes read the tracking password from (a cloud cluster: "
                         "setup.py made /tmcl/mlflow/job-password)")
@@ -161,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--with-tracking-credentials", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.with_tracking_credentials:
-        print("python -m workers.runtime_env: --with-tracking-credentials put the password in Ray's job table, "
+        print("python -m workers.infra.runtime_env: --with-tracking-credentials put the password in Ray's job table, "
               "which anyone holding the cluster's token reads: give --tracking-password-ssm PARAMETER (or "
               "--tracking-password-file PATH) and the user in the tracking URI (https://tmcl-job@SERVER:5000)",
               file=sys.stderr)

@@ -30,7 +30,7 @@ ACTOR_START_ENV = "TMCL_ACTOR_START_TIMEOUT"
 def actor_start_timeout() -> float:
     """``TMCL_ACTOR_START_TIMEOUT`` seconds (default 900), read when used; a bad value is refused naming it
     (the commands read it once before Ray starts)."""
-    from .resources import env_seconds
+    from workers.infra.resources import env_seconds
 
     return env_seconds(ACTOR_START_ENV, 900.0, 1.0, 7 * 86400.0)
 
@@ -88,7 +88,7 @@ class WorkerPool:
         not answered in ``run.chunk_timeout_s`` (it is killed first). Per job: its episodes and stats,
         whose ``model_error`` holds the model's k-step errors on them when the job asks for them
         (``run.model_error_steps``, an ErrorSums)."""
-        from ray.exceptions import ActorUnavailableError, RayActorError
+        from workers.infra.ray_api import ActorUnavailableError, RayActorError
 
         ray, b = self.ray, self.cfg.run.envs_per_worker
         limit = self.cfg.run.chunk_timeout_s
@@ -164,7 +164,7 @@ class WorkerPool:
         with it (a lost node takes every worker on it): Ray restarts it where there is room, which on an
         autoscaling cluster can be a node that is still starting; so the wait is the actors' start timeout
         (``TMCL_ACTOR_START_TIMEOUT``, 900 s) rather than a restart's few seconds."""
-        from ray.exceptions import ActorUnavailableError, GetTimeoutError
+        from workers.infra.ray_api import ActorUnavailableError, GetTimeoutError
 
         timeout = actor_start_timeout() if timeout is None else timeout
         deadline = time.monotonic() + timeout
@@ -181,7 +181,7 @@ class WorkerPool:
 
     def on_worker(self, w: int, call):
         """``ray.get(call(worker w))``, again on the restarted worker where it died."""
-        from ray.exceptions import ActorUnavailableError, RayActorError
+        from workers.infra.ray_api import ActorUnavailableError, RayActorError
 
         while True:
             try:

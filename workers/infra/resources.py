@@ -15,7 +15,7 @@ running Ray cluster. Rules:
 - **Threads** (``run.torch_threads`` overrides): collection and fitting alternate, so the learner runs
   on all the CPUs reserved for its experiment, and each worker on an equal share of them; a job of fewer
   chunks than workers plans each chunk on the idle workers' share too, where the experiment's actors
-  share one node (``workers.pool.chunk_threads``).
+  share one node (``workers.runtime.pool.chunk_threads``).
 - **Refusals**: GPUs asked of a cluster that has none (``run.device=cuda``, or explicit shares), more
   of anything than its largest node has, or a trial whose placement group (packed on one node) no node
   holds, raise :class:`ResourceError` before anything is scheduled: Ray would otherwise wait forever.
@@ -255,7 +255,7 @@ def _request(run: RunConfig | None, trial: bool, count: int) -> None:
     """Ask the autoscaler for ``count`` experiments' worth of nodes, each packed on one node (one CPU per
     actor and, where the run wants GPUs, one GPU); ``count=0`` withdraws the request."""
     try:
-        from ray.autoscaler.sdk import request_resources
+        from workers.infra.ray_api import request_resources
     except ImportError:
         return
     if run is None or not count:
@@ -296,7 +296,7 @@ def _with_threads(driver, learner_cpus, worker_cpus, learner_gpus, worker_gpus, 
 
 def cluster_info() -> Cluster:
     """The running Ray cluster's resources (``ray.init`` first)."""
-    import ray
+    from workers.infra import ray_api as ray
 
     total = ray.cluster_resources()
     nodes = [nd.get("Resources", {}) for nd in ray.nodes() if nd.get("Alive")]
@@ -313,7 +313,7 @@ def cluster_info() -> Cluster:
 def given_gpu() -> bool | None:
     """Whether Ray gave this process a GPU share; None outside Ray."""
     try:
-        import ray
+        from workers.infra import ray_api as ray
     except ImportError:
         return None
     return bool(ray.get_gpu_ids()) if ray.is_initialized() else None
@@ -331,7 +331,7 @@ def device_info(device, threads: int) -> dict:
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else cpu_name()
     gpu_ids, node_id = [], None
     try:
-        import ray
+        from workers.infra import ray_api as ray
 
         if ray.is_initialized():
             gpu_ids, node_id = [str(g) for g in ray.get_gpu_ids()], ray.get_runtime_context().get_node_id()

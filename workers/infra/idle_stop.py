@@ -4,7 +4,7 @@
 The head's host asks this every minute from cron (docker/aws/idle-stop.sh, installed by the head's first
 boot) inside Ray's container:
 
-    python -m workers.idle_stop --state /tmp/tmcl-idle-since
+    python -m workers.infra.idle_stop --state /tmp/tmcl-idle-since
 
 It prints one line and exits 0 when the head should stop now (the host then runs ``shutdown -h now``,
 which the cluster file's ``InstanceInitiatedShutdownBehavior: terminate`` makes a termination), 1 when
@@ -98,18 +98,17 @@ def write_since(path: Path, since: float | None) -> None:
 
 def ray_state(address: str) -> tuple[list[dict], list[dict]]:
     """The submitted jobs and the alive nodes of the Ray cluster whose dashboard is at ``address``."""
-    from ray.job_submission import JobSubmissionClient
-    from ray.util.state import list_nodes
+    from workers.infra import ray_api
 
+    submitted, alive = ray_api.jobs_and_alive_nodes(address)
     jobs = [{"status": str(getattr(j.status, "value", j.status)), "submission_id": j.submission_id,
-             "job_id": j.job_id} for j in JobSubmissionClient(address).list_jobs()]
-    nodes = [{"state": n.state, "is_head_node": n.is_head_node, "node_ip": n.node_ip}
-             for n in list_nodes(address=address, filters=[("state", "=", "ALIVE")], raise_on_missing_output=False)]
+             "job_id": j.job_id} for j in submitted]
+    nodes = [{"state": n.state, "is_head_node": n.is_head_node, "node_ip": n.node_ip} for n in alive]
     return jobs, nodes
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m workers.idle_stop", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m workers.infra.idle_stop", description=__doc__.split("\n\n")[0])
     p.add_argument("--state", type=Path, default=Path("/tmp/tmcl-idle-since"),
                    help="where the time the cluster was first seen idle is kept")
     p.add_argument("--address", default="http://127.0.0.1:8265", help="Ray's dashboard on the head")

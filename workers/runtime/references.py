@@ -28,9 +28,8 @@ from tmcl.durable import atomic_save, atomic_write_text
 from tmcl.experiment import stratified, test_params
 from tmcl.planning.model_error import ErrorSums, delta_scale
 from tmcl.seeding import PHASES, chunk_seed, derive_seed, episode_seeds
-
-from .metrics import error_metrics
-from .pool import Job, WorkerPool
+from workers.runtime.metrics import error_metrics
+from workers.runtime.pool import Job, WorkerPool
 
 # raise when the reference planner or the envs' physics change what a cached entry means
 VERSION = 1
@@ -119,10 +118,10 @@ def compute(cfg: ExperimentConfig, spec, pool: WorkerPool) -> dict[str, Any]:
 
 def _true_dynamics(cfg: ExperimentConfig, spec, pool: WorkerPool, groups: list[int], n: int) -> list[dict[str, Any]]:
     """MPC with the exact dynamics on each test group of ``groups``: max(n, |group|) episodes, the group's
-    parameters in turn (a stratified draw), cached (``workers.references``): their returns and episodes.
+    parameters in turn (a stratified draw), cached (``workers.runtime.references``): their returns and episodes.
     The groups not cached are computed together, group g on worker g mod num_workers; ``seconds``: its
     own time on its worker."""
-    from ray.exceptions import ActorUnavailableError, RayActorError
+    from workers.infra.ray_api import ActorUnavailableError, RayActorError
 
     found, calls = {}, {}
     for g in groups:
@@ -166,7 +165,7 @@ def shared_errors(cfg: ExperimentConfig, pool: WorkerPool, refs: dict[str, Any],
     shared = refs.get("episodes")
     if not steps or not shared or not cfg.run.eval_episodes:
         return {}
-    from ray.exceptions import ActorUnavailableError, RayActorError
+    from workers.infra.ray_api import ActorUnavailableError, RayActorError
 
     if not placed:  # the episodes go to the object store once per run (``placed`` keeps them)
         placed.update({(kind, g): pool.ray.put(eps) for kind, per_group in shared.items()

@@ -1,5 +1,5 @@
 """The driver of one experiment (docs/paper-and-code.md §1): per iteration, collect, fit, evaluate,
-checkpoint, log. The commands that drive it, ``train`` and ``resume``, are ``workers.commands``.
+checkpoint, log. The commands that drive it, ``train`` and ``resume``, are ``workers.runtime.commands``.
 
 Rollout workers and the learner are Ray actors; the driver alone talks to MLflow and writes the run
 directory. Beside it: ``ray_session`` (Ray's start and the job's runtime env), ``pool`` (the rollout
@@ -26,14 +26,14 @@ from tmcl.config import ExperimentConfig
 from tmcl.contracts import FitResult
 from tmcl.experiment import test_params
 from tmcl.seeding import episode_seeds
-
-from . import checkpoint as ckpt
-from . import export, faults, provenance, references
-from . import resources as res
-from .metrics import assignment_scores, error_metrics, head_selection, normalized_return
-from .pool import MAX_WORKER_RESTARTS, Job, WorkerPool, actor_start_timeout
-from .ray_session import job_env_vars
-from .tracking import Tracker
+from workers.infra import faults, provenance
+from workers.infra import resources as res
+from workers.infra.ray_session import job_env_vars
+from workers.infra.tracking import Tracker
+from workers.runtime import checkpoint as ckpt
+from workers.runtime import export, references
+from workers.runtime.metrics import assignment_scores, error_metrics, head_selection, normalized_return
+from workers.runtime.pool import MAX_WORKER_RESTARTS, Job, WorkerPool, actor_start_timeout
 
 # the times that include logging itself: logged after the rest of an iteration
 LATE_TIMES = (names.LOG_S, names.ITERATION_S)
@@ -122,10 +122,10 @@ class Experiment:
         progress: bool = True,
         placement_group=None,
     ):
-        """``resources``: what each actor asks Ray for (``workers.resources.plan``). ``placement_group``:
+        """``resources``: what each actor asks Ray for (``workers.infra.resources.plan``). ``placement_group``:
         a Tune trial's group, laid out as ``Resources.bundles`` makes it (bundle 1 the learner, bundles
         2.. the rollout workers); None schedules the actors anywhere."""
-        import ray
+        from workers.infra import ray_api as ray
 
         setup_tic = time.perf_counter()
         self.ray = ray
@@ -138,13 +138,13 @@ class Experiment:
         def place(bundle: int) -> dict[str, Any]:
             if placement_group is None:
                 return {}
-            from ray.util.scheduling_strategies import PlacementGroupSchedulingStrategy
+            from workers.infra.ray_api import PlacementGroupSchedulingStrategy
 
             return {"scheduling_strategy": PlacementGroupSchedulingStrategy(placement_group, bundle)}
 
         r = self.resources = resources
-        from .learner import Learner
-        from .rollout import RolloutWorker
+        from workers.runtime.learner import Learner
+        from workers.runtime.rollout import RolloutWorker
 
         # what the actors must see as this process does (ray_session.job_env_vars): the job's runtime env has
         # it already where this process started Ray; given again for a process whose Ray someone else started
@@ -179,9 +179,8 @@ class Experiment:
     def _started(self) -> dict[str, Any]:
         """Wait for every actor's constructor; tag the run with where each computes. An actor that
         cannot use ``run.device`` (e.g. ``cuda`` under a CPU build of torch) raises DeviceError."""
-        from ray.exceptions import GetTimeoutError
-
         from tmcl.experiment import DeviceError
+        from workers.infra.ray_api import GetTimeoutError
 
         r, timeout = self.resources, actor_start_timeout()
         try:
@@ -458,7 +457,7 @@ class Experiment:
         return self._tags
 
     def _finish(self, history: list[dict[str, Any]]) -> None:
-        """The final checkpoint, model and returns table, and the episode's video (``workers.export``)."""
+        """The final checkpoint, model and returns table, and the episode's video (``workers.runtime.export``)."""
         state = self.ray.get(self.learner.model_state.remote())
         export.final(self.tracker, state, self.run_dir, history, self.register_model)
         worker = self.pool.actors[0]

@@ -1,6 +1,6 @@
 """The commands ``tmcl train`` and ``tmcl resume`` below the CLI: the run directory and its identity, the
 MLflow run opened (or reopened), the checks a resume makes before it accepts a directory, and the
-experiment driven (``workers.driver.Experiment``) with what a run that fails or is stopped leaves behind.
+experiment driven (``workers.runtime.driver.Experiment``) with what a run that fails or is stopped leaves behind.
 """
 
 from __future__ import annotations
@@ -11,16 +11,14 @@ from pathlib import Path
 from typing import Any
 
 from tmcl.config import ExperimentConfig
-from workers.errors import RunDirError
-
-from . import checkpoint as ckpt
-from . import faults, provenance
-from . import resources as res
-from .driver import Experiment, Summary
-from .errors import TrackingError
-from .pool import actor_start_timeout
-from .ray_session import init_ray
-from .tracking import Tracker, outage_error, store_fault, store_fault_error, unreachable
+from workers.errors import RunDirError, TrackingError
+from workers.infra import faults, provenance
+from workers.infra import resources as res
+from workers.infra.ray_session import init_ray
+from workers.infra.tracking import Tracker, outage_error, store_fault, store_fault_error, unreachable
+from workers.runtime import checkpoint as ckpt
+from workers.runtime.driver import Experiment, Summary
+from workers.runtime.pool import actor_start_timeout
 
 
 def default_run_dir(cfg: ExperimentConfig) -> Path:
@@ -42,7 +40,7 @@ def train(
     ``register_model``: register the final model in MLflow's model registry under this name;
     ``resource_wait_s``: how long to wait for a joined cluster's nodes (``resources.wait_seconds``). This
     process owns the run directory while it runs (``tmcl.durable.claim``)."""
-    from .tracking import check_reachable, resolve_uri
+    from workers.infra.tracking import check_reachable, resolve_uri
 
     faults.active()  # a malformed TMCL_FAULT is refused before anything starts
     actor_start_timeout()  # and a malformed TMCL_ACTOR_START_TIMEOUT
@@ -51,8 +49,7 @@ def train(
     uri = resolve_uri(tracking_uri)
     check_reachable(uri)
     from tmcl.durable import claim, make_output_dir, make_unique_dir, remove_if_empty
-
-    from .tracking import check_names, check_not_deleted, check_writable
+    from workers.infra.tracking import check_names, check_not_deleted, check_writable
 
     check_names(experiment, register_model)
     check_not_deleted(uri, experiment=experiment)
@@ -179,7 +176,7 @@ def _train_owned(cfg: ExperimentConfig, run_dir: Path, owner, created: list[Path
     # `tmcl resume` completes (it finds the MLflow run by the identity tag, or creates it)
     import uuid
 
-    from .tracking import has_password, without_password
+    from workers.infra.tracking import has_password, without_password
 
     # no password in files: a resume takes it from the environment or --tracking-uri (tracking.with_password)
     meta = {"tracking_uri": without_password(uri), "tracking_password": has_password(uri), "experiment": experiment,
@@ -192,7 +189,7 @@ def _train_owned(cfg: ExperimentConfig, run_dir: Path, owner, created: list[Path
     try:
         _open_run(tracker, cfg, run_dir, meta)
     except Exception as e:
-        from .tracking import write_refusal
+        from workers.infra.tracking import write_refusal
 
         refusal = write_refusal(e, uri, experiment)  # the server refused the run's creation (a new experiment's)
         if refusal is None or tracker.run_id is not None:
@@ -224,9 +221,8 @@ def check_plan_dtype_here(cfgs: list[ExperimentConfig], resources: res.Resources
     """``plan.dtype=bfloat16`` where this machine's CPU (or GPU) has no bf16 kernels is refused here,
     before any run exists, when the cluster is this machine alone; on other clusters each rollout
     worker refuses it on its own node (DeviceError) as it starts."""
-    import ray
-
     from tmcl.experiment import DeviceError, check_plan_dtype, resolve_device
+    from workers.infra import ray_api as ray
 
     cfgs = [c for c in cfgs if c.plan.dtype == "bfloat16"]
     if not cfgs:
@@ -243,11 +239,10 @@ def check_plan_dtype_here(cfgs: list[ExperimentConfig], resources: res.Resources
 
 
 def ensure_cache_dir() -> list[Path]:
-    """The reference cache (workers/references.py) created before anything starts: one line naming it and
+    """The reference cache (workers/runtime/references.py) created before anything starts: one line naming it and
     TMCL_CACHE_DIR when it cannot be. Returns the directories created (``remove_if_empty``)."""
     from tmcl.durable import make_output_dir
-
-    from .references import cache_dir
+    from workers.runtime.references import cache_dir
 
     return make_output_dir(cache_dir(), "the reference cache", "set TMCL_CACHE_DIR to a writable directory")
 
@@ -299,7 +294,7 @@ def tag_code_change(client, run_id: str, saved: dict[str, Any] | None) -> None:
 def _resume_owned(run_dir: Path, progress: bool, tracking_uri: str | None,
                   resource_wait_s: float | None, allow_code_change: bool = False) -> Summary:
     """``resume`` from the point where this process owns the run directory."""
-    from .tracking import check_not_deleted, check_reachable, sqlite_path, with_password
+    from workers.infra.tracking import check_not_deleted, check_reachable, sqlite_path, with_password
 
     meta_path, cfg_path = run_dir / "run.json", run_dir / "config.yaml"
     ckpt.clean(run_dir)  # temp files of writes a kill interrupted: the dead owner's, as this process holds the lock
@@ -368,7 +363,7 @@ def _resume_owned(run_dir: Path, progress: bool, tracking_uri: str | None,
 def _same_run(run, meta: dict[str, Any], cfg: ExperimentConfig, meta_path: Path) -> None:
     """The MLflow run run.json names is this run directory's: its identity tag (where it has one) is
     run.json's, and the configuration it logged as params is config.yaml's."""
-    from .tracking import param_text
+    from workers.infra.tracking import param_text
 
     tagged = run.data.tags.get(IDENTITY_TAG)
     if tagged is not None and meta.get("identity") is not None and tagged != meta["identity"]:
@@ -439,7 +434,7 @@ def _check_meta(meta: dict[str, Any], path: Path) -> None:
     than where the run first reads them (the model's registration: after the last iteration)."""
     import re
 
-    from .tracking import check_names, check_uri
+    from workers.infra.tracking import check_names, check_uri
 
     def bad(key: str, why: str) -> RunDirError:
         return RunDirError(f"{path}: {key} {why}; restore the file the run wrote, or start a new run with `tmcl train`")

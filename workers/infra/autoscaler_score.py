@@ -4,7 +4,7 @@ docker/cluster.yaml declares two GPU worker types that fit the same trial, ``gpu
 ``gpu-ondemand``. Ray's own scorer (``ray.autoscaler._private.resource_demand_scheduler``) ranks the types
 that fit by how well the demand fills them, and breaks a tie by the type's name; it ignores which types
 failed to launch lately. The head's autoscaler loads this scorer instead (``ray start --head`` with
-``RAY_AUTOSCALER_UTILIZATION_SCORER=workers.autoscaler_score.prefer_spot``, in the cluster file's
+``RAY_AUTOSCALER_UTILIZATION_SCORER=workers.infra.autoscaler_score.prefer_spot``, in the cluster file's
 ``head_start_ray_commands``). It keeps Ray's ranking and adds two keys to it:
 
 - a type Ray's availability tracker saw fail to launch lately (no spot capacity in the zone, a quota
@@ -38,10 +38,9 @@ def available(node_type: str, node_availability_summary: Any) -> bool:
 
 def prefer_spot(node_resources: dict, resources: list[dict], node_type: str, *,
                 node_availability_summary: Any) -> tuple | None:
-    from ray.autoscaler._private.resource_demand_scheduler import _resource_based_utilization_scorer
+    from workers.infra import ray_api
 
-    score = _resource_based_utilization_scorer(node_resources, resources,
-                                               node_availability_summary=node_availability_summary)
+    score = ray_api.utilization_score(node_resources, resources, node_availability_summary)
     if score is None:
         return None
     gpu_ok, *fit = score

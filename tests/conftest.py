@@ -51,25 +51,38 @@ def runtime_process(argv) -> str | None:
     return None
 
 
+_UNMARKED: list[str] = []  # the unmarked test now running, which the guard below watches (none: it watches none)
+
+
+class _GuardedPopen(subprocess.Popen):
+    """``subprocess.Popen`` while an unmarked test runs: it fails the test that starts a part of the runtime.
+    One class for the session, whose check reads ``_UNMARKED``: a library that subclasses ``Popen`` as it is
+    first imported (Ray's ``ConsolePopen``) may do so during an unmarked test and keep this class as its base,
+    and then its later processes, under tests marked runtime, must not be refused in that test's name."""
+
+    def __init__(self, args, *a, **k):
+        what = runtime_process(args)
+        if what is not None and _UNMARKED:
+            pytest.fail(f"{_UNMARKED[0]} starts {what}: mark it runtime (@pytest.mark.runtime, or pytestmark in its "
+                        "file), so that `make test-fast` leaves it out", pytrace=False)
+        super().__init__(args, *a, **k)
+
+
 @pytest.fixture(autouse=True)
 def _runtime_marked(request, monkeypatch):
     """A test that starts a part of the runtime (``runtime_process``) must carry the ``runtime`` marker, so
     that `make test-fast` (``-m 'not runtime'``) leaves it out: an unmarked one fails when it starts it."""
     if request.node.get_closest_marker("runtime") is not None:
+        yield
         return
     if "ray_cluster" in request.fixturenames:
         pytest.fail(f"{request.node.nodeid} joins the session's Ray cluster: mark it runtime", pytrace=False)
-    original = subprocess.Popen
-
-    class Guarded(original):
-        def __init__(self, args, *a, **k):
-            what = runtime_process(args)
-            if what is not None:
-                pytest.fail(f"{request.node.nodeid} starts {what}: mark it runtime (@pytest.mark.runtime, or "
-                            "pytestmark in its file), so that `make test-fast` leaves it out", pytrace=False)
-            super().__init__(args, *a, **k)
-
-    monkeypatch.setattr(subprocess, "Popen", Guarded)
+    monkeypatch.setattr(subprocess, "Popen", _GuardedPopen)
+    _UNMARKED[:] = [request.node.nodeid]
+    try:
+        yield
+    finally:
+        _UNMARKED.clear()
 
 
 @pytest.fixture(scope="session")

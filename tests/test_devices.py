@@ -72,16 +72,16 @@ def test_collect_fit_and_plan_with_meta_as_the_default_device(method, sets):
     with default_device_meta():
         first = worker.sample(split="train", test_group=None, seeds=seeds, noise_seed=1, random_actions=True,
                               weights_version=-1, weights=None)
-        learner.add(first["episodes"])
+        learner.add(first.episodes)
         fit = learner.fit(0)
         weights = learner.get_weights()
         planned = worker.sample(split="test", test_group=0, seeds=seeds, noise_seed=2, random_actions=False,
                                 weights_version=0, weights=weights)
-        learner.add(planned["episodes"])
+        learner.add(planned.episodes)
         fit = learner.fit(1)
         state, model_state = learner.get_state(), learner.model_state()
     assert fit.oracle == (method == "tmcl") and fit.assignment.table.shape[0] == 2  # a typed FitResult
-    assert planned["planned_actions"] == 2 * 20
+    assert planned.planned_actions == 2 * 20
     handed_out = [weights, state, model_state, [fit.assignment.counts, fit.assignment.table]]
     assert all(t.device.type == "cpu" for t in tensors(handed_out))
     # copies, not views of the model: changing what was handed out leaves the learner as it was
@@ -96,7 +96,7 @@ def test_a_checkpoint_state_restores_into_a_new_learner_and_fits_the_same():
     cfg = smoke("train.warmup_iterations=0").model_dump(mode="json")
     a, worker = Learner(cfg), RolloutWorker(cfg, 0)
     a.add(worker.sample(split="train", test_group=None, seeds=[5, 6], noise_seed=1, random_actions=True,
-                        weights_version=-1, weights=None)["episodes"])
+                        weights_version=-1, weights=None).episodes)
     a.fit(0)
     b = Learner(cfg)
     b.set_state(a.get_state())
@@ -241,10 +241,10 @@ def test_logical_gpus_reserved_per_actor_while_computing_on_the_cpu(tmp_path, mo
             exp = Experiment(cfg, tmp_path / f"run-{cfg.run.device}", tracker, r, progress=False)
             try:
                 learner, workers = exp.devices["learner"], exp.devices["workers"]
-                assert learner["device"] == "cpu" and all(w["device"] == "cpu" for w in workers)
-                assert len(learner["gpu_ids"]) == 1 and all(len(w["gpu_ids"]) == 1 for w in workers)
+                assert learner.device == "cpu" and all(w.device == "cpu" for w in workers)
+                assert len(learner.gpu_ids) == 1 and all(len(w.gpu_ids) == 1 for w in workers)
                 if shares == (1, 0.5):  # the learner holds a whole GPU: the workers share the other
-                    assert {w["gpu_ids"][0] for w in workers}.isdisjoint(learner["gpu_ids"])
+                    assert {w.gpu_ids[0] for w in workers}.isdisjoint(learner.gpu_ids)
                     summary = exp.run(None)
                     assert [row["iteration"] for row in summary.history] == [0, 1]
             finally:
@@ -359,7 +359,7 @@ needs_cuda = [pytest.mark.cuda, pytest.mark.skipif(not torch.cuda.is_available()
 def collected(cfg: dict, n: int = 4) -> list[dict]:
     worker = RolloutWorker({**cfg, "run": {**cfg["run"], "device": "cpu"}}, 0)
     return worker.sample(split="train", test_group=None, seeds=list(range(n)), noise_seed=1, random_actions=True,
-                         weights_version=-1, weights=None)["episodes"]
+                         weights_version=-1, weights=None).episodes
 
 
 def with_cuda(fn):
@@ -424,7 +424,7 @@ def test_rollout_worker_plans_on_cuda():
     weights = Learner({**cfg, "run": {**cfg["run"], "device": "cpu"}}).get_weights()
     out = worker.sample(split="test", test_group=0, seeds=[1, 2], noise_seed=3, random_actions=False,
                         weights_version=0, weights=weights)
-    assert out["planned_actions"] == 2 * 20 and worker.agent.hist_obs.device.type == "cuda"
+    assert out.planned_actions == 2 * 20 and worker.agent.hist_obs.device.type == "cuda"
 
 
 @pytest.mark.runtime
@@ -459,13 +459,13 @@ def test_a_chunk_on_borrowed_threads_plans_the_same_episodes():
     learner, worker = Learner(cfg), RolloutWorker(cfg, 0, threads=1)
     first = worker.sample(split="train", test_group=None, seeds=[11, 12], noise_seed=1, random_actions=True,
                           weights_version=-1, weights=None)
-    learner.add(first["episodes"])
+    learner.add(first.episodes)
     learner.fit(0)
     job = dict(split="test", test_group=0, seeds=[21, 22], noise_seed=2, random_actions=False, weights_version=0,
                weights=learner.get_weights(), model_error_steps=(1, 5))
     own, borrowed = worker.sample(**job), worker.sample(**job, threads=2)
-    assert (own["threads"], borrowed["threads"], torch.get_num_threads()) == (1, 2, 1)
-    for a, b in zip(own["episodes"], borrowed["episodes"], strict=True):
+    assert (own.threads, borrowed.threads, torch.get_num_threads()) == (1, 2, 1)
+    for a, b in zip(own.episodes, borrowed.episodes, strict=True):
         for key in ("obs", "act", "reward"):
             assert np.array_equal(np.asarray(a[key]), np.asarray(b[key])), key
-    assert own["model_error"] == borrowed["model_error"]
+    assert own.model_error.to_dict() == borrowed.model_error.to_dict()

@@ -4,6 +4,8 @@ reference returns' cache."""
 
 from __future__ import annotations
 
+import math
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -23,6 +25,7 @@ from tmcl.planning import Noise, PlanConfig, ProtocolStep
 from tmcl.planning.model_error import ErrorSums, delta_scale, scaled_error
 from workers.runtime import references
 from workers.runtime.metrics import assignment_scores, normalized_return
+from workers.runtime.results import ExactEpisodes
 
 TRUE_ENVS = ("pendulum", "cartpole_swingup")
 
@@ -241,15 +244,16 @@ def test_reference_cache_round_trips_and_keys_on_everything(tmp_path, monkeypatc
     k = references.key(entry)
     assert references.load(k) is None
     episodes = [{"obs": torch.randn(4, 3), "act": torch.randn(3, 1)} for _ in range(2)]
-    references.store(k, entry, {"returns": [-100.0, -200.0], "episodes": episodes})
+    references.store(k, entry, ExactEpisodes(returns=[-100.0, -200.0], episodes=episodes))
     got = references.load(k)
-    assert got["returns"] == [-100.0, -200.0]
-    for a, b in zip(got["episodes"], episodes, strict=True):
+    assert got.returns == [-100.0, -200.0] and math.isnan(got.seconds)
+    for a, b in zip(got.episodes, episodes, strict=True):
         assert torch.equal(a["obs"], b["obs"]) and torch.equal(a["act"], b["act"])
     assert references.key({**entry, "seeds": [1, 3]}) != k and references.key({**entry, "plan": {"horizon": 30}}) != k
     (tmp_path / "references" / f"{k}.pt").write_bytes(b"not a checkpoint")
     assert references.load(k) is None  # an entry without its episodes is recomputed
-    references.store(k, entry, {"returns": [-100.0, -200.0], "episodes": episodes})
+    references.store(k, entry, ExactEpisodes(returns=[-100.0, -200.0], episodes=episodes, seconds=2.5))
+    assert references.load(k).seconds == 2.5
     (tmp_path / "references" / f"{k}.json").write_text("{not json")
     assert references.load(k) is None  # a corrupt entry is recomputed, not trusted
 
@@ -263,8 +267,8 @@ def test_true_dynamics_mpc_beats_random_actions_on_every_test_group():
     for group in tenvs.spec("pendulum").test_groups:
         params = list(group)
         ref = worker.true_dynamics_returns(params, [0, 1], noise_seed=0)
-        true = ref["returns"]
-        assert [len(e["act"]) for e in ref["episodes"]] == [200, 200]
+        true = ref.returns
+        assert [len(e["act"]) for e in ref.episodes] == [200, 200]
         rand = [e.ret for p, s in zip(params, [0, 1], strict=True)
                 for e in collect([gym.make("tmcl/Pendulum-v0", params=(p,))], [s], None)[0]]
         assert np.mean(true) > np.mean(rand) + 100, (group, true, rand)
@@ -289,7 +293,7 @@ def test_stratified_test_episodes_take_the_groups_parameters_in_turn():
     def params_of(params, seeds):
         out = worker.sample(split="test", test_group=1, seeds=seeds, params=params, noise_seed=0,
                             random_actions=True, weights_version=-1, weights=None)
-        return [e["param"] for e in out["episodes"]]
+        return [e["param"] for e in out.episodes]
 
     for first in range(0, 40, 4):
         seeds = list(range(first, first + 4))

@@ -410,7 +410,7 @@ def test_an_armed_fault_point_leaves_pearls_episodes_unchanged(monkeypatch):
         worker = RolloutWorker(cfg, 0, threads=1)
         out = worker.sample(split="train", test_group=None, seeds=[11, 12], noise_seed=5, random_actions=False,
                             weights_version=0, weights=None, phase="train", iteration=0)
-        return [ep["act"] for ep in out["episodes"]]
+        return [ep["act"] for ep in out.episodes]
 
     plain, armed = episodes(None), episodes("worker_mid_chunk:99")
     assert all(np.array_equal(a, b) for a, b in zip(plain, armed, strict=True))

@@ -319,9 +319,27 @@ def given_gpu() -> bool | None:
     return bool(ray.get_gpu_ids()) if ray.is_initialized() else None
 
 
-def device_info(device, threads: int) -> dict:
-    """What an actor reports of where it computes: its device and its name (the GPU's, or the CPU's model
-    and vector capability: timings differ by machine), threads, GPU ids, its Ray node (None outside Ray)."""
+@dataclass(frozen=True)
+class DeviceInfo:
+    """What an actor reports of where it computes (its health check's answer, across Ray): its device and
+    its name (the GPU's, or the CPU's model and vector capability: timings differ by machine), torch threads,
+    the GPU ids Ray gave it, its process and its Ray node (None outside Ray)."""
+
+    device: str
+    device_name: str
+    threads: int
+    gpu_ids: tuple[str, ...] = ()
+    pid: int = 0
+    node_id: str | None = None
+
+    def describe(self) -> str:
+        """The run's ``device.*`` tags: ``cpu (AMD EPYC, AVX2), 1 threads, GPU ids 0``."""
+        gpus = f", GPU ids {','.join(self.gpu_ids)}" if self.gpu_ids else ""
+        return f"{self.device} ({self.device_name}), {self.threads} threads{gpus}"
+
+
+def device_info(device, threads: int) -> DeviceInfo:
+    """Where an actor on ``device`` with ``threads`` torch threads computes (``DeviceInfo``)."""
     import os
 
     import torch
@@ -337,5 +355,5 @@ def device_info(device, threads: int) -> dict:
             gpu_ids, node_id = [str(g) for g in ray.get_gpu_ids()], ray.get_runtime_context().get_node_id()
     except ImportError:
         pass
-    return {"device": str(device), "device_name": name, "threads": threads, "gpu_ids": gpu_ids, "pid": os.getpid(),
-            "node_id": node_id}
+    return DeviceInfo(device=str(device), device_name=name, threads=threads, gpu_ids=tuple(gpu_ids), pid=os.getpid(),
+                      node_id=node_id)

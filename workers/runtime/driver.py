@@ -34,6 +34,7 @@ from workers.runtime import checkpoint as ckpt
 from workers.runtime import export, references
 from workers.runtime.metrics import assignment_scores, error_metrics, head_selection, normalized_return
 from workers.runtime.pool import MAX_WORKER_RESTARTS, Job, WorkerPool, actor_start_timeout
+from workers.runtime.results import ChunkStats, References
 
 # the times that include logging itself: logged after the rest of an iteration
 LATE_TIMES = (names.LOG_S, names.ITERATION_S)
@@ -68,33 +69,27 @@ class PhaseClock:
                 names.ITERATION_S: time.perf_counter() - self.start}
 
 
-@dataclass
-class Step:
-    """One iteration as its steps fill it in (``Experiment.run``): what collect, fit, evaluate, checkpoint
-    and log hand on to each other. Each field says which step writes it (->) and which read it (<-);
-    every step also reads ``it`` and times itself on ``clock``.
-
-    - ``it``, ``history``, ``total_steps``, ``weights_ref``, ``bar``: given by the loop (the run so far);
-    - ``_collect``: <- weights_ref; -> episodes, stats, transitions, total_steps;
-    - ``_fit``: -> fit, weights_ref (the fitted weights);
-    - ``_evaluate``: <- fit, stats, episodes, transitions, total_steps, weights_ref; -> row (appended to
-      history);
-    - ``_checkpoint``: <- row, history, total_steps; -> saved (and the row's checkpoint time);
-    - ``_log``: <- row, history, saved (and the row's logging time).
-    """
+@dataclass(frozen=True)
+class Iteration:
+    """The iteration the steps of ``Experiment.run`` work on: its index, the progress bar it shows on, and
+    the clock each step times itself on (``time/<phase>_s``)."""
 
     it: int
-    history: list[dict[str, Any]]  # every iteration's row so far; _evaluate appends this one's
-    total_steps: int  # env steps of the training episodes so far (_collect adds this iteration's)
-    weights_ref: Any  # the learner's weights the episodes are planned with (_fit: the fitted ones)
-    bar: Any  # the progress bar
-    clock: PhaseClock = field(default_factory=PhaseClock)  # each step's seconds (time/<phase>_s)
-    episodes: list[dict] = field(default_factory=list)  # _collect: this iteration's training episodes
-    stats: dict[str, Any] = field(default_factory=dict)  # _collect: their planning seconds, actions, steps
-    transitions: int = 0  # _collect: the learner's store size after them
-    fit: FitResult | None = None  # _fit: the learner's fit (losses, assignment)
-    row: dict[str, Any] = field(default_factory=dict)  # _evaluate: the iteration's metrics
-    saved: bool = False  # _checkpoint: whether this iteration wrote a checkpoint
+    bar: Any
+    clock: PhaseClock = field(default_factory=PhaseClock)
+
+    def status(self, what: str) -> None:
+        self.bar.set_description(f"iter {self.it}: {what}")
+
+
+@dataclass(frozen=True)
+class Collected:
+    """What ``_collect`` hands on: the iteration's training episodes, what collecting them took, and the
+    learner's store size after them."""
+
+    episodes: list[dict]
+    stats: ChunkStats
+    transitions: int
 
 
 @dataclass
@@ -197,16 +192,12 @@ class Experiment:
         except DeviceError as e:  # an actor's own check (its info or ping raised it: Ray's task error is one)
             raise DeviceError(str(getattr(e, "cause", None) or e).strip().splitlines()[-1]) from None
 
-        def where(info: dict[str, Any]) -> str:
-            gpus = f", GPU ids {','.join(info['gpu_ids'])}" if info["gpu_ids"] else ""
-            return f"{info['device']} ({info['device_name']}), {info['threads']} threads{gpus}"
-
         # a job of fewer chunks than workers plans on the idle actors' threads too, where they are on one node
-        nodes = {info.get("node_id") for info in [learner, *workers]}
+        nodes = {info.node_id for info in [learner, *workers]}
         if len(nodes) == 1 and None not in nodes and not self.cfg.run.torch_threads:
             self.pool.spare_threads = (r.learner_threads, r.worker_threads)
         alone = self.pool.chunk_threads(1)
-        tags = {"device.learner": where(learner), "device.workers": "; ".join(sorted({where(w) for w in workers}))}
+        tags = {"device.learner": learner.describe(), "device.workers": "; ".join(sorted({w.describe() for w in workers}))}
         tags["resources"] = (f"learner {r.learner_cpus:g} CPU {r.learner_gpus:g} GPU; each of "
                              f"{len(workers)} workers {r.worker_cpus:g} CPU {r.worker_gpus:g} GPU"
                              + (f"; a chunk planned alone takes {alone} threads" if alone else ""))
@@ -215,7 +206,7 @@ class Experiment:
         for name, info, share in [("learner", learner, r.learner_gpus)] + [
             (f"worker {i}", w, r.worker_gpus) for i, w in enumerate(workers)
         ]:
-            if share and not info["device"].startswith("cuda") and self.cfg.run.device == "auto":
+            if share and not info.device.startswith("cuda") and self.cfg.run.device == "auto":
                 print(f"[tmcl] {name} holds a GPU share ({share:g}) but torch sees no CUDA device there: "
                       "it computes on the CPU (install a CUDA build of torch on that node)")
         return {"learner": learner, "workers": workers}
@@ -235,10 +226,11 @@ class Experiment:
         first = start["iteration"] + 1 if start else 0
         total_steps = start["total_steps"] if start else 0
         tic = time.perf_counter()
-        # (older checkpoints lack them)
-        refs = (start or {}).get("references") or references.compute(self.cfg, self.spec, self.pool)
+        # the references: the checkpoint's, else computed (a checkpoint of an older version may lack them)
+        kept = (start or {}).get("references")
+        refs = References.from_state(kept) if kept else references.compute(self.cfg, self.spec, self.pool)
         setup = {names.SETUP_S: self.setup_seconds, names.REFERENCES_S: time.perf_counter() - tic}
-        random_return = float(np.mean(refs["random"]))
+        random_return = float(np.mean(refs.random))
         self._metrics({**references.reference_metrics(refs), **(setup if start is None else {})},
                       step=0)  # once
         if start:
@@ -253,13 +245,13 @@ class Experiment:
         weights_ref = self.learner.get_weights.remote()
         bar = _progress(cfg.run.iterations, first, self.progress)
         for it in range(first, cfg.run.iterations):
-            step = Step(it, history, total_steps, weights_ref, bar)
-            self._collect(step)  # fault points: after_collect, worker_mid_chunk (in the workers)
-            self._fit(step)  # after_fit (and learner_fit, in the learner)
-            self._evaluate(step, refs)
-            self._checkpoint(step, refs, random_return)  # mid_checkpoint, after_checkpoint
-            self._log(step, refs, on_iteration)  # after_metrics, after_artifacts
-            total_steps, weights_ref = step.total_steps, step.weights_ref
+            i = Iteration(it, bar)
+            collected = self._collect(i, weights_ref)  # fault points: after_collect, worker_mid_chunk (in the workers)
+            total_steps += collected.stats.steps
+            fit, weights_ref = self._fit(i)  # after_fit (and learner_fit, in the learner): the fitted weights
+            history.append(self._evaluate(i, collected, fit, total_steps, weights_ref, refs))
+            saved = self._checkpoint(i, history, total_steps, refs, random_return)  # mid_checkpoint, after_checkpoint
+            self._log(i, history, saved, refs, on_iteration)  # after_metrics, after_artifacts
         bar.close()
         tic = time.perf_counter()
         self._finish(history)
@@ -269,42 +261,45 @@ class Experiment:
                        random_return=random_return, worker_restarts=self.pool.restarts, has_heads=self.has_heads)
 
     # ----- one iteration, step by step (``run``): each step ends at its fault point -------------------
-    def _collect(self, step: Step) -> None:
-        """The iteration's training episodes (at random in the first ``run.random_iterations``), into the
-        learner's store."""
-        cfg, it = self.cfg, step.it
-        step.bar.set_description(f"iter {it}: collect")
-        with step.clock.phase("collect"):
-            step.episodes, step.stats = self.pool.collect(
-                phase="train", split="train", group=None, n=cfg.run.train_episodes, iteration=it,
-                random_actions=it < cfg.run.random_iterations, weights_version=it, weights_ref=step.weights_ref)
-            step.transitions = self.ray.get(self.learner.add.remote(step.episodes))
-        step.total_steps += step.stats["steps"]
-        faults.hit("after_collect", it)
+    def _collect(self, i: Iteration, weights_ref) -> Collected:
+        """The iteration's training episodes (at random in the first ``run.random_iterations``), planned with
+        ``weights_ref``, into the learner's store."""
+        cfg = self.cfg
+        i.status("collect")
+        with i.clock.phase("collect"):
+            episodes, stats = self.pool.collect(
+                phase="train", split="train", group=None, n=cfg.run.train_episodes, iteration=i.it,
+                random_actions=i.it < cfg.run.random_iterations, weights_version=i.it, weights_ref=weights_ref)
+            transitions = self.ray.get(self.learner.add.remote(episodes))
+        faults.hit("after_collect", i.it)
+        return Collected(episodes, stats, transitions)
 
-    def _fit(self, step: Step) -> None:
-        step.bar.set_description(f"iter {step.it}: fit")
-        with step.clock.phase("fit"):
-            step.fit = self.ray.get(self.learner.fit.remote(step.it))
-            step.weights_ref = self.learner.get_weights.remote()
-        faults.hit("after_fit", step.it)
+    def _fit(self, i: Iteration) -> tuple[FitResult, Any]:
+        """The learner's fit on everything collected so far, and its fitted weights (an object ref)."""
+        i.status("fit")
+        with i.clock.phase("fit"):
+            fit = self.ray.get(self.learner.fit.remote(i.it))
+            weights_ref = self.learner.get_weights.remote()
+        faults.hit("after_fit", i.it)
+        return fit, weights_ref
 
-    def _evaluate(self, step: Step, refs: dict[str, Any]) -> None:
-        """The iteration's row: its training episodes, the evaluation of the fitted model, the fit's losses
-        and assignment; appended to the history."""
-        step.bar.set_description(f"iter {step.it}: evaluate")
-        fit, st = step.fit, step.stats
+    def _evaluate(self, i: Iteration, collected: Collected, fit: FitResult, env_steps: int, weights_ref,
+                  refs: References) -> dict[str, Any]:
+        """The iteration's row: its training episodes, the evaluation of the fitted model (``weights_ref``),
+        the fit's losses and assignment."""
+        i.status("evaluate")
+        st = collected.stats
         row: dict[str, Any] = {
-            "iteration": step.it,
-            "env_steps": step.total_steps,
-            "transitions": step.transitions,
-            names.TRAIN_RETURN: float(np.mean([np.sum(e["reward"]) for e in step.episodes])),
+            "iteration": i.it,
+            "env_steps": env_steps,
+            "transitions": collected.transitions,
+            names.TRAIN_RETURN: float(np.mean([np.sum(e["reward"]) for e in collected.episodes])),
         }
-        evaluation, plan_s, planned = self.evaluate(step.it, refs, step.weights_ref, step.clock)
-        plan_s, planned = plan_s + st["plan_seconds"], planned + st["planned_actions"]
+        evaluation, plan_s, planned = self.evaluate(i.it, refs, weights_ref, i.clock)
+        plan_s, planned = plan_s + st.plan_seconds, planned + st.planned_actions
         row.update(evaluation)
         row.update({names.model(k): v for k, v in fit.losses.items()})
-        with step.clock.phase("scores"):
+        with i.clock.phase("scores"):
             if self.has_heads:
                 row.update(assignment_scores(fit.assignment))
         if planned:
@@ -314,24 +309,25 @@ class Experiment:
             row["_assignment"] = fit.assignment.plain()
             if "_selection" in row:
                 row.update(head_selection(row["_selection"], row["_assignment"])[1])
-        step.row = row
-        step.history.append(row)
+        return row
 
-    def _checkpoint(self, step: Step, refs: dict[str, Any], random_return: float) -> None:
+    def _checkpoint(self, i: Iteration, history: list[dict[str, Any]], total_steps: int, refs: References,
+                    random_return: float) -> bool:
         """Every ``run.checkpoint_every`` iterations and at the last: the run's whole state, the learner's
-        (store included), saved before anything of the iteration is logged (a driver killed in between
-        logs the iteration on resume, with the phases timed so far)."""
-        cfg, it, row = self.cfg, step.it, step.row
-        step.saved = (it + 1) % cfg.run.checkpoint_every == 0 or it == cfg.run.iterations - 1
-        row.update(step.clock.metrics())
-        with step.clock.phase("checkpoint"):
-            if step.saved:
+        (store included), saved before anything of the iteration (the history's last row) is logged (a
+        driver killed in between logs the iteration on resume, with the phases timed so far). Whether it
+        saved one."""
+        cfg, it, row = self.cfg, i.it, history[-1]
+        saved = (it + 1) % cfg.run.checkpoint_every == 0 or it == cfg.run.iterations - 1
+        row.update(i.clock.metrics())
+        with i.clock.phase("checkpoint"):
+            if saved:
                 state = {
                     "iteration": it,
-                    "total_steps": step.total_steps,
-                    "history": step.history,
+                    "total_steps": total_steps,
+                    "history": history,
                     "random_return": random_return,
-                    "references": refs,
+                    "references": refs.state(),
                     "mlflow_run_id": self.tracker.run_id,
                     "config": cfg.model_dump(mode="json"),
                     "code": provenance.code_identity(),  # a resume with other code is refused (unless allowed)
@@ -340,24 +336,26 @@ class Experiment:
                 ckpt.save(ckpt.checkpoint_dir(self.run_dir) / ckpt.LATEST, state,
                           before_rename=lambda _tmp, it=it: faults.hit("mid_checkpoint", it))
                 faults.hit("after_checkpoint", it)
-        row.update(step.clock.metrics())
+        row.update(i.clock.metrics())
+        return saved
 
-    def _log(self, step: Step, refs: dict[str, Any], on_iteration) -> None:
-        """The iteration's metrics and artifacts in MLflow, its description, then its own logging time:
-        ``time/iteration_s`` is the wall time from its first step to here, the phases' sum plus the loop's
-        own bookkeeping between them (milliseconds)."""
-        row = step.row
-        with step.clock.phase("log"):
-            self._log_iteration(row, step.history, step.saved, later=LATE_TIMES)
+    def _log(self, i: Iteration, history: list[dict[str, Any]], saved: bool, refs: References,
+             on_iteration) -> None:
+        """The iteration's metrics and artifacts in MLflow (the history's last row), its description, then its
+        own logging time: ``time/iteration_s`` is the wall time from its first step to here, the phases' sum
+        plus the loop's own bookkeeping between them (milliseconds)."""
+        row = history[-1]
+        with i.clock.phase("log"):
+            self._log_iteration(row, history, saved, later=LATE_TIMES)
             self.tracker.describe(export.run_description(self.cfg, row, refs, self._run_tags()))
-        row.update(step.clock.metrics())
+        row.update(i.clock.metrics())
         self._metrics({k: row[k] for k in LATE_TIMES}, step=row["env_steps"])
         if on_iteration is not None:
-            on_iteration(row, ckpt.checkpoint_dir(self.run_dir) if step.saved else None)
-        step.bar.set_postfix_str(_postfix(row, self.has_heads))
-        step.bar.update(1)
+            on_iteration(row, ckpt.checkpoint_dir(self.run_dir) if saved else None)
+        i.bar.set_postfix_str(_postfix(row, self.has_heads))
+        i.bar.update(1)
 
-    def evaluate(self, it: int, refs: dict[str, Any], weights_ref,
+    def evaluate(self, it: int, refs: References, weights_ref,
                  clock: PhaseClock | None = None) -> tuple[dict[str, float], float, int]:
         """The model of iteration ``it`` on each test group (returns, normalized returns, k-step model
         errors; their means over groups) and, with ``run.eval_train_episodes``, on training parameters.
@@ -372,7 +370,7 @@ class Experiment:
         self._group_means(row)
         return row, plan_s, planned
 
-    def _evaluate_episodes(self, it: int, refs: dict[str, Any], weights_ref) -> tuple[dict[str, float], float, int]:
+    def _evaluate_episodes(self, it: int, refs: References, weights_ref) -> tuple[dict[str, float], float, int]:
         cfg, row = self.cfg, {}
         plan_s, planned, group_returns, explored = 0.0, 0, [], 0
         groups = range(len(self.spec.test_groups) if cfg.run.eval_episodes else 0)
@@ -386,15 +384,15 @@ class Experiment:
                 selection += _head_counts(g, teps)
             if g == 0:
                 self._last_test_episode = teps[0]  # the final model's episode is the run's video
-            plan_s, planned = plan_s + tst["plan_seconds"], planned + tst["planned_actions"]
-            explored += tst["explore_steps"]
+            plan_s, planned = plan_s + tst.plan_seconds, planned + tst.planned_actions
+            explored += tst.explore_steps
             group_returns.append(float(np.mean([np.sum(e["reward"]) for e in teps])))
             row[names.group(g, "return")] = group_returns[-1]
-            row.update(error_metrics(tst["model_error"], references.error_scale(self.cfg, refs, g),
+            row.update(error_metrics(tst.model_error, references.error_scale(self.cfg, refs, g),
                                      names.group(g, "")))
-            if refs.get("true_dynamics"):
+            if refs.true_dynamics:
                 row[names.group(g, "normalized_return")] = normalized_return(
-                    group_returns[-1], refs["random"][g], refs["true_dynamics"][g])
+                    group_returns[-1], refs.random[g], refs.true_dynamics[g])
         if selection:  # which head each member planned with, per test parameter (read against the fit's assignment)
             row["_selection"] = selection
         if explored:  # a family whose agent explores before it is scored (Family.explores): not training steps
@@ -407,9 +405,9 @@ class Experiment:
                                        iteration=it, random_actions=False, weights_version=it + 1,
                                        weights_ref=weights_ref, model_error=True)
             row[names.EVAL_TRAIN_RETURN] = float(np.mean([np.sum(e["reward"]) for e in eteps]))
-            if etst["explore_steps"]:
-                row[names.EVAL_TRAIN + "explore_steps"] = etst["explore_steps"]
-            row.update(error_metrics(etst["model_error"], references.error_scale(self.cfg, refs, None),
+            if etst.explore_steps:
+                row[names.EVAL_TRAIN + "explore_steps"] = etst.explore_steps
+            row.update(error_metrics(etst.model_error, references.error_scale(self.cfg, refs, None),
                                      names.EVAL_TRAIN))
         return row, plan_s, planned
 

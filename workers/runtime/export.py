@@ -16,6 +16,7 @@ from workers.infra.tracking import Tracker
 from workers.runtime import checkpoint as ckpt
 from workers.runtime import figures
 from workers.runtime.metrics import head_selection, returns_frame
+from workers.runtime.results import References
 
 
 def iteration_artifacts(tracker: Tracker, cfg: ExperimentConfig, param_name: str, row: dict[str, Any],
@@ -80,7 +81,7 @@ def video(tracker: Tracker, ray, record, run_dir: Path) -> None:
     tracker.tag("video", f"video/test_episode.gif: test group 0, return {out['return']:.1f}")
 
 
-def run_description(cfg: ExperimentConfig, row: dict[str, Any], refs: dict[str, Any], tags: dict[str, str]) -> str:
+def run_description(cfg: ExperimentConfig, row: dict[str, Any], refs: References, tags: dict[str, str]) -> str:
     """What a run is, in a few Markdown lines (its MLflow description, on the run's Overview): method, env,
     preset, seed or sweep, and the unseen-env return after iteration ``row`` next to its references."""
     from tmcl.methods import all_methods
@@ -93,9 +94,9 @@ def run_description(cfg: ExperimentConfig, row: dict[str, Any], refs: dict[str, 
     it, n = row["iteration"] + 1, cfg.run.iterations
     when = "final" if it == n else f"after iteration {it} of {n}"
     if names.TEST_RETURN in row:
-        refs_text = f"uniformly random actions {np.mean(refs['random']):.1f}"
-        if refs.get("true_dynamics"):
-            refs_text += f", MPC with the exact physics {np.mean(refs['true_dynamics']):.1f}"
+        refs_text = f"uniformly random actions {np.mean(refs.random):.1f}"
+        if refs.true_dynamics:
+            refs_text += f", MPC with the exact physics {np.mean(refs.true_dynamics):.1f}"
         line = f"Unseen-env return ({when}): **{row[names.TEST_RETURN]:.1f}**; {refs_text}"
         if math.isfinite(row.get(names.NORMALIZED_RETURN, float("nan"))):
             line += f"; normalized {row[names.NORMALIZED_RETURN]:.2f} (0 random, 1 exact physics)"

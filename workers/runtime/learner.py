@@ -22,7 +22,7 @@ from tmcl.errors import DeviceError
 from tmcl.experiment import make_model, make_trainer, resolve_device, set_threads
 from workers.errors import DivergedError
 from workers.infra import faults
-from workers.infra.resources import device_info, given_gpu
+from workers.infra.resources import DeviceInfo, device_info, given_gpu
 
 
 class Learner:
@@ -43,7 +43,7 @@ class Learner:
         self.store = TrajectoryStore(spec.obs_dim, spec.act_dim)
         self.has_heads = families.get(self.cfg.algo).has_heads
 
-    def info(self) -> dict:
+    def info(self) -> DeviceInfo:
         """Health check: where the learner computes (DeviceError where it cannot)."""
         if self.unusable is not None:
             raise self.unusable

@@ -19,8 +19,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from tmcl.config import ExperimentConfig
-from tmcl.planning.model_error import ErrorSums
 from tmcl.seeding import chunk_seed, episode_seeds
+from workers.runtime.results import Chunk, ChunkStats
 
 MAX_WORKER_RESTARTS = 5
 # how long the actors may wait to be scheduled (an autoscaling cluster starts nodes on demand)
@@ -80,14 +80,14 @@ class WorkerPool:
         """The episodes of one job (``Job``'s fields, by name): ``collect_many`` of that job alone."""
         return self.collect_many([Job(**job)])[0]
 
-    def collect_many(self, jobs: list[Job]) -> list[tuple[list[dict], dict[str, Any]]]:
+    def collect_many(self, jobs: list[Job]) -> list[tuple[list[dict], ChunkStats]]:
         """The episodes of several jobs (e.g. every test group's), their chunks dealt to the workers
         together, so that a free worker takes the next job's chunk rather than waiting for the last one of
         this job. A chunk's result depends on its seeds alone, never on the worker or on what ran beside it.
         A dead worker's chunk is redone on the worker Ray restarts; so is the chunk of a worker that has
         not answered in ``run.chunk_timeout_s`` (it is killed first). Per job: its episodes and stats,
-        whose ``model_error`` holds the model's k-step errors on them when the job asks for them
-        (``run.model_error_steps``, an ErrorSums)."""
+        (``ChunkStats``), whose ``model_error`` holds the model's k-step errors on them when the job asks
+        for them (``run.model_error_steps``)."""
         from workers.infra.ray_api import ActorUnavailableError, RayActorError
 
         ray, b = self.ray, self.cfg.run.envs_per_worker
@@ -97,7 +97,7 @@ class WorkerPool:
             seeds = episode_seeds(self.cfg.seed, job.iteration, job.phase, job.group or 0, job.n)
             chunks += [(j, c, seeds[i : i + b], None if job.params is None else list(job.params[i : i + b]))
                        for c, i in enumerate(range(0, job.n, b))]
-        results: list[dict | None] = [None] * len(chunks)
+        results: list[Chunk | None] = [None] * len(chunks)
         threads = self.chunk_threads(len(chunks))
         queue, free = list(range(len(chunks))), list(range(len(self.actors)))
         pending: dict[Any, tuple[int, int, float]] = {}
@@ -139,17 +139,7 @@ class WorkerPool:
         out = []
         for j in range(len(jobs)):
             mine = [results[k] for k in range(len(chunks)) if chunks[k][0] == j]
-            stats = {
-                "steps": sum(r["steps"] for r in mine),
-                "plan_seconds": sum(r["plan_seconds"] for r in mine),
-                "planned_actions": sum(r["planned_actions"] for r in mine),
-                "explore_steps": sum(r.get("explore_steps", 0) for r in mine),
-                "model_error": ErrorSums(),
-            }
-            for r in mine:
-                if "model_error" in r:
-                    stats["model_error"].add(ErrorSums.from_dict(r["model_error"]))
-            out.append(([ep for r in mine for ep in r["episodes"]], stats))
+            out.append(([ep for r in mine for ep in r.episodes], ChunkStats.of(mine)))
         return out
 
     def retry(self, w: int, what: str, cause: BaseException | None = None) -> None:

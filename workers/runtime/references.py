@@ -26,10 +26,11 @@ from tmcl import metric_names as names
 from tmcl.config import ExperimentConfig
 from tmcl.durable import atomic_save, atomic_write_text
 from tmcl.experiment import stratified, test_params
-from tmcl.planning.model_error import ErrorSums, delta_scale
+from tmcl.planning.model_error import delta_scale
 from tmcl.seeding import PHASES, chunk_seed, derive_seed, episode_seeds
 from workers.runtime.metrics import error_metrics
 from workers.runtime.pool import Job, WorkerPool
+from workers.runtime.results import ExactEpisodes, References
 
 # raise when the reference planner or the envs' physics change what a cached entry means
 VERSION = 1
@@ -51,9 +52,9 @@ def key(entry: dict[str, Any]) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:32]
 
 
-def load(k: str) -> dict[str, Any] | None:
-    """The cached ``{"returns": [...], "episodes": [{"obs", "act"}, ...], "seconds": what computing it took}``
-    under key ``k``, or None (also for an unreadable or incomplete entry, recomputed then)."""
+def load(k: str) -> ExactEpisodes | None:
+    """The cached episodes under key ``k`` (their returns, observations and actions, and what computing them
+    took), or None (also for an unreadable or incomplete entry, recomputed then)."""
     import torch
 
     d = cache_dir()
@@ -67,24 +68,25 @@ def load(k: str) -> dict[str, Any] | None:
             return None
     except Exception:  # noqa: BLE001 - a missing, truncated or foreign entry is recomputed, never trusted
         return None
-    return {"returns": returns, "episodes": [{"obs": e["obs"], "act": e["act"]} for e in episodes],
-            "seconds": float("nan") if meta.get("seconds") is None else float(meta["seconds"])}
+    return ExactEpisodes(returns=returns, episodes=[{"obs": e["obs"], "act": e["act"]} for e in episodes],
+                         seconds=float("nan") if meta.get("seconds") is None else float(meta["seconds"]))
 
 
-def store(k: str, entry: dict[str, Any], result: dict[str, Any]) -> None:
+def store(k: str, entry: dict[str, Any], result: ExactEpisodes) -> None:
     """Cache ``result`` (returns and episodes) under key ``k`` (a cache that cannot be written is skipped:
     it only saves time). The episodes go first: an entry is complete once its JSON file exists."""
     try:
         d = cache_dir()
         d.mkdir(parents=True, exist_ok=True)
-        atomic_save({"episodes": result["episodes"]}, d / f"{k}.pt")
-        atomic_write_text(d / f"{k}.json", json.dumps(
-            {**entry, "returns": result["returns"], "seconds": result.get("seconds")}, indent=1))
+        atomic_save({"episodes": result.episodes}, d / f"{k}.pt")
+        seconds = None if math.isnan(result.seconds) else result.seconds
+        atomic_write_text(d / f"{k}.json", json.dumps({**entry, "returns": result.returns, "seconds": seconds},
+                                                      indent=1))
     except OSError as e:
         print(f"[tmcl] could not cache a reference return in {cache_dir()}: {e}")
 
 
-def compute(cfg: ExperimentConfig, spec, pool: WorkerPool) -> dict[str, Any]:
+def compute(cfg: ExperimentConfig, spec, pool: WorkerPool) -> References:
     """What a run's results are measured against, per test group: the mean return of uniformly random
     actions, of MPC with the exact dynamics (this run's planner on the env's torch physics, or on the
     MuJoCo simulator itself), the scale of the model errors (the std of each dimension's one-step
@@ -93,30 +95,29 @@ def compute(cfg: ExperimentConfig, spec, pool: WorkerPool) -> dict[str, Any]:
     depends on the method: the episodes' seeds come from the run's seed alone."""
     n = max(cfg.run.eval_episodes, cfg.run.reference_episodes)
     groups = range(len(spec.test_groups))
-    out: dict[str, Any] = {"random": [], "true_dynamics": [], "true_dynamics_seconds": [],
-                           "scale": {"test": [], "train": None}, "episodes": {"random": [], "reference": []}}
+    out = References()
     # the random episodes on the parameters the scored episodes get (``run.test_params``: the group's in
     # turn, a normalized return's denominators on its own parameters), as the exact-dynamics reference's
     for eps, _ in pool.collect_many([Job(phase="random", split="test", group=g, n=n, iteration=0, random_actions=True,
                                          weights_version=-1, params=test_params(cfg, g, n)) for g in groups]):
-        out["random"].append(float(np.mean([float(np.sum(e["reward"])) for e in eps])))
-        out["scale"]["test"].append(delta_scale([e["obs"] for e in eps]).tolist())
-        out["episodes"]["random"].append([_tensors(e) for e in eps])
+        out.random.append(float(np.mean([float(np.sum(e["reward"])) for e in eps])))
+        out.scale_test.append(delta_scale([e["obs"] for e in eps]).tolist())
+        out.episodes["random"].append([_tensors(e) for e in eps])
     # the training scale from every training parameter in turn: a random draw of few episodes can miss
     # one, and the dimensions only it moves then get a near-zero scale (CrippledAnt's legs)
     train = spec.train_params
     params = stratified(train, max(n, SCALE_EPISODES_PER_PARAM * len(train)))
     seeds = episode_seeds(cfg.seed, 0, "reference", 0, len(params))
     eps = pool.on_worker(0, lambda w: w.random_episodes.remote(params, seeds))
-    out["scale"]["train"] = delta_scale([e["obs"] for e in eps]).tolist()
+    out.scale_train = delta_scale([e["obs"] for e in eps]).tolist()
     for ref in _true_dynamics(cfg, spec, pool, list(groups) if cfg.run.exact_reference else [], n):
-        out["true_dynamics"].append(float(np.mean(ref["returns"])))
-        out["true_dynamics_seconds"].append(float(ref.get("seconds", float("nan"))))
-        out["episodes"]["reference"].append(ref["episodes"])
+        out.true_dynamics.append(float(np.mean(ref.returns)))
+        out.true_dynamics_seconds.append(float(ref.seconds))
+        out.episodes["reference"].append(ref.episodes)
     return out
 
 
-def _true_dynamics(cfg: ExperimentConfig, spec, pool: WorkerPool, groups: list[int], n: int) -> list[dict[str, Any]]:
+def _true_dynamics(cfg: ExperimentConfig, spec, pool: WorkerPool, groups: list[int], n: int) -> list[ExactEpisodes]:
     """MPC with the exact dynamics on each test group of ``groups``: max(n, |group|) episodes, the group's
     parameters in turn (a stratified draw), cached (``workers.runtime.references``): their returns and episodes.
     The groups not cached are computed together, group g on worker g mod num_workers; ``seconds``: its
@@ -148,21 +149,21 @@ def _true_dynamics(cfg: ExperimentConfig, spec, pool: WorkerPool, groups: list[i
         except (RayActorError, ActorUnavailableError):  # a dead worker: again on its restarted self
             result = pool.on_worker(w, calls[g][2])
         now = time.perf_counter()
-        result["seconds"], free_at[w] = now - free_at[w], now
+        result.seconds, free_at[w] = now - free_at[w], now
         store(calls[g][0], calls[g][1], result)
         found[g] = result
     return [found[g] for g in groups]
 
 
-def shared_errors(cfg: ExperimentConfig, pool: WorkerPool, refs: dict[str, Any], placed: dict, it: int,
+def shared_errors(cfg: ExperimentConfig, pool: WorkerPool, refs: References, placed: dict, it: int,
                   weights_ref) -> dict[str, float]:
     """The model of iteration ``it`` scored on the episodes every method of this seed shares (the
-    references', ``refs["episodes"]``): ``test/group<i>/<kind>/model_error_<k>`` for kind ``random``
+    references', ``refs.episodes``): ``test/group<i>/<kind>/model_error_<k>`` for kind ``random``
     (uniformly random actions) and ``reference`` (MPC with the exact dynamics: states a good controller
     visits). One call per (kind, group), spread over the workers. ``placed``: the episodes' handles in Ray's
     object store, filled at the first call of a run and kept by the caller for the next."""
     steps = tuple(cfg.run.model_error_steps)
-    shared = refs.get("episodes")
+    shared = refs.episodes
     if not steps or not shared or not cfg.run.eval_episodes:
         return {}
     from workers.infra.ray_api import ActorUnavailableError, RayActorError
@@ -184,24 +185,24 @@ def shared_errors(cfg: ExperimentConfig, pool: WorkerPool, refs: dict[str, Any],
             sums = pool.ray.get(pending[i])
         except (RayActorError, ActorUnavailableError):  # a dead worker: again on its restarted self
             sums = pool.on_worker(i % len(pool), calls[i])
-        row.update(error_metrics(ErrorSums.from_dict(sums), error_scale(cfg, refs, g), names.group(g, f"{kind}/")))
+        row.update(error_metrics(sums, error_scale(cfg, refs, g), names.group(g, f"{kind}/")))
     return row
 
 
-def error_scale(cfg: ExperimentConfig, refs: dict[str, Any], g: int | None) -> list[float]:
+def error_scale(cfg: ExperimentConfig, refs: References, g: int | None) -> list[float]:
     """The model errors' per-dimension scale for test group ``g`` (None: the training parameters)."""
     if g is None or cfg.run.error_scale == "train":
-        return refs["scale"]["train"]
-    return refs["scale"]["test"][g]
+        return refs.scale_train
+    return refs.scale_test[g]
 
 
-def reference_metrics(refs: dict[str, Any]) -> dict[str, float]:
-    out = {names.RANDOM_RETURN: float(np.mean(refs["random"]))}
-    for g, r in enumerate(refs["random"]):
+def reference_metrics(refs: References) -> dict[str, float]:
+    out = {names.RANDOM_RETURN: float(np.mean(refs.random))}
+    for g, r in enumerate(refs.random):
         out[names.ref(g, "random_return")] = r
-        if refs.get("true_dynamics"):
-            out[names.ref(g, "true_dynamics_return")] = refs["true_dynamics"][g]
-        seconds = (refs.get("true_dynamics_seconds") or [])[g:g + 1]
+        if refs.true_dynamics:
+            out[names.ref(g, "true_dynamics_return")] = refs.true_dynamics[g]
+        seconds = refs.true_dynamics_seconds[g:g + 1]
         if seconds and math.isfinite(seconds[0]):  # what computing it took (where it was, cached or not)
             out[names.ref(g, "true_dynamics_seconds")] = seconds[0]
     return out

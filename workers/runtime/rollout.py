@@ -28,9 +28,11 @@ from tmcl.experiment import (
     set_threads,
 )
 from tmcl.planning import Noise
+from tmcl.planning.model_error import ErrorSums
 from tmcl.seeding import derive_seed
 from workers.infra import faults
-from workers.infra.resources import device_info, given_gpu
+from workers.infra.resources import DeviceInfo, device_info, given_gpu
+from workers.runtime.results import Chunk, ExactEpisodes
 
 
 class RolloutWorker:
@@ -60,11 +62,11 @@ class RolloutWorker:
         self._envs: dict[tuple[str, int | None], list] = {}
         self._weights_version: int | None = None
 
-    def ping(self) -> dict:
-        """Health check: who and where this worker is, and where it computes (DeviceError where it cannot)."""
+    def ping(self) -> DeviceInfo:
+        """Health check: where this worker computes (DeviceError where it cannot)."""
         if self.unusable is not None:
             raise self.unusable
-        return {"worker_index": self.worker_index, **device_info(self.device, self.threads)}
+        return device_info(self.device, self.threads)
 
     def _set_weights(self, version: int, weights: dict | None) -> None:
         if weights is None or version == self._weights_version:
@@ -87,8 +89,8 @@ class RolloutWorker:
         iteration: int = -1,
         model_error_steps: tuple[int, ...] = (),
         threads: int | None = None,
-    ) -> dict:
-        """Run one episode per seed (in rounds of B envs) and return them as plain arrays.
+    ) -> Chunk:
+        """Run one episode per seed (in rounds of B envs): the episodes as plain arrays, in a ``Chunk``.
 
         ``weights``: the model state (Ray resolves the driver's object ref; the worker loads it once
         per version). ``random_actions``: uniform actions in [-1, 1] (the protocol's iteration 0).
@@ -96,7 +98,7 @@ class RolloutWorker:
         ``phase``, ``iteration``: which part of the protocol this is (for the fault point
         ``worker_mid_chunk``, which fires in the training chunks of its iteration).
         ``model_error_steps``: also return the model's k-step prediction errors on these episodes
-        (``tmcl.planning.model_error``; sums, added up by the driver), from a generator seeded by
+        (``tmcl.planning.model_error``; sums, added up by the pool), from a generator seeded by
         ``noise_seed`` after the episodes. ``threads``: torch threads for this chunk alone (the pool's
         ``chunk_threads``: the threads of idle actors beside it); None: the worker's own.
         """
@@ -110,7 +112,7 @@ class RolloutWorker:
             torch.set_num_threads(self.threads)
 
     def _sample(self, split, test_group, seeds, params, noise_seed, random_actions, weights_version, weights,
-                phase, iteration, model_error_steps) -> dict:
+                phase, iteration, model_error_steps) -> Chunk:
         n = min(len(seeds), self.num_envs)
         if params is None:
             key = (split, test_group)
@@ -147,31 +149,25 @@ class RolloutWorker:
             episodes, stats = collect(envs, seeds, agent, episode_len=self.cfg.run.episode_len,
                                       on_episode=on_episode,
                                       episode_hooks=hooks)
-        out = {
-            "episodes": [ep.to_dict() for ep in episodes],
-            "steps": stats.steps,
-            "plan_seconds": stats.plan_seconds,
-            "planned_actions": stats.planned_actions,
-            "worker_index": self.worker_index,
-            "explore_steps": explored,
-            "threads": torch.get_num_threads(),
-        }
+        errors = None
         if model_error_steps and not random_actions:
             noise = Noise(torch.Generator(device=self.device).manual_seed(noise_seed))
             errors = model_errors(self.cfg, self.model, [(ep.obs, ep.act) for ep in episodes],
                                   model_error_steps, noise, self.device)
-            out["model_error"] = errors.to_dict()
-        return out
+        return Chunk(episodes=[ep.to_dict() for ep in episodes], steps=stats.steps, plan_seconds=stats.plan_seconds,
+                     planned_actions=stats.planned_actions, worker_index=self.worker_index,
+                     threads=torch.get_num_threads(), explore_steps=explored, model_error=errors)
 
-    def true_dynamics_returns(self, params: list[float], seeds: list[int], noise_seed: int) -> dict:
+    def true_dynamics_returns(self, params: list[float], seeds: list[int], noise_seed: int) -> ExactEpisodes:
         """Episodes of MPC with the exact dynamics and this run's planner (``tmcl.experiment.reference_agent``:
         the env's torch physics, or the MuJoCo simulator on this worker's threads): episode i on parameter
-        ``params[i]`` from reset seed ``seeds[i]``, all planned in one batch. ``{"returns": [...],
-        "episodes": [{"obs", "act"}, ...]}``."""
+        ``params[i]`` from reset seed ``seeds[i]``, all planned in one batch: their returns, observations and
+        actions."""
         episodes = self._pinned(params, seeds, lambda envs: reference_agent(
             self.cfg, envs, params, noise_seed, self.device, self.threads))
-        return {"returns": [ep.ret for ep in episodes],
-                "episodes": [{"obs": torch.from_numpy(ep.obs), "act": torch.from_numpy(ep.act)} for ep in episodes]}
+        return ExactEpisodes(returns=[ep.ret for ep in episodes],
+                             episodes=[{"obs": torch.from_numpy(ep.obs), "act": torch.from_numpy(ep.act)}
+                                       for ep in episodes])
 
     def random_episodes(self, params: list[float], seeds: list[int]) -> list[dict]:
         """Uniformly random episodes, episode i on parameter ``params[i]`` from reset seed ``seeds[i]``."""
@@ -189,13 +185,13 @@ class RolloutWorker:
         return episodes
 
     def model_errors(self, episodes: list[dict], noise_seed: int, weights_version: int, weights: dict | None,
-                     steps: tuple[int, ...]) -> dict:
+                     steps: tuple[int, ...]) -> ErrorSums:
         """The model's k-step errors (``tmcl.planning.model_error``, as sums) on given episodes ({"obs",
         "act"} each): the episodes every method of a seed shares (the references'), not its own."""
         self._set_weights(weights_version, weights)
         noise = Noise(torch.Generator(device=self.device).manual_seed(noise_seed))
         return model_errors(self.cfg, self.model, [(e["obs"], e["act"]) for e in episodes], steps, noise,
-                            self.device).to_dict()
+                            self.device)
 
     def record(
         self, test_group: int, seed: int, noise_seed: int, weights_version: int, weights: dict | None, every: int = 2,

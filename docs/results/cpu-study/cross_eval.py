@@ -47,9 +47,9 @@ def main(db: str, env: str, seeds: list[int], group: int) -> None:
                            phase="test", iteration=it)
             rand = w.sample("test", group, episode_seeds(cfg.seed, 0, "random", group,
                                                          max(cfg.run.eval_episodes, REFERENCE_EPISODES)), 0, True, -1, None)
-            runs[m] = dict(cfg=cfg, model=model, logged=logged, eps=[(e["obs"], e["act"]) for e in out["episodes"]],
-                           rand=[(e["obs"], e["act"]) for e in rand["episodes"]],
-                           ret=float(np.mean([np.sum(e["reward"]) for e in out["episodes"]])))
+            runs[m] = dict(cfg=cfg, model=model, logged=logged, eps=[(e["obs"], e["act"]) for e in out.episodes],
+                           rand=[(e["obs"], e["act"]) for e in rand.episodes],
+                           ret=float(np.mean([np.sum(e["reward"]) for e in out.episodes])))
         scale = delta_scale([o for o, _ in runs["tmcl"]["rand"]])  # the runs' own scale: the same episodes
         key = f"test/group{group}/"
         print(f"seed {seed}, {env} group {group}: return tmcl {runs['tmcl']['logged'][key + 'return']:.1f} "

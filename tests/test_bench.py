@@ -12,7 +12,8 @@ import pytest
 
 from bench import common
 
-pytestmark = pytest.mark.runtime  # starts Ray, MLflow servers or tmcl runs: not in `make test-fast`
+# No benchmark starts Ray, an MLflow server or a tmcl run (bench imports neither workers nor mlflow): these
+# run in `make test-fast` too.
 
 ROOT = Path(__file__).resolve().parents[1]
 

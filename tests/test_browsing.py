@@ -20,8 +20,7 @@ from tmcl import config
 from workers.infra.tracking import EXPERIMENT_KIND_TAG, MODEL_TRAINING, Tracker, browse_hint, runs_page
 from workers.runtime.driver import PhaseClock
 from workers.runtime.export import run_description
-
-pytestmark = pytest.mark.runtime  # starts Ray, MLflow servers or tmcl runs: not in `make test-fast`
+from workers.runtime.results import References
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -52,7 +51,7 @@ def test_the_printed_pages_open_the_runs_table_in_the_model_training_view():
 
 def test_a_runs_description_names_what_it_is_and_its_return_against_the_references():
     cfg = config.resolve("pendulum", "tmcl", "quick", 3, {})
-    refs = {"random": [-1700.0, -1800.0], "true_dynamics": [-150.0, -250.0]}
+    refs = References(random=[-1700.0, -1800.0], true_dynamics=[-150.0, -250.0])
     row = {"iteration": cfg.run.iterations - 1, "env_steps": 4000, "train/return": -900.0, "test/return": -600.0,
            "test/normalized_return": 0.7}
     text = run_description(cfg, row, refs, {})

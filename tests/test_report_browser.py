@@ -13,7 +13,7 @@ import pytest
 
 from chromium import Browser, require_chromium
 
-pytestmark = [pytest.mark.browser, pytest.mark.runtime]
+pytestmark = pytest.mark.browser
 
 IMAGES = "Promise.all(Array.from(document.images).map(i => i.decode().then(() => 1, () => 0)))" \
          ".then(() => Array.from(document.images).map(i => [i.alt, i.complete, i.naturalWidth, i.naturalHeight]))"
@@ -43,6 +43,7 @@ def rep(tmp_path_factory):
     return report(d / "report", uri, experiment="tmcl", echo=lambda s: None)
 
 
+@pytest.mark.runtime  # rep: two tmcl runs
 def test_report_opens_without_console_errors_and_every_image_loads(browser, rep):
     browser.events.clear()
     browser.open(rep.html.resolve().as_uri())

@@ -35,8 +35,9 @@ Checkpoint, Callback, PlacementGroupFactory = tune.Checkpoint, tune.Callback, tu
 grid_search, with_parameters, with_resources = tune.grid_search, tune.with_parameters, tune.with_resources
 report, get_checkpoint, get_context = tune.report, tune.get_checkpoint, tune.get_context
 
+# the names this module hands on as Ray's, besides the assignments above and the functions below
 __all__ = ["ActorUnavailableError", "GetTimeoutError", "RayActorError", "RayError", "NodeAffinitySchedulingStrategy",
-           "PlacementGroupSchedulingStrategy", "RAY_CHECKED"]
+           "PlacementGroupSchedulingStrategy"]
 
 
 def request_resources(bundles: list[dict[str, float]]) -> None:
